@@ -1,0 +1,11 @@
+# Tabular Q-learning on quantized beliefs (SPEC §7).
+_target_: dbelief.learners.TabularQLearner
+name: tabular
+alpha: 0.1               # learning rate
+alpha_decay: 0.9         # alpha is multiplied by this ...
+alpha_decay_every: 500   # ... every this many training episodes
+gamma: 1.0               # discount
+epsilon_start: 1.0       # epsilon-greedy: linear from epsilon_start ...
+epsilon_end: 0.05        # ... to epsilon_end ...
+epsilon_fraction: 0.5    # ... over this fraction of the training episodes
+levels: 10               # key: floor(levels * b + 0.5) per belief entry (0.1 steps)

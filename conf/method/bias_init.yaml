@@ -1,0 +1,5 @@
+# The bias belief (Eq. 6) as the initial belief, no revision (SPEC §6; after Amiri et al. 2020).
+name: bias_init
+init: bias
+revision:
+  _target_: dbelief.revision.NoRevision

@@ -1,0 +1,8 @@
+# Jeffrey's rule after every filter step, Algorithm 1 (SPEC §6; after Chitnis et al. 2018).
+name: jeffrey
+init: uniform
+revision:
+  _target_: dbelief.revision.JeffreyRevision
+  beta: 0.5
+  r: 1.0
+  threshold: 0.1

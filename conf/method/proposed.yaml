@@ -1,0 +1,8 @@
+# The paper's method: Normalization(JeffreyRevision(b, b*), b*), one beta and r (SPEC §6).
+name: proposed
+init: uniform
+revision:
+  _target_: dbelief.revision.JeffreyNormalization
+  beta: 0.5
+  r: 1.0
+  threshold: 0.1

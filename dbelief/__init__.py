@@ -1,0 +1,42 @@
+"""dbelief: POMDP belief estimation with domain knowledge (Nguyen & Takeuchi), in PyTorch.
+
+The operators are plain ``nn.Module``s on ``(..., M)`` belief tensors; the fetch task is a
+batched TorchRL env, and :class:`BeliefTransform` joins the two.
+"""
+
+from dbelief.builders import make_env
+from dbelief.envs import FetchEnv, FetchMap
+from dbelief.filter import BayesFilter, FactoredFilter
+from dbelief.knowledge import Knowledge, bias_belief
+from dbelief.revision import (
+    JeffreyNormalization,
+    JeffreyRevision,
+    NoRevision,
+    Normalization,
+    jeffrey,
+    normalize,
+    power_mean,
+)
+from dbelief.transforms import BeliefTransform
+
+__all__ = [
+    "BayesFilter",
+    "BeliefTransform",
+    "FactoredFilter",
+    "FetchEnv",
+    "FetchMap",
+    "JeffreyNormalization",
+    "JeffreyRevision",
+    "Knowledge",
+    "NoRevision",
+    "Normalization",
+    "bias_belief",
+    "jeffrey",
+    "make_env",
+    "normalize",
+    "power_mean",
+]
+
+from dbelief.envs.gym import register as _register_gym
+
+_register_gym()

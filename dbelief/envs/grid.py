@@ -1,0 +1,309 @@
+"""The fetch domain's map and every tensor derived from it (SPEC §1-4).
+
+One :class:`FetchMap` is built from the config's ASCII map; the environment dynamics, the
+observation model (Eq. 8), the factored transition tensors (SPEC §3) and the map's domain
+knowledge (SPEC §4) are all read off it, so nothing about the map is written twice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+__all__ = ["FetchMap", "ACTIONS", "HEADINGS", "ATTRIBUTES"]
+
+#: Action indices (SPEC §1).
+ACTIONS = ("turn_left", "turn_right", "move", "grab")
+TURN_LEFT, TURN_RIGHT, MOVE, GRAB = range(4)
+#: Headings: 0 North, 1 East, 2 South, 3 West; North is x - 1.
+HEADINGS = ("north", "east", "south", "west")
+_DX = (-1, 0, 1, 0)
+_DY = (0, 1, 0, -1)
+#: The partially observable attributes, in the order used everywhere.
+ATTRIBUTES = ("x", "y", "l")
+
+WALL = "#"
+
+
+def _as_cell(name: str, value) -> tuple[int, int]:
+    try:
+        x, y = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a cell [x, y], got {value!r}") from None
+    return x, y
+
+
+@dataclass(frozen=True)
+class FetchMap:
+    """A parsed fetch map with its derived tensors.
+
+    Args:
+        map: the grid as a list of equal-length row strings. ``#`` is a wall; every other
+            character must be one of ``areas`` and names the cell's area (SPEC §1).
+        areas: the area characters in index order (default ``"1c2h"``: room1, corridor, room2,
+            hall, so ``l`` = 0..3).
+        hall: the area character of the cells that the default ``start='hall'`` draws from.
+        target: the target cell ``[x, y]`` (red in the paper).
+        object: the object's cell ``[x, y]`` (blue in the paper).
+        p: probability of observing the true value (Eq. 8), in (0, 1].
+        obs_radius: half-width of the observation window (Eq. 8 uses 2).
+        move_success: probability that a Move which would succeed does move (SPEC §1).
+
+    Raises:
+        ValueError: on a malformed map (unknown character, rows of unequal length, no free hall
+            cell, target or object on a wall, outside the grid, or the object unreachable
+            from the hall or the target unreachable from the object), or ``p``/``move_success``
+            outside (0, 1].
+
+    Examples:
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> m.n_free, m.sizes
+        (5, (2, 3, 3))
+    """
+
+    map: Sequence[str]
+    areas: str = "1c2h"
+    hall: str = "h"
+    target: Sequence[int] = (0, 0)
+    object: Sequence[int] = (0, 12)
+    p: float = 0.3
+    obs_radius: int = 2
+    move_success: float = 1.0
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        rows = list(self.map) if not isinstance(self.map, str) else None
+        if rows is None or not rows or not all(isinstance(r, str) for r in rows):
+            raise ValueError(f"map must be a non-empty list of row strings, got {self.map!r}")
+        widths = {len(r) for r in rows}
+        if len(widths) != 1 or 0 in widths:
+            raise ValueError(
+                "map rows must all have the same non-zero length, got lengths "
+                f"{[len(r) for r in rows]}"
+            )
+        areas = str(self.areas)
+        if len(set(areas)) != len(areas) or WALL in areas or not areas:
+            raise ValueError(f"areas must be distinct non-'#' characters, got {self.areas!r}")
+        if str(self.hall) not in areas:
+            raise ValueError(f"hall must be one of areas {areas!r}, got {self.hall!r}")
+        for i, row in enumerate(rows):
+            bad = sorted(set(row) - set(areas) - {WALL})
+            if bad:
+                raise ValueError(
+                    f"map row {i} ({row!r}) has unknown character(s) {bad}; "
+                    f"allowed: '#' and the areas {areas!r}"
+                )
+        for name, value in (("p", self.p), ("move_success", self.move_success)):
+            if not (isinstance(value, (int, float)) and 0.0 < float(value) <= 1.0):
+                raise ValueError(f"{name} must be in (0, 1], got {value!r}")
+        if not (isinstance(self.obs_radius, int) and self.obs_radius >= 0):
+            raise ValueError(f"obs_radius must be an integer >= 0, got {self.obs_radius!r}")
+        object.__setattr__(self, "map", tuple(rows))
+        object.__setattr__(self, "areas", areas)
+        H, W = self.shape
+        for name in ("target", "object"):
+            x, y = _as_cell(name, getattr(self, name))
+            if not (0 <= x < H and 0 <= y < W):
+                raise ValueError(f"{name} {[x, y]} lies outside the {H}x{W} map")
+            if rows[x][y] == WALL:
+                raise ValueError(f"{name} {[x, y]} lies on a wall")
+            object.__setattr__(self, name, (x, y))
+        if self.target == self.object:
+            raise ValueError(f"target and object must be different cells, both are {self.target}")
+        if not self.hall_cells:
+            raise ValueError(f"map has no free hall cell (no {self.hall!r} character)")
+        reach = self._reachable(self.hall_cells, holding=False)
+        if self.object not in {c for c in reach} and not self._adjacent_to(self.object, reach):
+            raise ValueError(f"object {list(self.object)} is unreachable from the hall")
+        reach_h = self._reachable([self.object], holding=True)
+        if self.target not in reach_h:
+            raise ValueError(f"target {list(self.target)} is unreachable from the object")
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.map), len(self.map[0])
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        """Number of values of ``x``, ``y`` and ``l``: ``(M_x, M_y, M_l)``."""
+        H, W = self.shape
+        return H, W, len(self.areas)
+
+    def is_free(self, x: int, y: int) -> bool:
+        H, W = self.shape
+        return 0 <= x < H and 0 <= y < W and self.map[x][y] != WALL
+
+    @property
+    def free_cells(self) -> list[tuple[int, int]]:
+        H, W = self.shape
+        return [(x, y) for x in range(H) for y in range(W) if self.map[x][y] != WALL]
+
+    @property
+    def n_free(self) -> int:
+        return len(self.free_cells)
+
+    @property
+    def hall_cells(self) -> list[tuple[int, int]]:
+        return [(x, y) for x, y in self.free_cells if self.map[x][y] == self.hall]
+
+    def area_of(self, x: int, y: int) -> int:
+        return self.areas.index(self.map[x][y])
+
+    def blocked(self, x: int, y: int, d: int, holding: bool) -> bool:
+        """Whether Move from ``(x, y)`` facing ``d`` collides (SPEC §1)."""
+        fx, fy = x + _DX[d], y + _DY[d]
+        if not self.is_free(fx, fy):
+            return True
+        return (fx, fy) == self.object and not holding
+
+    def _reachable(self, sources, holding: bool) -> set[tuple[int, int]]:
+        seen, frontier = set(sources), list(sources)
+        while frontier:
+            x, y = frontier.pop()
+            for d in range(4):
+                if not self.blocked(x, y, d, holding):
+                    nxt = (x + _DX[d], y + _DY[d])
+                    if nxt not in seen:
+                        seen.add(nxt)
+                        frontier.append(nxt)
+        return seen
+
+    def _adjacent_to(self, cell, cells) -> bool:
+        return any((cell[0] - _DX[d], cell[1] - _DY[d]) in cells for d in range(4))
+
+    # ------------------------------------------------------------------ derived tensors
+    def _cached(self, name, fn):
+        if name not in self._derived:
+            self._derived[name] = fn()
+        return self._derived[name]
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Lookup tables for the batched dynamics (float64 / int64, CPU).
+
+        ``area`` (H, W) with -1 on walls; ``free`` (H, W) bool; ``blocked`` (H, W, 4, 2) bool,
+        indexed by heading and holding; ``hall_cells`` and ``start_cells`` (N, 2) int64 (the
+        latter: every free cell but the object's, for ``start='any'``).
+        """
+
+        def build():
+            H, W = self.shape
+            area = torch.full((H, W), -1, dtype=torch.long)
+            blocked = torch.ones(H, W, 4, 2, dtype=torch.bool)
+            for x, y in self.free_cells:
+                area[x, y] = self.area_of(x, y)
+                for d in range(4):
+                    for h in (0, 1):
+                        blocked[x, y, d, h] = self.blocked(x, y, d, bool(h))
+            others = [c for c in self.free_cells if c != self.object]
+            return {
+                "area": area,
+                "free": area >= 0,
+                "blocked": blocked,
+                "hall_cells": torch.tensor(self.hall_cells, dtype=torch.long),
+                "start_cells": torch.tensor(others, dtype=torch.long),
+            }
+
+        return self._cached("tensors", build)
+
+    def observation_matrix(self, attribute: str) -> torch.Tensor:
+        """``Z[f, o] = P(o | f)`` for one attribute, Eq. 8 (SPEC §2), float64 ``(M, M)``.
+
+        The window is ``[f - R, f + R]`` clipped to the attribute's range, with ``K`` its size:
+        ``P(o = f) = p`` and ``(1 - p) / (K - 1)`` for the other values in the window. Where
+        ``K = 1`` the observation is exact.
+        """
+        M = self.sizes[ATTRIBUTES.index(attribute)]
+
+        def build():
+            Z = torch.zeros(M, M, dtype=torch.float64)
+            R = self.obs_radius
+            for f in range(M):
+                window = list(range(max(0, f - R), min(M - 1, f + R) + 1))
+                K = len(window)
+                if K == 1:
+                    Z[f, f] = 1.0
+                    continue
+                Z[f, window] = (1.0 - self.p) / (K - 1)
+                Z[f, f] = self.p
+            return Z
+
+        return self._cached(f"Z_{attribute}", build)
+
+    def _cell_values(self, x: int, y: int) -> tuple[int, int, int]:
+        return x, y, self.area_of(x, y)
+
+    def transition_tensor(self, attribute: str) -> torch.Tensor:
+        """Factored transition ``T[a, d, h, f, f'] = P(f' | f, a, d, h)`` (SPEC §3), float64.
+
+        The other attributes are taken as uniform over the free cells with value ``f``;
+        ``move_success`` is folded in; a value that no free cell has gets an identity row.
+        Shape ``(4 actions, 4 headings, 2 holding, M, M)``.
+        """
+        k = ATTRIBUTES.index(attribute)
+        M = self.sizes[k]
+
+        def build():
+            T = torch.zeros(4, 4, 2, M, M, dtype=torch.float64)
+            counts = torch.zeros(M, dtype=torch.float64)
+            for x, y in self.free_cells:
+                f = self._cell_values(x, y)[k]
+                counts[f] += 1
+                for d in range(4):
+                    for h in (0, 1):
+                        for a in range(4):
+                            if a == MOVE and not self.blocked(x, y, d, bool(h)):
+                                g = self._cell_values(x + _DX[d], y + _DY[d])[k]
+                                T[a, d, h, f, g] += self.move_success
+                                T[a, d, h, f, f] += 1.0 - self.move_success
+                            else:
+                                T[a, d, h, f, f] += 1.0
+            seen = counts > 0
+            T[..., seen, :] /= counts[seen, None]
+            T[..., ~seen, :] = torch.eye(M, dtype=torch.float64)[~seen]
+            return T
+
+        return self._cached(f"T_{attribute}", build)
+
+    def joint_counts(self, a: str, b: str) -> torch.Tensor:
+        """Number of free cells with attribute ``a`` = i and ``b`` = j, float64 ``(M_a, M_b)``."""
+        ka, kb = ATTRIBUTES.index(a), ATTRIBUTES.index(b)
+        N = torch.zeros(self.sizes[ka], self.sizes[kb], dtype=torch.float64)
+        for x, y in self.free_cells:
+            v = self._cell_values(x, y)
+            N[v[ka], v[kb]] += 1
+        return N
+
+    def conditional(self, given: str, of: str) -> torch.Tensor:
+        """The map's knowledge ``P[i, j] = P(of = j | given = i)`` (SPEC §4), float64.
+
+        From a uniform draw over the free cells; a row whose conditioning value never occurs
+        is uniform.
+        """
+
+        def build():
+            N = self.joint_counts(given, of)
+            rows = N.sum(-1, keepdim=True)
+            return torch.where(rows > 0, N / rows.clamp_min(1), torch.full_like(N, 1 / N.shape[-1]))
+
+        return self._cached(f"P_{of}|{given}", build)
+
+    def marginal(self, attribute: str) -> torch.Tensor:
+        """The free-cell marginal of one attribute, float64 ``(M,)``."""
+        other = "y" if attribute != "y" else "x"
+        N = self.joint_counts(attribute, other).sum(-1)
+        return N / N.sum()
+
+    def cell_index(self) -> torch.Tensor:
+        """``(H, W)`` int64: the index of each free cell in :attr:`free_cells`, -1 on walls."""
+
+        def build():
+            H, W = self.shape
+            idx = torch.full((H, W), -1, dtype=torch.long)
+            for i, (x, y) in enumerate(self.free_cells):
+                idx[x, y] = i
+            return idx
+
+        return self._cached("cell_index", build)

@@ -1,0 +1,182 @@
+"""Domain knowledge as conditional matrices, and the bias belief (paper Eqs. 5-6, SPEC §4).
+
+A knowledge matrix follows Eq. 5: ``P_yx[i, j] = P(y = j | x = i)``, shape ``(M_x, M_y)``, rows
+summing to 1.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["bias_belief", "check_conditional", "Knowledge"]
+
+_ROW_TOL = 1e-6
+
+
+def check_conditional(P, name: str = "knowledge matrix") -> torch.Tensor:
+    """Validate one conditional matrix and return it as a floating tensor.
+
+    Raises:
+        ValueError: if it is not 2-D, has a negative or non-finite entry, or a row that does
+            not sum to 1 (within 1e-6).
+    """
+    P = torch.as_tensor(P)
+    if not P.is_floating_point():
+        P = P.to(torch.get_default_dtype())
+    if P.ndim != 2 or 0 in P.shape:
+        raise ValueError(f"{name} must be a non-empty 2-D matrix, got shape {tuple(P.shape)}")
+    if not torch.isfinite(P).all():
+        raise ValueError(f"{name} has non-finite entries")
+    if (P < 0).any():
+        i, j = (P < 0).nonzero()[0].tolist()
+        raise ValueError(f"{name} has a negative entry {P[i, j].item():.4g} at [{i}, {j}]")
+    sums = P.sum(-1)
+    bad = (sums - 1).abs() > _ROW_TOL
+    if bad.any():
+        i = int(bad.nonzero()[0])
+        raise ValueError(f"{name} row {i} sums to {sums[i].item():.6g}, not 1")
+    return P
+
+
+def _fixed_point(C: torch.Tensor, tol: float = 1e-6, max_doublings: int = 64) -> torch.Tensor:
+    """Limit of power iteration ``b <- b C`` from the uniform vector (SPEC §4).
+
+    Iterates on ``b C^(2^k)`` by repeated squaring, so slowly mixing chains cost O(log) matrix
+    products; stops when ``||b - b C||_inf < tol``.
+    """
+    M = C.shape[-1]
+    b = torch.full((M,), 1.0 / M, dtype=C.dtype, device=C.device)
+    P = C
+    for _ in range(max_doublings):
+        if (b - b @ C).abs().max() < tol:
+            return b / b.sum()
+        b = b @ P
+        b = b / b.sum()
+        P = P @ P
+    raise ValueError(
+        f"the averaged chain did not reach a fixed point within tolerance {tol} "
+        "(is it periodic?)"
+    )
+
+
+def bias_belief(p_y_given_x, p_x_given_y) -> torch.Tensor:
+    """The bias belief of ``x`` (paper Eq. 6, SPEC §4).
+
+    For one pair the chain of ``x`` is ``C = P_yx @ P_xy`` and the bias is its fixed point
+    ``b* = b* C``. With several pairs the chains are averaged first, then the fixed point of the
+    average is taken (not the average of per-pair fixed points, which need not be unique).
+
+    Args:
+        p_y_given_x: ``P_yx[i, j] = P(y = j | x = i)``, shape ``(M_x, M_y)``, or a list of such
+            matrices, one per pair.
+        p_x_given_y: ``P_xy[j, i] = P(x = i | y = j)``, shape ``(M_y, M_x)``, or a list in the
+            same order.
+
+    Returns:
+        ``b*``, shape ``(M_x,)``, summing to 1, with ``||b* - b* C||_inf < 1e-6``.
+
+    Raises:
+        ValueError: on a malformed matrix, mismatched shapes or list lengths.
+
+    Examples:
+        >>> P_yx = torch.tensor([[0.5, 0.5], [0.0, 1.0]])
+        >>> P_xy = torch.tensor([[1.0, 0.0], [0.5, 0.5]])
+        >>> bias_belief(P_yx, P_xy)
+        tensor([0.6667, 0.3333])
+    """
+    single = isinstance(p_y_given_x, torch.Tensor) or not isinstance(p_y_given_x, Sequence)
+    yx = [p_y_given_x] if single else list(p_y_given_x)
+    single_b = isinstance(p_x_given_y, torch.Tensor) or not isinstance(p_x_given_y, Sequence)
+    xy = [p_x_given_y] if single_b else list(p_x_given_y)
+    if len(yx) != len(xy) or not yx:
+        raise ValueError(
+            f"p_y_given_x and p_x_given_y must hold the same number of pairs, got {len(yx)} "
+            f"and {len(xy)}"
+        )
+    chains = []
+    M_x = None
+    for k, (A, B) in enumerate(zip(yx, xy)):
+        A = check_conditional(A, f"p_y_given_x[{k}]")
+        B = check_conditional(B, f"p_x_given_y[{k}]")
+        if A.shape != B.shape[::-1]:
+            raise ValueError(
+                f"pair {k}: p_y_given_x has shape {tuple(A.shape)} and p_x_given_y "
+                f"{tuple(B.shape)}; expected (M_x, M_y) and (M_y, M_x)"
+            )
+        if M_x is not None and A.shape[0] != M_x:
+            raise ValueError(f"pair {k} has M_x = {A.shape[0]}, earlier pairs {M_x}")
+        M_x = A.shape[0]
+        dtype = torch.promote_types(A.dtype, B.dtype)
+        chains.append(A.to(dtype) @ B.to(dtype))
+    C = torch.stack([c.to(chains[0].dtype) for c in chains]).mean(0)
+    # The fixed point is found in float64 so that the 1e-6 tolerance holds for float32 inputs.
+    return _fixed_point(C.double()).to(C.dtype)
+
+
+class Knowledge(nn.Module):
+    """A set of conditional matrices over the attributes, and the bias belief of each.
+
+    Holds ``P(b | a)`` for every ordered pair of distinct attributes as a buffer named
+    ``P_{b}_given_{a}`` (Eq. 5), so ``.to(device)`` and ``state_dict()`` carry them.
+
+    Args:
+        conditionals: maps ``(given, of)`` to the matrix ``P[i, j] = P(of = j | given = i)``.
+            Both directions of every pair must be present.
+        attributes: the attribute names, in order (default ``("x", "y", "l")``).
+
+    Examples:
+        >>> from dbelief.envs.grid import FetchMap
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> Knowledge.from_map(m).biases()["l"]
+        tensor([0.2000, 0.2000, 0.6000], dtype=torch.float64)
+    """
+
+    def __init__(self, conditionals: Mapping[tuple[str, str], torch.Tensor], attributes=("x", "y", "l")):
+        super().__init__()
+        self.attributes = tuple(attributes)
+        self.pairs = list(itertools.permutations(self.attributes, 2))
+        for given, of in self.pairs:
+            if (given, of) not in conditionals:
+                raise ValueError(f"knowledge lacks P({of} | {given})")
+            P = check_conditional(conditionals[(given, of)], f"P({of} | {given})")
+            self.register_buffer(self._name(given, of), P)
+        for a, b in itertools.combinations(self.attributes, 2):
+            A, B = self.conditional(a, b), self.conditional(b, a)
+            if A.shape != B.shape[::-1]:
+                raise ValueError(
+                    f"P({b} | {a}) has shape {tuple(A.shape)} but P({a} | {b}) has "
+                    f"{tuple(B.shape)}; expected transposed shapes"
+                )
+
+    @staticmethod
+    def _name(given: str, of: str) -> str:
+        return f"P_{of}_given_{given}"
+
+    @classmethod
+    def from_map(cls, fetch_map) -> Knowledge:
+        """The map's knowledge: a uniform draw over its free cells (SPEC §4)."""
+        from dbelief.envs.grid import ATTRIBUTES
+
+        return cls(
+            {(g, o): fetch_map.conditional(g, o) for g, o in itertools.permutations(ATTRIBUTES, 2)},
+            ATTRIBUTES,
+        )
+
+    def conditional(self, given: str, of: str) -> torch.Tensor:
+        """``P[i, j] = P(of = j | given = i)``."""
+        return getattr(self, self._name(given, of))
+
+    def bias(self, attribute: str) -> torch.Tensor:
+        """The bias belief of one attribute, averaging the chains of every pair it is in."""
+        others = [b for b in self.attributes if b != attribute]
+        return bias_belief(
+            [self.conditional(attribute, b) for b in others],
+            [self.conditional(b, attribute) for b in others],
+        )
+
+    def biases(self) -> dict[str, torch.Tensor]:
+        return {a: self.bias(a) for a in self.attributes}

@@ -1,0 +1,44 @@
+"""Shared fixtures: configs come from conf/ through Hydra's compose API (one source of truth)."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from dbelief.envs import FetchEnv
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def make_cfg(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+@pytest.fixture
+def cfg():
+    return make_cfg()
+
+
+@pytest.fixture(scope="session")
+def env_kwargs():
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(make_cfg().env, resolve=True)
+
+
+@pytest.fixture(scope="session")
+def fetch_map(env_kwargs):
+    return FetchEnv(**env_kwargs, batch_size=[1], seed=0).map
+
+
+def tiny(*overrides: str, tmp_path=None):
+    """A config shrunk for an end-to-end run in a couple of seconds."""
+    base = [
+        "train.episodes=60", "train.num_envs=8", "train.log_interval=20",
+        "train.checkpoint_interval=40", "train.progress=false",
+        "eval.episodes=20", "eval.num_envs=5",
+    ]
+    if tmp_path is not None:
+        base.append(f"output_dir={tmp_path}")
+    return make_cfg(*base, *overrides)

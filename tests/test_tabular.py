@@ -1,0 +1,132 @@
+"""Tabular Q-learning on quantized beliefs (SPEC §7)."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dbelief.learners.base import EpsilonSchedule, greedy
+from dbelief.learners.tabular import BeliefKeyIndex, SortedVocab, TabularQLearner
+
+SIZES = {"x": 3, "y": 2, "l": 2}
+
+
+def state(bx, by, bl, heading, holding):
+    B = len(heading)
+    return TensorDict({
+        "belief_x": torch.tensor(bx), "belief_y": torch.tensor(by), "belief_l": torch.tensor(bl),
+        "heading": torch.tensor(heading), "holding": torch.tensor(holding),
+    }, [B])
+
+
+def test_quantized_key():
+    q = TabularQLearner(SIZES, total_episodes=10)
+    td = state([[0.04, 0.05, 0.91]], [[0.449, 0.551]], [[1.0, 0.0]], [3], [True])
+    # floor(10 b + 0.5): 0.04 -> 0, 0.05 -> 1 (rounds half up), 0.91 -> 9, 0.449 -> 4, 0.551 -> 6
+    assert q.digits(td).tolist() == [[0, 1, 9, 4, 6, 10, 0, 3, 1]]
+
+
+def test_sorted_vocab_dense_ids_and_merging():
+    v = SortedVocab()
+    assert v.lookup(torch.tensor([5])).tolist() == [-1]
+    ids = v.add(torch.tensor([50, 7, 50, 9]))
+    assert ids[0] == ids[2] and len(set(ids.tolist())) == 3
+    # many insertions spill the recent buffer into the main array; ids never change
+    g = torch.Generator().manual_seed(0)
+    keys = torch.randint(-(2**62), 2**62, (20000,), generator=g)
+    first = v.add(keys)
+    again = v.lookup(keys)
+    assert torch.equal(first, again)
+    assert len(v) == 3 + torch.unique(keys).numel()
+    assert torch.equal(v.lookup(torch.tensor([50, 7, 9])), ids[[0, 1, 3]])
+
+
+def test_key_index_is_exact_across_words():
+    idx = BeliefKeyIndex(n_digits=40, base=11)  # 40 digits need 3 int64 words
+    assert len(idx.splits) == 3
+    g = torch.Generator().manual_seed(1)
+    d = torch.randint(11, (500, 40), generator=g)
+    d = torch.cat([d, d[:100]])  # duplicates
+    rows = idx.add(d)
+    assert torch.equal(rows[:100], rows[500:])
+    assert len(idx) == torch.unique(d, dim=0).shape[0]
+    d2 = d.clone()
+    d2[:, 39] = (d2[:, 39] + 1) % 11  # differ only in the last digit
+    assert (idx.lookup(d2)[:5] != rows[:5]).all()
+
+
+def test_q_update_hand_computed():
+    q = TabularQLearner(SIZES, total_episodes=10, alpha=0.5, gamma=1.0)
+    s = state([[1.0, 0.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [0, 0, 1], [False] * 3)
+    s2 = state([[0.0, 1.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [0, 0, 1], [False] * 3)
+    tr = s.clone()
+    tr["action"] = torch.tensor([2, 2, 3])
+    tr["next"] = s2.clone()
+    tr["next", "reward"] = torch.tensor([[-1.0], [-3.0], [20.0]])
+    tr["next", "terminated"] = torch.tensor([[False], [False], [True]])
+    q.update(tr)
+    rows = q.index.lookup(q.digits(s))
+    # envs 0 and 1 share (s, Move): one step toward the mean target -2: 0 + 0.5 * -2 = -1
+    assert q.q[rows[0], 2].item() == pytest.approx(-1.0)
+    assert q.q[rows[2], 3].item() == pytest.approx(10.0)  # terminated: target = 20
+    # bootstrap from a seen next state: give s2 a value, update again
+    q.q[q.index.add(q.digits(s2))[0]] = torch.tensor([4.0, 0.0, 0.0, 0.0])
+    tr2 = tr[:1].clone()
+    q.update(tr2)
+    # target = -1 + max Q(s2) = 3; Q = -1 + 0.5 * (3 - (-1)) = 1
+    assert q.q[rows[0], 2].item() == pytest.approx(1.0)
+
+
+def test_truncated_bootstraps_terminated_does_not():
+    q = TabularQLearner(SIZES, total_episodes=10, alpha=1.0, gamma=1.0)
+    s = state([[1.0, 0.0, 0.0]] * 2, [[1.0, 0.0]] * 2, [[1.0, 0.0]] * 2, [0, 1], [False] * 2)
+    s2 = state([[0.0, 0.0, 1.0]] * 2, [[0.0, 1.0]] * 2, [[1.0, 0.0]] * 2, [2, 2], [False] * 2)
+    q.q[q.index.add(q.digits(s2))[0]] = 5.0
+    tr = s.clone()
+    tr["action"] = torch.tensor([0, 0])
+    tr["next"] = s2.clone()
+    tr["next", "reward"] = torch.tensor([[-1.0], [-1.0]])
+    tr["next", "terminated"] = torch.tensor([[False], [True]])  # env 0 is (say) truncated
+    q.update(tr)
+    rows = q.index.lookup(q.digits(s))
+    assert q.q[rows[0], 0].item() == pytest.approx(4.0)
+    assert q.q[rows[1], 0].item() == pytest.approx(-1.0)
+
+
+def test_schedules():
+    q = TabularQLearner(SIZES, total_episodes=1000, alpha=0.1, alpha_decay=0.9, alpha_decay_every=500)
+    assert q.alpha == pytest.approx(0.1) and q.eps == pytest.approx(1.0)
+    q.set_progress(499)
+    assert q.alpha == pytest.approx(0.1)
+    q.set_progress(500)
+    assert q.alpha == pytest.approx(0.09) and q.eps == pytest.approx(0.05)
+    q.set_progress(1000)
+    assert q.alpha == pytest.approx(0.081)
+    e = EpsilonSchedule(1.0, 0.05, 0.5, 1000)
+    assert e(250) == pytest.approx(0.525) and e(900) == pytest.approx(0.05)
+
+
+def test_greedy_ties_random_but_max_respected():
+    g = torch.Generator().manual_seed(0)
+    q = torch.tensor([[0.0, 0.0, 0.0, 0.0]] * 400 + [[1.0, 3.0, 3.0, -1.0]] * 400)
+    a = greedy(q, g)
+    assert set(a[:400].tolist()) == {0, 1, 2, 3}
+    assert set(a[400:].tolist()) == {1, 2}
+
+
+def test_state_dict_round_trip():
+    q = TabularQLearner(SIZES, total_episodes=10)
+    s = state([[1.0, 0.0, 0.0]], [[1.0, 0.0]], [[1.0, 0.0]], [0], [False])
+    q.q[q.index.add(q.digits(s))[0]] = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    q2 = TabularQLearner(SIZES, total_episodes=10)
+    q2.load_state_dict(q.state_dict())
+    assert torch.equal(q2.q_values(q2.index.lookup(q2.digits(s))), torch.tensor([[1.0, 2.0, 3.0, 4.0]]))
+    assert q2.table_size == 1 and q2.table_bytes() > 0
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"alpha": 0.0}, "alpha"), ({"gamma": 1.5}, "gamma"), ({"levels": 0}, "levels"),
+    ({"epsilon_start": 2.0}, "epsilon_start"), ({"alpha_decay_every": 0}, "alpha_decay_every"),
+])
+def test_bad_learner_config(kw, match):
+    with pytest.raises(ValueError, match=match):
+        TabularQLearner(SIZES, total_episodes=10, **kw)

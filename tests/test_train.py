@@ -1,0 +1,74 @@
+"""End-to-end runs through Hydra's compose API, evaluation counting, and config errors."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+from dbelief.evaluate import evaluate
+from dbelief.train import METRIC_FIELDS, train
+
+from conftest import make_cfg, tiny
+
+METHODS = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_short_run_every_method(method, tmp_path):
+    cfg = tiny(f"method={method}", tmp_path=tmp_path)
+    rate = train(cfg)
+    record = json.loads((tmp_path / "eval.json").read_text())
+    for key in ("method", "learner", "seed", "episodes", "mean_return", "return_sem", "success_rate"):
+        assert key in record
+    assert record["method"] == method and record["learner"] == "tabular"
+    assert record["episodes"] == 20 and record["success_rate"] == rate
+    assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "config.yaml").is_file()
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert list(rows[0]) == METRIC_FIELDS
+    assert int(rows[-1]["episodes"]) == 60 and len(rows) >= 3
+    assert float(rows[-1]["table_keys"]) > 0
+
+
+class CountingPolicy:
+    """Crashes at once in even envs, turns forever in odd ones, so episode lengths differ."""
+
+    def act(self, td, explore):
+        B = td.batch_size[0]
+        return torch.where(torch.arange(B) % 2 == 0, torch.full((B,), 2), torch.zeros(B, dtype=torch.long))
+
+
+def test_evaluation_counts_each_episode_once():
+    from dbelief import make_env
+
+    cfg = make_cfg("env.max_steps=5", "env.start=[6,0,3]")
+    env = make_env(cfg, batch_size=4, start=cfg.env.start)
+    out = evaluate(env, CountingPolicy(), episodes=10)
+    # envs 0..3 get quotas 3, 3, 2, 2: crash episodes (-10) in envs 0, 2 -> 5 of them;
+    # turning episodes (-5, truncated) in envs 1, 3 -> 5 of them. Counting whichever finished
+    # first would have taken mostly crashes.
+    assert out["episodes"] == 10
+    assert out["mean_return"] == pytest.approx((5 * -10 + 5 * -5) / 10)
+    assert out["success_rate"] == 0.0
+
+
+def test_unknown_method_lists_options():
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match="proposed"):
+        make_cfg("method=propsed")
+
+
+def test_misspelt_key_is_rejected():
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="episdes"):
+        make_cfg("train.episdes=5")
+
+
+def test_bad_sizes_before_training(tmp_path):
+    with pytest.raises(ValueError, match="train.num_envs"):
+        train(tiny("train.num_envs=0", tmp_path=tmp_path))
+    with pytest.raises(ValueError, match="beta"):
+        train(tiny("method.revision.beta=0", tmp_path=tmp_path / "b"))
+    assert not (tmp_path / "b" / "metrics.csv").exists()

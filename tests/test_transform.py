@@ -1,0 +1,99 @@
+"""BeliefTransform and make_env (SPEC §3, §6)."""
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from dbelief import make_env
+from dbelief.transforms import belief_key
+
+from conftest import make_cfg
+
+METHODS = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
+
+
+@pytest.mark.parametrize("B", [1, 64])
+@pytest.mark.parametrize("method", ["normal", "proposed"])
+def test_check_env_specs(B, method):
+    check_env_specs(make_env(make_cfg(f"method={method}"), batch_size=B))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_beliefs_are_distributions(method):
+    env = make_env(make_cfg(f"method={method}"), batch_size=32)
+    td = env.rollout(20, break_when_any_done=False)
+    for a, M in (("x", 13), ("y", 13), ("l", 4)):
+        b = td["next", belief_key(a)]
+        assert b.shape == (32, 20, M)
+        assert (b >= 0).all() and torch.allclose(b.sum(-1), torch.ones(32, 20), atol=1e-5)
+
+
+def test_transform_matches_filter_and_revision_by_hand():
+    cfg = make_cfg("method=proposed")
+    env = make_env(cfg, batch_size=4)
+    t = env.transform
+    td = env.reset()
+    ff, rev = t.filter, t.revision
+    obs = {"x": td["obs_x"], "y": td["obs_y"], "l": td["obs_l"]}
+    b0 = ff.reset(obs, {})
+    for a in ("x", "y", "l"):
+        assert torch.allclose(td[belief_key(a)], rev(b0[a].float(), t.biases()[a]), atol=1e-6)
+    td["action"] = torch.tensor([0, 1, 2, 3])
+    nxt = env.step(td)["next"]
+    obs1 = {"x": nxt["obs_x"], "y": nxt["obs_y"], "l": nxt["obs_l"]}
+    prev = {a: td[belief_key(a)] for a in ("x", "y", "l")}
+    b1 = ff(prev, obs1, td["action"], td["heading"], td["holding"])
+    for a in ("x", "y", "l"):
+        assert torch.allclose(nxt[belief_key(a)], rev(b1[a], t.biases()[a]), atol=1e-6)
+
+
+def test_bias_init_starts_from_bias():
+    env = make_env(make_cfg("method=bias_init"), batch_size=2)
+    td = env.reset()
+    t = env.transform
+    Z = t.filter.filters["l"].likelihood(td["obs_l"]).float()
+    expect = Z * t.bias_l
+    assert torch.allclose(td["belief_l"], expect / expect.sum(-1, keepdim=True), atol=1e-6)
+
+
+def test_partial_reset_keeps_other_beliefs():
+    env = make_env(make_cfg("method=proposed"), batch_size=6)
+    td = env.reset()
+    for _ in range(3):
+        td["action"] = torch.full((6,), 0)
+        td = env.step(td)["next"].clone()
+    before = {a: td[belief_key(a)].clone() for a in ("x", "y", "l")}
+    mask = torch.tensor([True, False, False, True, False, False]).unsqueeze(-1)
+    td["_reset"] = mask
+    out = env.reset(td)
+    keep = ~mask.squeeze(-1)
+    for a in ("x", "y", "l"):
+        assert torch.equal(out[belief_key(a)][keep], before[a][keep])
+        assert not torch.equal(out[belief_key(a)][~keep], before[a][~keep])
+
+
+def test_step_and_maybe_reset_resets_only_done_envs():
+    cfg = make_cfg("method=proposed", "env.start=[6,0,3]")  # every env faces the west wall
+    env = make_env(cfg, batch_size=4)
+    td = env.reset()
+    td["action"] = torch.tensor([2, 0, 0, 0])  # env 0 crashes, the others turn
+    stepped, nxt = env.step_and_maybe_reset(td)
+    assert stepped["next", "done"].squeeze(-1).tolist() == [True, False, False, False]
+    for a in ("x", "y", "l"):
+        key = belief_key(a)
+        assert torch.equal(nxt[key][1:], stepped["next", key][1:])  # carried on
+    # env 0 got a fresh reset belief from its new first observation
+    t = env.transform
+    b0 = t.revise(t.filter.reset_stacked(t._observations(nxt), t.init_stack))
+    assert torch.allclose(nxt["belief_x"][0], b0[0, 0, :13])
+
+
+def test_bad_method_parameters():
+    with pytest.raises(Exception, match="beta must be in"):
+        make_env(make_cfg("method=proposed", "method.revision.beta=1.5"), batch_size=1)
+    with pytest.raises(Exception, match="threshold"):
+        make_env(make_cfg("method=jeffrey", "method.revision.threshold=-1"), batch_size=1)
+    with pytest.raises(Exception, match="r must be finite"):
+        make_env(make_cfg("method=bias_combine", "method.revision.r=inf"), batch_size=1)
+    with pytest.raises(ValueError, match="init"):
+        make_env(make_cfg("method=normal", "method.init=prior"), batch_size=1)
