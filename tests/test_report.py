@@ -1,0 +1,91 @@
+"""dbelief.report and the sweep launchers (issue: experiments at scale)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dbelief.report import collect_runs, write_report
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "train.episodes=12", "train.num_envs=4", "train.log_interval=4", "train.progress=false",
+    "eval.episodes=4", "eval.num_envs=2",
+]
+
+
+def fake_run(d: Path, method="normal", seed=0, episodes=100, ret=-50.0, success=0.25, eval_text=None):
+    d.mkdir(parents=True)
+    cfg = {"method": {"name": method}, "learner": {"name": "tabular"}, "seed": seed,
+           "train": {"episodes": episodes}, "eval": {"episodes": 10}, "env": {"p": 0.3}}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    record = {"method": method, "learner": "tabular", "seed": seed, "episodes": 10,
+              "mean_return": ret, "return_sem": 1.0, "success_rate": success}
+    (d / "eval.json").write_text(eval_text if eval_text is not None else json.dumps(record))
+    (d / "metrics.csv").write_text(
+        "episodes,env_steps,mean_return,success_rate\n"
+        f"50,500,{ret - 10},{success / 4}\n100,1000,{ret},{success}\n"
+    )
+
+
+def test_table_values_and_half_final(tmp_path):
+    fake_run(tmp_path / "a", seed=0, ret=-40.0, success=0.2)
+    fake_run(tmp_path / "b", seed=1, ret=-60.0, success=0.4)
+    out = write_report([tmp_path])
+    (row,) = out["rows"]
+    assert row["seeds"] == 2 and row["mean_return"] == pytest.approx(-50.0)
+    assert row["return_sem"] == pytest.approx(10.0)  # std 14.14 / sqrt 2
+    assert row["success_rate"] == pytest.approx(0.3)
+    # success 0.05 at 50 episodes is below half of final (0.1 / 0.2): first reached at 100
+    assert row["episodes_to_half_final"] == pytest.approx(100.0)
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "learning_curves.png").stat().st_size > 0
+
+
+def test_no_runs_is_a_clear_message(tmp_path):
+    with pytest.raises(SystemExit, match="no complete runs"):
+        write_report([tmp_path])
+
+
+def test_half_written_and_mixed_runs_are_named(tmp_path):
+    fake_run(tmp_path / "good0", seed=0)
+    fake_run(tmp_path / "good1", seed=1)
+    fake_run(tmp_path / "broken", seed=2, eval_text='{"method": "normal", "mean_ret')
+    fake_run(tmp_path / "other", seed=3, episodes=999)
+    (tmp_path / "crashed" / ".hydra").mkdir(parents=True)
+    (tmp_path / "crashed" / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"seed": 4}))
+    out = write_report([tmp_path])
+    text = "\n".join(out["problems"])
+    assert "broken" in text and "half-written" in text
+    assert "other" in text and "other settings" in text
+    assert "crashed" in text and "no eval.json" in text
+    (row,) = out["rows"]
+    assert row["seeds"] == 2  # only the sound runs are averaged
+    assert "Problems" in (tmp_path / "report.md").read_text()
+
+
+def sweep(tmp_path: Path, launcher: str) -> Path:
+    out = tmp_path / launcher
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "dbelief.train", "-m", "method=normal,proposed", "seed=0",
+           f"hydra/launcher={launcher}", f"hydra.sweep.dir={out}", *TINY]
+    subprocess.run(cmd, cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
+    return out
+
+
+def test_joblib_and_submitit_local_sweeps_give_same_report(tmp_path):
+    reports = {}
+    for launcher in ("local", "slurm_local"):
+        d = sweep(tmp_path, launcher)
+        runs, problems = collect_runs([d])
+        assert not problems, problems
+        reports[launcher] = write_report([d])
+        assert (d / "report.csv").is_file()
+    a, b = (reports[k]["rows"] for k in ("local", "slurm_local"))
+    assert [(r["method"], r["learner"], r["seeds"]) for r in a] == [(r["method"], r["learner"], r["seeds"]) for r in b]
+    assert [list(r) for r in a] == [list(r) for r in b]
+    # same seeds and config: the runs are the same runs whichever launcher ran them
+    assert [r["mean_return"] for r in a] == [r["mean_return"] for r in b]
