@@ -1,0 +1,30 @@
+# python -m dbelief.bench [bench.quick=true]
+defaults:
+  - env: fetch
+  - method: proposed
+  - learner: tabular
+  - _self_
+
+seed: 0
+device: cpu
+dtype: float32
+output_dir: null
+
+bench:
+  quick: false
+  methods: [normal, proposed]
+  sizes: [1, 64, 1024, 4096, 16384]
+  cuda_sizes: [65536, 262144, 1048576]
+  train_sizes: [64, 1024, 4096]
+  quick_sizes: [1, 64]
+  quick_train_sizes: [64]
+  warmup: 5
+  repeats: 5
+  min_time_s: 0.3
+  num_threads: null      # null: torch's default (all cores)
+
+hydra:
+  run:
+    dir: outputs/bench/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
