@@ -45,6 +45,30 @@ def _env_kwargs(cfg: DictConfig) -> dict:
     return kw
 
 
+def make_knowledge(spec, fetch_map: FetchMap) -> Knowledge:
+    """The domain knowledge (SPEC §4): ``None`` or ``"map"`` derives it from the map; a mapping
+    ``{"P_<of>_given_<given>": matrix, ...}`` supplies matrices (every ordered pair of x, y, l)."""
+    if spec is None or spec == "map":
+        return Knowledge.from_map(fetch_map)
+    if isinstance(spec, str):
+        raise ValueError(f"knowledge must be 'map' or a mapping of matrices, got {spec!r}")
+    spec = OmegaConf.to_container(spec, resolve=True) if OmegaConf.is_config(spec) else dict(spec)
+    sizes = dict(zip(("x", "y", "l"), fetch_map.sizes))
+    matrices = {}
+    for name, value in spec.items():
+        of, sep, given = str(name).removeprefix("P_").partition("_given_")
+        if not sep or of not in sizes or given not in sizes or of == given:
+            raise ValueError(f"knowledge key {name!r} must be P_<of>_given_<given> with of, given in x, y, l")
+        P = torch.as_tensor(value, dtype=torch.float64)
+        if P.shape != (sizes[given], sizes[of]):
+            raise ValueError(
+                f"knowledge {name} has shape {tuple(P.shape)}; the map needs "
+                f"({sizes[given]}, {sizes[of]})"
+            )
+        matrices[(given, of)] = P
+    return Knowledge(matrices)
+
+
 def make_belief_transform(cfg: DictConfig, fetch_map: FetchMap) -> BeliefTransform:
     """The filter, knowledge and the method's revision for ``cfg.method`` (SPEC §3-6)."""
     method = cfg.method
@@ -52,7 +76,7 @@ def make_belief_transform(cfg: DictConfig, fetch_map: FetchMap) -> BeliefTransfo
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
     revision = build(method.revision, "method.revision")
-    knowledge = Knowledge.from_map(fetch_map)
+    knowledge = make_knowledge(cfg.get("knowledge"), fetch_map)
     return BeliefTransform(
         FactoredFilter.from_map(fetch_map), revision, knowledge.biases(),
         init=method.get("init", "uniform"), dtype=dtype,

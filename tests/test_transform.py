@@ -97,3 +97,32 @@ def test_bad_method_parameters():
         make_env(make_cfg("method=bias_combine", "method.revision.r=inf"), batch_size=1)
     with pytest.raises(ValueError, match="init"):
         make_env(make_cfg("method=normal", "method.init=prior"), batch_size=1)
+
+
+def test_knowledge_from_config(fetch_map):
+    import itertools
+
+    mats = {f"P_{o}_given_{g}": fetch_map.conditional(g, o).tolist()
+            for g, o in itertools.permutations("xyl", 2)}
+    env = make_env(make_cfg(), batch_size=2)
+    from omegaconf import OmegaConf
+
+    cfg = make_cfg()
+    cfg.knowledge = OmegaConf.create(mats)
+    same = make_env(cfg, batch_size=2)
+    assert torch.allclose(same.transform.bias_x, env.transform.bias_x)
+    bad = dict(mats)
+    bad["P_y_given_x"] = [row[:-1] + [row[-1] + 0.5] for row in mats["P_y_given_x"]]
+    cfg.knowledge = OmegaConf.create(bad)
+    with pytest.raises(ValueError, match="P\\(y \\| x\\) row 0 sums to"):
+        make_env(cfg, batch_size=1)
+    bad = dict(mats)
+    bad["P_l_given_x"] = [[0.25] * 4] * 12
+    cfg.knowledge = OmegaConf.create(bad)
+    with pytest.raises(ValueError, match="shape"):
+        make_env(cfg, batch_size=1)
+    neg = dict(mats)
+    neg["P_x_given_l"] = [[-0.1, 1.1] + [0.0] * 11] + mats["P_x_given_l"][1:]
+    cfg.knowledge = OmegaConf.create(neg)
+    with pytest.raises(ValueError, match="negative"):
+        make_env(cfg, batch_size=1)
