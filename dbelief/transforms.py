@@ -110,8 +110,19 @@ class BeliefTransform(Transform):
 
     # ------------------------------------------------------------------ TorchRL hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        b0 = self.filter.reset_stacked(self._observations(tensordict_reset), self.init_stack)
-        return self._write(tensordict_reset, self.revise(b0))
+        obs = self._observations(tensordict_reset)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if mask is None or bool(mask.all()):
+            b0 = self.revise(self.filter.reset_stacked(obs, self.init_stack))
+        else:
+            # Only the envs being reset get a new belief; TorchRL takes the others' beliefs from
+            # the input tensordict, so their rows here are never read. Computing just the reset
+            # rows keeps a partial reset at large B far cheaper than a full belief step.
+            idx = mask.reshape(-1).nonzero().squeeze(-1)
+            sub = self.revise(self.filter.reset_stacked(obs[idx], self.init_stack))
+            b0 = torch.zeros(*obs.shape[:-1], *self.init_stack.shape, dtype=sub.dtype, device=sub.device)
+            b0[idx] = sub
+        return self._write(tensordict_reset, b0)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         prev = self.filter.stack({a: tensordict.get(belief_key(a)) for a in self.attributes})
