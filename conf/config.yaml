@@ -21,7 +21,7 @@ train:
 
 eval:
   episodes: 1000         # greedy episodes, each counted once
-  num_envs: 200
+  num_envs: 1000         # one episode per env: the whole evaluation is one batched pass
   seed_offset: 1000003   # eval env seed = seed + seed_offset: disjoint from training seeds
 
 hydra:
