@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 from hydra.errors import InstantiationException
-from hydra.utils import instantiate
+from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import TransformedEnv
 
@@ -12,6 +12,7 @@ from dbelief.envs.fetch import FetchEnv
 from dbelief.envs.grid import FetchMap
 from dbelief.filter import FactoredFilter
 from dbelief.knowledge import Knowledge
+from dbelief.params import ParamsError, apply_revision_params, load_params
 from dbelief.transforms import BeliefTransform
 
 __all__ = ["make_env", "make_belief_transform", "make_learner", "resolve_device"]
@@ -45,17 +46,73 @@ def _env_kwargs(cfg: DictConfig) -> dict:
     return kw
 
 
-def make_belief_transform(cfg: DictConfig, fetch_map: FetchMap) -> BeliefTransform:
-    """The filter, knowledge and the method's revision for ``cfg.method`` (SPEC §3-6)."""
+def _accepts(node, name: str) -> bool:
+    """Whether the class or function named by ``node._target_`` takes the argument ``name``."""
+    import inspect
+
+    try:
+        sig = inspect.signature(get_object(node._target_))
+    except (ValueError, TypeError):
+        return False
+    return name in sig.parameters
+
+
+def make_belief_transform(
+    cfg: DictConfig,
+    fetch_map: FetchMap,
+    learn_revision: bool = False,
+    learn_knowledge: bool = False,
+    learn_transitions: bool = False,
+):
+    """The filter, knowledge and the method's revision for ``cfg.method`` (SPEC §3-6).
+
+    A method with a ``transform`` node (``method=exact``) is built from it instead. A method
+    with ``params: PATH`` takes its revision values, knowledge and (if fitted) transitions
+    from that file (written by ``python -m dbelief.fit``). The ``learn_*`` flags make those
+    parts trainable (``dbelief.fit`` uses them).
+    """
     method = cfg.method
     dtype = _DTYPES.get(cfg.get("dtype", "float32"))
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
-    revision = build(method.revision, "method.revision")
+    if method.get("transform") is not None:
+        start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall")
+        node = OmegaConf.to_container(method.transform, resolve=True)
+        target = get_object(node.pop("_target_"))
+        # Called directly, not through instantiate: Hydra would turn the FetchMap into a dict.
+        try:
+            return target(fetch_map, init=method.get("init", "uniform"), dtype=dtype, start=start, **node)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"method.transform: {e}") from None
+    extra = {"learnable": True} if learn_revision and _accepts(method.revision, "learnable") else {}
+    revision = build(method.revision, "method.revision", **extra)
+    ffilter = FactoredFilter.from_map(fetch_map, learnable_transitions=learn_transitions)
     knowledge = Knowledge.from_map(fetch_map)
+    path = method.get("params")
+    if path:
+        sizes = dict(zip(("x", "y", "l"), fetch_map.sizes))
+        shape = tuple((ffilter.T_support if learn_transitions else ffilter.T_stack).shape)
+        data = load_params(path, sizes, shape)
+        apply_revision_params(revision, data, path)
+        try:
+            knowledge = Knowledge(data["knowledge"])
+        except ValueError as e:
+            raise ParamsError(f"method.params: {path}: {e}") from None
+        T = data.get("transitions")
+        if T is not None:
+            if learn_transitions:
+                with torch.no_grad():
+                    ffilter.T_support.copy_(T > 0)
+                    ffilter.T_logits.copy_(torch.log(torch.where(T > 0, T, torch.ones_like(T))))
+            else:
+                try:
+                    ffilter.set_transitions(T)
+                except ValueError as e:
+                    raise ParamsError(f"method.params: {path}: {e}") from None
+    if learn_knowledge:
+        knowledge = Knowledge(knowledge.conditionals(), knowledge.attributes, learnable=True)
     return BeliefTransform(
-        FactoredFilter.from_map(fetch_map), revision, knowledge.biases(),
-        init=method.get("init", "uniform"), dtype=dtype,
+        ffilter, revision, init=method.get("init", "uniform"), dtype=dtype, knowledge=knowledge,
     )
 
 

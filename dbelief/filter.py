@@ -10,12 +10,22 @@ Beliefs are ``(..., M)`` tensors; actions, headings, holding flags and observati
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import torch
 from torch import nn
 
-__all__ = ["BayesFilter", "FactoredFilter"]
+__all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
+
+
+def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
+    """``prior · lik``, normalized over the last dim; where that is 0 everywhere (the
+    observation is ruled out by the prediction) the normalized likelihood (SPEC §3)."""
+    post = lik * prior
+    z = post.sum(-1, keepdim=True)
+    return torch.where(z > 0, post / torch.where(z > 0, z, torch.ones_like(z)),
+                       lik / lik.sum(-1, keepdim=True))
 
 
 class BayesFilter(nn.Module):
@@ -77,10 +87,7 @@ class BayesFilter(nn.Module):
         """Bayes' rule with the observation ``obs``; falls back to the likelihood where the
         prior rules the observation out."""
         lik = self.likelihood(obs).to(prior.dtype)
-        post = lik * prior
-        z = post.sum(-1, keepdim=True)
-        return torch.where(z > 0, post / torch.where(z > 0, z, torch.ones_like(z)),
-                           lik / lik.sum(-1, keepdim=True))
+        return bayes_update(prior, lik)
 
     def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
         """``b^0 ∝ Z(o^0 | f) b_init(f)``: the first observation, with no prediction step.
@@ -102,11 +109,16 @@ class FactoredFilter(nn.Module):
 
     Args:
         filters: maps attribute name (``"x"``, ``"y"``, ``"l"``) to its filter.
+        learnable_transitions: hold the stacked transition tensors as trainable row-softmax
+            logits (``T_logits``); entries that are 0 in the given tensors stay 0 (a free cell
+            can only reach its neighbours, so the map's support contains every real
+            transition). Otherwise they are the fixed buffer ``T_stack``.
 
-    ``forward`` and ``reset`` take and return dicts keyed by attribute.
+    ``forward`` and ``reset`` take and return dicts keyed by attribute. Every step is
+    differentiable in the beliefs (and in ``T_logits``).
     """
 
-    def __init__(self, filters: Mapping[str, BayesFilter]):
+    def __init__(self, filters: Mapping[str, BayesFilter], learnable_transitions: bool = False):
         super().__init__()
         self.filters = nn.ModuleDict(dict(filters))
         shapes = {(f.n_actions, f.n_headings, f.n_holding) for f in self.filters.values()}
@@ -123,20 +135,62 @@ class FactoredFilter(nn.Module):
         for k, f in enumerate(self.filters.values()):
             T[k, :, : f.size, : f.size] = f.T
             Z[k, : f.Z_t.shape[0], : f.size] = f.Z_t
-        self.register_buffer("T_stack", T.reshape(n * K, M, M))
+        T = T.reshape(n * K, M, M)
+        self.learnable_transitions = bool(learnable_transitions)
+        if self.learnable_transitions:
+            self.register_buffer("T_support", T > 0)
+            self.T_logits = nn.Parameter(torch.log(torch.where(T > 0, T, torch.ones_like(T))))
+        else:
+            self.register_buffer("T_stack", T)
         self.register_buffer("Z_stack", Z)
         self.register_buffer("attr_offset", torch.arange(n) * K)
         self._n_cond = K
 
     @classmethod
-    def from_map(cls, fetch_map) -> FactoredFilter:
+    def from_map(cls, fetch_map, learnable_transitions: bool = False) -> FactoredFilter:
         """The map-derived filter: ``T`` and ``Z`` from :class:`~dbelief.envs.grid.FetchMap`."""
         from dbelief.envs.grid import ATTRIBUTES
 
         return cls({
             a: BayesFilter(fetch_map.transition_tensor(a), fetch_map.observation_matrix(a))
             for a in ATTRIBUTES
-        })
+        }, learnable_transitions=learnable_transitions)
+
+    def transitions(self) -> torch.Tensor:
+        """The stacked ``T``, ``(n_attr * K, M_max, M_max)``; zero rows on padded values."""
+        if not self.learnable_transitions:
+            return self.T_stack
+        support = self.T_support
+        row_ok = support.any(-1, keepdim=True)
+        # Padded rows have no support; they get finite logits (then zeroed) so that no softmax
+        # of an all -inf row produces NaN, in the value or the gradient.
+        masked = torch.where(support, self.T_logits, torch.full_like(self.T_logits, -math.inf))
+        masked = torch.where(row_ok, masked, torch.zeros_like(masked))
+        return torch.where(row_ok, torch.softmax(masked, -1), torch.zeros_like(masked))
+
+    def set_transitions(self, T: torch.Tensor) -> None:
+        """Replace the fixed stacked transitions (e.g. fitted ones) and each attribute's ``T``.
+
+        Raises:
+            ValueError: if this filter's transitions are learnable, or ``T`` does not have the
+                stacked shape, or a row of a real value is not a distribution.
+        """
+        if self.learnable_transitions:
+            raise ValueError("set_transitions needs fixed transitions (learnable_transitions=False)")
+        T = torch.as_tensor(T, dtype=self.T_stack.dtype).to(self.T_stack.device)
+        if T.shape != self.T_stack.shape:
+            raise ValueError(
+                f"transitions have shape {tuple(T.shape)}, this filter needs {tuple(self.T_stack.shape)}"
+            )
+        K = self._n_cond
+        for k, f in enumerate(self.filters.values()):
+            block = T[k * K:(k + 1) * K, : f.size, : f.size]
+            if not torch.isfinite(block).all() or (block < 0).any() or \
+                    ((block.sum(-1) - 1).abs() > 1e-6).any():
+                raise ValueError(f"transitions of {list(self.filters)[k]!r} are not row-stochastic")
+        self.T_stack.copy_(T)
+        for k, f in enumerate(self.filters.values()):
+            f.T.copy_(T[k * K:(k + 1) * K, : f.size, : f.size].to(f.T))
 
     @property
     def attributes(self) -> tuple[str, ...]:
@@ -161,10 +215,7 @@ class FactoredFilter(nn.Module):
     def _update_stacked(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         n = len(self.filters)
         lik = self.Z_stack.to(prior.dtype)[torch.arange(n, device=obs.device), obs]
-        post = lik * prior
-        z = post.sum(-1, keepdim=True)
-        return torch.where(z > 0, post / torch.where(z > 0, z, torch.ones_like(z)),
-                           lik / lik.sum(-1, keepdim=True))
+        return bayes_update(prior, lik)
 
     def step_stacked(self, belief, obs, action, heading, holding) -> torch.Tensor:
         """The filter step of every attribute at once on stacked beliefs.
@@ -176,7 +227,7 @@ class FactoredFilter(nn.Module):
         """
         f0 = next(iter(self.filters.values()))
         cond = (action * f0.n_headings + heading) * f0.n_holding + holding.long()
-        T = self.T_stack.to(belief.dtype)[cond.unsqueeze(-1) + self.attr_offset]
+        T = self.transitions().to(belief.dtype)[cond.unsqueeze(-1) + self.attr_offset]
         prior = (belief.unsqueeze(-2) @ T).squeeze(-2)
         return self._update_stacked(prior, obs)
 
@@ -191,6 +242,13 @@ class FactoredFilter(nn.Module):
         return {a: f.reset(obs[a], init.get(a), dtype) for a, f in self.filters.items()}
 
     def forward(self, beliefs, obs, action, heading, holding):
+        if self.learnable_transitions:
+            # The per-attribute filters hold the initial T; the learned one is in the stack.
+            stacked = self.step_stacked(
+                self.stack(beliefs), torch.stack([obs[a] for a in self.attributes], -1),
+                action, heading, holding,
+            )
+            return self.unstack(stacked)
         return {
             a: f(beliefs[a], obs[a], action, heading, holding) for a, f in self.filters.items()
         }

@@ -7,12 +7,13 @@ summing to 1.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
 from torch import nn
 
-__all__ = ["bias_belief", "check_conditional", "Knowledge"]
+__all__ = ["bias_belief", "check_conditional", "Knowledge", "knowledge_from_counts", "row_total_variation"]
 
 _ROW_TOL = 1e-6
 
@@ -42,11 +43,13 @@ def check_conditional(P, name: str = "knowledge matrix") -> torch.Tensor:
     return P
 
 
-def _fixed_point(C: torch.Tensor, tol: float = 1e-6, max_doublings: int = 64) -> torch.Tensor:
+def _fixed_point(C: torch.Tensor, tol: float = 1e-12, max_doublings: int = 64) -> torch.Tensor:
     """Limit of power iteration ``b <- b C`` from the uniform vector (SPEC §4).
 
     Iterates on ``b C^(2^k)`` by repeated squaring, so slowly mixing chains cost O(log) matrix
-    products; stops when ``||b - b C||_inf < tol``.
+    products; stops when ``||b - b C||_inf < tol``. The default tolerance is far below SPEC's
+    1e-6 because squaring converges doubly exponentially (one or two more products) and the
+    implicit gradient of :class:`_Stationary` assumes an exact fixed point.
     """
     M = C.shape[-1]
     b = torch.full((M,), 1.0 / M, dtype=C.dtype, device=C.device)
@@ -63,6 +66,34 @@ def _fixed_point(C: torch.Tensor, tol: float = 1e-6, max_doublings: int = 64) ->
     )
 
 
+class _Stationary(torch.autograd.Function):
+    """``b* = b* C``, ``Σ b* = 1`` (Eq. 6), differentiated through the fixed point.
+
+    Forward: :func:`_fixed_point` (no graph through the iteration). Backward: perturbing a
+    stochastic ``C`` gives ``db* = b* dC Z`` with the fundamental matrix
+    ``Z = (I - C + 1 b*)^-1`` (Schweitzer 1968), so for an upstream gradient ``g``,
+    ``dL/dC = b*ᵀ (Z g)ᵀ``: one ``M x M`` linear solve. This is exact for perturbations that keep
+    the rows summing to 1 (the knowledge matrices are row softmaxes); where the chain has
+    several fixed points ``Z`` is singular and the pseudo-inverse gives the minimum-norm answer.
+    """
+
+    @staticmethod
+    def forward(ctx, C):
+        b = _fixed_point(C)
+        ctx.save_for_backward(C, b)
+        return b
+
+    @staticmethod
+    def backward(ctx, g):
+        C, b = ctx.saved_tensors
+        M = C.shape[-1]
+        A = torch.eye(M, dtype=C.dtype, device=C.device) - C + b.unsqueeze(0)
+        u, info = torch.linalg.solve_ex(A, g)
+        if bool(info):
+            u = torch.linalg.pinv(A) @ g
+        return torch.outer(b, u)
+
+
 def bias_belief(p_y_given_x, p_x_given_y) -> torch.Tensor:
     """The bias belief of ``x`` (paper Eq. 6, SPEC §4).
 
@@ -77,7 +108,8 @@ def bias_belief(p_y_given_x, p_x_given_y) -> torch.Tensor:
             same order.
 
     Returns:
-        ``b*``, shape ``(M_x,)``, summing to 1, with ``||b* - b* C||_inf < 1e-6``.
+        ``b*``, shape ``(M_x,)``, summing to 1, with ``||b* - b* C||_inf < 1e-6``; differentiable
+        in the matrices (see :class:`_Stationary`).
 
     Raises:
         ValueError: on a malformed matrix, mismatched shapes or list lengths.
@@ -113,20 +145,28 @@ def bias_belief(p_y_given_x, p_x_given_y) -> torch.Tensor:
         dtype = torch.promote_types(A.dtype, B.dtype)
         chains.append(A.to(dtype) @ B.to(dtype))
     C = torch.stack([c.to(chains[0].dtype) for c in chains]).mean(0)
-    # The fixed point is found in float64 so that the 1e-6 tolerance holds for float32 inputs.
-    return _fixed_point(C.double()).to(C.dtype)
+    # The fixed point is found in float64 so that the 1e-6 tolerance holds for float32 inputs;
+    # it is differentiable in the matrices through the fixed point (not the iteration).
+    # Rows are renormalized in float64 so that float32 rounding does not leave a chain that
+    # leaks mass (whose "fixed point" would then not be one to 1e-12).
+    C64 = C.double()
+    return _Stationary.apply(C64 / C64.sum(-1, keepdim=True)).to(C.dtype)
 
 
 class Knowledge(nn.Module):
     """A set of conditional matrices over the attributes, and the bias belief of each.
 
-    Holds ``P(b | a)`` for every ordered pair of distinct attributes as a buffer named
-    ``P_{b}_given_{a}`` (Eq. 5), so ``.to(device)`` and ``state_dict()`` carry them.
+    Holds ``P(b | a)`` for every ordered pair of distinct attributes (Eq. 5). Fixed knowledge is
+    a buffer named ``P_{b}_given_{a}``, so ``.to(device)`` and ``state_dict()`` carry it.
+    Learnable knowledge is a parameter ``logit_P_{b}_given_{a}`` whose row softmax is the
+    matrix (rows stay distributions); entries that are 0 in the initial matrix stay 0 (a mask
+    buffer ``support_P_{b}_given_{a}``): on a map they are combinations that no cell has.
 
     Args:
         conditionals: maps ``(given, of)`` to the matrix ``P[i, j] = P(of = j | given = i)``.
             Both directions of every pair must be present.
         attributes: the attribute names, in order (default ``("x", "y", "l")``).
+        learnable: store the matrices as trainable row-softmax logits.
 
     Examples:
         >>> from dbelief.envs.grid import FetchMap
@@ -135,15 +175,29 @@ class Knowledge(nn.Module):
         tensor([0.2000, 0.2000, 0.6000], dtype=torch.float64)
     """
 
-    def __init__(self, conditionals: Mapping[tuple[str, str], torch.Tensor], attributes=("x", "y", "l")):
+    def __init__(
+        self,
+        conditionals: Mapping[tuple[str, str], torch.Tensor],
+        attributes=("x", "y", "l"),
+        learnable: bool = False,
+    ):
         super().__init__()
         self.attributes = tuple(attributes)
         self.pairs = list(itertools.permutations(self.attributes, 2))
+        self.learnable = bool(learnable)
         for given, of in self.pairs:
             if (given, of) not in conditionals:
                 raise ValueError(f"knowledge lacks P({of} | {given})")
             P = check_conditional(conditionals[(given, of)], f"P({of} | {given})")
-            self.register_buffer(self._name(given, of), P)
+            name = self._name(given, of)
+            if self.learnable:
+                support = P > 0
+                self.register_buffer(f"support_{name}", support)
+                # log P on the support; the value off it is never used (masked to -inf).
+                logits = torch.log(torch.where(support, P, torch.ones_like(P)))
+                setattr(self, f"logit_{name}", nn.Parameter(logits))
+            else:
+                self.register_buffer(name, P)
         for a, b in itertools.combinations(self.attributes, 2):
             A, B = self.conditional(a, b), self.conditional(b, a)
             if A.shape != B.shape[::-1]:
@@ -157,18 +211,28 @@ class Knowledge(nn.Module):
         return f"P_{of}_given_{given}"
 
     @classmethod
-    def from_map(cls, fetch_map) -> Knowledge:
+    def from_map(cls, fetch_map, learnable: bool = False) -> Knowledge:
         """The map's knowledge: a uniform draw over its free cells (SPEC §4)."""
         from dbelief.envs.grid import ATTRIBUTES
 
         return cls(
             {(g, o): fetch_map.conditional(g, o) for g, o in itertools.permutations(ATTRIBUTES, 2)},
             ATTRIBUTES,
+            learnable=learnable,
         )
 
     def conditional(self, given: str, of: str) -> torch.Tensor:
         """``P[i, j] = P(of = j | given = i)``."""
-        return getattr(self, self._name(given, of))
+        name = self._name(given, of)
+        if not self.learnable:
+            return getattr(self, name)
+        support = getattr(self, f"support_{name}")
+        logits = getattr(self, f"logit_{name}")
+        return torch.softmax(torch.where(support, logits, torch.full_like(logits, -math.inf)), -1)
+
+    def conditionals(self) -> dict[tuple[str, str], torch.Tensor]:
+        """Every matrix, keyed by ``(given, of)``."""
+        return {(g, o): self.conditional(g, o) for g, o in self.pairs}
 
     def bias(self, attribute: str) -> torch.Tensor:
         """The bias belief of one attribute, averaging the chains of every pair it is in."""
@@ -180,3 +244,53 @@ class Knowledge(nn.Module):
 
     def biases(self) -> dict[str, torch.Tensor]:
         return {a: self.bias(a) for a in self.attributes}
+
+    def version(self) -> tuple[int, ...]:
+        """Changes whenever a learnable matrix is updated in place (an optimizer step), so
+        callers can cache :meth:`biases` between updates."""
+        return tuple(p._version for p in self.parameters())
+
+
+def knowledge_from_counts(values: torch.Tensor, sizes: Mapping[str, int], weighting: str = "visits") -> Knowledge:
+    """Knowledge estimated without gradients from co-occurrence counts of visited states
+    (SPEC §4's estimator applied to data instead of the map's free cells).
+
+    ``P(of = j | given = i) = N(given = i, of = j) / N(given = i)``; a row with no sample is
+    uniform, as on the map.
+
+    Args:
+        values: ``(N, n_attr)`` integer values of the attributes, one row per visited state, in
+            the order of ``sizes``.
+        sizes: attribute name -> number of values.
+        weighting: ``"visits"`` counts every visit (the behaviour policy's own conditionals:
+            the prior that fits data from that policy); ``"distinct"`` counts each distinct
+            visited combination once (the domain's structure, whatever the policy's visit
+            frequencies; it equals the map's knowledge once every free cell has been visited).
+    """
+    if weighting not in ("visits", "distinct"):
+        raise ValueError(f"weighting must be 'visits' or 'distinct', got {weighting!r}")
+    attrs = tuple(sizes)
+    values = torch.as_tensor(values)
+    if values.ndim != 2 or values.shape[-1] != len(attrs):
+        raise ValueError(f"values must have shape (N, {len(attrs)}), got {tuple(values.shape)}")
+    if values.is_floating_point():
+        if not torch.isfinite(values).all():
+            raise ValueError("values contain NaN or infinite entries")
+        values = values.long()
+    for k, a in enumerate(attrs):
+        if ((values[:, k] < 0) | (values[:, k] >= sizes[a])).any():
+            raise ValueError(f"values of {a!r} outside 0..{sizes[a] - 1}")
+    if weighting == "distinct":
+        values = torch.unique(values, dim=0)
+    cond = {}
+    for (ka, a), (kb, b) in itertools.permutations(enumerate(attrs), 2):
+        Ma, Mb = sizes[a], sizes[b]
+        N = torch.bincount(values[:, ka] * Mb + values[:, kb], minlength=Ma * Mb).reshape(Ma, Mb).double()
+        rows = N.sum(-1, keepdim=True)
+        cond[(a, b)] = torch.where(rows > 0, N / rows.clamp_min(1), torch.full_like(N, 1 / Mb))
+    return Knowledge(cond, attrs)
+
+
+def row_total_variation(P: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+    """``TV(P[i], Q[i]) = ½ Σ_j |P[i, j] - Q[i, j]|`` for every row ``i``."""
+    return 0.5 * (P - Q).abs().sum(-1)

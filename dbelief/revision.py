@@ -17,6 +17,7 @@ __all__ = [
     "power_mean",
     "normalize",
     "jeffrey",
+    "jeffrey_relaxed",
     "NoRevision",
     "Normalization",
     "JeffreyRevision",
@@ -28,50 +29,69 @@ __all__ = [
 _R_EPS = 1e-3
 
 
-def _log(t: torch.Tensor) -> torch.Tensor:
-    return torch.log(t.clamp_min(0))
+def _safe_log(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log t, t > 0)`` with ``log`` taken of 1 where ``t = 0``: zero entries are handled by
+    the mask, so neither the value nor the gradient ever meets ``log 0`` (whose gradient,
+    multiplied by the zero of a ``torch.where``, would be NaN)."""
+    pos = t > 0
+    return torch.log(torch.where(pos, t, torch.ones_like(t))), pos
 
 
-def _log_power_mean(log_u, log_v, beta, r):
+def _general(lu, lv, pu, pv, log1mb, logb, r):
+    """``log(((1 - β) u^r + β v^r)^(1/r))`` for ``r != 0`` (a float or a tensor)."""
+    a = r * lu + log1mb
+    b = r * lv + logb
+    both = pu & pv
+    # One side 0: for r > 0 it drops out of the sum; both sides 0 or r < 0: the mean is 0.
+    s = torch.where(both, torch.logaddexp(a, b), torch.where(pu, a, b)) / r
+    keep = both | ((pu | pv) & (r > 0))
+    return torch.where(keep, s, torch.full_like(s, -math.inf))
+
+
+def _taylor(lu, lv, pu, pv, beta, r):
+    """Second-order expansion in ``r`` around the geometric mean ``(1 - β) log u + β log v``."""
+    t = (1 - beta) * lu + beta * lv + 0.5 * r * beta * (1 - beta) * (lu - lv) ** 2
+    return torch.where(pu & pv, t, torch.full_like(t, -math.inf))
+
+
+def _log_power_mean(u, v, beta, r):
     """``log(((1 - beta) u^r + beta v^r)^(1/r))``, with the geometric limit at r = 0.
 
-    For r < 0 an entry where u or v is 0 gives -inf (the mean is 0), as SPEC §5 asks.
+    For r < 0 an entry where u or v is 0 gives -inf (the mean is 0), as SPEC §5 asks. The value
+    and its gradients (in ``u``, ``v``, ``beta`` and ``r``) are finite wherever the result is.
     """
-    beta = torch.as_tensor(beta, dtype=log_u.dtype, device=log_u.device)
+    lu, pu = _safe_log(u)
+    lv, pv = _safe_log(v)
+    if isinstance(beta, torch.Tensor):
+        beta = beta.to(lu.dtype)
+    else:
+        beta = torch.as_tensor(beta, dtype=lu.dtype, device=lu.device)
+    log1mb, logb = torch.log1p(-beta), torch.log(beta)
     if not (isinstance(r, torch.Tensor) and r.requires_grad):
         # Fixed r: pick the branch once instead of computing both (fewer ops per step).
         r = float(r)
-        if r == 0.0:
-            return (1 - beta) * log_u + beta * log_v
-        if abs(r) >= _R_EPS:
-            return torch.logaddexp(r * log_u + torch.log1p(-beta), r * log_v + torch.log(beta)) / r
-    r = torch.as_tensor(r, dtype=log_u.dtype, device=log_u.device)
+        if abs(r) < _R_EPS:
+            return _taylor(lu, lv, pu, pv, beta, r)
+        return _general(lu, lv, pu, pv, log1mb, logb, r)
+    r = r.to(lu.dtype)
     small = r.abs() < _R_EPS
     r_safe = torch.where(small, torch.full_like(r, _R_EPS), r)
-    general = (
-        torch.logaddexp(r_safe * log_u + torch.log1p(-beta), r_safe * log_v + torch.log(beta))
-        / r_safe
+    return torch.where(
+        small, _taylor(lu, lv, pu, pv, beta, r), _general(lu, lv, pu, pv, log1mb, logb, r_safe)
     )
-    finite = torch.isfinite(log_u) & torch.isfinite(log_v)
-    u0 = torch.where(finite, log_u, torch.zeros_like(log_u))
-    v0 = torch.where(finite, log_v, torch.zeros_like(log_v))
-    geometric = (1 - beta) * u0 + beta * v0
-    taylor = geometric + 0.5 * r * beta * (1 - beta) * (u0 - v0) ** 2
-    taylor = torch.where(finite, taylor, torch.full_like(taylor, -math.inf))
-    return torch.where(small, taylor, general)
 
 
 def power_mean(u: torch.Tensor, v: torch.Tensor, beta, r) -> torch.Tensor:
     """Weighted power mean ``((1 - beta) u^r + beta v^r)^(1/r)`` elementwise (Eq. 7 before
     renormalization, Algorithm 1 line 4); ``r = 0`` is ``u^(1 - beta) v^beta``."""
-    return torch.exp(_log_power_mean(_log(u), _log(v), beta, r))
+    return torch.exp(_log_power_mean(u, v, beta, r))
 
 
 def normalize(belief: torch.Tensor, bias: torch.Tensor, beta, r) -> torch.Tensor:
     """Eq. 7 (SPEC §5): the power mean of ``belief`` and ``bias``, renormalized over the last
     dim. Where every entry of the mean is 0 the bias is returned."""
     bias = bias.to(belief).expand_as(belief)
-    log_m = _log_power_mean(_log(belief), _log(bias), beta, r)
+    log_m = _log_power_mean(belief, bias, beta, r)
     empty = torch.isneginf(log_m).all(-1, keepdim=True)
     safe = torch.where(empty, torch.zeros_like(log_m), log_m)
     return torch.where(empty, bias, torch.softmax(safe, dim=-1))
@@ -96,15 +116,54 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
     certain = b_i >= 1
     scale = (1 - new_i) / torch.where(certain, torch.ones_like(b_i), 1 - b_i)
     rescaled = belief * scale
+    spread = _spread(belief, bias, i) * (1 - new_i)
+    revised = torch.where(certain, spread, rescaled) * others + new_i * (1 - others)
+    return torch.where(delta > threshold, revised, belief)
+
+
+def _spread(belief, bias, i):
+    """Where ``b(i) = 1``: the mass off ``i`` in proportion to ``b*`` over ``j != i``, or
+    uniform where that is 0 too (SPEC §5). ``i`` is ``(..., 1)``; rows sum to 1 off ``i``."""
+    others = torch.ones_like(belief).scatter(-1, i, 0.0)
     prior = bias * others
     prior_mass = prior.sum(-1, keepdim=True)
     M = belief.shape[-1]
-    spread = torch.where(
+    return torch.where(
         prior_mass > 0, prior / prior_mass.clamp_min(torch.finfo(belief.dtype).tiny),
         others / max(M - 1, 1),
-    ) * (1 - new_i)
-    revised = torch.where(certain, spread, rescaled) * others + new_i * (1 - others)
-    return torch.where(delta > threshold, revised, belief)
+    )
+
+
+def jeffrey_relaxed(belief, bias, beta, r, threshold, temperature) -> torch.Tensor:
+    """A differentiable relaxation of Algorithm 1 with temperature ``τ > 0``.
+
+    The hard index ``i = argmax |b* - b|`` becomes the weights ``w = softmax(|b* - b| / τ)``
+    and the output is the ``w``-mixture of the Jeffrey revisions on every partition
+    ``{i, not i}``; the threshold test becomes the gate ``g = sigmoid((δ - threshold) / τ)``
+    with ``δ = Σ_j w_j |b*(j) - b(j)|``, and ``b̂ = g · revised + (1 - g) · b``. As ``τ -> 0``
+    the weights tend to the one-hot of the (untied) argmax and the gate to the step, i.e. to
+    :func:`jeffrey`. Each candidate revision sums to 1, so their mixture does too.
+
+    With ``m_i`` the power mean of ``b(i)`` and ``b*(i)`` and ``s_i = (1 - m_i) / (1 - b(i))``,
+    the mixture is ``b(j) (Σ_i w_i s_i - w_j s_j) + w_j m_j``: O(M), not O(M²).
+    """
+    bias = bias.to(belief).expand_as(belief)
+    tau = torch.as_tensor(temperature).to(belief)
+    diff = (bias - belief).abs()
+    w = torch.softmax(diff / tau, dim=-1)
+    delta = (w * diff).sum(-1, keepdim=True)
+    gate = torch.sigmoid((delta - torch.as_tensor(threshold).to(belief)) / tau)
+    m = power_mean(belief, bias, beta, r)
+    certain = belief >= 1
+    s = torch.where(certain, torch.zeros_like(m), (1 - m) / torch.where(certain, torch.ones_like(m), 1 - belief))
+    ws = w * s
+    revised = belief * (ws.sum(-1, keepdim=True) - ws) + w * m
+    # At most one entry can be certain (b sums to 1); its candidate spreads the mass by b*.
+    k = belief.argmax(-1, keepdim=True)
+    c_k = certain.gather(-1, k).to(belief.dtype)
+    e_k = (w * (1 - m)).gather(-1, k) * c_k
+    revised = revised + e_k * _spread(belief, bias, k)
+    return gate * revised + (1 - gate) * belief
 
 
 def _check_beta(beta) -> float:
@@ -128,6 +187,13 @@ def _check_threshold(threshold) -> float:
     return t
 
 
+def _check_temperature(temperature) -> float:
+    t = float(temperature)
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f"temperature must be finite and >= 0, got {temperature!r}")
+    return t
+
+
 class NoRevision(nn.Module):
     """The identity revision (methods ``normal`` and ``bias_init``)."""
 
@@ -138,7 +204,8 @@ class NoRevision(nn.Module):
 
 
 class _PowerMeanRevision(nn.Module):
-    """Holds β (as a logit, so a learnable β stays in (0, 1)) and r (unconstrained).
+    """Holds β (as a logit, so a learnable β stays in (0, 1)) and r (unconstrained; the power
+    mean is smooth through r = 0, see :func:`power_mean`).
 
     ``padding_safe``: the operators give the same result on a belief zero-padded with values
     whose belief and bias are both 0 (so several attributes can be revised in one call).
@@ -152,12 +219,16 @@ class _PowerMeanRevision(nn.Module):
         logit = torch.tensor(math.log(beta / (1 - beta)))
         r = torch.tensor(_check_r(r))
         self.learnable = bool(learnable)
-        if self.learnable:
-            self.beta_logit = nn.Parameter(logit)
-            self.r = nn.Parameter(r)
+        self._register("beta_logit", logit, self.learnable)
+        self._register("r", r, self.learnable)
+
+    def _register(self, name: str, value: torch.Tensor, learnable: bool) -> None:
+        # Same names either way, so a state_dict fitted with learnable=True loads into a fixed
+        # operator and back.
+        if learnable:
+            setattr(self, name, nn.Parameter(value))
         else:
-            self.register_buffer("beta_logit", logit)
-            self.register_buffer("r", r)
+            self.register_buffer(name, value)
 
     @property
     def beta(self) -> torch.Tensor:
@@ -171,6 +242,8 @@ class Normalization(_PowerMeanRevision):
     """Belief normalization with the bias belief, paper Eq. 7 (SPEC §5).
 
     ``b̂ = ((1 - β) b^r + β (b*)^r)^(1/r)``, renormalized; ``r = 0`` is ``b^(1-β) (b*)^β``.
+    Differentiable in ``b``, ``b*``, β and r (through r = 0, by a second-order expansion for
+    ``|r| < 1e-3``).
 
     Args:
         beta: weight of the bias, in (0, 1).
@@ -195,7 +268,11 @@ class JeffreyRevision(_PowerMeanRevision):
     Args:
         beta, r: the power mean of Algorithm 1 line 4, as in :class:`Normalization`.
         threshold: revise only where ``max |b* - b| > threshold`` (>= 0).
-        learnable: make β and r trainable.
+        learnable: make β and r trainable; with ``temperature > 0`` also the threshold and the
+            temperature (through its log, so it stays > 0). At ``temperature = 0`` the hard
+            argmax and threshold have zero gradient almost everywhere, so they stay fixed.
+        temperature: ``τ = 0`` (the default) is exactly Algorithm 1; ``τ > 0`` is the relaxed
+            form :func:`jeffrey_relaxed` (softmax index, sigmoid gate).
 
     Examples:
         >>> jr = JeffreyRevision(beta=0.5, r=1.0, threshold=0.1)
@@ -203,22 +280,44 @@ class JeffreyRevision(_PowerMeanRevision):
         tensor([0.3750, 0.3125, 0.3125])
     """
 
-    def __init__(self, beta: float = 0.5, r: float = 1.0, threshold: float = 0.1, learnable: bool = False):
+    def __init__(
+        self,
+        beta: float = 0.5,
+        r: float = 1.0,
+        threshold: float = 0.1,
+        learnable: bool = False,
+        temperature: float = 0.0,
+    ):
         super().__init__(beta, r, learnable)
-        self.register_buffer("threshold", torch.tensor(_check_threshold(threshold)))
+        tau = _check_temperature(temperature)
+        relaxed = self.learnable and tau > 0
+        self._register("threshold", torch.tensor(_check_threshold(threshold)), relaxed)
+        self._register("log_temperature", torch.tensor(math.log(tau) if tau > 0 else -math.inf), relaxed)
 
-    def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    @property
+    def temperature(self) -> torch.Tensor:
+        return torch.exp(self.log_temperature)
+
+    def _jeffrey(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        # The branch is fixed at construction for fixed τ; a learnable τ is > 0 and stays so.
+        if isinstance(self.log_temperature, nn.Parameter) or bool(self.log_temperature > -math.inf):
+            return jeffrey_relaxed(belief, bias, self.beta, self.r, self.threshold, self.temperature)
         return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
 
+    def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        return self._jeffrey(belief, bias)
+
     def extra_repr(self) -> str:
-        return f"{super().extra_repr()}, threshold={self.threshold.item():.4g}"
+        return (f"{super().extra_repr()}, threshold={self.threshold.item():.4g}, "
+                f"temperature={self.temperature.item():.4g}")
 
 
 class JeffreyNormalization(JeffreyRevision):
     """The paper's proposed revision (Section III-D, Algorithm 2 lines 6-7; SPEC §6).
 
     ``Normalization(JeffreyRevision(b, b*), b*)`` with one β and one r shared by both steps; the
-    normalization applies whether or not the Jeffrey step fired.
+    normalization applies whether or not the Jeffrey step fired. Takes the arguments of
+    :class:`JeffreyRevision` (``temperature`` relaxes the Jeffrey step).
 
     Examples:
         >>> prop = JeffreyNormalization(beta=0.5, r=1.0, threshold=0.1)
@@ -227,5 +326,4 @@ class JeffreyNormalization(JeffreyRevision):
     """
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        revised = jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
-        return normalize(revised, bias, self.beta, self.r)
+        return normalize(self._jeffrey(belief, bias), bias, self.beta, self.r)

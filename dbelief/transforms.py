@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 
 import torch
@@ -12,7 +13,7 @@ from torchrl.envs import Transform
 
 from dbelief.filter import FactoredFilter
 
-__all__ = ["BeliefTransform", "belief_key"]
+__all__ = ["BeliefTransform", "BeliefTransformBase", "belief_key", "OBS_KEYS"]
 
 OBS_KEYS = {"x": "obs_x", "y": "obs_y", "l": "obs_l"}
 
@@ -22,7 +23,62 @@ def belief_key(attribute: str) -> str:
     return f"belief_{attribute}"
 
 
-class BeliefTransform(Transform):
+class BeliefTransformBase(Transform):
+    """What every belief transform shares: the TorchRL hooks, written once over a belief
+    *state* that a subclass defines (paper Algorithm 2, lines 5-8).
+
+    Subclasses implement :meth:`initial_state` (the reset update, SPEC §3), :meth:`next_state`
+    (one filter step and the revision), :meth:`read_state` / :meth:`write_state` (where the
+    state lives in the tensordict), :meth:`marginals` (the ``belief_x``, ``belief_y``,
+    ``belief_l`` that policies see) and :meth:`transform_observation_spec`. The same methods
+    serve offline filtering of recorded trajectories (``dbelief.trajectories``), so a belief
+    computed there is the one the transform would give in RL.
+    """
+
+    def __init__(self, attributes: tuple[str, ...]):
+        super().__init__(
+            in_keys=[OBS_KEYS[a] for a in attributes] + ["heading", "holding", "action"],
+            out_keys=[belief_key(a) for a in attributes],
+        )
+        self._attributes = tuple(attributes)
+
+    @property
+    def attributes(self) -> tuple[str, ...]:
+        return self._attributes
+
+    def observations(self, td: TensorDictBase) -> torch.Tensor:
+        """``(..., n_attr)`` observed values, in :attr:`attributes` order."""
+        return torch.stack([td.get(OBS_KEYS[a]) for a in self.attributes], dim=-1)
+
+    def initial_state(self, obs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def next_state(self, state, obs, action, heading, holding) -> torch.Tensor:
+        raise NotImplementedError
+
+    def marginals(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def read_state(self, td: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ TorchRL hooks
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self.write_state(tensordict_reset, self.initial_state(self.observations(tensordict_reset)))
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # T is conditioned on the fully observable attributes before the action (SPEC §3).
+        state = self.next_state(
+            self.read_state(tensordict), self.observations(next_tensordict),
+            tensordict.get("action").long(), tensordict.get("heading"), tensordict.get("holding"),
+        )
+        return self.write_state(next_tensordict, state)
+
+
+class BeliefTransform(BeliefTransformBase):
     """Runs the factored filter and the method's revision on each observation.
 
     Paper Algorithm 2, lines 5-8: for every attribute, the filter step (Eq. 1), then the
@@ -31,15 +87,19 @@ class BeliefTransform(Transform):
     state: the previous belief is read from the root tensordict at ``t`` and the revised one
     written to ``("next", ...)``. At a reset the first observation updates the method's initial
     belief with no prediction (SPEC §3); TorchRL's ``"_reset"`` mask keeps the other envs'
-    beliefs.
+    beliefs. The state is the zero-padded stack ``(..., n_attr, M_max)``.
 
     Args:
         filter: the :class:`~dbelief.filter.FactoredFilter`.
         revision: a module called as ``revision(belief, bias)`` (e.g.
             :class:`~dbelief.revision.JeffreyNormalization`).
-        biases: the bias belief ``b*`` of each attribute (Eq. 6), ``(M,)`` each.
+        biases: the bias belief ``b*`` of each attribute (Eq. 6), ``(M,)`` each; fixed buffers.
+            Leave it out when ``knowledge`` is given.
         init: ``"uniform"`` or ``"bias"`` (the initial belief, SPEC §6).
         dtype: dtype of the beliefs in the tensordict.
+        knowledge: a :class:`~dbelief.knowledge.Knowledge`. If it is learnable, the biases are
+            recomputed from its current parameters (differentiably) whenever they changed or
+            gradients are on; fixed knowledge just gives the buffers once.
 
     Examples:
         >>> from omegaconf import OmegaConf
@@ -54,21 +114,30 @@ class BeliefTransform(Transform):
         self,
         filter: FactoredFilter,
         revision: nn.Module,
-        biases: Mapping[str, torch.Tensor],
+        biases: Mapping[str, torch.Tensor] | None = None,
         init: str = "uniform",
         dtype: torch.dtype = torch.float32,
+        knowledge: nn.Module | None = None,
     ):
         if init not in ("uniform", "bias"):
             raise ValueError(f"init must be 'uniform' or 'bias', got {init!r}")
+        if (biases is None) == (knowledge is None):
+            raise ValueError("give exactly one of biases and knowledge")
         attrs = filter.attributes
-        super().__init__(
-            in_keys=[OBS_KEYS[a] for a in attrs] + ["heading", "holding", "action"],
-            out_keys=[belief_key(a) for a in attrs],
-        )
+        super().__init__(attrs)
         self.filter = filter
         self.revision = revision
         self.init = init
         self.dtype = dtype
+        # Learnable knowledge is asked for biases (they follow its parameters); fixed knowledge
+        # is reduced to bias buffers once (and kept only so that it can be saved).
+        self.knowledge = knowledge
+        self.learnable_knowledge = bool(getattr(knowledge, "learnable", False))
+        if biases is None:
+            with torch.no_grad():
+                biases = knowledge.biases()
+        self._bias_cache = None
+        self._scoped_bias = None
         # Built-in revisions are exact on zero-padded stacked beliefs (padded values have zero
         # belief and zero bias); others are applied attribute by attribute.
         self.stacked_revision = bool(getattr(revision, "padding_safe", False))
@@ -79,48 +148,82 @@ class BeliefTransform(Transform):
                 raise ValueError(
                     f"bias of {a!r} has shape {tuple(b.shape)}, expected ({sizes[a]},)"
                 )
-            self.register_buffer(f"bias_{a}", b.to(dtype))
-        self.register_buffer("bias_stack", filter.stack(self.biases()))
-        uniform = {a: torch.full((M,), 1.0 / M, dtype=dtype) for a, M in sizes.items()}
-        init_beliefs = self.biases() if init == "bias" else uniform
-        self.register_buffer("init_stack", filter.stack(init_beliefs))
-
-    @property
-    def attributes(self) -> tuple[str, ...]:
-        return self.filter.attributes
+            self.register_buffer(f"bias_{a}", b.detach().to(dtype))
+        self.register_buffer("bias_stack", filter.stack({a: getattr(self, f"bias_{a}") for a in attrs}))
+        self.register_buffer("uniform_stack", filter.stack(
+            {a: torch.full((M,), 1.0 / M, dtype=dtype) for a, M in sizes.items()}
+        ))
 
     def biases(self) -> dict[str, torch.Tensor]:
+        if self.learnable_knowledge:
+            return self.filter.unstack(self.current_bias_stack())
         return {a: getattr(self, f"bias_{a}") for a in self.attributes}
 
-    def revise(self, stacked: torch.Tensor) -> torch.Tensor:
+    @contextlib.contextmanager
+    def bias_scope(self):
+        """Within this block the biases are computed once (with gradients, if on) and reused
+        every step: for a window of steps between two optimizer updates of the knowledge."""
+        self._scoped_bias = self._compute_bias_stack() if self.learnable_knowledge else None
+        try:
+            yield
+        finally:
+            self._scoped_bias = None
+
+    def current_bias_stack(self) -> torch.Tensor:
+        """The stacked biases ``(n_attr, M_max)`` for this step (SPEC §4, Eq. 6)."""
+        if not self.learnable_knowledge:
+            return self.bias_stack
+        if self._scoped_bias is not None:
+            return self._scoped_bias
+        if torch.is_grad_enabled():
+            return self._compute_bias_stack()
+        # Without gradients the biases only change when an optimizer step changed the
+        # knowledge, so they are recomputed then and not every step.
+        version = self.knowledge.version()
+        if self._bias_cache is None or self._bias_cache[0] != version:
+            self._bias_cache = (version, self._compute_bias_stack())
+        return self._bias_cache[1]
+
+    def _compute_bias_stack(self) -> torch.Tensor:
+        b = self.knowledge.biases()
+        return self.filter.stack({a: b[a].to(self.bias_stack) for a in self.attributes})
+
+    @property
+    def init_stack(self) -> torch.Tensor:
+        """The stacked initial belief of the method (SPEC §6)."""
+        return self.current_bias_stack() if self.init == "bias" else self.uniform_stack
+
+    def revise(self, stacked: torch.Tensor, bias_stack: torch.Tensor | None = None) -> torch.Tensor:
         """Apply the method's revision to stacked ``(..., n_attr, M_max)`` beliefs."""
+        bias_stack = self.current_bias_stack() if bias_stack is None else bias_stack
         if self.stacked_revision:
-            return self.revision(stacked, self.bias_stack)
-        biases = self.biases()
+            return self.revision(stacked, bias_stack)
+        biases = self.filter.unstack(bias_stack)
         beliefs = {a: self.revision(b, biases[a]) for a, b in self.filter.unstack(stacked).items()}
         return self.filter.stack(beliefs)
 
-    def _observations(self, td: TensorDictBase) -> torch.Tensor:
-        return torch.stack([td.get(OBS_KEYS[a]) for a in self.attributes], dim=-1)
+    # ------------------------------------------------------------------ belief state
+    def initial_state(self, obs: torch.Tensor) -> torch.Tensor:
+        """``b^0 ∝ Z(o^0 | f) b_init(f)``, then the revision (SPEC §3, §6)."""
+        return self.revise(self.filter.reset_stacked(obs, self.init_stack.to(self.dtype)))
 
-    def _write(self, td: TensorDictBase, stacked: torch.Tensor) -> TensorDictBase:
-        for a, b in self.filter.unstack(stacked).items():
+    def next_state(self, state, obs, action, heading, holding) -> torch.Tensor:
+        """One filter step (Eq. 1) and the revision, on stacked beliefs."""
+        return self.revise(self.filter.step_stacked(state, obs, action, heading, holding))
+
+    def marginals(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.filter.unstack(state)
+
+    def read_state(self, td: TensorDictBase) -> torch.Tensor:
+        return self.filter.stack({a: td.get(belief_key(a)) for a in self.attributes})
+
+    def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
+        for a, b in self.filter.unstack(state).items():
             td.set(belief_key(a), b)
         return td
 
-    # ------------------------------------------------------------------ TorchRL hooks
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        b0 = self.filter.reset_stacked(self._observations(tensordict_reset), self.init_stack)
-        return self._write(tensordict_reset, self.revise(b0))
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        prev = self.filter.stack({a: tensordict.get(belief_key(a)) for a in self.attributes})
-        # T is conditioned on the fully observable attributes before the action (SPEC §3).
-        b = self.filter.step_stacked(
-            prev, self._observations(next_tensordict), tensordict.get("action").long(),
-            tensordict.get("heading"), tensordict.get("holding"),
-        )
-        return self._write(next_tensordict, self.revise(b))
+    def _observations(self, td: TensorDictBase) -> torch.Tensor:
+        return self.observations(td)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         B = observation_spec.shape

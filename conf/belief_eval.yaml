@@ -1,0 +1,18 @@
+# Belief quality of every method on the same held-out trajectories: `python -m dbelief.belief_eval`.
+# Includes fit.yaml: with belief_eval.params=null the `learned` method is fitted first (fit.*),
+# on recordings seeded by `seed`; the held-out recording is seeded by seed + seed_offset.
+defaults:
+  - fit
+  - _self_
+
+belief_eval:
+  methods: [normal, bias_init, bias_combine, jeffrey, proposed, learned, exact]
+  num_envs: 500          # held-out streams (same behaviour policy as fit.behaviour)
+  steps: 200             # steps per stream: 100,000 scored steps in all
+  seed_offset: 1000003   # held-out seed = seed + seed_offset, disjoint from the fit's
+  params: null           # params.pt for `learned`; null: fit it first into <run dir>/fit
+  bins: 10               # confidence bins of the ECE and the reliability diagram
+
+hydra:
+  run:
+    dir: outputs/belief_eval/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}

@@ -1,0 +1,37 @@
+# Fit belief parameters from trajectories with the true state: `python -m dbelief.fit`.
+# Same config groups as config.yaml (env, method, learner); the method defaults to `learned`
+# (the proposed pipeline with a relaxed Jeffrey step), any other method can be fitted too.
+defaults:
+  - config
+  - override method: learned
+  - _self_
+
+fit:
+  num_envs: 400          # recorded streams (envs stepped together); split into train/validation
+  steps: 200             # steps recorded per stream (episodes follow one another in a stream)
+  start: hall            # start distribution of the recorded episodes (as evaluation)
+  seed: ${seed}          # seed of the recording envs and of the behaviour policy's random actions
+  val_fraction: 0.25     # last streams validate (early stopping)
+  data: null             # a trajectories.pt (as written by a fit run) to fit on instead of recording
+  behaviour:
+    policy: shortest_path  # shortest_path (on the true state) | checkpoint (a trained learner)
+    checkpoint: null     # checkpoint.pt of `python -m dbelief.train`, for policy=checkpoint
+    epsilon: 0.2         # probability of a uniformly random action instead
+  knowledge: map         # initial knowledge: map (SPEC §4) | counts (co-occurrence of visited states)
+  counts_weighting: visits  # for knowledge=counts: visits (every visit) | distinct (each state once)
+  learn:
+    revision: true       # beta, r (and threshold, temperature for a relaxed Jeffrey step)
+    knowledge: true      # the knowledge matrices' row-softmax logits (hence the bias, Eq. 6)
+    transitions: false   # the factored transition tensors' logits (SPEC §3)
+  window: 25             # truncated back-propagation through time: steps per optimizer update
+  lr: 0.1                # Adam learning rate
+  max_epochs: 30
+  patience: 4            # stop after this many epochs without a validation improvement ...
+  min_delta: 0.0005      # ... of at least this much (nats per step)
+  prob_floor: 1.0e-12    # log-likelihoods use max(p, prob_floor)
+  min_row_samples: 100   # knowledge comparison: rows with at least this many visited states
+  progress: true
+
+hydra:
+  run:
+    dir: outputs/fit/${now:%Y-%m-%d_%H-%M-%S}_${method.name}_seed${seed}

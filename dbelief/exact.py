@@ -1,0 +1,188 @@
+"""The exact joint Bayes filter over the robot's cell, an oracle for the factored filter.
+
+``x`` and ``y`` are tracked jointly over the map's free cells and ``l`` is a function of the
+cell, so with ``d`` and ``h`` observed this is the exact POMDP belief of the fetch task (SPEC
+§1-3) under the env's own dynamics; the factored filter of paper Eq. 1 approximates it by a
+product of marginals. Comparing the two shows what the factorization costs.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Bounded, Composite
+
+from dbelief.envs.grid import _DX, _DY, ATTRIBUTES, MOVE, FetchMap
+from dbelief.filter import bayes_update
+from dbelief.transforms import BeliefTransformBase, belief_key
+
+__all__ = ["ExactFilter", "ExactBeliefTransform", "CELL_KEY"]
+
+#: The tensordict key of the joint belief over free cells.
+CELL_KEY = "belief_cell"
+
+
+class ExactFilter(nn.Module):
+    """Predict/update on the joint belief over the ``N`` free cells (SPEC §3 without the
+    factorization).
+
+    The dynamics are the env's: a Move that is not blocked goes to the front cell with
+    probability ``move_success`` (otherwise the robot stays), every other action leaves the
+    cell unchanged; the observation likelihood is the product of the three Eq. 8 windows,
+    ``Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l(cell))``. Beliefs are ``(..., N)`` in the order of
+    :attr:`FetchMap.free_cells`.
+
+    Args:
+        fetch_map: the :class:`~dbelief.envs.grid.FetchMap`.
+
+    Examples:
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> f = ExactFilter(m)
+        >>> b = f.reset(torch.tensor([[0, 0, 0]]))
+        >>> f.marginals(b)["x"].shape
+        torch.Size([1, 2])
+    """
+
+    def __init__(self, fetch_map: FetchMap):
+        super().__init__()
+        cells = fetch_map.free_cells
+        index = fetch_map.cell_index()
+        N = len(cells)
+        # successor[k, c]: the cell that action/heading/holding k = (a, d, h) leads to if the
+        # move succeeds; the cell itself for turns, grabs and blocked moves.
+        succ = torch.arange(N).repeat(4 * 4 * 2, 1)
+        p_move = torch.ones(4, 4, 2, dtype=torch.float64)
+        for d in range(4):
+            for h in (0, 1):
+                k = (MOVE * 4 + d) * 2 + h
+                p_move[MOVE, d, h] = fetch_map.move_success
+                for c, (x, y) in enumerate(cells):
+                    if not fetch_map.blocked(x, y, d, bool(h)):
+                        succ[k, c] = index[x + _DX[d], y + _DY[d]]
+        self.register_buffer("successor", succ)
+        self.register_buffer("p_move", p_move.reshape(-1))
+        xyl = torch.tensor([(x, y, fetch_map.area_of(x, y)) for x, y in cells], dtype=torch.long)
+        self.register_buffer("cell_values", xyl)
+        self.sizes_ = dict(zip(ATTRIBUTES, fetch_map.sizes))
+        for k, a in enumerate(ATTRIBUTES):
+            Z = fetch_map.observation_matrix(a)
+            # Z_t[o, c] = P(o | value of a at cell c)
+            self.register_buffer(f"Z_{a}", Z.t()[:, xyl[:, k]].contiguous())
+            onehot = torch.zeros(N, self.sizes_[a], dtype=torch.float64)
+            onehot[torch.arange(N), xyl[:, k]] = 1.0
+            self.register_buffer(f"onehot_{a}", onehot)
+
+    @property
+    def size(self) -> int:
+        return self.successor.shape[-1]
+
+    def sizes(self) -> dict[str, int]:
+        return dict(self.sizes_)
+
+    def likelihood(self, obs: torch.Tensor) -> torch.Tensor:
+        """``P(o_x, o_y, o_l | cell)`` for every cell, ``(..., N)``; ``obs`` is ``(..., 3)``."""
+        return self.Z_x[obs[..., 0]] * self.Z_y[obs[..., 1]] * self.Z_l[obs[..., 2]]
+
+    def predict(self, belief, action, heading, holding) -> torch.Tensor:
+        k = (action * 4 + heading) * 2 + holding.long()
+        idx = self.successor[k]
+        moved = torch.zeros_like(belief).scatter_add(-1, idx.expand_as(belief), belief)
+        p = self.p_move.to(belief.dtype)[k].unsqueeze(-1)
+        return p * moved + (1 - p) * belief
+
+    def update(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (SPEC §3)."""
+        return bayes_update(prior, self.likelihood(obs).to(prior.dtype))
+
+    def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
+        """``b^0 ∝ P(o^0 | cell) b_init(cell)``; ``init`` defaults to uniform over free cells."""
+        dtype = dtype or (init.dtype if init is not None else torch.get_default_dtype())
+        if init is None:
+            init = torch.full((self.size,), 1.0 / self.size, dtype=dtype, device=obs.device)
+        return self.update(init.to(dtype).expand(*obs.shape[:-1], self.size), obs)
+
+    def forward(self, belief, obs, action, heading, holding) -> torch.Tensor:
+        return self.update(self.predict(belief, action, heading, holding), obs)
+
+    def marginals(self, belief: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``belief_x``, ``belief_y``, ``belief_l`` of a joint belief (sums over cells).
+
+        Renormalized, so float rounding of the sum never puts an entry above 1."""
+        out = {}
+        for a in ATTRIBUTES:
+            m = belief @ getattr(self, f"onehot_{a}").to(belief.dtype)
+            out[a] = m / m.sum(-1, keepdim=True)
+        return out
+
+
+class ExactBeliefTransform(BeliefTransformBase):
+    """The exact joint filter as a drop-in for :class:`~dbelief.transforms.BeliefTransform`
+    (method ``exact``): it carries the joint belief under ``belief_cell`` and writes its
+    marginals under the same ``belief_x``, ``belief_y``, ``belief_l`` keys, so learners and
+    evaluation use it unchanged. No revision: the exact belief needs no domain knowledge.
+
+    Args:
+        filter: the :class:`ExactFilter`.
+        init: ``"uniform"`` (over free cells: the same knowledge as the factored methods'
+            bias) or ``"start"`` (the env's start distribution ``start_cells``).
+        dtype: dtype of the beliefs.
+        start_cells: ``(K, 2)`` cells of the start distribution, for ``init="start"``.
+    """
+
+    def __init__(self, filter: ExactFilter, init: str = "uniform", dtype=torch.float32, start_cells=None):
+        if init not in ("uniform", "start"):
+            raise ValueError(f"init must be 'uniform' or 'start' for the exact filter, got {init!r}")
+        super().__init__(ATTRIBUTES)
+        self.filter = filter
+        self.dtype = dtype
+        self.init = init
+        N = filter.size
+        b0 = torch.full((N,), 1.0 / N, dtype=torch.float64)
+        if init == "start":
+            if start_cells is None:
+                raise ValueError("init='start' needs start_cells")
+            cv = filter.cell_values[:, :2]
+            hits = (cv.unsqueeze(0) == torch.as_tensor(start_cells).unsqueeze(1)).all(-1).any(0)
+            b0 = hits.double() / hits.sum()
+        self.register_buffer("init_belief", b0.to(dtype))
+
+    @classmethod
+    def from_map(cls, fetch_map: FetchMap, init: str = "uniform", dtype=torch.float32, start="hall"):
+        """Build from the map; ``start`` (the env's option) gives the cells for ``init="start"``."""
+        start_cells = None
+        if init == "start":
+            tables = fetch_map.tensors()
+            if start == "hall":
+                start_cells = tables["hall_cells"]
+            elif start == "any":
+                start_cells = tables["start_cells"]
+            else:
+                start_cells = torch.tensor([list(start)[:2]])
+        return cls(ExactFilter(fetch_map), init=init, dtype=dtype, start_cells=start_cells)
+
+    def initial_state(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.filter.reset(obs, self.init_belief)
+
+    def next_state(self, state, obs, action, heading, holding) -> torch.Tensor:
+        return self.filter(state, obs, action, heading, holding)
+
+    def marginals(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.filter.marginals(state)
+
+    def read_state(self, td: TensorDictBase) -> torch.Tensor:
+        return td.get(CELL_KEY)
+
+    def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
+        td.set(CELL_KEY, state)
+        for a, b in self.marginals(state).items():
+            td.set(belief_key(a), b)
+        return td
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        B = observation_spec.shape
+        dev = observation_spec.device
+        observation_spec[CELL_KEY] = Bounded(0.0, 1.0, shape=(*B, self.filter.size), dtype=self.dtype, device=dev)
+        for a, M in self.filter.sizes().items():
+            observation_spec[belief_key(a)] = Bounded(0.0, 1.0, shape=(*B, M), dtype=self.dtype, device=dev)
+        return observation_spec

@@ -1,0 +1,253 @@
+"""Recorded trajectories with the true state, the belief recursion run offline over them, and
+belief-quality metrics. Shared by ``dbelief.fit`` and ``dbelief.belief_eval``.
+
+A recording is a :class:`~tensordict.TensorDict` of batch shape ``(B, T)``: ``B`` env streams
+of ``T`` steps each, episodes following one another inside a stream (``first`` marks the step
+that starts one). Keys: ``obs`` ``(B, T, 3)`` (``o_x, o_y, o_l``), ``heading``, ``holding``,
+``action`` (the action taken after the observation at ``t``), ``first`` and ``state``
+``(B, T, 3)`` (the true ``x, y, l``). The belief of every method is computed from the same
+recording, so all methods see the same seeds, actions and observations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import EnvBase
+
+from dbelief.envs.grid import ATTRIBUTES, FetchMap
+from dbelief.planning import shortest_path_actions
+
+__all__ = [
+    "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
+    "belief_rollout", "nll_per_step", "belief_metrics",
+]
+
+KEYS = ("obs", "heading", "holding", "action", "first", "state")
+
+
+class ShortestPathPolicy:
+    """The first action of a shortest path to success from the *true* ``(x, y, d, h)``
+    (:func:`~dbelief.planning.shortest_path_actions`). Needs ``return_state=True``."""
+
+    def __init__(self, fetch_map: FetchMap, device=None):
+        self.table = shortest_path_actions(fetch_map).to(device)
+
+    def act(self, td, explore: bool = False) -> torch.Tensor:
+        s = td.get("state")
+        return self.table[s.get("x"), s.get("y"), td.get("heading"), td.get("holding").long()]
+
+
+class EpsilonPolicy:
+    """With probability ``epsilon`` a uniformly random action, else ``policy``'s (greedy).
+
+    The default behaviour of ``dbelief.fit`` is the shortest-path policy with ``epsilon = 0.2``:
+    a uniformly random policy crashes into a wall within a few steps and never leaves the hall.
+    """
+
+    def __init__(self, policy, epsilon: float, n_actions: int, generator: torch.Generator):
+        if not 0.0 <= float(epsilon) <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+        self.policy, self.epsilon, self.n_actions, self.rng = policy, float(epsilon), n_actions, generator
+
+    def act(self, td, explore: bool = False) -> torch.Tensor:
+        a = self.policy.act(td, explore=False)
+        dev = a.device
+        u = torch.rand(a.shape, generator=self.rng, device=dev)
+        rand = torch.randint(self.n_actions, a.shape, generator=self.rng, device=dev)
+        return torch.where(u < self.epsilon, rand, a)
+
+
+@torch.no_grad()
+def collect(env: EnvBase, policy, steps: int) -> TensorDict:
+    """Step the batched ``env`` (made with ``return_state=True``) for ``steps`` steps under
+    ``policy``; finished episodes are reset in place. Returns a ``(B, steps)`` recording.
+
+    The observation that ends an episode is not recorded (the next step holds the reset
+    observation of the new episode), so every recorded step has a successor in its episode or
+    starts one.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    B = env.batch_size[0]
+    rec = {k: [] for k in KEYS}
+    td = env.reset()
+    first = torch.ones(B, dtype=torch.bool, device=env.device)
+    for _ in range(steps):
+        a = policy.act(td, explore=False)
+        td.set("action", a)
+        s = td.get("state")
+        rec["obs"].append(torch.stack([td.get("obs_x"), td.get("obs_y"), td.get("obs_l")], -1))
+        rec["heading"].append(td.get("heading"))
+        rec["holding"].append(td.get("holding"))
+        rec["action"].append(a)
+        rec["first"].append(first)
+        rec["state"].append(torch.stack([s.get("x"), s.get("y"), s.get("l")], -1))
+        stepped, td = env.step_and_maybe_reset(td)
+        first = stepped.get(("next", "done")).reshape(B)
+    return TensorDict({k: torch.stack(v, 1).cpu() for k, v in rec.items()}, batch_size=[B, steps])
+
+
+def check_recording(data, sizes: dict[str, int], where: str = "trajectories") -> TensorDict:
+    """Validate a recording (e.g. one loaded from a file) before anything is fitted on it.
+
+    Raises:
+        ValueError: naming the problem: a missing key, a wrong shape, NaN or a non-integer
+            value, or a value outside its range.
+    """
+    if not isinstance(data, (dict, TensorDict)):
+        raise ValueError(f"{where}: expected a recording (a TensorDict or dict), got {type(data).__name__}")
+    missing = [k for k in KEYS if k not in data.keys()]
+    if missing:
+        raise ValueError(f"{where}: missing entries {missing}")
+    obs = torch.as_tensor(data["obs"])
+    if obs.ndim != 3 or obs.shape[-1] != 3:
+        raise ValueError(f"{where}: obs must have shape (B, T, 3), got {tuple(obs.shape)}")
+    B, T = obs.shape[:2]
+    out = {}
+    ranges = {"heading": 4, "holding": 2, "action": 4, "first": 2}
+    for k in KEYS:
+        v = torch.as_tensor(data[k])
+        if v.is_floating_point():
+            if torch.isnan(v).any():
+                raise ValueError(f"{where}: {k} contains NaN")
+            if (v != v.round()).any() or not torch.isfinite(v).all():
+                raise ValueError(f"{where}: {k} has non-integer values")
+        want = (B, T, 3) if k in ("obs", "state") else (B, T)
+        if tuple(v.shape) != want:
+            raise ValueError(f"{where}: {k} has shape {tuple(v.shape)}, expected {want}")
+        v = v.long()
+        highs = [sizes[a] for a in ATTRIBUTES] if k in ("obs", "state") else [ranges[k]]
+        hi = torch.tensor(highs).expand_as(v) if k in ("obs", "state") else torch.full_like(v, highs[0])
+        if ((v < 0) | (v >= hi)).any():
+            raise ValueError(f"{where}: {k} has values outside their range {highs}")
+        out[k] = v.bool() if k in ("holding", "first") else v
+    if T and not bool(out["first"][:, 0].all()):
+        raise ValueError(f"{where}: every stream must start an episode (first[:, 0] all true)")
+    return TensorDict(out, batch_size=[B, T])
+
+
+def split_streams(data: TensorDict, val_fraction: float, min_each: int = 1) -> tuple[TensorDict, TensorDict]:
+    """Split a recording into training and validation streams (the last ones validate).
+
+    Raises:
+        ValueError: if either part would have fewer than ``min_each`` streams or fewer than one
+            complete... episode start.
+    """
+    if not 0.0 < float(val_fraction) < 1.0:
+        raise ValueError(f"fit.val_fraction must be in (0, 1), got {val_fraction!r}")
+    B = data.batch_size[0]
+    n_val = int(round(B * float(val_fraction)))
+    n_train = B - n_val
+    if n_val < min_each or n_train < min_each:
+        raise ValueError(
+            f"too few trajectories for the train/validation split: {B} stream(s) with "
+            f"val_fraction={val_fraction} gives {n_train} for training and {n_val} for "
+            f"validation (need at least {min_each} each; raise fit.num_envs)"
+        )
+    return data[:n_train], data[n_train:]
+
+
+def belief_rollout(transform, data: TensorDict, t0: int = 0, t1: int | None = None, state=None):
+    """Run ``transform``'s belief recursion over steps ``t0 .. t1 - 1`` of a recording.
+
+    Uses the transform's own :meth:`initial_state` / :meth:`next_state`, so the beliefs are the
+    ones it produces in RL. ``state`` is the belief state after step ``t0 - 1`` (``None`` at
+    ``t0 = 0``). Returns ``({attr: (B, t1 - t0, M)}, state)``; the marginals are differentiable
+    in the transform's parameters.
+    """
+    T = data.batch_size[1]
+    t1 = T if t1 is None else t1
+    obs, act, head, hold, first = (data[k] for k in ("obs", "action", "heading", "holding", "first"))
+    out = {a: [] for a in transform.attributes}
+    scope = getattr(transform, "bias_scope", contextlib.nullcontext)
+    with scope():
+        state = _rollout(transform, obs, act, head, hold, first, t0, t1, state, out)
+    return {a: torch.stack(v, 1) for a, v in out.items()}, state
+
+
+def _rollout(transform, obs, act, head, hold, first, t0, t1, state, out):
+    for t in range(t0, t1):
+        o = obs[:, t]
+        if state is None:
+            state = transform.initial_state(o)
+        else:
+            nxt = transform.next_state(state, o, act[:, t - 1], head[:, t - 1], hold[:, t - 1])
+            f = first[:, t]
+            if bool(f.any()):
+                mask = f.view(-1, *([1] * (nxt.ndim - 1)))
+                nxt = torch.where(mask, transform.initial_state(o), nxt)
+            state = nxt
+        for a, m in transform.marginals(state).items():
+            out[a].append(m)
+    return state
+
+
+def _p_true(marginals: dict, truth: torch.Tensor) -> torch.Tensor:
+    """``(B, T, n_attr)`` probability each marginal gives the true value."""
+    return torch.stack(
+        [marginals[a].gather(-1, truth[..., k : k + 1]).squeeze(-1) for k, a in enumerate(ATTRIBUTES)], -1
+    )
+
+
+def nll_per_step(marginals: dict, truth: torch.Tensor, floor: float = 1e-12) -> torch.Tensor:
+    """``-Σ_a log b_a(true a)`` at every step, ``(B, T)``; probabilities are floored at
+    ``floor`` so that one impossible event does not make a mean infinite."""
+    return -torch.log(_p_true(marginals, truth).clamp_min(floor)).sum(-1)
+
+
+def belief_metrics(marginals: dict, truth: torch.Tensor, floor: float = 1e-12, bins: int = 10) -> dict:
+    """Belief quality against the true ``x, y, l`` over every recorded step.
+
+    - ``nll``: mean over steps of ``-Σ_a log b_a(true a)`` (nats, floored as in
+      :func:`nll_per_step`).
+    - ``brier``: mean over steps and attributes of ``Σ_j (b(j) - 1[j = true])²``.
+    - ``accuracy``: fraction of (step, attribute) where the top-1 value is the true one.
+    - ``ece``: expected calibration error of the top-1 confidence, ``bins`` equal-width bins,
+      pooled over steps and attributes.
+
+    Returns those four and ``per_attribute`` (the first three for each attribute) and
+    ``reliability`` (per bin: mean confidence, accuracy, count).
+    """
+    truth = truth.long()
+    p = _p_true(marginals, truth)
+    nll_a = -torch.log(p.double().clamp_min(floor)).mean((0, 1))
+    brier_a, acc_a, conf, correct = [], [], [], []
+    for k, a in enumerate(ATTRIBUTES):
+        b = marginals[a].double()
+        onehot = torch.nn.functional.one_hot(truth[..., k], b.shape[-1]).double()
+        brier_a.append(((b - onehot) ** 2).sum(-1).mean())
+        c, top = b.max(-1)
+        hit = (top == truth[..., k]).double()
+        acc_a.append(hit.mean())
+        conf.append(c.reshape(-1))
+        correct.append(hit.reshape(-1))
+    conf, correct = torch.cat(conf), torch.cat(correct)
+    idx = (conf * bins).long().clamp(0, bins - 1)
+    n = torch.bincount(idx, minlength=bins).double()
+    conf_sum = torch.bincount(idx, conf, minlength=bins)
+    acc_sum = torch.bincount(idx, correct, minlength=bins)
+    ece = float(((acc_sum - conf_sum).abs()).sum() / conf.numel())
+    safe = n.clamp_min(1)
+    reliability = [
+        {"confidence": float(conf_sum[i] / safe[i]), "accuracy": float(acc_sum[i] / safe[i]), "count": int(n[i])}
+        for i in range(bins)
+    ]
+    return {
+        "nll": float(nll_a.sum()),
+        "brier": float(torch.stack(brier_a).mean()),
+        "accuracy": float(torch.stack(acc_a).mean()),
+        "ece": ece,
+        "per_attribute": {
+            a: {"nll": float(nll_a[k]), "brier": float(brier_a[k]), "accuracy": float(acc_a[k])}
+            for k, a in enumerate(ATTRIBUTES)
+        },
+        "reliability": reliability,
+    }
+
+
+def total_steps(data: TensorDict) -> int:
+    return int(math.prod(data.batch_size))
