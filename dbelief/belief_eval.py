@@ -116,6 +116,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
         # Built now so that a bad params file fails before the recording and any output.
         transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
     out = Path(out) if out is not None else run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     if params_needed:
         log.info("fitting the learned method first (belief_eval.params is null)")

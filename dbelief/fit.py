@@ -226,6 +226,7 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
         )
         params = [p for p in transform.parameters() if p.requires_grad]
     out = Path(out) if out is not None else run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     atomic_write(out / "trajectories.pt", lambda fh: torch.save(data.to_dict(), fh))
 

@@ -12,6 +12,7 @@ recording, so all methods see the same seeds, actions and observations.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 
 import torch
@@ -29,12 +30,19 @@ __all__ = [
 KEYS = ("obs", "heading", "holding", "action", "first", "state")
 
 
+@functools.lru_cache(maxsize=8)
+def _shortest_path_table(fetch_map: FetchMap) -> torch.Tensor:
+    # Planning loops over every (x, y, d, h) in Python (seconds); a map is frozen and hashable,
+    # so its table is computed once per process.
+    return shortest_path_actions(fetch_map)
+
+
 class ShortestPathPolicy:
     """The first action of a shortest path to success from the *true* ``(x, y, d, h)``
     (:func:`~dbelief.planning.shortest_path_actions`). Needs ``return_state=True``."""
 
     def __init__(self, fetch_map: FetchMap, device=None):
-        self.table = shortest_path_actions(fetch_map).to(device)
+        self.table = _shortest_path_table(fetch_map).to(device)
 
     def act(self, td, explore: bool = False) -> torch.Tensor:
         s = td.get("state")

@@ -10,9 +10,10 @@ from dbelief.envs import FetchEnv
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-def make_cfg(*overrides: str):
+def make_cfg(*overrides: str, config: str = "config"):
+    """Compose ``conf/<config>.yaml`` (``config``, ``fit`` or ``belief_eval``) with overrides."""
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+        return compose(config, overrides=list(overrides))
 
 
 @pytest.fixture

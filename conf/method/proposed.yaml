@@ -1,6 +1,7 @@
 # The paper's method: Normalization(JeffreyRevision(b, b*), b*), one beta and r (SPEC §6).
 name: proposed
 init: uniform
+params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
   _target_: dbelief.revision.JeffreyNormalization
   beta: 0.5

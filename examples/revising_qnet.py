@@ -1,0 +1,101 @@
+"""Reusing dbelief's operators inside your own ``nn.Module``.
+
+A small Q-network that keeps its own belief: every step it runs the factored filter (paper
+Eq. 1) and the proposed revision ``Normalization(JeffreyRevision(b, b*), b*)`` (Section III-D)
+with a learnable β and r, then scores the four actions from the revised belief and the observed
+heading and holding flag. Its own loss, here imitation of the shortest-path action on the true
+state, trains the Q-head *and* β, r (and the relaxed Jeffrey step's threshold and temperature)
+end to end, through the whole recursion.
+
+Run: ``python examples/revising_qnet.py`` (a few seconds on a CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+
+from dbelief import FactoredFilter, JeffreyNormalization, Knowledge
+from dbelief.envs import FetchEnv
+from dbelief.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
+
+
+class RevisingQNet(nn.Module):
+    """Q-values ``(B, T, 4)`` from sequences of observations, with the belief revised each step.
+
+    Args:
+        fetch_map: the :class:`~dbelief.envs.grid.FetchMap` (filter and knowledge come from it).
+        hidden: width of the Q-head.
+    """
+
+    def __init__(self, fetch_map, hidden: int = 64):
+        super().__init__()
+        self.filter = FactoredFilter.from_map(fetch_map)
+        self.revision = JeffreyNormalization(beta=0.3, r=1.0, threshold=0.1, temperature=0.05, learnable=True)
+        bias = self.filter.stack(Knowledge.from_map(fetch_map).biases())
+        self.register_buffer("bias", bias.float())
+        self.register_buffer("init", self.filter.stack(
+            {a: torch.full((M,), 1.0 / M) for a, M in self.filter.sizes().items()}))
+        n_in = bias.numel() + 4 + 1
+        self.q = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, 4))
+
+    def forward(self, obs, action, heading, holding, first):
+        """``obs`` ``(B, T, 3)``; ``action``, ``heading``, ``holding``, ``first`` ``(B, T)``."""
+        q, belief = [], None
+        for t in range(obs.shape[1]):
+            if belief is None:
+                prior = self.filter.reset_stacked(obs[:, t], self.init)
+            else:
+                stepped = self.filter.step_stacked(belief, obs[:, t], action[:, t - 1],
+                                                   heading[:, t - 1], holding[:, t - 1])
+                reset = self.filter.reset_stacked(obs[:, t], self.init)
+                prior = torch.where(first[:, t, None, None], reset, stepped)
+            belief = self.revision(prior, self.bias)
+            features = torch.cat([
+                belief.flatten(1), nn.functional.one_hot(heading[:, t], 4).float(),
+                holding[:, t, None].float(),
+            ], -1)
+            q.append(self.q(features))
+        return torch.stack(q, 1)
+
+
+def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dict:
+    """Record ``envs`` x ``steps`` expert steps, train for ``iters`` updates; return β, r and the
+    loss before and after."""
+    torch.manual_seed(seed)
+    env_cfg = OmegaConf.to_container(OmegaConf.load("conf/env/fetch.yaml"), resolve=True)
+    env = FetchEnv(**env_cfg, batch_size=[envs], seed=seed, return_state=True)
+    shortest = ShortestPathPolicy(env.map)
+    data = collect(env, EpsilonPolicy(shortest, 0.2, 4, torch.Generator().manual_seed(seed)), steps)
+    target = shortest.table[  # the expert's own action, without the noise
+        data["state"][..., 0], data["state"][..., 1], data["heading"], data["holding"].long()]
+    net = RevisingQNet(env.map)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    inputs = [data[k] for k in ("obs", "action", "heading", "holding", "first")]
+    before = {"beta": net.revision.beta.item(), "r": net.revision.r.item()}
+    losses = []
+    for _ in range(iters):
+        q = net(*inputs)
+        loss = nn.functional.cross_entropy(q.reshape(-1, 4), target.reshape(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    after = {"beta": net.revision.beta.item(), "r": net.revision.r.item()}
+    return {"before": before, "after": after, "first_loss": losses[0], "last_loss": losses[-1]}
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", type=int, default=32)
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--iters", type=int, default=30)
+    args = p.parse_args()
+    torch.set_num_threads(1)  # many small ops: one thread is fastest
+    out = main(args.envs, args.steps, args.iters)
+    print(f"loss {out['first_loss']:.3f} -> {out['last_loss']:.3f}; "
+          f"beta {out['before']['beta']:.3f} -> {out['after']['beta']:.3f}, "
+          f"r {out['before']['r']:.3f} -> {out['after']['r']:.3f}")

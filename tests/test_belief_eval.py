@@ -1,0 +1,42 @@
+"""dbelief.belief_eval (issue 3): every method on one held-out recording, its outputs, and
+that a bad params file fails before anything is written."""
+
+import json
+
+import pytest
+
+from dbelief.belief_eval import belief_eval
+from dbelief.params import ParamsError
+
+from conftest import make_cfg
+
+TINY = ["fit.num_envs=8", "fit.steps=20", "fit.window=10", "fit.max_epochs=2", "fit.progress=false",
+        "belief_eval.num_envs=10", "belief_eval.steps=30"]
+
+
+def test_every_method_on_the_same_recording(tmp_path):
+    summary = belief_eval(make_cfg(*TINY, config="belief_eval"), out=tmp_path)
+    methods = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed", "learned", "exact"]
+    assert list(summary) == methods
+    saved = json.loads((tmp_path / "belief_eval.json").read_text())
+    assert saved == summary
+    for r in saved.values():
+        assert set(r) == {"nll", "brier", "accuracy", "ece"}
+        assert 0 <= r["accuracy"] <= 1 and 0 <= r["ece"] <= 1 and r["nll"] > 0
+    table = (tmp_path / "belief_eval.md").read_text()
+    assert all(f"| {m} |" in table for m in methods)
+    assert (tmp_path / "reliability.png").stat().st_size > 1000
+    assert (tmp_path / "fit" / "params.pt").is_file()  # learned was fitted first
+    details = json.loads((tmp_path / "belief_eval_details.json").read_text())
+    assert sum(b["count"] for b in details["results"]["exact"]["reliability"]) == 3 * 10 * 30
+    assert saved["exact"]["nll"] < saved["normal"]["nll"]
+
+
+def test_bad_params_fail_before_writing(tmp_path):
+    (tmp_path / "junk.pt").write_text("junk")
+    out = tmp_path / "run"
+    with pytest.raises(ParamsError, match="not a readable params file"):
+        belief_eval(make_cfg(*TINY, f"belief_eval.params={tmp_path / 'junk.pt'}", config="belief_eval"), out=out)
+    assert not out.exists()
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        belief_eval(make_cfg(*TINY, "belief_eval.methods=[normal,nope]", config="belief_eval"), out=out)

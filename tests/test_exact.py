@@ -1,0 +1,87 @@
+"""The exact joint filter (method=exact): agreement with the factored filter where the state
+factorizes, RL through the same transform keys, and its oracle role on recorded data."""
+
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from dbelief import FactoredFilter, make_env
+from dbelief.envs import FetchMap
+from dbelief.exact import CELL_KEY, ExactFilter
+from dbelief.fit import fetch_map_of, record
+from dbelief.train import train
+from dbelief.trajectories import belief_metrics, belief_rollout
+
+from conftest import make_cfg, tiny
+
+D = torch.float64
+
+
+def test_agrees_with_factored_filter_where_the_state_factorizes():
+    # An open one-area rectangle while holding the object: Move is blocked only by the grid's
+    # edges, so x and y evolve independently and the factored filter is exact.
+    m = FetchMap(map=["hhhhh"] * 4, areas="h", hall="h", target=[0, 0], object=[3, 4])
+    ex, fa = ExactFilter(m), FactoredFilter.from_map(m)
+    g = torch.Generator().manual_seed(0)
+    B, (H, W, _) = 6, m.sizes
+    x, y = torch.randint(H, (B,), generator=g), torch.randint(W, (B,), generator=g)
+
+    def observe():
+        # a value in the Eq. 8 window of the true one, so no update is ruled out
+        noise = lambda: torch.randint(-2, 3, (B,), generator=g)  # noqa: E731
+        return torch.stack([(x + noise()).clamp(0, H - 1), (y + noise()).clamp(0, W - 1),
+                            torch.zeros(B, dtype=torch.long)], -1)
+
+    obs = observe()
+    joint = ex.reset(obs, dtype=D)
+    fact = fa.reset(dict(zip("xyl", obs.unbind(-1))), {}, dtype=D)
+    hold = torch.ones(B, dtype=torch.bool)
+    for _ in range(12):
+        a = torch.randint(4, (B,), generator=g)
+        d = torch.randint(4, (B,), generator=g)
+        move = a == 2
+        x = torch.where(move, (x + torch.tensor([-1, 0, 1, 0])[d]).clamp(0, H - 1), x)
+        y = torch.where(move, (y + torch.tensor([0, 1, 0, -1])[d]).clamp(0, W - 1), y)
+        obs = observe()
+        joint = ex(joint, obs, a, d, hold)
+        fact = fa(fact, dict(zip("xyl", obs.unbind(-1))), a, d, hold)
+        marg = ex.marginals(joint)
+        for k in "xyl":
+            assert torch.allclose(marg[k], fact[k], atol=1e-10), k
+
+
+def test_move_success_and_collisions(fetch_map):
+    m = FetchMap(map=list(fetch_map.map), move_success=0.75)
+    ex = ExactFilter(m)
+    idx = m.cell_index()
+    b = torch.zeros(1, ex.size, dtype=D)
+    b[0, idx[6, 0]] = 1.0
+    one = lambda v: torch.tensor([v])  # noqa: E731
+    east = ex.predict(b, one(2), one(1), one(False))
+    assert torch.isclose(east[0, idx[6, 1]], torch.tensor(0.75, dtype=D))
+    assert torch.isclose(east[0, idx[6, 0]], torch.tensor(0.25, dtype=D))
+    west = ex.predict(b, one(2), one(3), one(False))  # the wall: stays
+    assert west[0, idx[6, 0]] == 1.0
+
+
+def test_exact_method_in_rl(tmp_path):
+    env = make_env(make_cfg("method=exact"), batch_size=8)
+    check_env_specs(env)
+    td = env.rollout(10, break_when_any_done=False)
+    assert td["next", CELL_KEY].shape == (8, 10, 149)
+    assert torch.allclose(td["next", "belief_x"].sum(-1), torch.ones(8, 10), atol=1e-5)
+    train(tiny("method=exact", tmp_path=tmp_path))
+    assert (tmp_path / "eval.json").is_file()
+
+
+def test_exact_is_an_oracle_on_recorded_data():
+    cfg = make_cfg("method=normal")
+    data = record(make_cfg("method=normal", config="fit"), 16, 60, seed=3)
+    m = fetch_map_of(cfg)
+    nll = {}
+    for method in ("normal", "exact"):
+        t = make_env(make_cfg(f"method={method}"), 1).transform
+        with torch.no_grad():
+            marg, _ = belief_rollout(t, data)
+        nll[method] = belief_metrics(marg, data["state"])["nll"]
+    assert nll["exact"] < nll["normal"]
+    assert m.n_free == 149
