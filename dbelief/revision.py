@@ -4,6 +4,11 @@ composition, the paper's proposed method (Section III-D, Algorithm 2). SPEC §5-
 All operators take ``(belief, bias)`` tensors of shape ``(..., M)`` (any leading batch dims)
 and return a revised belief of the same shape, dtype and device. The power mean is computed in
 log space, so beliefs down to 1e-30 and ``r`` in [-5, 5] neither overflow nor produce NaN.
+
+Every operator is differentiable in the belief, the bias and its parameters: zero entries are
+masked rather than passed through ``log 0`` (so gradients stay finite where filter beliefs are
+exactly 0), ``r`` is smooth through 0, and Algorithm 1's hard argmax and threshold have a relaxed
+form (:func:`jeffrey_relaxed`, ``JeffreyRevision(temperature=τ > 0)``) that is exact at ``τ = 0``.
 """
 
 from __future__ import annotations
@@ -298,9 +303,20 @@ class JeffreyRevision(_PowerMeanRevision):
     def temperature(self) -> torch.Tensor:
         return torch.exp(self.log_temperature)
 
+    def relaxed(self) -> bool:
+        """Whether the relaxed form is used (τ > 0). A learnable τ is > 0 and stays so; a fixed
+        one is read once per value (loading fitted values changes it), not every step, which
+        would synchronize a GPU."""
+        t = self.log_temperature
+        if isinstance(t, nn.Parameter):
+            return True
+        key = (t._version, t.data_ptr())
+        if getattr(self, "_relaxed_key", None) != key:
+            self._relaxed_key, self._relaxed_value = key, bool(t > -math.inf)
+        return self._relaxed_value
+
     def _jeffrey(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        # The branch is fixed at construction for fixed τ; a learnable τ is > 0 and stays so.
-        if isinstance(self.log_temperature, nn.Parameter) or bool(self.log_temperature > -math.inf):
+        if self.relaxed():
             return jeffrey_relaxed(belief, bias, self.beta, self.r, self.threshold, self.temperature)
         return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
 

@@ -237,3 +237,25 @@ def test_tensordict_modules():
     assert torch.equal(fm(td)["belief_x"], expect)
     with pytest.raises(ValueError, match="in_keys"):
         RevisionModule(rev, in_keys=["a"], out_keys=["b"])
+
+
+def test_transform_with_learnable_knowledge(fetch_map):
+    from dbelief.builders import make_belief_transform
+
+    from conftest import make_cfg
+
+    t = make_belief_transform(make_cfg("method=proposed"), fetch_map, learn_revision=True, learn_knowledge=True)
+    assert t.learnable_knowledge
+    obs = torch.tensor([[7, 3, 3], [2, 10, 2]])
+    z = torch.zeros(2, dtype=torch.long)
+    state = t.initial_state(obs)
+    out = t.next_state(state, obs, z + 2, z, z.bool())
+    (out[..., 0, :] * torch.arange(13.0)).sum().backward()
+    logits = t.knowledge.logit_P_y_given_x
+    assert logits.grad is not None and logits.grad.abs().sum() > 0  # through the bias (Eq. 6)
+    assert t.revision.beta_logit.grad is not None
+    with torch.no_grad():
+        before = t.current_bias_stack().clone()
+        assert t.current_bias_stack() is t.current_bias_stack()  # cached between updates
+        logits[6].add_(torch.linspace(-1, 1, 13))  # an in-place update, like an optimizer step
+        assert not torch.allclose(t.current_bias_stack(), before)

@@ -1,6 +1,7 @@
 """The exact joint filter (method=exact): agreement with the factored filter where the state
 factorizes, RL through the same transform keys, and its oracle role on recorded data."""
 
+import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
@@ -71,6 +72,11 @@ def test_exact_method_in_rl(tmp_path):
     assert torch.allclose(td["next", "belief_x"].sum(-1), torch.ones(8, 10), atol=1e-5)
     train(tiny("method=exact", tmp_path=tmp_path))
     assert (tmp_path / "eval.json").is_file()
+    # init=start: the env's start distribution (hall cells) as the prior
+    td = make_env(make_cfg("method=exact", "method.init=start"), batch_size=4).reset()
+    assert torch.equal(td["belief_l"], torch.tensor([[0.0, 0.0, 0.0, 1.0]]).expand(4, 4))
+    with pytest.raises(ValueError, match="method.transform: init must be"):
+        make_env(make_cfg("method=exact", "method.init=bias"), batch_size=1)
 
 
 def test_exact_is_an_oracle_on_recorded_data():
