@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import math
 
 import torch
 from tensordict import TensorDict
@@ -142,8 +141,7 @@ def split_streams(data: TensorDict, val_fraction: float, min_each: int = 1) -> t
     """Split a recording into training and validation streams (the last ones validate).
 
     Raises:
-        ValueError: if either part would have fewer than ``min_each`` streams or fewer than one
-            complete... episode start.
+        ValueError: if either part would have fewer than ``min_each`` streams.
     """
     if not 0.0 < float(val_fraction) < 1.0:
         raise ValueError(f"fit.val_fraction must be in (0, 1), got {val_fraction!r}")
@@ -256,6 +254,3 @@ def belief_metrics(marginals: dict, truth: torch.Tensor, floor: float = 1e-12, b
         "reliability": reliability,
     }
 
-
-def total_steps(data: TensorDict) -> int:
-    return int(math.prod(data.batch_size))
