@@ -16,7 +16,10 @@ train:
   episodes: 20000        # training episodes (completed, all envs together)
   num_envs: 64           # envs stepped together; the Q-update takes all of them at once
   log_interval: 500      # episodes between rows of metrics.csv
-  checkpoint_interval: 5000  # episodes between checkpoints (one is always written at the end)
+  checkpoint_interval: 5000  # episodes between checkpoints (one is also written at the start and the end)
+  resume: null           # a run dir (or its checkpoint.pt) to continue exactly; a run dir that holds a checkpoint also resumes on its own
+  episodes_per_session: null  # stop after this many episodes in this invocation (checkpoint, no evaluation); the same command continues
+  max_env_steps: null    # end training after this many env steps (all envs together); null: train.episodes alone decides
   progress: true         # tqdm bar over episodes
 
 eval:

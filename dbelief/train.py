@@ -3,25 +3,47 @@
 Builds the transformed env, the learner and the evaluation env from the composed config, trains
 for ``train.episodes`` completed episodes over ``train.num_envs`` batched envs, then evaluates
 greedily on seeds disjoint from training. Writes into the run dir: ``config.yaml`` (resolved),
-``metrics.csv``, ``checkpoint.pt`` and ``eval.json``. Returns the success rate, so Hydra
+``metrics.csv``, ``checkpoint.pt``, ``eval.json`` (results only, so that the same config and seed
+give the same file) and ``timing.json`` (wall times). Returns the success rate, so Hydra
 sweepers can optimize it.
+
+Reliability (issue 7): a checkpoint is written at the start, every
+``train.checkpoint_interval`` episodes and at the end; it holds everything the loop carries
+(learner, env state and generator, the current tensordict with its beliefs, running returns,
+counters, RNG states), so ``train.resume=RUN_DIR`` -- or rerunning into a run dir that holds a
+checkpoint -- continues as if the run had never stopped. SIGINT or SIGTERM finish the current
+step, write a checkpoint, log the command that resumes, and exit with ``128 + signal``.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
+import shlex
+import signal
+import sys
+import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from dbelief.builders import make_env, make_learner
-from dbelief.checkpoint import atomic_write, save_checkpoint
+from dbelief.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    config_differences,
+    load_checkpoint,
+    save_checkpoint,
+)
 from dbelief.evaluate import evaluate, summarize
 
 log = logging.getLogger("dbelief.train")
@@ -30,10 +52,81 @@ METRIC_FIELDS = [
     "episodes", "env_steps", "mean_return", "success_rate", "alpha", "epsilon",
     "table_keys", "table_bytes", "env_steps_per_s", "wall_time_s",
 ]
+CHECKPOINT = "checkpoint.pt"
+OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
+# Config keys that may change when a run is resumed: they steer where output goes, how often it
+# is written and how the final evaluation is run, never what the training computes.
+RESUMABLE_KEYS = (
+    "output_dir", "num_threads", "eval", "train.resume", "train.episodes_per_session",
+    "train.progress", "train.log_interval", "train.checkpoint_interval",
+)
+RECENT = 500  # episodes behind the progress bar's success rate
+
+
+class Interrupted(Exception):
+    """Training stopped on a signal after writing a checkpoint; ``command`` resumes it."""
+
+    def __init__(self, signum: int, run_dir: Path, command: str):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}; resume with: {command}")
+        self.signum, self.run_dir, self.command = signum, run_dir, command
+
+
+# ---------------------------------------------------------------------------- config
+def _positive_int(name: str, value) -> int:
+    if not (isinstance(value, int) and value >= 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
+def _optional_positive_int(name: str, value) -> int | None:
+    return None if value is None else _positive_int(name, value)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The validated sizes of a run (``train.*``, ``eval.*`` in ``conf/config.yaml``)."""
+
+    episodes: int
+    num_envs: int
+    log_every: int
+    ckpt_every: int
+    eval_episodes: int
+    eval_envs: int
+    episodes_per_session: int | None
+    max_env_steps: int | None
+
+    @classmethod
+    def from_cfg(cls, cfg: DictConfig) -> Budget:
+        t, e = cfg.train, cfg.eval
+        eval_episodes = _positive_int("eval.episodes", e.episodes)
+        return cls(
+            episodes=_positive_int("train.episodes", t.episodes),
+            num_envs=_positive_int("train.num_envs", t.num_envs),
+            log_every=_positive_int("train.log_interval", t.log_interval),
+            ckpt_every=_positive_int("train.checkpoint_interval", t.checkpoint_interval),
+            eval_episodes=eval_episodes,
+            eval_envs=min(_positive_int("eval.num_envs", e.num_envs), eval_episodes),
+            episodes_per_session=_optional_positive_int(
+                "train.episodes_per_session", t.get("episodes_per_session")),
+            max_env_steps=_optional_positive_int("train.max_env_steps", t.get("max_env_steps")),
+        )
 
 
 def run_dir(cfg: DictConfig) -> Path:
-    """``cfg.output_dir`` if set, else Hydra's run dir (never the working directory)."""
+    """The run's output folder: ``train.resume`` (the run being continued), else
+    ``cfg.output_dir``, else Hydra's run dir (never the working directory)."""
+    resume = cfg.train.get("resume")
+    if resume:
+        path = Path(str(resume)).expanduser()
+        path = path.parent if path.suffix == ".pt" else path
+        if cfg.get("output_dir") and Path(cfg.output_dir).resolve() != path.resolve():
+            raise ValueError(
+                f"train.resume={resume!r} and output_dir={cfg.output_dir!r} name different run "
+                "dirs; a resumed run writes into the dir it resumes"
+            )
+        if not (path / CHECKPOINT).is_file():
+            raise CheckpointError(f"train.resume={resume!r}: no {CHECKPOINT} in {path}")
+        return path
     if cfg.get("output_dir"):
         path = Path(cfg.output_dir)
     else:
@@ -46,133 +139,350 @@ def run_dir(cfg: DictConfig) -> Path:
     return path
 
 
-def _positive_int(name: str, value) -> int:
-    if not (isinstance(value, int) and value >= 1):
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return value
+def resume_command(out: Path) -> str:
+    """The command line that continues the run in ``out`` (the same overrides under Hydra)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return f"train(cfg) with this run's config and train.resume={out}"
+    overrides = [o for o in HydraConfig.get().overrides.task
+                 if not o.lstrip("+~").startswith("train.resume=")]
+    return " ".join(["python -m dbelief.train", *map(shlex.quote, overrides),
+                     shlex.quote(f"train.resume={out}")])
 
 
+# ---------------------------------------------------------------------------- outputs
 def write_json(path: Path, data: dict) -> None:
     atomic_write(path, lambda f: f.write((json.dumps(data, indent=2) + "\n").encode()))
 
 
 class MetricsCSV:
-    """One row per logging interval (SPEC: ``train/...`` metrics of the interval's episodes)."""
+    """One row per logging interval (SPEC: ``train/...`` metrics of the interval's episodes).
 
-    def __init__(self, path: Path, fields: list[str]):
-        self.path, self.fields = path, fields
-        with open(path, "w", newline="") as f:
-            csv.DictWriter(f, fieldnames=fields).writeheader()
+    A resumed run passes ``resumed_at``, the episodes of its checkpoint: rows that the stopped
+    run logged after that checkpoint are dropped when the first new row is written (the resumed
+    run logs them again), so a resume that fails before then leaves the file as it was.
+    """
+
+    def __init__(self, path: Path, fields: list[str], resumed_at: int | None = None):
+        self.path, self.fields, self.resumed_at = path, fields, resumed_at
+        if resumed_at is None:
+            with open(path, "w", newline="") as f:
+                csv.DictWriter(f, fieldnames=fields).writeheader()
 
     def write(self, row: dict) -> None:
+        if self.resumed_at is not None:
+            self._rewrite_after_resume(row)
+            return
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
 
+    def _rewrite_after_resume(self, row: dict) -> None:
+        kept = []
+        if self.path.is_file():
+            with open(self.path, newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["episodes"]) <= self.resumed_at]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows([*kept, row])
+        atomic_write(self.path, lambda f: f.write(buf.getvalue().encode()))
+        self.resumed_at = None
 
-def train(cfg: DictConfig) -> float:
-    """Train, evaluate and write the run's outputs; return the evaluation success rate."""
-    total = _positive_int("train.episodes", cfg.train.episodes)
-    num_envs = _positive_int("train.num_envs", cfg.train.num_envs)
-    log_every = _positive_int("train.log_interval", cfg.train.log_interval)
-    ckpt_every = _positive_int("train.checkpoint_interval", cfg.train.checkpoint_interval)
-    eval_episodes = _positive_int("eval.episodes", cfg.eval.episodes)
-    eval_envs = min(_positive_int("eval.num_envs", cfg.eval.num_envs), eval_episodes)
 
+# ---------------------------------------------------------------------------- loop state
+@dataclass
+class LoopState:
+    """Everything the loop carries from one step to the next. A checkpoint stores all of it, so
+    a resumed run takes exactly the step that the stopped run would have taken next."""
+
+    td: TensorDictBase  # observations and beliefs of the current step (the filter's state)
+    ep_return: torch.Tensor  # (B,) return so far of each env's running episode
+    episodes: int = 0
+    steps: int = 0
+    next_log: int = 0
+    next_ckpt: int = 0
+    log_steps: int = 0  # env steps at the last metrics row
+    train_time_s: float = 0.0  # training wall time of the sessions before this one
+    sessions: int = 1
+    window_returns: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    window_success: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    recent: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+
+    _TENSORS = ("ep_return", "window_returns", "window_success", "recent")
+    _NUMBERS = ("episodes", "steps", "next_log", "next_ckpt", "log_steps", "train_time_s", "sessions")
+
+    def to_dict(self) -> dict:
+        return {"td": self.td.to_dict(), **{k: getattr(self, k) for k in self._TENSORS + self._NUMBERS}}
+
+    @classmethod
+    def from_dict(cls, d: dict, batch_size: int, device) -> LoopState:
+        td = TensorDict(d["td"], batch_size=[batch_size], device=device)
+        st = cls(td=td, **{k: d[k] for k in cls._NUMBERS if k != "sessions"},
+                 **{k: d[k] for k in cls._TENSORS})
+        st.ep_return = st.ep_return.to(device)
+        st.sessions = int(d["sessions"]) + 1
+        return st
+
+
+def _fresh_state(env, budget: Budget) -> LoopState:
+    td = env.reset()
+    return LoopState(td=td, ep_return=torch.zeros(budget.num_envs, device=env.device),
+                     next_log=budget.log_every, next_ckpt=budget.ckpt_every)
+
+
+def _rng_state() -> dict:
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+    return {"torch": torch.get_rng_state(), "cuda": cuda}
+
+
+def _payload(cfg: DictConfig, learner, env, st: LoopState) -> dict:
+    return {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "learner_class": f"{type(learner).__module__}.{type(learner).__qualname__}",
+        "learner": learner.state_dict(),
+        "env": env.base_env.state(),
+        "loop": st.to_dict(),
+        "rng": _rng_state(),
+        "episodes": st.episodes,
+        "env_steps": st.steps,
+    }
+
+
+def _restore(path: Path, cfg: DictConfig, env, learner, budget: Budget) -> LoopState:
+    """Load ``path`` into ``env`` and ``learner``; raise :class:`CheckpointError` (before any
+    output is touched) if it is damaged, foreign or from an incompatible config."""
+    ckpt = load_checkpoint(path)
+    diff = config_differences(ckpt.get("config"), OmegaConf.to_container(cfg, resolve=True),
+                              ignore=RESUMABLE_KEYS)
+    if diff:
+        raise CheckpointError(
+            f"{path} comes from a run with a different config, so it cannot be resumed with "
+            "this one:\n  " + "\n  ".join(diff)
+            + "\nrun with the checkpoint's config, or choose another output_dir"
+        )
+    try:
+        learner.load_state_dict(ckpt["learner"])
+        env.base_env.load_state(ckpt["env"])
+        st = LoopState.from_dict(ckpt["loop"], budget.num_envs, env.device)
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if ckpt["rng"]["cuda"] is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"])
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+        raise CheckpointError(f"{path} does not fit this run ({type(e).__name__}: {e})") from None
+    return st
+
+
+# ---------------------------------------------------------------------------- signals
+class StopOnSignal:
+    """While active, SIGINT and SIGTERM only set :attr:`signum`; the loop reads it after each
+    step. The handlers are the previous ones again as soon as one signal arrives, so a second
+    Ctrl-C acts at once (the checkpoint on disk is whole, since it is written atomically)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        self._restore()
+
+    def _restore(self):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def __enter__(self) -> StopOnSignal:
+        # Python only lets the main thread install handlers; elsewhere signals act as usual.
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc):
+        self._restore()
+
+
+# ---------------------------------------------------------------------------- the loop
+def _step(env, learner, st: LoopState, budget: Budget) -> int:
+    """One batched step and Q-update; return how many episodes it completed (and counted)."""
+    B = budget.num_envs
+    st.td.set("action", learner.act(st.td, explore=True))
+    stepped, st.td = env.step_and_maybe_reset(st.td)
+    learner.update(stepped)
+    st.steps += B
+    nxt = stepped.get("next")
+    st.ep_return += nxt.get("reward").reshape(B)
+    done = nxt.get("done").reshape(B)
+    if not bool(done.any()):
+        return 0
+    take = min(int(done.sum()), budget.episodes - st.episodes)
+    rets = st.ep_return[done][:take].cpu()
+    succ = nxt.get("success").reshape(B)[done][:take].cpu()
+    st.ep_return = torch.where(done, torch.zeros_like(st.ep_return), st.ep_return)
+    st.window_returns = torch.cat([st.window_returns, rets])
+    st.window_success = torch.cat([st.window_success, succ])
+    st.recent = torch.cat([st.recent, succ.float()])[-RECENT:]
+    st.episodes += take
+    learner.set_progress(st.episodes)
+    return take
+
+
+def _training_done(st: LoopState, budget: Budget) -> bool:
+    return st.episodes >= budget.episodes or (
+        budget.max_env_steps is not None and st.steps >= budget.max_env_steps
+    )
+
+
+def _metrics_row(st: LoopState, learner, elapsed: float, interval_s: float) -> dict:
+    row = summarize(st.window_returns, st.window_success)
+    row.update(learner.metrics())
+    row.update(episodes=st.episodes, env_steps=st.steps, wall_time_s=round(elapsed, 3),
+               env_steps_per_s=round((st.steps - st.log_steps) / max(interval_s, 1e-9), 1))
+    return row
+
+
+def _train_loop(cfg, env, learner, st: LoopState, budget: Budget, out: Path,
+                metrics: MetricsCSV, stop: StopOnSignal, on_log) -> bool:
+    """Step until the budget is spent (True) or a stop is asked for (False); a stop writes a
+    checkpoint first."""
+    session_t0 = last_t = time.perf_counter()
+    base_time, session_start = st.train_time_s, st.episodes
+
+    def save():
+        st.train_time_s = base_time + time.perf_counter() - session_t0
+        save_checkpoint(out / CHECKPOINT, _payload(cfg, learner, env, st))
+        st.train_time_s = base_time  # the session's time is added again at the next save
+
+    bar = tqdm(total=budget.episodes, initial=st.episodes, unit="ep", mininterval=0.5,
+               desc=f"{cfg.method.name}/{cfg.learner.name}",
+               disable=not cfg.train.get("progress", True))
+    try:
+        while not _training_done(st, budget):
+            took = _step(env, learner, st, budget)
+            if took:
+                bar.update(took)
+                bar.set_postfix(success=f"{st.recent.mean().item():.3f}", refresh=False)
+            if took and (st.episodes >= st.next_log or _training_done(st, budget)):
+                now = time.perf_counter()
+                row = _metrics_row(st, learner, base_time + now - session_t0, now - last_t)
+                metrics.write(row)
+                if on_log is not None:
+                    on_log(row)
+                st.window_returns, st.window_success = st.window_returns[:0], st.window_success[:0]
+                last_t, st.log_steps = now, st.steps
+                st.next_log = (st.episodes // budget.log_every + 1) * budget.log_every
+            due = took and st.episodes >= st.next_ckpt
+            if due:
+                st.next_ckpt = (st.episodes // budget.ckpt_every + 1) * budget.ckpt_every
+            chunk_done = (budget.episodes_per_session is not None
+                          and st.episodes - session_start >= budget.episodes_per_session)
+            stopping = stop.signum is not None or (chunk_done and not _training_done(st, budget))
+            if stopping or (due and not _training_done(st, budget)):
+                save()
+            if stopping:
+                return False
+        save()
+        st.train_time_s = base_time + time.perf_counter() - session_t0
+        return True
+    finally:
+        bar.close()
+
+
+def _open_run(cfg: DictConfig, env, learner, budget: Budget, out: Path):
+    """The loop state and metrics file of a fresh or a resumed run; nothing is written before
+    the checkpoint (if any) has been loaded and checked."""
+    ckpt = out / CHECKPOINT
+    if ckpt.exists():
+        st = _restore(ckpt, cfg, env, learner, budget)
+        log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
+        return st, MetricsCSV(out / "metrics.csv", METRIC_FIELDS, resumed_at=st.episodes)
+    present = [name for name in OUTPUTS if (out / name).exists()]
+    if present:
+        raise ValueError(
+            f"{out} already holds outputs of another run ({', '.join(present)}) but no "
+            f"{CHECKPOINT} to resume from; choose another output_dir or remove them"
+        )
+    st = _fresh_state(env, budget)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    # A checkpoint from the first step on: a run killed before its first interval resumes too.
+    save_checkpoint(ckpt, _payload(cfg, learner, env, st))
+    return st, MetricsCSV(out / "metrics.csv", METRIC_FIELDS)
+
+
+def train(cfg: DictConfig, on_log: Callable[[dict], None] | None = None) -> float | None:
+    """Train, evaluate and write the run's outputs; return the evaluation success rate.
+
+    Args:
+        cfg: a config composed from ``conf/config.yaml``.
+        on_log: called with each metrics row as it is written (e.g. by ``dbelief.soak``).
+
+    Returns:
+        The success rate, or ``None`` where ``train.episodes_per_session`` stopped the run
+        before the end (rerunning into the same run dir continues it).
+
+    Raises:
+        Interrupted: on SIGINT/SIGTERM, after the checkpoint is written.
+        CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
+    """
+    budget = Budget.from_cfg(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(_positive_int("num_threads", cfg.num_threads))
+    # Seeded once here for any library code that draws from the global generator (e.g. a
+    # network's initial weights); a resume restores its state from the checkpoint.
+    torch.manual_seed(int(cfg.seed))
     # Everything is built (and validated) before the first step.
-    env = make_env(cfg, num_envs)
-    eval_env = make_env(cfg, eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset), start="hall")
-    learner = make_learner(cfg, env, total)
+    env = make_env(cfg, budget.num_envs)
+    eval_env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset),
+                        start="hall")
+    learner = make_learner(cfg, env, budget.episodes)
     out = run_dir(cfg)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    metrics = MetricsCSV(out / "metrics.csv", METRIC_FIELDS)
+    st, metrics = _open_run(cfg, env, learner, budget, out)
     log.info("run dir %s: method=%s learner=%s seed=%s, %d episodes on %d envs",
-             out, cfg.method.name, cfg.learner.name, cfg.seed, total, num_envs)
+             out, cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
 
-    B = num_envs
-    device = env.device
-    ep_return = torch.zeros(B, device=device)
-    episodes = steps = 0
-    window_returns, window_success = [], []
-    recent = torch.zeros(0)
-    t0 = last_t = time.perf_counter()
-    last_steps, next_log, next_ckpt = 0, log_every, ckpt_every
-    bar = tqdm(total=total, desc=f"{cfg.method.name}/{cfg.learner.name}", unit="ep",
-               disable=not cfg.train.get("progress", True), mininterval=0.5)
-    td = env.reset()
-    while episodes < total:
-        td.set("action", learner.act(td, explore=True))
-        stepped, td = env.step_and_maybe_reset(td)
-        learner.update(stepped)
-        steps += B
-        nxt = stepped.get("next")
-        ep_return += nxt.get("reward").reshape(B)
-        done = nxt.get("done").reshape(B)
-        if not bool(done.any()):
-            continue
-        take = min(int(done.sum()), total - episodes)
-        rets = ep_return[done][:take].cpu()
-        succ = nxt.get("success").reshape(B)[done][:take].cpu()
-        ep_return = torch.where(done, torch.zeros_like(ep_return), ep_return)
-        window_returns.append(rets)
-        window_success.append(succ)
-        recent = torch.cat([recent, succ.float()])[-500:]
-        episodes += take
-        learner.set_progress(episodes)
-        bar.update(take)
-        bar.set_postfix(success=f"{recent.mean().item():.3f}", refresh=False)
-        if episodes >= next_log or episodes >= total:
-            now = time.perf_counter()
-            row = summarize(torch.cat(window_returns), torch.cat(window_success))
-            row.update(learner.metrics())
-            row.update(episodes=episodes, env_steps=steps, wall_time_s=round(now - t0, 3),
-                       env_steps_per_s=round((steps - last_steps) / max(now - last_t, 1e-9), 1))
-            metrics.write(row)
-            window_returns, window_success = [], []
-            last_t, last_steps = now, steps
-            next_log = (episodes // log_every + 1) * log_every
-        if episodes >= next_ckpt and episodes < total:
-            save_checkpoint(out / "checkpoint.pt", _checkpoint(cfg, learner, episodes, steps))
-            next_ckpt = (episodes // ckpt_every + 1) * ckpt_every
-    bar.close()
-    train_time = time.perf_counter() - t0
-    save_checkpoint(out / "checkpoint.pt", _checkpoint(cfg, learner, episodes, steps))
+    with StopOnSignal() as stop:
+        finished = _train_loop(cfg, env, learner, st, budget, out, metrics, stop, on_log)
+    if not finished:
+        command = resume_command(out)
+        log.warning("stopped at episode %d (%d env steps); checkpoint %s. Resume with: %s",
+                    st.episodes, st.steps, out / CHECKPOINT, command)
+        if stop.signum is not None:
+            raise Interrupted(stop.signum, out, command)
+        return None
 
     t1 = time.perf_counter()
-    result = evaluate(eval_env, learner, eval_episodes)
+    result = evaluate(eval_env, learner, budget.eval_episodes)
     eval_time = time.perf_counter() - t1
     record = {
         "method": cfg.method.name,
         "learner": cfg.learner.name,
         "seed": int(cfg.seed),
         **result,
-        "train_episodes": episodes,
-        "train_env_steps": steps,
-        "train_time_s": round(train_time, 3),
-        "train_env_steps_per_s": round(steps / max(train_time, 1e-9), 1),
-        "eval_time_s": round(eval_time, 3),
+        "train_episodes": st.episodes,
+        "train_env_steps": st.steps,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
     }
     write_json(out / "eval.json", record)
-    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %.0f env steps/s)",
+    write_json(out / "timing.json", {
+        "train_time_s": round(st.train_time_s, 3),
+        "train_env_steps_per_s": round(st.steps / max(st.train_time_s, 1e-9), 1),
+        "eval_time_s": round(eval_time, 3),
+        "sessions": st.sessions,
+    })
+    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %d sessions)",
              result["episodes"], result["mean_return"], result["return_sem"],
-             result["success_rate"], train_time, record["train_env_steps_per_s"])
+             result["success_rate"], st.train_time_s, st.sessions)
     return result["success_rate"]
 
 
-def _checkpoint(cfg: DictConfig, learner, episodes: int, steps: int) -> dict:
-    return {
-        "config": OmegaConf.to_container(cfg, resolve=True),
-        "learner": learner.state_dict(),
-        "episodes": episodes,
-        "env_steps": steps,
-    }
-
-
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
-def main(cfg: DictConfig) -> float:
-    return train(cfg)
+def main(cfg: DictConfig) -> float | None:
+    try:
+        return train(cfg)
+    except Interrupted as e:
+        sys.exit(128 + e.signum)  # the shell's convention for "ended by this signal"
 
 
 if __name__ == "__main__":

@@ -32,13 +32,17 @@ def fetch_map(env_kwargs):
     return FetchEnv(**env_kwargs, batch_size=[1], seed=0).map
 
 
+# The overrides behind tiny(), also for runs of ``python -m dbelief.train`` in a subprocess.
+TINY = [
+    "train.episodes=60", "train.num_envs=8", "train.log_interval=20",
+    "train.checkpoint_interval=40", "train.progress=false",
+    "eval.episodes=20", "eval.num_envs=5",
+]
+
+
 def tiny(*overrides: str, tmp_path=None):
     """A config shrunk for an end-to-end run in a couple of seconds."""
-    base = [
-        "train.episodes=60", "train.num_envs=8", "train.log_interval=20",
-        "train.checkpoint_interval=40", "train.progress=false",
-        "eval.episodes=20", "eval.num_envs=5",
-    ]
+    base = list(TINY)
     if tmp_path is not None:
         base.append(f"output_dir={tmp_path}")
     return make_cfg(*base, *overrides)

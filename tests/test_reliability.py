@@ -1,0 +1,292 @@
+"""Checkpoints, exact resume, signals, damaged checkpoints and determinism (issue 7)."""
+
+import csv
+import filecmp
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from dbelief.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from dbelief.train import Interrupted, train
+
+from conftest import TINY, tiny
+
+ROOT = Path(__file__).resolve().parents[1]
+# Every learner behind dbelief.learners.base.Learner; each must resume exactly.
+LEARNERS = ["tabular"]
+TIMING_FIELDS = {"env_steps_per_s", "wall_time_s"}
+
+
+def assert_same(a, b, where="state"):
+    """Recursive equality of two checkpoint payloads (tensors bit for bit)."""
+    assert type(a) is type(b), where
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+def metric_rows(path):
+    rows = list(csv.DictReader(open(path)))
+    return [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows]
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def assert_runs_identical(a: Path, b: Path):
+    assert filecmp.cmp(a / "eval.json", b / "eval.json", shallow=False)
+    assert_same(load_checkpoint(a / "checkpoint.pt")["learner"],
+                load_checkpoint(b / "checkpoint.pt")["learner"], "learner")
+    assert metric_rows(a / "metrics.csv") == metric_rows(b / "metrics.csv")
+
+
+# ---------------------------------------------------------------------------- resume
+# The run that the interrupted ones are compared with: 100 episodes, a metrics row every 10 and
+# a checkpoint every 20 (so that a crash falls between checkpoints).
+REF = ["train.episodes=100", "train.log_interval=10", "train.checkpoint_interval=20"]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """``reference(learner)``: the run dir of the uninterrupted run, trained once per module."""
+    runs = {}
+
+    def get(learner: str) -> Path:
+        if learner not in runs:
+            out = tmp_path_factory.mktemp(f"reference_{learner}")
+            assert train(tiny(*REF, f"learner={learner}", tmp_path=out)) is not None
+            runs[learner] = out
+        return runs[learner]
+
+    return get
+
+
+@pytest.mark.parametrize("learner", LEARNERS)
+def test_resume_in_sessions_is_the_same_run(learner, reference, tmp_path):
+    """N + M episodes in one go == N, then resumed to N + M (by rerunning the same command)."""
+    chunked = tiny(*REF, f"learner={learner}", "train.episodes_per_session=40", tmp_path=tmp_path)
+    assert train(chunked) is None  # stopped after >= 40 episodes, checkpoint written
+    stopped = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert 40 <= stopped["episodes"] < 100 and not (tmp_path / "eval.json").exists()
+    assert train(chunked) is None  # >= 80
+    assert train(chunked) is not None  # 100, evaluated
+    assert_runs_identical(reference(learner), tmp_path)
+
+
+class Crash(RuntimeError):
+    pass
+
+
+@pytest.mark.parametrize("learner", LEARNERS)
+def test_resume_after_crash_is_the_same_run(learner, reference, tmp_path):
+    """A run killed between checkpoints loses only the episodes since the last one: resuming
+    with ``train.resume`` drops the rows logged after it and gives the uninterrupted run."""
+
+    def crash_at_50(row):
+        if row["episodes"] >= 50:
+            raise Crash("simulated crash")
+
+    with pytest.raises(Crash):
+        train(tiny(*REF, f"learner={learner}", tmp_path=tmp_path), on_log=crash_at_50)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert 40 <= ckpt["episodes"] < 50  # the checkpoint of the 40-episode interval
+    assert int(metric_rows(tmp_path / "metrics.csv")[-1]["episodes"]) >= 50
+
+    train(tiny(*REF, f"learner={learner}", f"train.resume={tmp_path}"))
+    assert_runs_identical(reference(learner), tmp_path)
+
+
+def test_checkpoint_holds_everything_the_loop_carries(tmp_path):
+    train(tiny("train.episodes_per_session=30", tmp_path=tmp_path))
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert {"config", "learner", "env", "loop", "rng", "episodes", "env_steps"} <= ckpt.keys()
+    assert {"q", "index", "rng", "episodes"} <= ckpt["learner"].keys()
+    assert {"x", "y", "d", "h", "t", "rng"} <= ckpt["env"].keys()
+    loop = ckpt["loop"]
+    assert {"belief_x", "belief_y", "belief_l"} <= loop["td"].keys()
+    assert loop["ep_return"].shape == (8,) and loop["episodes"] == ckpt["episodes"] >= 30
+    assert ckpt["rng"]["torch"].dtype == torch.uint8
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"episodes": 1})
+
+    def half_then_fail(f):
+        f.write(b"partial")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        atomic_write(path, half_then_fail)
+    assert load_checkpoint(path)["episodes"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+# ---------------------------------------------------------------------------- signals
+def _start(out: Path, overrides):
+    cmd = [sys.executable, "-m", "dbelief.train", *overrides, f"output_dir={out}",
+           f"hydra.run.dir={out / 'hydra'}"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_first_row(proc, metrics: Path, timeout=120.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if proc.poll() is not None:
+            pytest.fail(f"training exited before the signal:\n{proc.stdout.read()}")
+        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 2:
+            return
+        time.sleep(0.02)
+    proc.kill()
+    pytest.fail("no metrics row within the timeout")
+
+
+def test_sigterm_checkpoints_and_resumes(reference, tmp_path):
+    """SIGTERM to a real ``python -m dbelief.train`` after its first metrics row (10 of 100
+    episodes): it finishes its step, checkpoints, says how to resume and exits with 128 + 15;
+    resuming gives the uninterrupted run."""
+    out = tmp_path / "run"
+    proc = _start(out, [*TINY, *REF])
+    _wait_for_first_row(proc, out / "metrics.csv")
+    proc.send_signal(signal.SIGTERM)
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, log
+    assert "Resume with: python -m dbelief.train" in log and f"train.resume={out}" in log
+    stopped = load_checkpoint(out / "checkpoint.pt")
+    assert 10 <= stopped["episodes"] < 100
+    assert not (out / "eval.json").exists()
+    train(tiny(*REF, f"train.resume={out}"))
+    assert_runs_identical(reference("tabular"), out)
+
+
+def test_sigint_stops_after_the_step(reference, tmp_path):
+    """Ctrl-C (SIGINT to this process, from inside the loop) takes the same path in-process:
+    :class:`Interrupted` after the checkpoint, the previous handler back in place."""
+    handler = signal.getsignal(signal.SIGINT)
+
+    def interrupt_at_30(row):
+        if row["episodes"] >= 30:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(Interrupted) as e:
+        train(tiny(*REF, tmp_path=tmp_path), on_log=interrupt_at_30)
+    assert e.value.signum == signal.SIGINT and "train.resume=" in e.value.command
+    assert signal.getsignal(signal.SIGINT) is handler
+    assert 30 <= load_checkpoint(tmp_path / "checkpoint.pt")["episodes"] < 40
+    train(tiny(*REF, tmp_path=tmp_path))  # a run dir with a checkpoint resumes on its own
+    assert_runs_identical(reference("tabular"), tmp_path)
+
+
+# ---------------------------------------------------------------------------- damage
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished")
+    train(tiny("method=normal", "train.episodes=30", tmp_path=out))
+    return out
+
+
+@pytest.fixture
+def run_copy(finished_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(finished_run, out)
+    return out
+
+
+def _rerun(out, *overrides):
+    return train(tiny("method=normal", "train.episodes=30", *overrides, tmp_path=out))
+
+
+def test_truncated_checkpoint_is_refused_and_outputs_kept(run_copy):
+    ckpt = run_copy / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+    before = snapshot(run_copy)
+    with pytest.raises(CheckpointError, match="unreadable"):
+        _rerun(run_copy)
+    assert snapshot(run_copy) == before
+
+
+@pytest.mark.parametrize("content", ["tensors", "text"])
+def test_foreign_checkpoint_is_refused(run_copy, content):
+    ckpt = run_copy / "checkpoint.pt"
+    if content == "tensors":
+        torch.save({"weights": torch.zeros(3)}, ckpt)
+        match = "not a dbelief checkpoint"
+    else:
+        ckpt.write_text("hello")
+        match = "unreadable"
+    before = snapshot(run_copy)
+    with pytest.raises(CheckpointError, match=match):
+        _rerun(run_copy)
+    assert snapshot(run_copy) == before
+
+
+@pytest.mark.parametrize("override, key", [
+    ("method=proposed", "method.name"),
+    ("train.num_envs=4", "train.num_envs"),
+    ("seed=1", "seed"),
+    ("learner.alpha=0.2", "learner.alpha"),
+])
+def test_incompatible_config_is_refused(run_copy, override, key):
+    before = snapshot(run_copy)
+    with pytest.raises(CheckpointError, match=rf"different config[\s\S]*{key}"):
+        train(tiny("method=normal", "train.episodes=30", override, tmp_path=run_copy))
+    assert snapshot(run_copy) == before
+
+
+def test_checkpoint_that_does_not_fit_the_learner(run_copy):
+    ckpt = run_copy / "checkpoint.pt"
+    data = load_checkpoint(ckpt)
+    del data["learner"]["index"]
+    save_checkpoint(ckpt, {k: v for k, v in data.items() if k != "format"})
+    before = snapshot(run_copy)
+    with pytest.raises(CheckpointError, match="does not fit"):
+        _rerun(run_copy)
+    assert snapshot(run_copy) == before
+
+
+def test_outputs_without_checkpoint_are_not_overwritten(run_copy):
+    (run_copy / "checkpoint.pt").unlink()
+    before = snapshot(run_copy)
+    with pytest.raises(ValueError, match="already holds outputs"):
+        _rerun(run_copy)
+    assert snapshot(run_copy) == before
+
+
+def test_resume_needs_a_checkpoint_and_one_run_dir(tmp_path, run_copy):
+    with pytest.raises(CheckpointError, match="no checkpoint.pt"):
+        train(tiny(f"train.resume={tmp_path / 'nothing'}"))
+    with pytest.raises(ValueError, match="different run dirs"):
+        train(tiny(f"train.resume={run_copy}", tmp_path=tmp_path / "elsewhere"))
+
+
+def test_finished_run_resumes_to_the_same_evaluation(run_copy):
+    before = (run_copy / "eval.json").read_bytes()
+    _rerun(run_copy, "train.progress=false", "train.checkpoint_interval=7")
+    assert (run_copy / "eval.json").read_bytes() == before
+
+
+# ---------------------------------------------------------------------------- determinism
+def test_same_config_and_seed_give_the_same_eval_json(reference, tmp_path):
+    train(tiny(*REF, tmp_path=tmp_path))
+    assert (tmp_path / "eval.json").read_bytes() == (reference("tabular") / "eval.json").read_bytes()
+    assert metric_rows(tmp_path / "metrics.csv") == metric_rows(reference("tabular") / "metrics.csv")
