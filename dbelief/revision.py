@@ -35,16 +35,22 @@ def _log(t: torch.Tensor) -> torch.Tensor:
 def _log_power_mean(log_u, log_v, beta, r):
     """``log(((1 - beta) u^r + beta v^r)^(1/r))``, with the geometric limit at r = 0.
 
-    For r < 0 an entry where u or v is 0 gives -inf (the mean is 0), as SPEC §5 asks.
+    For r <= 0 an entry where u or v is 0 gives -inf (the mean is 0), as SPEC §5 asks, also
+    where β has rounded to exactly 0 or 1 (a float32 sigmoid of an extreme logit): there the
+    arithmetic meets ``0 * inf`` or ``inf - inf``, whose NaN is read as that zero.
     """
     beta = torch.as_tensor(beta, dtype=log_u.dtype, device=log_u.device)
     if not (isinstance(r, torch.Tensor) and r.requires_grad):
         # Fixed r: pick the branch once instead of computing both (fewer ops per step).
         r = float(r)
         if r == 0.0:
-            return (1 - beta) * log_u + beta * log_v
-        if abs(r) >= _R_EPS:
+            return _nan_is_zero((1 - beta) * log_u + beta * log_v)
+        if r > 0 and r >= _R_EPS:  # zero operands give -inf terms that logaddexp drops: no NaN
             return torch.logaddexp(r * log_u + torch.log1p(-beta), r * log_v + torch.log(beta)) / r
+        if r <= -_R_EPS:
+            return _nan_is_zero(
+                torch.logaddexp(r * log_u + torch.log1p(-beta), r * log_v + torch.log(beta)) / r
+            )
     r = torch.as_tensor(r, dtype=log_u.dtype, device=log_u.device)
     small = r.abs() < _R_EPS
     r_safe = torch.where(small, torch.full_like(r, _R_EPS), r)
@@ -57,8 +63,19 @@ def _log_power_mean(log_u, log_v, beta, r):
     v0 = torch.where(finite, log_v, torch.zeros_like(log_v))
     geometric = (1 - beta) * u0 + beta * v0
     taylor = geometric + 0.5 * r * beta * (1 - beta) * (u0 - v0) ** 2
-    taylor = torch.where(finite, taylor, torch.full_like(taylor, -math.inf))
-    return torch.where(small, taylor, general)
+    # For 0 < r a zero operand only drops its term: the mean is w^(1/r) times the other one
+    # (exact, where the expansion around the geometric mean would give 0).
+    positive = r > 0
+    r_pos = torch.where(positive, r, torch.ones_like(r))
+    one_term = torch.where(torch.isneginf(log_v), log_u + torch.log1p(-beta) / r_pos,
+                           log_v + torch.log(beta) / r_pos)
+    dropped = torch.where(positive, one_term, torch.full_like(taylor, -math.inf))
+    taylor = torch.where(finite, taylor, dropped)
+    return _nan_is_zero(torch.where(small, taylor, general))
+
+
+def _nan_is_zero(log_m: torch.Tensor) -> torch.Tensor:
+    return torch.where(torch.isnan(log_m), torch.full_like(log_m, -math.inf), log_m)
 
 
 def power_mean(u: torch.Tensor, v: torch.Tensor, beta, r) -> torch.Tensor:
@@ -82,9 +99,10 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
 
     ``i = argmax |b* - b|`` (first index on ties). If ``max |b* - b| > threshold`` the entry
     ``i`` becomes the power mean of ``b(i)`` and ``b*(i)`` and every other entry is rescaled by
-    Jeffrey's rule on the partition ``{i, not i}``: ``b(j) (1 - b̂(i)) / (1 - b(i))``. Where
-    ``b(i) = 1`` the remaining mass goes to ``j != i`` in proportion to ``b*`` (uniformly if
-    that is 0 too). Otherwise the belief is returned unchanged.
+    Jeffrey's rule on the partition ``{i, not i}``: ``b(j) (1 - b̂(i)) / (1 - b(i))``, with
+    ``1 - b(i)`` computed as ``Σ_{j != i} b(j)``. Where ``b(i) = 1`` (no mass elsewhere) the
+    remaining mass goes to ``j != i`` in proportion to ``b*`` (uniformly if that is 0 too).
+    Otherwise the belief is returned unchanged.
     """
     bias = bias.to(belief).expand_as(belief)
     diff = (bias - belief).abs()
@@ -93,8 +111,11 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
     b_i = belief.gather(-1, i)
     new_i = power_mean(b_i, bias.gather(-1, i), beta, r)
     others = torch.ones_like(belief).scatter(-1, i, 0.0)
-    certain = b_i >= 1
-    scale = (1 - new_i) / torch.where(certain, torch.ones_like(b_i), 1 - b_i)
+    # 1 - b(i) as the mass of the other entries: the same for a distribution, but without the
+    # cancellation of 1 - b(i) for b(i) near 1 (float32 beliefs sum to 1 only to rounding).
+    rest = (belief * others).sum(-1, keepdim=True)
+    certain = rest <= 0
+    scale = (1 - new_i) / torch.where(certain, torch.ones_like(rest), rest)
     rescaled = belief * scale
     prior = bias * others
     prior_mass = prior.sum(-1, keepdim=True)

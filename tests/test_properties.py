@@ -1,0 +1,225 @@
+"""Property-based tests of every revision operator and method (issue 7; SPEC §5-6).
+
+Beliefs mix exact zeros, one-hots and entries down to 1e-30; ``r`` is drawn from [-5, 5] with 0
+and values near it, β from (0, 1) (denormals and values that round to 0 or 1 in float32
+included), thresholds from [0, 1]; each property runs on at least 500 examples.
+"""
+
+import functools
+
+import pytest
+import torch
+from hydra.utils import get_class
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from omegaconf import OmegaConf
+
+from dbelief.builders import make_belief_transform
+from dbelief.revision import (
+    JeffreyNormalization,
+    JeffreyRevision,
+    NoRevision,
+    Normalization,
+    power_mean,
+)
+
+from conftest import make_cfg
+
+EXAMPLES = settings(max_examples=500, deadline=None, derandomize=True,
+                    suppress_health_check=[HealthCheck.too_slow])
+METHODS = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
+DTYPES = st.sampled_from([torch.float32, torch.float64])
+R = st.one_of(st.just(0.0), st.floats(-5, 5), st.sampled_from([-5.0, 5.0, 1e-4, -1e-4, 1.0]))
+BETA = st.one_of(st.floats(0, 1, exclude_min=True, exclude_max=True),
+                 st.sampled_from([1e-30, 1e-7, 0.5, 1 - 1e-7, 1 - 1e-12]))
+THRESHOLD = st.one_of(st.floats(0, 1), st.sampled_from([0.0, 0.1, 1.0]))
+TINY = [1e-30, 1e-20, 1e-10, 1e-5]
+
+
+@st.composite
+def distribution(draw, size, floor=None):
+    """A distribution over ``size`` values: a one-hot, or weights that are exact zeros, tiny
+    values down to 1e-30 or anything in [1e-30, 1], normalized. With ``floor``, every entry is
+    0 or at least ``floor`` (after normalization)."""
+    if draw(st.booleans()):
+        w = [0.0] * size
+        w[draw(st.integers(0, size - 1))] = 1.0
+        return w
+    if floor is None:
+        entry = st.one_of(st.just(0.0), st.sampled_from(TINY), st.floats(1e-30, 1.0))
+    else:
+        entry = st.one_of(st.just(0.0), st.floats(floor * size, 1.0))
+    w = draw(st.lists(entry, min_size=size, max_size=size))
+    if sum(w) == 0:
+        w[draw(st.integers(0, size - 1))] = 1.0
+    total = sum(w)
+    return [v / total for v in w]
+
+
+@st.composite
+def belief_and_bias(draw, floor_belief=None, floor_bias=None):
+    M = draw(st.integers(1, 13))
+    dtype = draw(DTYPES)
+    b = torch.tensor(draw(distribution(M, floor_belief)), dtype=torch.float64).to(dtype)
+    bias = torch.tensor(draw(distribution(M, floor_bias)), dtype=torch.float64).to(dtype)
+    return b, bias
+
+
+def assert_distribution(out: torch.Tensor, where=""):
+    assert torch.isfinite(out).all(), f"{where}: not finite: {out}"
+    assert (out >= 0).all(), f"{where}: negative: {out}"
+    total = float(out.double().sum(-1).max()), float(out.double().sum(-1).min())
+    assert abs(total[0] - 1) <= 1e-5 and abs(total[1] - 1) <= 1e-5, f"{where}: sums {total}: {out}"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The operators run on tensors of a few dozen entries, where a second intra-op thread
+    only waits for the first (a 100x slowdown on a busy machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def assert_close(actual, expected, rtol, atol, where=""):
+    """``torch.testing.assert_close`` without its overhead, which would dominate here."""
+    actual, expected = actual.double(), expected.double()
+    ok = bool(((actual - expected).abs() <= atol + rtol * expected.abs()).all())
+    assert ok, f"{where}: {actual} is not close to {expected}"
+
+
+# ---------------------------------------------------------------------------- operators
+OPERATORS = {
+    "NoRevision": lambda beta, r, t: NoRevision(),
+    "Normalization": lambda beta, r, t: Normalization(beta, r),
+    "JeffreyRevision": JeffreyRevision,
+    "JeffreyNormalization": JeffreyNormalization,
+}
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(), beta=BETA, r=R, threshold=THRESHOLD)
+def test_every_operator_returns_a_distribution(pair, beta, r, threshold):
+    """Each operator of dbelief.revision on the same drawn example (500 examples each)."""
+    b, bias = pair
+    for name, make in OPERATORS.items():
+        out = make(beta, r, threshold)(b, bias)
+        assert out.shape == b.shape and out.dtype == b.dtype, name
+        assert_distribution(out, name)
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(), beta=BETA, r=R, threshold=THRESHOLD)
+def test_jeffrey_keeps_the_ratios_of_the_other_entries(pair, beta, r, threshold):
+    """Jeffrey's J-condition on the partition {i, not i} (Algorithm 1): where the revision
+    fires, ``b̂(· | not i) = b(· | not i)``, and ``b̂(i)`` is the power mean of ``b(i)`` and
+    ``b*(i)``; where it does not fire, ``b̂ = b``."""
+    b, bias = pair
+    op = JeffreyRevision(beta, r, threshold)
+    out = op(b, bias)
+    diff = (bias - b).abs()
+    i = int(torch.nonzero(diff == diff.max())[0])  # first index on ties
+    if not bool(diff[i] > op.threshold.to(b)):
+        assert torch.equal(out, b)
+        return
+    new_i = power_mean(b[i], bias[i], op.beta, r)
+    lo, hi = sorted((float(b[i]), float(bias[i])))
+    assert lo - 1e-6 <= float(out[i]) <= hi + 1e-6
+    assert float(out[i]) == pytest.approx(float(new_i), rel=1e-5, abs=1e-7)
+    others = torch.ones_like(b, dtype=torch.bool)
+    others[i] = False
+    kept, before = out[others].double(), b[others].double()
+    # b(i) = 1: the mass is spread by the bias instead; b̂(i) = 1: nothing is left to compare.
+    if before.sum() > 0 and kept.sum() > 0:
+        assert_close(kept / kept.sum(), before / before.sum(), rtol=0, atol=1e-5)
+
+
+# For 0 < r, an entry where the other operand is 0 is scaled by (1 - β)^(1/r) ≈ exp(-β/r): it
+# reaches its limit only for β << r, so the limits are checked for r <= 0 and r >= 1e-20.
+R_LIMIT = R.filter(lambda r: r <= 0 or r >= 1e-20)
+
+
+def _limit(operand, other, r):
+    """``lim Normalization`` as the weight of ``other`` goes to 0 (SPEC §5): ``operand``, but
+    for r <= 0 an entry where ``other`` is 0 is 0 for every β (and an empty result is the bias)."""
+    if r > 0:
+        return operand
+    kept = (operand * (other > 0)).double()
+    return kept / kept.sum() if kept.sum() > 0 else None
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(floor_bias=1e-3), r=R_LIMIT)
+def test_normalization_with_beta_to_0_returns_the_belief(pair, r):
+    """The bias's non-zero entries are >= 1e-3 here: for r < 0 the β at which the limit is
+    reached shrinks like ``b*(j)^(-r)``, and float cannot go below that for 1e-30 entries."""
+    b, bias = pair
+    out = Normalization(1e-30, r)(b, bias)
+    expected = _limit(b, bias, r)
+    expected = bias if expected is None else expected
+    assert_close(out, expected, rtol=0, atol=1e-5)
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(floor_belief=1e-3), r=R_LIMIT)
+def test_normalization_with_beta_to_1_returns_the_bias(pair, r):
+    b, bias = pair
+    out = Normalization(1 - 1e-12, r)(b, bias)
+    expected = _limit(bias, b, r)
+    expected = bias if expected is None else expected
+    assert_close(out, expected, rtol=0, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------- methods
+@functools.cache
+def _method(name):
+    """The method's revision class, the names of the drawn parameters it takes, and the
+    transform built from its config (resolved once: Hydra's per-call checks would dominate)."""
+    cfg = make_cfg(f"method={name}")
+    node = OmegaConf.to_container(cfg.method.revision, resolve=True)
+    cls = get_class(node.pop("_target_"))
+    drawn = tuple(k for k in ("beta", "r", "threshold") if k in node)
+    return cls, drawn, make_belief_transform(cfg, _fetch_map())
+
+
+@functools.cache
+def _fetch_map():
+    from dbelief.envs import FetchEnv
+
+    return FetchEnv(**OmegaConf.to_container(make_cfg().env, resolve=True), batch_size=[1]).map
+
+
+@st.composite
+def attribute_beliefs(draw):
+    dtype = draw(DTYPES)
+    return {a: torch.tensor(draw(distribution(M)), dtype=torch.float64).to(dtype)
+            for a, M in (("x", 13), ("y", 13), ("l", 4))}
+
+
+# Stacked and per-attribute revisions differ only by rounding (vectorized and scalar kernels),
+# which the power mean's ``logaddexp(...) / r`` magnifies by up to 1 / |r| = 1000 near r = 0.
+SAME = {torch.float32: dict(rtol=2e-4, atol=1e-5), torch.float64: dict(rtol=1e-9, atol=1e-12)}
+
+
+@EXAMPLES
+@given(beliefs=attribute_beliefs(), beta=BETA, r=R, threshold=THRESHOLD)
+def test_every_method_revision_returns_distributions(beliefs, beta, r, threshold):
+    """Each method of conf/method, with the drawn β, r and threshold, through the transform's
+    ``revise`` (stacked, zero-padded beliefs of x, y, l): every attribute's revised belief is a
+    distribution, padding stays 0, and it equals the revision applied attribute by attribute."""
+    dtype = beliefs["x"].dtype
+    for method in METHODS:
+        cls, drawn, base = _method(method)
+        values = {"beta": beta, "r": r, "threshold": threshold}
+        revision = cls(**{k: values[k] for k in drawn})
+        filt = base.filter
+        transform = type(base)(filt, revision, base.biases(), init=base.init, dtype=dtype)
+        stacked = filt.stack(beliefs).unsqueeze(0)
+        out = transform.revise(stacked)
+        assert out.shape == stacked.shape and (out[..., 2, 4:] == 0).all(), method
+        biases = transform.biases()
+        for a, revised in filt.unstack(out[0]).items():
+            assert_distribution(revised, f"{method}/{a}")
+            alone = revision(beliefs[a], biases[a])
+            assert_close(revised, alone, **SAME[dtype], where=f"{method}/{a}")
