@@ -236,13 +236,14 @@ def _rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "cuda": cuda}
 
 
-def _payload(cfg: DictConfig, learner, env, st: LoopState) -> dict:
+def _payload(cfg: DictConfig, learner, env, st: LoopState, train_time_s: float = 0.0) -> dict:
+    """The checkpoint: ``train_time_s`` is the training wall time of all sessions so far."""
     return {
         "config": OmegaConf.to_container(cfg, resolve=True),
         "learner_class": f"{type(learner).__module__}.{type(learner).__qualname__}",
         "learner": learner.state_dict(),
         "env": env.base_env.state(),
-        "loop": st.to_dict(),
+        "loop": {**st.to_dict(), "train_time_s": train_time_s},
         "rng": _rng_state(),
         "episodes": st.episodes,
         "env_steps": st.steps,
@@ -351,9 +352,8 @@ def _train_loop(cfg, env, learner, st: LoopState, budget: Budget, out: Path,
     base_time, session_start = st.train_time_s, st.episodes
 
     def save():
-        st.train_time_s = base_time + time.perf_counter() - session_t0
-        save_checkpoint(out / CHECKPOINT, _payload(cfg, learner, env, st))
-        st.train_time_s = base_time  # the session's time is added again at the next save
+        elapsed = base_time + time.perf_counter() - session_t0
+        save_checkpoint(out / CHECKPOINT, _payload(cfg, learner, env, st, train_time_s=elapsed))
 
     bar = tqdm(total=budget.episodes, initial=st.episodes, unit="ep", mininterval=0.5,
                desc=f"{cfg.method.name}/{cfg.learner.name}",
@@ -369,7 +369,7 @@ def _train_loop(cfg, env, learner, st: LoopState, budget: Budget, out: Path,
                 row = _metrics_row(st, learner, base_time + now - session_t0, now - last_t)
                 metrics.write(row)
                 if on_log is not None:
-                    on_log(row)
+                    on_log(row, learner)
                 st.window_returns, st.window_success = st.window_returns[:0], st.window_success[:0]
                 last_t, st.log_steps = now, st.steps
                 st.next_log = (st.episodes // budget.log_every + 1) * budget.log_every
@@ -411,12 +411,13 @@ def _open_run(cfg: DictConfig, env, learner, budget: Budget, out: Path):
     return st, MetricsCSV(out / "metrics.csv", METRIC_FIELDS)
 
 
-def train(cfg: DictConfig, on_log: Callable[[dict], None] | None = None) -> float | None:
+def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None) -> float | None:
     """Train, evaluate and write the run's outputs; return the evaluation success rate.
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
-        on_log: called with each metrics row as it is written (e.g. by ``dbelief.soak``).
+        on_log: called as ``on_log(row, learner)`` after each metrics row is written (e.g. by
+            ``dbelief.soak``, to measure memory).
 
     Returns:
         The success rate, or ``None`` where ``train.episodes_per_session`` stopped the run
@@ -444,7 +445,8 @@ def train(cfg: DictConfig, on_log: Callable[[dict], None] | None = None) -> floa
 
     with StopOnSignal() as stop:
         finished = _train_loop(cfg, env, learner, st, budget, out, metrics, stop, on_log)
-    if not finished:
+    # A signal that came after the last step still stops the run (before the evaluation).
+    if not finished or stop.signum is not None:
         command = resume_command(out)
         log.warning("stopped at episode %d (%d env steps); checkpoint %s. Resume with: %s",
                     st.episodes, st.steps, out / CHECKPOINT, command)

@@ -2,6 +2,7 @@
 
 import csv
 import filecmp
+import json
 import os
 import shutil
 import signal
@@ -99,7 +100,7 @@ def test_resume_after_crash_is_the_same_run(learner, reference, tmp_path):
     """A run killed between checkpoints loses only the episodes since the last one: resuming
     with ``train.resume`` drops the rows logged after it and gives the uninterrupted run."""
 
-    def crash_at_50(row):
+    def crash_at_50(row, learner):
         if row["episodes"] >= 50:
             raise Crash("simulated crash")
 
@@ -184,7 +185,7 @@ def test_sigint_stops_after_the_step(reference, tmp_path):
     :class:`Interrupted` after the checkpoint, the previous handler back in place."""
     handler = signal.getsignal(signal.SIGINT)
 
-    def interrupt_at_30(row):
+    def interrupt_at_30(row, learner):
         if row["episodes"] >= 30:
             os.kill(os.getpid(), signal.SIGINT)
 
@@ -283,6 +284,28 @@ def test_finished_run_resumes_to_the_same_evaluation(run_copy):
     before = (run_copy / "eval.json").read_bytes()
     _rerun(run_copy, "train.progress=false", "train.checkpoint_interval=7")
     assert (run_copy / "eval.json").read_bytes() == before
+
+
+def test_max_env_steps_ends_training(tmp_path):
+    train(tiny("train.max_env_steps=200", tmp_path=tmp_path))
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert 200 <= record["train_env_steps"] < 208 and record["train_episodes"] < 60
+
+
+@pytest.mark.parametrize("key", ["train.episodes_per_session", "train.max_env_steps"])
+def test_bad_budget_is_rejected_before_any_output(key, tmp_path):
+    with pytest.raises(ValueError, match=key):
+        train(tiny(f"{key}=0", tmp_path=tmp_path))
+    assert not list(tmp_path.iterdir())
+
+
+def test_soak_command_runs(tmp_path):
+    from dbelief.soak import soak
+
+    summary = soak(["train.num_envs=8", "train.max_env_steps=1500", "train.log_interval=10",
+                    *TINY[-2:], f"output_dir={tmp_path}"])
+    assert summary["env_steps"] >= 1500 and summary["peak_rss_end_mb"] >= summary["peak_rss_start_mb"]
+    assert summary["learner_mb_end"] > 0 and (tmp_path / "soak.json").is_file()
 
 
 # ---------------------------------------------------------------------------- determinism

@@ -63,7 +63,12 @@ class Learner(abc.ABC):
 
     @abc.abstractmethod
     def state_dict(self) -> dict:
-        """Everything needed to restore the learner."""
+        """Everything needed to continue training exactly: whatever changes while training
+        (a Q-table and its key index; or networks, target network, optimizer state and replay
+        buffer), the learner's generators and counters. The training loop stores it in the
+        run's checkpoint (issue 7), which is read with ``torch.load(weights_only=True)``: use
+        tensors, numbers, strings, ``None`` and lists/tuples/dicts of them only (for example
+        ``TensorDict.to_dict()`` rather than a TensorDict)."""
 
     @abc.abstractmethod
     def load_state_dict(self, state: dict) -> None:

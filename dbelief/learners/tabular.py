@@ -89,7 +89,8 @@ class SortedVocab:
         return {"keys": keys, "ids": ids}
 
     def load_state_dict(self, state: dict) -> None:
-        self.keys, self.ids = state["keys"], state["ids"]
+        device = self.keys.device  # checkpoints are loaded onto the CPU
+        self.keys, self.ids = state["keys"].to(device), state["ids"].to(device)
         self.recent_keys, self.recent_ids = self.keys[:0], self.ids[:0]
 
 
