@@ -12,7 +12,9 @@ Reliability (issue 7): a checkpoint is written at the start, every
 (learner, env state and generator, the current tensordict with its beliefs, running returns,
 counters, RNG states), so ``train.resume=RUN_DIR`` -- or rerunning into a run dir that holds a
 checkpoint -- continues as if the run had never stopped. SIGINT or SIGTERM finish the current
-step, write a checkpoint, log the command that resumes, and exit with ``128 + signal``.
+step, write a checkpoint, log the command that resumes, and exit with ``128 + signal``; during
+the final evaluation they act as usual (the last checkpoint is on disk, and rerunning the
+command evaluates again).
 """
 
 from __future__ import annotations
@@ -260,7 +262,8 @@ def _restore(path: Path, cfg: DictConfig, env, learner, budget: Budget) -> LoopS
         raise CheckpointError(
             f"{path} comes from a run with a different config, so it cannot be resumed with "
             "this one:\n  " + "\n  ".join(diff)
-            + "\nrun with the checkpoint's config, or choose another output_dir"
+            + "\nresume with the overrides the run was started with (the 'Resume with:' line it "
+            "logged when it stopped), or choose another output_dir"
         )
     try:
         learner.load_state_dict(ckpt["learner"])
