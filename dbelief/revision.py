@@ -53,10 +53,19 @@ def _general(lu, lv, pu, pv, log1mb, logb, r):
     return torch.where(keep, s, torch.full_like(s, -math.inf))
 
 
-def _taylor(lu, lv, pu, pv, beta, r):
-    """Second-order expansion in ``r`` around the geometric mean ``(1 - β) log u + β log v``."""
+def _taylor(lu, lv, pu, pv, beta, r, log1mb, logb):
+    """Second-order expansion in ``r`` around the geometric mean ``(1 - β) log u + β log v``.
+
+    Where exactly one operand is 0 and ``0 < r``, that term only drops out and the mean is
+    exactly ``(1 - β)^(1/r) u`` (or ``β^(1/r) v``); the expansion would wrongly give 0 there.
+    """
     t = (1 - beta) * lu + beta * lv + 0.5 * r * beta * (1 - beta) * (lu - lv) ** 2
-    return torch.where(pu & pv, t, torch.full_like(t, -math.inf))
+    r_t = torch.as_tensor(r, dtype=lu.dtype, device=lu.device)
+    positive = r_t > 0
+    r_pos = torch.where(positive, r_t, torch.ones_like(r_t))
+    one_term = torch.where(pu, lu + log1mb / r_pos, lv + logb / r_pos)
+    t = torch.where(pu & pv, t, torch.where((pu ^ pv) & positive, one_term, torch.full_like(t, -math.inf)))
+    return t
 
 
 def _log_power_mean(u, v, beta, r):
@@ -76,13 +85,13 @@ def _log_power_mean(u, v, beta, r):
         # Fixed r: pick the branch once instead of computing both (fewer ops per step).
         r = float(r)
         if abs(r) < _R_EPS:
-            return _taylor(lu, lv, pu, pv, beta, r)
+            return _taylor(lu, lv, pu, pv, beta, r, log1mb, logb)
         return _general(lu, lv, pu, pv, log1mb, logb, r)
     r = r.to(lu.dtype)
     small = r.abs() < _R_EPS
     r_safe = torch.where(small, torch.full_like(r, _R_EPS), r)
     return torch.where(
-        small, _taylor(lu, lv, pu, pv, beta, r), _general(lu, lv, pu, pv, log1mb, logb, r_safe)
+        small, _taylor(lu, lv, pu, pv, beta, r, log1mb, logb), _general(lu, lv, pu, pv, log1mb, logb, r_safe)
     )
 
 
@@ -107,9 +116,10 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
 
     ``i = argmax |b* - b|`` (first index on ties). If ``max |b* - b| > threshold`` the entry
     ``i`` becomes the power mean of ``b(i)`` and ``b*(i)`` and every other entry is rescaled by
-    Jeffrey's rule on the partition ``{i, not i}``: ``b(j) (1 - b̂(i)) / (1 - b(i))``. Where
-    ``b(i) = 1`` the remaining mass goes to ``j != i`` in proportion to ``b*`` (uniformly if
-    that is 0 too). Otherwise the belief is returned unchanged.
+    Jeffrey's rule on the partition ``{i, not i}``: ``b(j) (1 - b̂(i)) / (1 - b(i))``, with
+    ``1 - b(i)`` computed as ``Σ_{j != i} b(j)``. Where ``b(i) = 1`` (no mass elsewhere) the
+    remaining mass goes to ``j != i`` in proportion to ``b*`` (uniformly if that is 0 too).
+    Otherwise the belief is returned unchanged.
     """
     bias = bias.to(belief).expand_as(belief)
     diff = (bias - belief).abs()
@@ -118,8 +128,11 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
     b_i = belief.gather(-1, i)
     new_i = power_mean(b_i, bias.gather(-1, i), beta, r)
     others = torch.ones_like(belief).scatter(-1, i, 0.0)
-    certain = b_i >= 1
-    scale = (1 - new_i) / torch.where(certain, torch.ones_like(b_i), 1 - b_i)
+    # 1 - b(i) as the mass of the other entries: the same for a distribution, but without the
+    # cancellation of 1 - b(i) for b(i) near 1 (float32 beliefs sum to 1 only to rounding).
+    rest = (belief * others).sum(-1, keepdim=True)
+    certain = rest <= 0
+    scale = (1 - new_i) / torch.where(certain, torch.ones_like(rest), rest)
     rescaled = belief * scale
     spread = _spread(belief, bias, i) * (1 - new_i)
     revised = torch.where(certain, spread, rescaled) * others + new_i * (1 - others)
