@@ -14,7 +14,7 @@ num_threads: 1           # torch intra-op threads; the step is many small ops, w
 
 train:
   episodes: 20000        # training episodes (completed, all envs together)
-  num_envs: 64           # envs stepped together; the Q-update takes all of them at once
+  num_envs: 256          # envs stepped together; the Q-update takes all of them at once
   log_interval: 500      # episodes between rows of metrics.csv
   checkpoint_interval: 5000  # episodes between checkpoints (one is also written at the start and the end)
   resume: null           # a run dir (or its checkpoint.pt) to continue exactly; a run dir that holds a checkpoint also resumes on its own
