@@ -12,7 +12,7 @@ output_dir: null         # null: Hydra's run dir (outputs/...); set it to run wi
 num_threads: 1           # torch intra-op threads; the step is many small ops, where 1 is fastest
 
 train:
-  episodes: 20000        # training episodes (completed, all envs together)
+  episodes: ${learner.train_episodes}  # training episodes (completed, all envs together); each learner's default, 0 for a planner
   num_envs: 64           # envs stepped together; the Q-update takes all of them at once
   log_interval: 500      # episodes between rows of metrics.csv
   checkpoint_interval: 5000  # episodes between checkpoints (one is always written at the end)

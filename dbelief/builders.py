@@ -92,7 +92,10 @@ def make_env(
 def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
     """Instantiate ``cfg.learner`` for ``env``."""
     kw = OmegaConf.to_container(cfg.learner, resolve=True)
+    # Keys the loop reads, not constructor arguments: the name, and the learner's default
+    # training budget (conf/config.yaml takes train.episodes from it).
     kw.pop("name", None)
+    kw.pop("train_episodes", None)
     sizes = env.transform.filter.sizes() if hasattr(env.transform, "filter") else None
     return build(
         kw, "learner", sizes=sizes, n_actions=int(env.action_spec.space.n),

@@ -10,7 +10,7 @@ import torch
 
 from dbelief.envs.grid import _DX, _DY, GRAB, MOVE, TURN_LEFT, TURN_RIGHT, FetchMap
 
-__all__ = ["successor_table", "shortest_path_lengths", "shortest_path_actions"]
+__all__ = ["successor_table", "shortest_path_lengths", "shortest_path_actions", "value_iteration"]
 
 
 def successor_table(fetch_map: FetchMap) -> dict[str, torch.Tensor]:
@@ -87,3 +87,44 @@ def shortest_path_actions(fetch_map: FetchMap, dist: torch.Tensor | None = None)
     cost = torch.where(succ["terminal"], torch.full_like(cost, float("inf")), cost)
     cost = torch.where(goal, torch.ones_like(cost), cost)
     return cost.argmin(-1)
+
+
+def value_iteration(
+    fetch_map: FetchMap, horizon: int, collision_ends_episode: bool = True
+) -> torch.Tensor:
+    """Finite-horizon, undiscounted ``Q(x, y, d, h, a)`` of the fully observable MDP (SPEC §1),
+    ``(H, W, 4, 2, 4)`` float64: the expected return of ``a`` followed by optimal play with
+    ``horizon`` steps in all, as used by the QMDP planner (issue 4).
+
+    ``Q_k(s, a) = Σ_s' P(s' | s, a) (r(s, a, s') + [s' not terminal] · V_{k-1}(s'))`` with
+    ``V_0 = 0`` and ``V_k(s) = max_a Q_k(s, a)``. ``fetch_map.move_success`` is folded in: a
+    Move that would succeed stays put with probability ``1 - move_success`` (reward -1, never
+    the goal). With ``collision_ends_episode=False`` a collision costs -10 and the episode goes
+    on from the same state. Wall cells carry values but are never visited.
+    """
+    if not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+    succ = successor_table(fetch_map)
+    H, W = fetch_map.shape
+    n = H * W * 4 * 2
+    nxt = (((succ["x"] * W + succ["y"]) * 4 + succ["d"]) * 2 + succ["h"].long()).view(n, 4)
+    reward = succ["reward"].view(n, 4)
+    terminal = succ["terminal"].view(n, 4)
+    here = torch.arange(n).unsqueeze(-1).expand(n, 4)
+    collision = terminal & (reward < 0)
+    if not collision_ends_episode:
+        terminal = terminal & ~collision  # the successor is already the same state
+    # Two outcomes per (s, a): the table's successor with probability p, else staying put.
+    # Only a Move that does not collide can fail; a failed Move costs -1 like any step.
+    moved = (nxt != here) & ~collision
+    moved[:, :2] = False  # turns change d, so nxt != here, but never fail
+    p = torch.where(moved, fetch_map.move_success, 1.0).to(torch.float64)
+    alive = (~terminal).to(torch.float64)
+    v = torch.zeros(n, dtype=torch.float64)
+    for _ in range(horizon):
+        q = p * (reward + alive * v[nxt]) + (1 - p) * (-1.0 + v[here])
+        new = q.max(-1).values
+        if torch.equal(new, v):
+            break  # V_k = V_{k-1}: every later backup gives the same Q, so Q_horizon = Q_k
+        v = new
+    return q.view(H, W, 4, 2, 4)

@@ -26,9 +26,10 @@ from dbelief.evaluate import evaluate, summarize
 
 log = logging.getLogger("dbelief.train")
 
+#: The loop's own columns of metrics.csv; each learner's ``metrics()`` keys follow them.
 METRIC_FIELDS = [
-    "episodes", "env_steps", "mean_return", "success_rate", "alpha", "epsilon",
-    "table_keys", "table_bytes", "env_steps_per_s", "wall_time_s",
+    "episodes", "env_steps", "mean_return", "success_rate", "updates",
+    "env_steps_per_s", "updates_per_s", "wall_time_s",
 ]
 
 
@@ -46,9 +47,9 @@ def run_dir(cfg: DictConfig) -> Path:
     return path
 
 
-def _positive_int(name: str, value) -> int:
-    if not (isinstance(value, int) and value >= 1):
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+def _positive_int(name: str, value, minimum: int = 1) -> int:
+    if not (isinstance(value, int) and value >= minimum):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
 
 
@@ -71,7 +72,8 @@ class MetricsCSV:
 
 def train(cfg: DictConfig) -> float:
     """Train, evaluate and write the run's outputs; return the evaluation success rate."""
-    total = _positive_int("train.episodes", cfg.train.episodes)
+    # 0 episodes: a learner that needs no training (a planner) goes straight to evaluation.
+    total = _positive_int("train.episodes", cfg.train.episodes, minimum=0)
     num_envs = _positive_int("train.num_envs", cfg.train.num_envs)
     log_every = _positive_int("train.log_interval", cfg.train.log_interval)
     ckpt_every = _positive_int("train.checkpoint_interval", cfg.train.checkpoint_interval)
@@ -80,13 +82,17 @@ def train(cfg: DictConfig) -> float:
 
     if cfg.get("num_threads"):
         torch.set_num_threads(_positive_int("num_threads", cfg.num_threads))
+    # Seeded once here for library parts that draw from the global RNG (TorchRL's
+    # EGreedyModule, network initialization); dbelief's own draws use their own generators.
+    torch.manual_seed(int(cfg.seed))
     # Everything is built (and validated) before the first step.
     env = make_env(cfg, num_envs)
     eval_env = make_env(cfg, eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset), start="hall")
     learner = make_learner(cfg, env, total)
     out = run_dir(cfg)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    metrics = MetricsCSV(out / "metrics.csv", METRIC_FIELDS)
+    extra = [k for k in learner.metrics() if k not in METRIC_FIELDS]
+    metrics = MetricsCSV(out / "metrics.csv", METRIC_FIELDS + extra)
     log.info("run dir %s: method=%s learner=%s seed=%s, %d episodes on %d envs",
              out, cfg.method.name, cfg.learner.name, cfg.seed, total, num_envs)
 
@@ -97,7 +103,7 @@ def train(cfg: DictConfig) -> float:
     window_returns, window_success = [], []
     recent = torch.zeros(0)
     t0 = last_t = time.perf_counter()
-    last_steps, next_log, next_ckpt = 0, log_every, ckpt_every
+    last_steps, last_updates, next_log, next_ckpt = 0, 0, log_every, ckpt_every
     bar = tqdm(total=total, desc=f"{cfg.method.name}/{cfg.learner.name}", unit="ep",
                disable=not cfg.train.get("progress", True), mininterval=0.5)
     td = env.reset()
@@ -126,11 +132,14 @@ def train(cfg: DictConfig) -> float:
             now = time.perf_counter()
             row = summarize(torch.cat(window_returns), torch.cat(window_success))
             row.update(learner.metrics())
+            dt = max(now - last_t, 1e-9)
             row.update(episodes=episodes, env_steps=steps, wall_time_s=round(now - t0, 3),
-                       env_steps_per_s=round((steps - last_steps) / max(now - last_t, 1e-9), 1))
+                       updates=learner.updates,
+                       env_steps_per_s=round((steps - last_steps) / dt, 1),
+                       updates_per_s=round((learner.updates - last_updates) / dt, 1))
             metrics.write(row)
             window_returns, window_success = [], []
-            last_t, last_steps = now, steps
+            last_t, last_steps, last_updates = now, steps, learner.updates
             next_log = (episodes // log_every + 1) * log_every
         if episodes >= next_ckpt and episodes < total:
             save_checkpoint(out / "checkpoint.pt", _checkpoint(cfg, learner, episodes, steps))
@@ -151,13 +160,17 @@ def train(cfg: DictConfig) -> float:
         "train_env_steps": steps,
         "train_time_s": round(train_time, 3),
         "train_env_steps_per_s": round(steps / max(train_time, 1e-9), 1),
+        "train_updates": learner.updates,
+        "train_updates_per_s": round(learner.updates / max(train_time, 1e-9), 1),
         "eval_time_s": round(eval_time, 3),
         **{f"final_{k}": v for k, v in learner.metrics().items()},
     }
     write_json(out / "eval.json", record)
-    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %.0f env steps/s)",
+    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f "
+             "(train %.1fs, %.0f env steps/s, %.1f updates/s)",
              result["episodes"], result["mean_return"], result["return_sem"],
-             result["success_rate"], train_time, record["train_env_steps_per_s"])
+             result["success_rate"], train_time, record["train_env_steps_per_s"],
+             record["train_updates_per_s"])
     return result["success_rate"]
 
 

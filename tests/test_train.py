@@ -25,7 +25,7 @@ def test_short_run_every_method(method, tmp_path):
     assert record["episodes"] == 20 and record["success_rate"] == rate
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "config.yaml").is_file()
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
-    assert list(rows[0]) == METRIC_FIELDS
+    assert list(rows[0])[: len(METRIC_FIELDS)] == METRIC_FIELDS
     assert int(rows[-1]["episodes"]) == 60 and len(rows) >= 3
     assert float(rows[-1]["table_keys"]) > 0
 

@@ -1,6 +1,7 @@
 # Tabular Q-learning on quantized beliefs (SPEC §7).
 _target_: dbelief.learners.TabularQLearner
 name: tabular
+train_episodes: 20000    # default of train.episodes for this learner
 alpha: 0.1               # learning rate
 alpha_decay: 0.9         # alpha is multiplied by this ...
 alpha_decay_every: 500   # ... every this many training episodes

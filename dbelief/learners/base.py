@@ -46,6 +46,9 @@ class Learner(abc.ABC):
     """
 
     name: str = "learner"
+    #: Learning updates done so far (gradient steps, or batched table updates); the loop
+    #: reports their rate next to the env steps' (issue 4, throughput).
+    updates: int = 0
 
     @abc.abstractmethod
     def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:

@@ -275,6 +275,7 @@ class TabularQLearner(Learner):
         err.index_add_(0, inverse, target - q_flat[flat])
         count = torch.bincount(inverse, minlength=cells.numel()).to(self.q.dtype)
         q_flat[cells] += self.alpha * err / count
+        self.updates += 1
 
     def _grow(self, n: int) -> None:
         if n > self.q.shape[0]:
@@ -304,6 +305,7 @@ class TabularQLearner(Learner):
             "index": self.index.state_dict(),
             "rng": self.rng.get_state(),
             "episodes": self.episodes,
+            "updates": self.updates,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -313,3 +315,4 @@ class TabularQLearner(Learner):
         self.q[: q.shape[0]] = q
         self.rng.set_state(state["rng"])
         self.episodes = int(state["episodes"])
+        self.updates = int(state.get("updates", 0))

@@ -1,0 +1,6 @@
+# The QMDP planner (issue 4): value iteration on the fully observable MDP of the env's map,
+# then argmax_a sum_cell b(cell) Q(cell, d, h, a). No training: it goes straight to evaluation.
+_target_: dbelief.learners.QMDPPlanner
+name: qmdp
+train_episodes: 0        # default of train.episodes: nothing to learn
+env: ${env}              # the map, max_steps, move_success and collision rule it plans on

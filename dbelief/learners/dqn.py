@@ -1,0 +1,318 @@
+"""DQN on the continuous belief, assembled from TorchRL's parts (issue 4).
+
+The paper's learner quantizes the belief to 0.1 so that a table can hold it (SPEC §7); a
+Q-network reads it as it is. Input: ``belief_x, belief_y, belief_l`` (SPEC §3, after the
+method's revision, SPEC §6), the heading one-hot and the holding flag, as the transformed env
+writes them. Parts: an ``MLP`` in a ``QValueActor``, ``DQNLoss`` (double DQN as an option) with
+a TD(0) target, ``SoftUpdate`` or ``HardUpdate`` of the target network, a
+``TensorDictReplayBuffer`` on ``LazyTensorStorage`` and an annealed ``EGreedyModule``.
+
+Exploration (issue 4): the reward is sparse and a collision ends the episode, so ε-greedy alone
+rarely reaches the object. Two remedies are config: ``env.start=any`` for training (the loop
+always evaluates from the hall), and ``demo_episodes``: the first training episodes are played
+by the QMDP planner (:class:`~dbelief.learners.qmdp.QMDPPlanner`) on the same beliefs, so the
+replay buffer starts with successful trajectories, with DQfD's large-margin loss
+(Hester et al. 2018, Eq. 2) on those transitions where ``demo_margin > 0``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
+
+from dbelief.learners.base import Learner
+from dbelief.learners.qmdp import QMDPPlanner
+from dbelief.transforms import belief_key
+
+__all__ = ["BeliefQNet", "DQNLearner"]
+
+N_HEADINGS = 4
+
+
+class BeliefQNet(nn.Module):
+    """``Q(b, d, h, ·)``: an MLP on ``[b_x, b_y, b_l, onehot(d), h]``.
+
+    Args:
+        sizes: number of values of each belief attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
+        n_actions: number of Q-values out.
+        hidden: widths of the hidden layers (each >= 1).
+
+    Shapes: each belief ``(B, M_i)``, heading ``(B,)`` int, holding ``(B,)`` bool → ``(B, A)``.
+    """
+
+    def __init__(self, sizes: Mapping[str, int], n_actions: int, hidden: Sequence[int]):
+        super().__init__()
+        self.n_in = sum(sizes.values()) + N_HEADINGS + 1
+        self.mlp = MLP(in_features=self.n_in, out_features=n_actions, num_cells=list(hidden),
+                       activation_class=nn.ReLU)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        *beliefs, heading, holding = inputs
+        dtype = beliefs[0].dtype
+        feats = [*beliefs, nn.functional.one_hot(heading.long(), N_HEADINGS).to(dtype),
+                 holding.to(dtype).unsqueeze(-1)]
+        return self.mlp(torch.cat(feats, dim=-1))
+
+
+def _check_positive(name: str, value, integer: bool = False) -> None:
+    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if not ok or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
+        kind = "an integer >= 1" if integer else "a number > 0"
+        raise ValueError(f"{name} must be {kind}, got {value!r}")
+
+
+class DQNLearner(Learner):
+    """Deep Q-learning on the continuous belief (issue 4), behind the loop's interface.
+
+    Each loop step stores the ``B`` transitions in the replay buffer and, once it holds
+    ``learning_starts`` of them, takes ``updates_per_step`` gradient steps on batches of
+    ``batch_size`` sampled uniformly. A terminated transition does not bootstrap, a truncated
+    one does (as in SPEC §7).
+
+    Args:
+        sizes, n_actions, total_episodes, seed, device: given by
+            :func:`~dbelief.builders.make_learner`.
+        hidden: hidden-layer widths of the Q-network.
+        lr: Adam learning rate.
+        gamma: discount of the TD target.
+        batch_size, buffer_size: replay batch and capacity (transitions).
+        learning_starts: transitions stored before the first update.
+        updates_per_step: gradient steps per loop step (one loop step stores ``B`` transitions).
+        double_dqn: action of the target chosen by the online network (van Hasselt et al.).
+        loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"`` (Huber).
+        target_update: ``"soft"`` (Polyak, ``tau`` per update) or ``"hard"`` (a copy every
+            ``hard_update_interval`` updates).
+        grad_clip: max gradient norm (``None``: no clipping).
+        epsilon_start, epsilon_end, epsilon_fraction: ε annealed linearly by
+            ``EGreedyModule`` over this fraction of the training episodes.
+        demo_episodes: the first this many training episodes are played by the QMDP planner
+            (needs ``env``); 0 turns demonstrations off.
+        demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,
+            ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)``; 0 turns it off.
+        demo_loss_weight: weight of that loss next to the TD loss.
+        env: the env config, for the planner (the learner config passes ``${env}``).
+
+    Examples:
+        >>> learner = DQNLearner({"x": 13, "y": 13, "l": 4}, n_actions=4, hidden=[32])
+        >>> learner.net.n_in
+        35
+    """
+
+    name = "dqn"
+
+    def __init__(
+        self,
+        sizes: Mapping[str, int],
+        n_actions: int = 4,
+        total_episodes: int = 1000,
+        hidden: Sequence[int] = (128, 128),
+        lr: float = 1e-3,
+        gamma: float = 0.99,
+        batch_size: int = 256,
+        buffer_size: int = 200_000,
+        learning_starts: int = 2_000,
+        updates_per_step: int = 1,
+        double_dqn: bool = True,
+        loss_function: str = "smooth_l1",
+        target_update: str = "soft",
+        tau: float = 0.005,
+        hard_update_interval: int = 1000,
+        grad_clip: float | None = 10.0,
+        epsilon_start: float = 1.0,
+        epsilon_end: float = 0.05,
+        epsilon_fraction: float = 0.5,
+        demo_episodes: int = 0,
+        demo_margin: float = 0.0,
+        demo_loss_weight: float = 1.0,
+        env: Mapping | None = None,
+        seed: int = 0,
+        device=None,
+    ):
+        hidden = list(hidden)
+        if not hidden:
+            raise ValueError("hidden must list at least one layer width, got []")
+        for i, w in enumerate(hidden):
+            _check_positive(f"hidden[{i}]", w, integer=True)
+        _check_positive("lr", lr)
+        _check_positive("batch_size", batch_size, integer=True)
+        _check_positive("buffer_size", buffer_size, integer=True)
+        _check_positive("updates_per_step", updates_per_step, integer=True)
+        if buffer_size < batch_size:
+            raise ValueError(f"buffer_size ({buffer_size}) must be >= batch_size ({batch_size})")
+        if not (isinstance(learning_starts, int) and learning_starts >= 0):
+            raise ValueError(f"learning_starts must be an integer >= 0, got {learning_starts!r}")
+        if not 0 <= float(gamma) <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        if loss_function not in ("l2", "l1", "smooth_l1"):
+            raise ValueError(f"loss_function must be l2, l1 or smooth_l1, got {loss_function!r}")
+        if target_update not in ("soft", "hard"):
+            raise ValueError(f"target_update must be 'soft' or 'hard', got {target_update!r}")
+        if target_update == "soft" and not 0 < float(tau) <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {tau!r}")
+        if target_update == "hard":
+            _check_positive("hard_update_interval", hard_update_interval, integer=True)
+        if grad_clip is not None:
+            _check_positive("grad_clip", grad_clip)
+        for name, v in (("epsilon_start", epsilon_start), ("epsilon_end", epsilon_end),
+                        ("epsilon_fraction", epsilon_fraction)):
+            if not 0.0 <= float(v) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if epsilon_end > epsilon_start:
+            raise ValueError(f"epsilon_end ({epsilon_end}) must be <= epsilon_start ({epsilon_start})")
+        if not (isinstance(demo_episodes, int) and demo_episodes >= 0):
+            raise ValueError(f"demo_episodes must be an integer >= 0, got {demo_episodes!r}")
+        if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
+            raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
+                             f"{demo_margin!r}, {demo_loss_weight!r}")
+        if demo_episodes and env is None:
+            raise ValueError("demo_episodes > 0 needs env (the env config) for the QMDP planner")
+
+        self.device = torch.device(device or "cpu")
+        self.attributes = tuple(sizes)
+        self.n_actions = n_actions
+        self.in_keys = [belief_key(a) for a in self.attributes] + ["heading", "holding"]
+        # The network's initial weights come from the learner's seed, whatever the global RNG.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            self.net = BeliefQNet(sizes, n_actions, hidden).to(self.device)
+        # Unbatched spec: the actor and ε-greedy apply to any batch of envs.
+        spec = Categorical(n_actions, device=self.device)
+        self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
+                                 action_space="categorical")
+        self.loss = DQNLoss(self.actor, loss_function=loss_function, delay_value=True,
+                            double_dqn=bool(double_dqn), action_space="categorical")
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
+        self.target = (SoftUpdate(self.loss, tau=float(tau)) if target_update == "soft"
+                       else HardUpdate(self.loss, value_network_update_interval=hard_update_interval))
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=float(lr))
+        self.grad_clip = grad_clip
+        self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
+        self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
+                                     self.annealing, device=self.device)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(int(buffer_size), device=self.device),
+            batch_size=int(batch_size),
+        )
+        self.stored_keys = [*self.in_keys, "action", "demo",
+                            *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
+        self.learning_starts = max(int(learning_starts), int(batch_size))
+        self.updates_per_step = int(updates_per_step)
+        self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device)
+                        if demo_episodes else None)
+        self.demo_episodes = int(demo_episodes)
+        self.demo_margin, self.demo_loss_weight = float(demo_margin), float(demo_loss_weight)
+        self.demo_started = 0          # demonstration episodes handed out so far
+        self._demo = None              # (B,) bool: which envs play a demonstration now
+        self.episodes = 0
+        self.last_loss = float("nan")
+
+    # ------------------------------------------------------------------ acting
+    def _demo_mask(self, B: int) -> torch.Tensor:
+        if self._demo is None or self._demo.shape[0] != B:
+            n = min(B, self.demo_episodes - self.demo_started)
+            self._demo = torch.arange(B, device=self.device) < n
+            self.demo_started += n
+        return self._demo
+
+    @torch.no_grad()
+    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
+        sub = td.select(*self.in_keys)
+        self.actor(sub)
+        if not explore:
+            return sub.get("action")
+        self.egreedy(sub)
+        action = sub.get("action")
+        if self.planner is not None:
+            demo = self._demo_mask(action.shape[0])
+            if bool(demo.any()):
+                action = torch.where(demo, self.planner.act(td, explore=False), action)
+        return action
+
+    # ------------------------------------------------------------------ learning
+    def update(self, transition: TensorDictBase) -> None:
+        B = transition.batch_size[0]
+        demo = (self._demo_mask(B) if self.planner is not None
+                else torch.zeros(B, dtype=torch.bool, device=self.device))
+        transition.set("demo", demo.clone())
+        self.buffer.extend(transition.select(*self.stored_keys))
+        if self.planner is not None:
+            # Envs whose episode ended take the next demonstrations while any are left.
+            done = transition.get(("next", "done")).reshape(B)
+            left = self.demo_episodes - self.demo_started
+            rank = done.long().cumsum(0) - 1
+            new = done & (rank < left)
+            self._demo = torch.where(done, new, self._demo)
+            self.demo_started += int(new.sum())
+        if len(self.buffer) < self.learning_starts:
+            return
+        for _ in range(self.updates_per_step):
+            self._gradient_step(self.buffer.sample())
+
+    def _margin_loss(self, batch: TensorDictBase) -> torch.Tensor:
+        """DQfD's ``J_E`` on the demonstrated transitions of ``batch`` (0 where none)."""
+        demo = batch.get("demo")
+        if not bool(demo.any()):
+            return torch.zeros((), device=self.device)
+        q = self.net(*(batch.get(k)[demo] for k in self.in_keys))
+        a_e = batch.get("action")[demo].long()
+        margin = torch.full_like(q, self.demo_margin).scatter_(-1, a_e.unsqueeze(-1), 0.0)
+        j_e = (q + margin).max(-1).values - q.gather(-1, a_e.unsqueeze(-1)).squeeze(-1)
+        return j_e.sum() / demo.numel()
+
+    def _gradient_step(self, batch: TensorDictBase) -> None:
+        loss = self.loss(batch)["loss"]
+        if self.demo_margin > 0:
+            loss = loss + self.demo_loss_weight * self._margin_loss(batch)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.grad_clip is not None:
+            nn.utils.clip_grad_norm_(self.loss.parameters(), self.grad_clip)
+        self.optim.step()
+        self.target.step()
+        self.updates += 1
+        self.last_loss = float(loss.detach())
+
+    def set_progress(self, episodes: int) -> None:
+        # EGreedyModule anneals per call of step(); one call per completed training episode.
+        steps = min(int(episodes), self.annealing) - min(self.episodes, self.annealing)
+        if steps > 0:
+            self.egreedy.step(steps)
+        self.episodes = int(episodes)
+
+    # ------------------------------------------------------------------ reporting, state
+    @property
+    def epsilon(self) -> float:
+        return float(self.egreedy.eps)
+
+    def metrics(self) -> dict[str, float]:
+        return {
+            "epsilon": round(self.epsilon, 4),
+            "loss": round(self.last_loss, 5),
+            "buffer": len(self.buffer),
+            "demo_episodes_played": self.demo_started,
+        }
+
+    def state_dict(self) -> dict:
+        return {
+            "loss_module": self.loss.state_dict(),
+            "optim": self.optim.state_dict(),
+            "egreedy": self.egreedy.state_dict(),
+            "episodes": self.episodes,
+            "updates": self.updates,
+            "demo_started": self.demo_started,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss_module"])
+        self.optim.load_state_dict(state["optim"])
+        self.egreedy.load_state_dict(state["egreedy"])
+        self.episodes = int(state["episodes"])
+        self.updates = int(state["updates"])
+        self.demo_started = int(state["demo_started"])

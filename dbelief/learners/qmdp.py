@@ -1,0 +1,115 @@
+"""The QMDP planner: the fully observable MDP's Q-values weighted by the belief (issue 4).
+
+QMDP (Littman, Cassandra & Kaelbling 1995) assumes that all uncertainty disappears after one
+step, so it values an action under a belief as the belief-average of the MDP's Q-values. It
+needs no training: it shows what each method's beliefs (SPEC §6) are worth to a policy that
+knows the map, and it is the demonstrator of the DQN learner (``dbelief.learners.dqn``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+
+from dbelief.envs.grid import FetchMap
+from dbelief.learners.base import Learner, greedy
+from dbelief.planning import value_iteration
+from dbelief.transforms import belief_key
+
+__all__ = ["QMDPPlanner", "fetch_map_from_config"]
+
+_MAP_FIELDS = {f.name for f in dataclasses.fields(FetchMap) if f.init}
+
+
+def fetch_map_from_config(env: Mapping) -> FetchMap:
+    """The :class:`FetchMap` of an env config (``conf/env/fetch.yaml``): its map keys only."""
+    if not isinstance(env, Mapping) or "map" not in env:
+        raise ValueError(f"env must be the env config (with a 'map' key), got {env!r}")
+    return FetchMap(**{k: v for k, v in env.items() if k in _MAP_FIELDS})
+
+
+class QMDPPlanner(Learner):
+    """Each step, the action maximizing ``Σ_cell b(cell) · Q(cell, d, h, a)``.
+
+    ``Q`` is :func:`~dbelief.planning.value_iteration` on the map of ``env`` (undiscounted,
+    horizon ``env.max_steps``, with its ``move_success`` and ``collision_ends_episode``);
+    ``b(cell) = b_x(x) · b_y(y)`` renormalized over the free cells (uniform over them where
+    the product puts no mass on any); ``d`` and ``h`` are observed exactly (SPEC §2). The
+    belief over ``l`` is not used: a cell fixes its area. Ties are broken uniformly at random.
+
+    Args:
+        env: the env config (``conf/env/fetch.yaml``; the learner config passes ``${env}``).
+        sizes: number of values of each attribute (must match the map's ``x`` and ``y``).
+        n_actions: size of the action space (4).
+        total_episodes, seed, device: as for every learner (the seed drives tie-breaking).
+
+    Examples:
+        >>> from omegaconf import OmegaConf
+        >>> env = OmegaConf.to_container(OmegaConf.load("conf/env/fetch.yaml"))
+        >>> planner = QMDPPlanner(env, sizes={"x": 13, "y": 13, "l": 4})
+        >>> planner.q.shape
+        torch.Size([13, 13, 4, 2, 4])
+    """
+
+    name = "qmdp"
+
+    def __init__(
+        self,
+        env: Mapping,
+        sizes: Mapping[str, int] | None = None,
+        n_actions: int = 4,
+        total_episodes: int = 0,
+        seed: int = 0,
+        device=None,
+    ):
+        fetch_map = fetch_map_from_config(env)
+        H, W = fetch_map.shape
+        if sizes is not None and (sizes.get("x"), sizes.get("y")) != (H, W):
+            raise ValueError(f"sizes {dict(sizes)} do not match the map's {H}x{W} grid")
+        if n_actions != 4:
+            raise ValueError(f"n_actions must be 4 for the fetch task, got {n_actions!r}")
+        horizon = env.get("max_steps", 200)
+        self.device = torch.device(device or "cpu")
+        q = value_iteration(fetch_map, horizon, bool(env.get("collision_ends_episode", True)))
+        self.q = q.to(self.device)
+        free = fetch_map.tensors()["free"].to(self.device)
+        self.free = free.to(torch.float64)
+        # Q as a (cells, (d, h, a)) matrix, so one matmul gives every (d, h)'s belief average.
+        self._q_cells = self.q.reshape(H * W, -1)
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(int(seed))
+
+    def cell_belief(self, td: TensorDictBase) -> torch.Tensor:
+        """``b(cell)``, ``(B, H, W)`` float64: the product of the x and y beliefs on free cells."""
+        bx = td.get(belief_key("x")).to(torch.float64)
+        by = td.get(belief_key("y")).to(torch.float64)
+        b = bx.unsqueeze(-1) * by.unsqueeze(-2) * self.free
+        total = b.sum((-1, -2), keepdim=True)
+        uniform = self.free / self.free.sum()
+        return torch.where(total > 0, b / total.clamp_min(1e-300), uniform)
+
+    def q_values(self, td: TensorDictBase) -> torch.Tensor:
+        """``Σ_cell b(cell) Q(cell, d, h, ·)``, ``(B, 4)`` float64."""
+        b = self.cell_belief(td).flatten(-2)
+        q_all = (b @ self._q_cells).view(-1, 4, 2, 4)  # (B, d, h, a)
+        d = td.get("heading").long().reshape(-1)
+        h = td.get("holding").long().reshape(-1)
+        return q_all[torch.arange(d.numel(), device=d.device), d, h]
+
+    @torch.no_grad()
+    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
+        # A planner has nothing to explore for: the same action with or without exploration.
+        return greedy(self.q_values(td), self.rng)
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.cpu(), "rng": self.rng.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if tuple(state["q"].shape) != tuple(self.q.shape):
+            raise ValueError(f"checkpoint Q has shape {tuple(state['q'].shape)}, expected {tuple(self.q.shape)}")
+        self.q = state["q"].to(self.device)
+        self._q_cells = self.q.reshape(self.q.shape[0] * self.q.shape[1], -1)
+        self.rng.set_state(state["rng"])

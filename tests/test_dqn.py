@@ -1,0 +1,128 @@
+"""DQN on the continuous belief through TorchRL (issue 4): config errors, the loop, demos."""
+
+import csv
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dbelief.learners import DQNLearner
+from dbelief.train import METRIC_FIELDS, train
+
+from conftest import tiny
+
+SIZES = {"x": 13, "y": 13, "l": 4}
+SMALL = ["learner=dqn", "learner.hidden=[16]", "learner.batch_size=32",
+         "learner.buffer_size=2000", "learner.learning_starts=64"]
+
+
+def belief_td(B, g):
+    return TensorDict({
+        "belief_x": torch.rand(B, 13, generator=g).softmax(-1),
+        "belief_y": torch.rand(B, 13, generator=g).softmax(-1),
+        "belief_l": torch.rand(B, 4, generator=g).softmax(-1),
+        "heading": torch.randint(4, (B,), generator=g),
+        "holding": torch.rand(B, generator=g) < 0.5,
+    }, [B])
+
+
+@pytest.mark.parametrize("override, match", [
+    ("learner.hidden=[16,0]", "hidden"),
+    ("learner.hidden=[]", "hidden"),
+    ("learner.lr=0", "lr"),
+    ("learner.lr=-1e-3", "lr"),
+    ("learner.buffer_size=16", "buffer_size"),
+    ("learner.tau=0", "tau"),
+    ("learner.demo_episodes=-1", "demo_episodes"),
+])
+def test_bad_config_fails_before_training(override, match, tmp_path):
+    with pytest.raises(ValueError, match=match):
+        train(tiny(*SMALL, override, tmp_path=tmp_path))
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_cuda_without_gpu_fails_before_training(tmp_path):
+    with pytest.raises(ValueError, match="cuda"):
+        train(tiny(*SMALL, "device=cuda", tmp_path=tmp_path))
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_short_dqn_run_through_the_loop(tmp_path):
+    rate = train(tiny(*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8",
+                      "method=normal", tmp_path=tmp_path))
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert record["learner"] == "dqn" and record["success_rate"] == rate
+    assert record["train_updates"] > 0 and record["train_updates_per_s"] > 0
+    assert record["final_demo_episodes_played"] == 8
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert list(rows[0])[: len(METRIC_FIELDS)] == METRIC_FIELDS
+    assert {"epsilon", "loss", "buffer"} <= set(rows[0])
+    assert int(rows[-1]["updates"]) == record["train_updates"]
+    assert float(rows[-1]["updates_per_s"]) > 0 and float(rows[-1]["env_steps_per_s"]) > 0
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ckpt["learner"]["updates"] == record["train_updates"]
+
+
+def test_demonstrations_are_played_by_the_planner_and_flagged(env_kwargs):
+    from dbelief.learners import QMDPPlanner
+
+    learner = DQNLearner(SIZES, hidden=[8], batch_size=4, learning_starts=10**6,
+                         demo_episodes=3, env=env_kwargs, epsilon_start=1.0)
+    planner = QMDPPlanner(env_kwargs, SIZES)
+    g = torch.Generator().manual_seed(0)
+    td = belief_td(5, g)
+    a = learner.act(td, explore=True)
+    # envs 0..2 play demonstrations (the planner has no ties on random beliefs)
+    assert torch.equal(a[:3], planner.act(td, explore=False)[:3])
+    tr = td.clone()
+    tr["action"] = a
+    nxt = belief_td(5, g)
+    nxt["reward"] = torch.full((5, 1), -1.0)
+    nxt["done"] = torch.tensor([[True], [False], [False], [True], [True]])
+    nxt["terminated"] = nxt["done"].clone()
+    tr["next"] = nxt
+    learner.update(tr)
+    assert learner.buffer[:]["demo"].tolist() == [True, True, True, False, False]
+    # 3 demonstrations were handed out at the start; none is left for the envs that finished
+    assert learner.demo_started == 3 and learner._demo.tolist() == [False, True, True, False, False]
+
+
+def test_margin_loss_hand_computed():
+    learner = DQNLearner(SIZES, hidden=[8], demo_margin=0.5)
+    q = torch.tensor([[1.0, 2.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0], [9.0, 9.0, 9.0, 9.0]])
+    learner.net.forward = lambda *inputs: q[: inputs[0].shape[0]]
+    batch = belief_td(3, torch.Generator().manual_seed(1))
+    batch["action"] = torch.tensor([0, 0, 1])
+    batch["demo"] = torch.tensor([True, True, False])
+    # row 0: max(1, 2.5, .5, .5) - 1 = 1.5; row 1: max(3, .5, .5, .5) - 3 = 0; mean over 3
+    assert learner._margin_loss(batch).item() == pytest.approx(1.5 / 3)
+
+
+def test_state_dict_round_trip_and_epsilon_annealing():
+    learner = DQNLearner(SIZES, hidden=[8], total_episodes=100, epsilon_fraction=0.5,
+                         epsilon_start=1.0, epsilon_end=0.1, seed=3)
+    learner.set_progress(25)
+    assert learner.epsilon == pytest.approx(0.55)
+    learner.set_progress(80)
+    assert learner.epsilon == pytest.approx(0.1)
+    other = DQNLearner(SIZES, hidden=[8], total_episodes=100, seed=4)
+    other.load_state_dict(learner.state_dict())
+    td = belief_td(6, torch.Generator().manual_seed(2))
+    assert torch.equal(learner.act(td, explore=False), other.act(td, explore=False))
+    assert other.epsilon == pytest.approx(0.1) and other.episodes == 80
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_run_puts_env_belief_and_network_on_the_gpu(tmp_path):
+    from dbelief.builders import make_env, make_learner
+
+    cfg = tiny(*SMALL, "device=cuda", tmp_path=tmp_path)
+    env = make_env(cfg, 4)
+    learner = make_learner(cfg, env, 10)
+    td = env.reset()
+    assert td["belief_x"].device.type == "cuda"
+    assert next(learner.net.parameters()).device.type == "cuda"
+    train(cfg)
+    assert json.loads((tmp_path / "eval.json").read_text())["train_updates"] > 0

@@ -1,0 +1,93 @@
+"""Value iteration on the fetch MDP and the QMDP planner (issue 4)."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dbelief.envs import FetchEnv
+from dbelief.learners import QMDPPlanner
+from dbelief.planning import shortest_path_lengths, value_iteration
+from dbelief.train import train
+
+from conftest import tiny
+
+SIZES = {"x": 13, "y": 13, "l": 4}
+
+
+def test_values_are_shortest_paths(fetch_map):
+    # Undiscounted and deterministic: V = 120 + (steps with reward -1 replaced) - path length,
+    # i.e. 122 - d before the grab (the grab and goal steps are not -1) and 101 - d after it.
+    v = value_iteration(fetch_map, 200).max(-1).values
+    d = shortest_path_lengths(fetch_map)
+    free = fetch_map.tensors()["free"][..., None, None].expand_as(d)
+    expected = torch.stack([122 - d[..., 0], 101 - d[..., 1]], -1)
+    assert torch.isfinite(d[free]).all()
+    assert torch.equal(v[free], expected[free])
+
+
+def test_move_success_and_collision_rule(fetch_map):
+    # Holding, just south of the target, facing North: V = 0.5 * 100 + 0.5 * (-1 + V) -> 99.
+    slippery = dataclasses.replace(fetch_map, move_success=0.5)
+    q = value_iteration(slippery, 200)
+    assert q[1, 0, 0, 1, 2].item() == pytest.approx(99.0)
+    # A collision ends the episode by default: Move into the west wall from (6, 0) is -10 ...
+    q = value_iteration(fetch_map, 200)
+    assert q[6, 0, 3, 0, 2].item() == -10.0
+    # ... and otherwise costs -10 and the episode goes on from the same state.
+    q = value_iteration(fetch_map, 200, collision_ends_episode=False)
+    v = q.max(-1).values
+    assert q[6, 0, 3, 0, 2].item() == pytest.approx(-10.0 + v[6, 0, 3, 0].item())
+    with pytest.raises(ValueError, match="horizon"):
+        value_iteration(fetch_map, 0)
+
+
+def test_one_hot_belief_follows_a_shortest_path(env_kwargs):
+    env = FetchEnv(**{**env_kwargs, "start": [6, 6, 0]}, batch_size=[1], return_state=True, seed=0)
+    planner = QMDPPlanner(env_kwargs, SIZES, seed=0)
+    td = env.reset()
+    total, steps = 0.0, 0
+    while True:
+        s = td.get("state")
+        td.set("belief_x", torch.nn.functional.one_hot(s.get("x"), 13).float())
+        td.set("belief_y", torch.nn.functional.one_hot(s.get("y"), 13).float())
+        td.set("action", planner.act(td, explore=True))
+        td = env.step(td).get("next")
+        total += td.get("reward").item()
+        steps += 1
+        if td.get("done").item():
+            break
+    assert td.get("success").item()
+    assert (steps, total) == (33, 89.0)
+
+
+def test_cell_belief_renormalized_over_free_cells(env_kwargs):
+    planner = QMDPPlanner(env_kwargs, SIZES)
+    bx = torch.zeros(2, 13)
+    by = torch.zeros(2, 13)
+    bx[0, 5], by[0, 5], by[0, 6] = 1.0, 0.5, 0.5  # row 5: (5, 5) is a wall, (5, 6) is free
+    bx[1, 5], by[1, 0] = 1.0, 1.0                 # all mass on the wall (5, 0): uniform
+    td = TensorDict({"belief_x": bx, "belief_y": by}, [2])
+    b = planner.cell_belief(td)
+    assert b[0, 5, 6].item() == 1.0 and b[0].sum().item() == pytest.approx(1.0)
+    free = planner.free.bool()
+    assert torch.allclose(b[1][free], torch.full((149,), 1 / 149, dtype=torch.float64))
+
+
+def test_planner_config_errors(env_kwargs):
+    with pytest.raises(ValueError, match="sizes"):
+        QMDPPlanner(env_kwargs, {"x": 12, "y": 13, "l": 4})
+    with pytest.raises(ValueError, match="env"):
+        QMDPPlanner({"p": 0.3}, SIZES)
+
+
+def test_qmdp_through_the_loop_without_training(tmp_path):
+    # learner=qmdp declares train_episodes: 0, so train.episodes defaults to 0.
+    rate = train(tiny("learner=qmdp", "method=normal", "train.episodes=${learner.train_episodes}", tmp_path=tmp_path))
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert record["learner"] == "qmdp" and record["train_episodes"] == 0
+    assert record["train_updates"] == 0 and record["episodes"] == 20
+    assert record["success_rate"] == rate
+    assert (tmp_path / "checkpoint.pt").is_file()
