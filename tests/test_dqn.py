@@ -84,7 +84,11 @@ def test_demonstrations_are_played_by_the_planner_and_flagged(env_kwargs):
     nxt["terminated"] = nxt["done"].clone()
     tr["next"] = nxt
     learner.update(tr)
-    assert learner.buffer[:]["demo"].tolist() == [True, True, True, False, False]
+    # demonstrations are kept apart (DQfD), so the agent's own transitions never overwrite them
+    assert learner.demo_buffer[:]["demo"].tolist() == [True] * 3
+    assert learner.buffer[:]["demo"].tolist() == [False] * 2 and learner.stored == 5
+    batch = learner._sample()
+    assert batch.shape == (4,) and int(batch["demo"].sum()) == 2  # share 3/5 of 4 -> 2
     # 3 demonstrations were handed out at the start; none is left for the envs that finished
     assert learner.demo_started == 3 and learner._demo.tolist() == [False, True, True, False, False]
 

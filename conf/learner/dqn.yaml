@@ -19,6 +19,7 @@ epsilon_start: 1.0       # EGreedyModule: linear from epsilon_start ...
 epsilon_end: 0.05        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 demo_episodes: 0         # first training episodes played by the QMDP planner (DQfD-style buffer seed)
+demo_ratio: 0.25         # least share of each batch drawn from the kept demonstrations
 demo_margin: 0.0         # DQfD large-margin loss on demonstrated transitions; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss
 env: ${env}              # the map, for the planner

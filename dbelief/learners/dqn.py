@@ -11,8 +11,10 @@ Exploration (issue 4): the reward is sparse and a collision ends the episode, so
 rarely reaches the object. Two remedies are config: ``env.start=any`` for training (the loop
 always evaluates from the hall), and ``demo_episodes``: the first training episodes are played
 by the QMDP planner (:class:`~dbelief.learners.qmdp.QMDPPlanner`) on the same beliefs, so the
-replay buffer starts with successful trajectories, with DQfD's large-margin loss
-(Hester et al. 2018, Eq. 2) on those transitions where ``demo_margin > 0``.
+replay buffer starts with successful trajectories. As in DQfD (Hester et al. 2018) the
+demonstrations are kept for the whole run in a buffer of their own, a share of every batch
+(at least ``demo_ratio``) comes from it, and a large-margin loss (their Eq. 2) on those
+transitions makes the greedy action match the demonstrator's where ``demo_margin > 0``.
 """
 
 from __future__ import annotations
@@ -94,6 +96,8 @@ class DQNLearner(Learner):
             ``EGreedyModule`` over this fraction of the training episodes.
         demo_episodes: the first this many training episodes are played by the QMDP planner
             (needs ``env``); 0 turns demonstrations off.
+        demo_ratio: the least share of each batch drawn from the demonstrations (DQfD keeps
+            them, instead of letting the agent's own transitions overwrite them).
         demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,
             ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)``; 0 turns it off.
         demo_loss_weight: weight of that loss next to the TD loss.
@@ -129,6 +133,7 @@ class DQNLearner(Learner):
         epsilon_end: float = 0.05,
         epsilon_fraction: float = 0.5,
         demo_episodes: int = 0,
+        demo_ratio: float = 0.25,
         demo_margin: float = 0.0,
         demo_loss_weight: float = 1.0,
         env: Mapping | None = None,
@@ -168,6 +173,8 @@ class DQNLearner(Learner):
             raise ValueError(f"epsilon_end ({epsilon_end}) must be <= epsilon_start ({epsilon_start})")
         if not (isinstance(demo_episodes, int) and demo_episodes >= 0):
             raise ValueError(f"demo_episodes must be an integer >= 0, got {demo_episodes!r}")
+        if not 0.0 <= float(demo_ratio) <= 1.0:
+            raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio!r}")
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
@@ -196,10 +203,12 @@ class DQNLearner(Learner):
         self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
         self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
                                      self.annealing, device=self.device)
-        self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(int(buffer_size), device=self.device),
-            batch_size=int(batch_size),
-        )
+        self.batch_size = int(batch_size)
+        self.buffer = self._replay_buffer(int(buffer_size))
+        # Demonstrations only ever arrive in the first demo_episodes episodes, so this one
+        # never fills up past what they hold (at most demo_episodes * max_steps transitions).
+        self.demo_buffer = self._replay_buffer(int(buffer_size)) if demo_episodes else None
+        self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.in_keys, "action", "demo",
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
         self.learning_starts = max(int(learning_starts), int(batch_size))
@@ -212,6 +221,10 @@ class DQNLearner(Learner):
         self._demo = None              # (B,) bool: which envs play a demonstration now
         self.episodes = 0
         self.last_loss = float("nan")
+
+    def _replay_buffer(self, capacity: int) -> TensorDictReplayBuffer:
+        # No batch size here: _sample() splits each batch between two buffers.
+        return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=self.device))
 
     # ------------------------------------------------------------------ acting
     def _demo_mask(self, B: int) -> torch.Tensor:
@@ -241,7 +254,12 @@ class DQNLearner(Learner):
         demo = (self._demo_mask(B) if self.planner is not None
                 else torch.zeros(B, dtype=torch.bool, device=self.device))
         transition.set("demo", demo.clone())
-        self.buffer.extend(transition.select(*self.stored_keys))
+        data = transition.select(*self.stored_keys)
+        if self.demo_buffer is not None and bool(demo.any()):
+            self.demo_buffer.extend(data[demo])
+            data = data[~demo]
+        if data.batch_size[0]:
+            self.buffer.extend(data)
         if self.planner is not None:
             # Envs whose episode ended take the next demonstrations while any are left.
             done = transition.get(("next", "done")).reshape(B)
@@ -250,10 +268,30 @@ class DQNLearner(Learner):
             new = done & (rank < left)
             self._demo = torch.where(done, new, self._demo)
             self.demo_started += int(new.sum())
-        if len(self.buffer) < self.learning_starts:
+        if self.stored < self.learning_starts:
             return
         for _ in range(self.updates_per_step):
-            self._gradient_step(self.buffer.sample())
+            self._gradient_step(self._sample())
+
+    @property
+    def stored(self) -> int:
+        """Transitions held, the agent's and the demonstrations'."""
+        return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
+
+    def _sample(self) -> TensorDictBase:
+        """A batch: from the demonstrations in proportion to their share of what is stored,
+        but at least ``demo_ratio`` of it while there are any."""
+        n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
+        if n_demo == 0:
+            return self.buffer.sample(batch_size=self.batch_size)
+        if len(self.buffer) == 0:
+            return self.demo_buffer.sample(batch_size=self.batch_size)
+        share = max(self.demo_ratio, n_demo / self.stored)
+        k = min(self.batch_size, max(1, round(share * self.batch_size)))
+        parts = [self.demo_buffer.sample(batch_size=k)]
+        if k < self.batch_size:
+            parts.append(self.buffer.sample(batch_size=self.batch_size - k))
+        return torch.cat(parts)
 
     def _margin_loss(self, batch: TensorDictBase) -> torch.Tensor:
         """DQfD's ``J_E`` on the demonstrated transitions of ``batch`` (0 where none)."""
@@ -295,7 +333,7 @@ class DQNLearner(Learner):
         return {
             "epsilon": round(self.epsilon, 4),
             "loss": round(self.last_loss, 5),
-            "buffer": len(self.buffer),
+            "buffer": self.stored,
             "demo_episodes_played": self.demo_started,
         }
 
