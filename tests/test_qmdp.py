@@ -76,6 +76,23 @@ def test_cell_belief_renormalized_over_free_cells(env_kwargs):
     assert torch.allclose(b[1][free], torch.full((149,), 1 / 149, dtype=torch.float64))
 
 
+def test_mls_acts_on_the_most_likely_cell(env_kwargs):
+    qmdp = QMDPPlanner(env_kwargs, SIZES)
+    mls = QMDPPlanner(env_kwargs, SIZES, rule="mls")
+    # 60 % on (6, 0), 40 % on (6, 1), facing West: MLS reads Q at (6, 0) alone, QMDP the
+    # 60/40 mixture of the two cells' Q (Move collides from (6, 0) only).
+    bx, by = torch.zeros(1, 13), torch.zeros(1, 13)
+    bx[0, 6], by[0, 0], by[0, 1] = 1.0, 0.6, 0.4
+    td = TensorDict({"belief_x": bx, "belief_y": by, "heading": torch.tensor([3]),
+                     "holding": torch.tensor([False])}, [1])
+    q = mls.q_values(td)[0]
+    assert torch.equal(q, mls.q[6, 0, 3, 0])
+    expected = 0.6 * qmdp.q[6, 0, 3, 0] + 0.4 * qmdp.q[6, 1, 3, 0]
+    assert torch.allclose(qmdp.q_values(td)[0], expected)
+    with pytest.raises(ValueError, match="rule"):
+        QMDPPlanner(env_kwargs, SIZES, rule="best")
+
+
 def test_planner_config_errors(env_kwargs):
     with pytest.raises(ValueError, match="sizes"):
         QMDPPlanner(env_kwargs, {"x": 12, "y": 13, "l": 4})

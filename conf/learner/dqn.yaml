@@ -3,6 +3,7 @@ _target_: dbelief.learners.DQNLearner
 name: dqn
 train_episodes: 3000     # default of train.episodes for this learner
 hidden: [128, 128]       # MLP hidden widths
+outer_input: false       # true: the MLP reads b_x (outer) b_y, the cell belief, instead of b_x, b_y
 lr: 1.0e-3               # Adam learning rate
 gamma: 0.99              # TD discount
 batch_size: 256          # replay batch
@@ -19,6 +20,7 @@ epsilon_start: 1.0       # EGreedyModule: linear from epsilon_start ...
 epsilon_end: 0.05        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 demo_episodes: 0         # first training episodes played by the QMDP planner (DQfD-style buffer seed)
+demo_rule: qmdp          # the demonstrator: qmdp (belief-weighted Q) | mls (Q of the most likely cell)
 demo_ratio: 0.25         # least share of each batch drawn from the kept demonstrations
 demo_margin: 0.0         # DQfD large-margin loss on demonstrated transitions; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss

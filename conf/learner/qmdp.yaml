@@ -3,4 +3,5 @@
 _target_: dbelief.learners.QMDPPlanner
 name: qmdp
 train_episodes: 0        # default of train.episodes: nothing to learn
+rule: qmdp               # qmdp: argmax_a sum_cell b(cell) Q(cell, d, h, a); mls: Q of the most likely cell
 env: ${env}              # the map, max_steps, move_success and collision rule it plans on

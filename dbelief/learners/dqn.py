@@ -41,23 +41,38 @@ N_HEADINGS = 4
 class BeliefQNet(nn.Module):
     """``Q(b, d, h, ·)``: an MLP on ``[b_x, b_y, b_l, onehot(d), h]``.
 
+    With ``outer=True`` the first two beliefs enter as their outer product
+    ``b_x(x) · b_y(y)`` (the cell belief under the factored filter's independence, as QMDP
+    reads it) instead of side by side: a value that depends on the cell is then linear in the
+    input, where a plain MLP has to learn the product itself.
+
     Args:
         sizes: number of values of each belief attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
         n_actions: number of Q-values out.
         hidden: widths of the hidden layers (each >= 1).
+        outer: the outer-product input above.
 
     Shapes: each belief ``(B, M_i)``, heading ``(B,)`` int, holding ``(B,)`` bool → ``(B, A)``.
     """
 
-    def __init__(self, sizes: Mapping[str, int], n_actions: int, hidden: Sequence[int]):
+    def __init__(self, sizes: Mapping[str, int], n_actions: int, hidden: Sequence[int],
+                 outer: bool = False):
         super().__init__()
-        self.n_in = sum(sizes.values()) + N_HEADINGS + 1
+        m = list(sizes.values())
+        if outer and len(m) < 2:
+            raise ValueError(f"outer=True needs two belief attributes, got sizes {dict(sizes)}")
+        self.outer = bool(outer)
+        n_beliefs = m[0] * m[1] + sum(m[2:]) if outer else sum(m)
+        self.n_in = n_beliefs + N_HEADINGS + 1
         self.mlp = MLP(in_features=self.n_in, out_features=n_actions, num_cells=list(hidden),
                        activation_class=nn.ReLU)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *beliefs, heading, holding = inputs
         dtype = beliefs[0].dtype
+        if self.outer:
+            bx, by, *rest = beliefs
+            beliefs = [(bx.unsqueeze(-1) * by.unsqueeze(-2)).flatten(-2), *rest]
         feats = [*beliefs, nn.functional.one_hot(heading.long(), N_HEADINGS).to(dtype),
                  holding.to(dtype).unsqueeze(-1)]
         return self.mlp(torch.cat(feats, dim=-1))
@@ -82,6 +97,7 @@ class DQNLearner(Learner):
         sizes, n_actions, total_episodes, seed, device: given by
             :func:`~dbelief.builders.make_learner`.
         hidden: hidden-layer widths of the Q-network.
+        outer_input: feed ``b_x ⊗ b_y`` instead of ``b_x, b_y`` (:class:`BeliefQNet`).
         lr: Adam learning rate.
         gamma: discount of the TD target.
         batch_size, buffer_size: replay batch and capacity (transitions).
@@ -96,6 +112,8 @@ class DQNLearner(Learner):
             ``EGreedyModule`` over this fraction of the training episodes.
         demo_episodes: the first this many training episodes are played by the QMDP planner
             (needs ``env``); 0 turns demonstrations off.
+        demo_rule: the planner's rule, ``"qmdp"`` or ``"mls"``
+            (:class:`~dbelief.learners.qmdp.QMDPPlanner`).
         demo_ratio: the least share of each batch drawn from the demonstrations (DQfD keeps
             them, instead of letting the agent's own transitions overwrite them).
         demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,
@@ -117,6 +135,7 @@ class DQNLearner(Learner):
         n_actions: int = 4,
         total_episodes: int = 1000,
         hidden: Sequence[int] = (128, 128),
+        outer_input: bool = False,
         lr: float = 1e-3,
         gamma: float = 0.99,
         batch_size: int = 256,
@@ -133,6 +152,7 @@ class DQNLearner(Learner):
         epsilon_end: float = 0.05,
         epsilon_fraction: float = 0.5,
         demo_episodes: int = 0,
+        demo_rule: str = "qmdp",
         demo_ratio: float = 0.25,
         demo_margin: float = 0.0,
         demo_loss_weight: float = 1.0,
@@ -188,7 +208,7 @@ class DQNLearner(Learner):
         # The network's initial weights come from the learner's seed, whatever the global RNG.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
-            self.net = BeliefQNet(sizes, n_actions, hidden).to(self.device)
+            self.net = BeliefQNet(sizes, n_actions, hidden, outer=outer_input).to(self.device)
         # Unbatched spec: the actor and ε-greedy apply to any batch of envs.
         spec = Categorical(n_actions, device=self.device)
         self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
@@ -213,7 +233,8 @@ class DQNLearner(Learner):
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.updates_per_step = int(updates_per_step)
-        self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device)
+        self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device,
+                                    rule=demo_rule)
                         if demo_episodes else None)
         self.demo_episodes = int(demo_episodes)
         self.demo_margin, self.demo_loss_weight = float(demo_margin), float(demo_loss_weight)

@@ -40,8 +40,14 @@ class QMDPPlanner(Learner):
     the product puts no mass on any); ``d`` and ``h`` are observed exactly (SPEC §2). The
     belief over ``l`` is not used: a cell fixes its area. Ties are broken uniformly at random.
 
+    ``rule="mls"`` is the most-likely-state heuristic instead (Cassandra et al. 1996): the MDP's
+    best action in the single most probable cell. QMDP weighs every cell the belief allows, so
+    a belief that stays broad (the revision methods mix ``b*`` in at every step) makes any
+    Move look like a likely collision, and it turns in place; MLS commits to one cell.
+
     Args:
         env: the env config (``conf/env/fetch.yaml``; the learner config passes ``${env}``).
+        rule: ``"qmdp"`` (belief-weighted Q) or ``"mls"`` (Q of the most likely cell).
         sizes: number of values of each attribute (must match the map's ``x`` and ``y``).
         n_actions: size of the action space (4).
         total_episodes, seed, device: as for every learner (the seed drives tie-breaking).
@@ -64,7 +70,11 @@ class QMDPPlanner(Learner):
         total_episodes: int = 0,
         seed: int = 0,
         device=None,
+        rule: str = "qmdp",
     ):
+        if rule not in ("qmdp", "mls"):
+            raise ValueError(f"rule must be 'qmdp' or 'mls', got {rule!r}")
+        self.rule = rule
         fetch_map = fetch_map_from_config(env)
         H, W = fetch_map.shape
         if sizes is not None and (sizes.get("x"), sizes.get("y")) != (H, W):
@@ -92,8 +102,12 @@ class QMDPPlanner(Learner):
         return torch.where(total > 0, b / total.clamp_min(1e-300), uniform)
 
     def q_values(self, td: TensorDictBase) -> torch.Tensor:
-        """``Σ_cell b(cell) Q(cell, d, h, ·)``, ``(B, 4)`` float64."""
+        """``Σ_cell b(cell) Q(cell, d, h, ·)`` (QMDP) or ``Q(argmax b, d, h, ·)`` (MLS),
+        ``(B, 4)`` float64."""
         b = self.cell_belief(td).flatten(-2)
+        if self.rule == "mls":
+            # One-hot on the most likely cell (the first on ties).
+            b = torch.zeros_like(b).scatter_(-1, b.argmax(-1, keepdim=True), 1.0)
         q_all = (b @ self._q_cells).view(-1, 4, 2, 4)  # (B, d, h, a)
         d = td.get("heading").long().reshape(-1)
         h = td.get("holding").long().reshape(-1)
