@@ -1,7 +1,7 @@
 # DQN on the continuous belief from TorchRL's parts (issue 4); see dbelief/learners/dqn.py.
 _target_: dbelief.learners.DQNLearner
 name: dqn
-train_episodes: 3000     # default of train.episodes for this learner
+train_episodes: 6000     # default of train.episodes for this learner
 hidden: [128, 128]       # MLP hidden widths
 outer_input: false       # true: the MLP reads b_x (outer) b_y, the cell belief, instead of b_x, b_y
 lr: 1.0e-3               # Adam learning rate
@@ -9,19 +9,19 @@ gamma: 0.99              # TD discount
 batch_size: 256          # replay batch
 buffer_size: 200000      # replay capacity (transitions)
 learning_starts: 2000    # transitions stored before the first update
-updates_per_step: 1      # gradient steps per loop step (one loop step stores train.num_envs transitions)
+updates_per_step: 4      # gradient steps per loop step (one loop step stores train.num_envs transitions)
 double_dqn: true         # online net picks the target's action
 loss_function: smooth_l1 # l2 | l1 | smooth_l1
 target_update: soft      # soft (Polyak, tau per update) | hard (copy every hard_update_interval updates)
 tau: 0.005
 hard_update_interval: 1000
 grad_clip: 10.0          # max gradient norm; null: none
-epsilon_start: 1.0       # EGreedyModule: linear from epsilon_start ...
-epsilon_end: 0.05        # ... to epsilon_end ...
+epsilon_start: 0.2       # EGreedyModule: linear from epsilon_start ...
+epsilon_end: 0.01        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
-demo_episodes: 0         # first training episodes played by the QMDP planner (DQfD-style buffer seed)
+demo_episodes: 1000       # first training episodes played by the QMDP planner (DQfD-style buffer seed)
 demo_rule: qmdp          # the demonstrator: qmdp (belief-weighted Q) | mls (Q of the most likely cell)
 demo_ratio: 0.25         # least share of each batch drawn from the kept demonstrations
-demo_margin: 0.0         # DQfD large-margin loss on demonstrated transitions; 0: off
+demo_margin: 0.8         # DQfD large-margin loss on demonstrated transitions; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss
 env: ${env}              # the map, for the planner
