@@ -336,7 +336,7 @@ class DQNLearner(Learner):
         self.optim.step()
         self.target.step()
         self.updates += 1
-        self.last_loss = float(loss.detach())
+        self.last_loss = loss.detach()  # read in metrics(): no device sync per update
 
     def set_progress(self, episodes: int) -> None:
         # EGreedyModule anneals per call of step(); one call per completed training episode.
@@ -353,7 +353,7 @@ class DQNLearner(Learner):
     def metrics(self) -> dict[str, float]:
         return {
             "epsilon": round(self.epsilon, 4),
-            "loss": round(self.last_loss, 5),
+            "loss": round(float(self.last_loss), 5),
             "buffer": self.stored,
             "demo_episodes_played": self.demo_started,
         }
