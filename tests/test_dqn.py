@@ -130,3 +130,13 @@ def test_cuda_run_puts_env_belief_and_network_on_the_gpu(tmp_path):
     assert next(learner.net.parameters()).device.type == "cuda"
     train(cfg)
     assert json.loads((tmp_path / "eval.json").read_text())["train_updates"] > 0
+
+
+def test_outer_product_input():
+    from dbelief.learners.dqn import BeliefQNet
+
+    net = BeliefQNet(SIZES, 4, [8], outer=True)
+    assert net.n_in == 13 * 13 + 4 + 4 + 1
+    td = belief_td(3, torch.Generator().manual_seed(5))
+    q = net(*(td[k] for k in ("belief_x", "belief_y", "belief_l", "heading", "holding")))
+    assert q.shape == (3, 4)
