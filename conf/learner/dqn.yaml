@@ -9,7 +9,7 @@ gamma: 0.99              # TD discount
 batch_size: 256          # replay batch
 buffer_size: 200000      # replay capacity (transitions)
 learning_starts: 2000    # transitions stored before the first update
-updates_per_step: 4      # gradient steps per loop step (one loop step stores train.num_envs transitions)
+transitions_per_update: 16  # one gradient step per 16 stored transitions (4 per step of 64 envs), whatever train.num_envs
 double_dqn: true         # online net picks the target's action
 loss_function: smooth_l1 # l2 | l1 | smooth_l1
 target_update: soft      # soft (Polyak, tau per update) | hard (copy every hard_update_interval updates)

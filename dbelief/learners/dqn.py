@@ -89,8 +89,8 @@ class DQNLearner(Learner):
     """Deep Q-learning on the continuous belief (issue 4), behind the loop's interface.
 
     Each loop step stores the ``B`` transitions in the replay buffer and, once it holds
-    ``learning_starts`` of them, takes ``updates_per_step`` gradient steps on batches of
-    ``batch_size`` sampled uniformly. A terminated transition does not bootstrap, a truncated
+    ``learning_starts`` of them, takes one gradient step per ``transitions_per_update`` new
+    transitions, on batches of ``batch_size`` sampled uniformly. A terminated transition does not bootstrap, a truncated
     one does (as in SPEC §7).
 
     Args:
@@ -102,7 +102,9 @@ class DQNLearner(Learner):
         gamma: discount of the TD target.
         batch_size, buffer_size: replay batch and capacity (transitions).
         learning_starts: transitions stored before the first update.
-        updates_per_step: gradient steps per loop step (one loop step stores ``B`` transitions).
+        transitions_per_update: one gradient step per this many stored transitions, so the
+            replay ratio (``batch_size / transitions_per_update`` samples per transition) does
+            not change with ``train.num_envs``.
         double_dqn: action of the target chosen by the online network (van Hasselt et al.).
         loss_function: ``"l2"``, ``"l1"`` or ``"smooth_l1"`` (Huber).
         target_update: ``"soft"`` (Polyak, ``tau`` per update) or ``"hard"`` (a copy every
@@ -141,7 +143,7 @@ class DQNLearner(Learner):
         batch_size: int = 256,
         buffer_size: int = 200_000,
         learning_starts: int = 2_000,
-        updates_per_step: int = 1,
+        transitions_per_update: int = 16,
         double_dqn: bool = True,
         loss_function: str = "smooth_l1",
         target_update: str = "soft",
@@ -168,7 +170,7 @@ class DQNLearner(Learner):
         _check_positive("lr", lr)
         _check_positive("batch_size", batch_size, integer=True)
         _check_positive("buffer_size", buffer_size, integer=True)
-        _check_positive("updates_per_step", updates_per_step, integer=True)
+        _check_positive("transitions_per_update", transitions_per_update, integer=True)
         if buffer_size < batch_size:
             raise ValueError(f"buffer_size ({buffer_size}) must be >= batch_size ({batch_size})")
         if not (isinstance(learning_starts, int) and learning_starts >= 0):
@@ -232,7 +234,8 @@ class DQNLearner(Learner):
         self.stored_keys = [*self.in_keys, "action", "demo",
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
         self.learning_starts = max(int(learning_starts), int(batch_size))
-        self.updates_per_step = int(updates_per_step)
+        self.transitions_per_update = int(transitions_per_update)
+        self._owed = 0  # transitions stored since the last gradient step
         self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device,
                                     rule=demo_rule)
                         if demo_episodes else None)
@@ -291,7 +294,9 @@ class DQNLearner(Learner):
             self.demo_started += int(new.sum())
         if self.stored < self.learning_starts:
             return
-        for _ in range(self.updates_per_step):
+        self._owed += B
+        n, self._owed = divmod(self._owed, self.transitions_per_update)
+        for _ in range(n):
             self._gradient_step(self._sample())
 
     @property
