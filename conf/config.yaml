@@ -13,7 +13,7 @@ knowledge: map           # 'map': P(x|y) etc. from the map (SPEC §4); or {P_y_g
 num_threads: 1           # torch intra-op threads; the step is many small ops, where 1 is fastest
 
 train:
-  episodes: 20000        # training episodes (completed, all envs together)
+  episodes: ${learner.train_episodes}  # training episodes (completed, all envs together); each learner's default, 0 for a planner
   num_envs: 256          # envs stepped together; the Q-update takes all of them at once
   log_interval: 500      # episodes between rows of metrics.csv
   checkpoint_interval: 5000  # episodes between checkpoints (one is also written at the start and the end)

@@ -50,9 +50,10 @@ from dbelief.evaluate import evaluate, summarize
 
 log = logging.getLogger("dbelief.train")
 
+#: The loop's own columns of metrics.csv; each learner's ``metrics()`` keys follow them.
 METRIC_FIELDS = [
-    "episodes", "env_steps", "mean_return", "success_rate", "alpha", "epsilon",
-    "table_keys", "table_bytes", "env_steps_per_s", "wall_time_s",
+    "episodes", "env_steps", "mean_return", "success_rate", "updates",
+    "env_steps_per_s", "updates_per_s", "wall_time_s",
 ]
 CHECKPOINT = "checkpoint.pt"
 OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
@@ -74,9 +75,9 @@ class Interrupted(Exception):
 
 
 # ---------------------------------------------------------------------------- config
-def _positive_int(name: str, value) -> int:
-    if not (isinstance(value, int) and value >= 1):
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+def _positive_int(name: str, value, minimum: int = 1) -> int:
+    if not (isinstance(value, int) and value >= minimum):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
 
 
@@ -102,7 +103,8 @@ class Budget:
         t, e = cfg.train, cfg.eval
         eval_episodes = _positive_int("eval.episodes", e.episodes)
         return cls(
-            episodes=_positive_int("train.episodes", t.episodes),
+            # 0: a learner that needs no training (a planner) goes straight to evaluation.
+            episodes=_positive_int("train.episodes", t.episodes, minimum=0),
             num_envs=_positive_int("train.num_envs", t.num_envs),
             log_every=_positive_int("train.log_interval", t.log_interval),
             ckpt_every=_positive_int("train.checkpoint_interval", t.checkpoint_interval),
@@ -205,6 +207,7 @@ class LoopState:
     next_log: int = 0
     next_ckpt: int = 0
     log_steps: int = 0  # env steps at the last metrics row
+    log_updates: int = 0  # learner updates at the last metrics row
     train_time_s: float = 0.0  # training wall time of the sessions before this one
     sessions: int = 1
     window_returns: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
@@ -212,7 +215,8 @@ class LoopState:
     recent: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
 
     _TENSORS = ("ep_return", "window_returns", "window_success", "recent")
-    _NUMBERS = ("episodes", "steps", "next_log", "next_ckpt", "log_steps", "train_time_s", "sessions")
+    _NUMBERS = ("episodes", "steps", "next_log", "next_ckpt", "log_steps", "log_updates",
+                "train_time_s", "sessions")
 
     def to_dict(self) -> dict:
         return {"td": self.td.to_dict(), **{k: getattr(self, k) for k in self._TENSORS + self._NUMBERS}}
@@ -342,8 +346,11 @@ def _training_done(st: LoopState, budget: Budget) -> bool:
 def _metrics_row(st: LoopState, learner, elapsed: float, interval_s: float) -> dict:
     row = summarize(st.window_returns, st.window_success)
     row.update(learner.metrics())
+    dt = max(interval_s, 1e-9)
     row.update(episodes=st.episodes, env_steps=st.steps, wall_time_s=round(elapsed, 3),
-               env_steps_per_s=round((st.steps - st.log_steps) / max(interval_s, 1e-9), 1))
+               updates=learner.updates,
+               env_steps_per_s=round((st.steps - st.log_steps) / dt, 1),
+               updates_per_s=round((learner.updates - st.log_updates) / dt, 1))
     return row
 
 
@@ -374,7 +381,7 @@ def _train_loop(cfg, env, learner, st: LoopState, budget: Budget, out: Path,
                 if on_log is not None:
                     on_log(row, learner)
                 st.window_returns, st.window_success = st.window_returns[:0], st.window_success[:0]
-                last_t, st.log_steps = now, st.steps
+                last_t, st.log_steps, st.log_updates = now, st.steps, learner.updates
                 st.next_log = (st.episodes // budget.log_every + 1) * budget.log_every
             due = took and st.episodes >= st.next_ckpt
             if due:
@@ -393,6 +400,10 @@ def _train_loop(cfg, env, learner, st: LoopState, budget: Budget, out: Path,
         bar.close()
 
 
+def _metric_fields(learner) -> list[str]:
+    return METRIC_FIELDS + [k for k in learner.metrics() if k not in METRIC_FIELDS]
+
+
 def _open_run(cfg: DictConfig, env, learner, budget: Budget, out: Path):
     """The loop state and metrics file of a fresh or a resumed run; nothing is written before
     the checkpoint (if any) has been loaded and checked."""
@@ -400,7 +411,7 @@ def _open_run(cfg: DictConfig, env, learner, budget: Budget, out: Path):
     if ckpt.exists():
         st = _restore(ckpt, cfg, env, learner, budget)
         log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
-        return st, MetricsCSV(out / "metrics.csv", METRIC_FIELDS, resumed_at=st.episodes)
+        return st, MetricsCSV(out / "metrics.csv", _metric_fields(learner), resumed_at=st.episodes)
     present = [name for name in OUTPUTS if (out / name).exists()]
     if present:
         raise ValueError(
@@ -411,7 +422,7 @@ def _open_run(cfg: DictConfig, env, learner, budget: Budget, out: Path):
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     # A checkpoint from the first step on: a run killed before its first interval resumes too.
     save_checkpoint(ckpt, _payload(cfg, learner, env, st))
-    return st, MetricsCSV(out / "metrics.csv", METRIC_FIELDS)
+    return st, MetricsCSV(out / "metrics.csv", _metric_fields(learner))
 
 
 def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None) -> float | None:
@@ -433,8 +444,9 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     budget = Budget.from_cfg(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(_positive_int("num_threads", cfg.num_threads))
-    # Seeded once here for any library code that draws from the global generator (e.g. a
-    # network's initial weights); a resume restores its state from the checkpoint.
+    # Seeded once here for library parts that draw from the global generator (TorchRL's
+    # EGreedyModule, a network's initial weights); a resume restores its state from the
+    # checkpoint. dbelief's own draws use their own generators.
     torch.manual_seed(int(cfg.seed))
     # Everything is built (and validated) before the first step.
     env = make_env(cfg, budget.num_envs)
@@ -467,12 +479,14 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         **result,
         "train_episodes": st.episodes,
         "train_env_steps": st.steps,
+        "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
     }
     write_json(out / "eval.json", record)
     write_json(out / "timing.json", {
         "train_time_s": round(st.train_time_s, 3),
         "train_env_steps_per_s": round(st.steps / max(st.train_time_s, 1e-9), 1),
+        "train_updates_per_s": round(learner.updates / max(st.train_time_s, 1e-9), 1),
         "eval_time_s": round(eval_time, 3),
         "sessions": st.sessions,
     })

@@ -22,7 +22,7 @@ from conftest import TINY, tiny
 ROOT = Path(__file__).resolve().parents[1]
 # Every learner behind dbelief.learners.base.Learner; each must resume exactly.
 LEARNERS = ["tabular"]
-TIMING_FIELDS = {"env_steps_per_s", "wall_time_s"}
+TIMING_FIELDS = {"env_steps_per_s", "updates_per_s", "wall_time_s"}
 
 
 def assert_same(a, b, where="state"):
