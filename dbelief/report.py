@@ -212,7 +212,8 @@ def plot_curves(sound: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for (method, learner), members in sorted(sound.items()):
-        curves = [r.curve for r in members if r.curve]
+        # A planner (train.episodes=0) has no training curve: it has nothing to plot.
+        curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
         if not curves:
             continue
         end = min(c["episodes"][-1] for c in curves)
