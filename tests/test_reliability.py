@@ -20,8 +20,18 @@ from dbelief.train import Interrupted, train
 from conftest import TINY, tiny
 
 ROOT = Path(__file__).resolve().parents[1]
-# Every learner behind dbelief.learners.base.Learner; each must resume exactly.
-LEARNERS = ["tabular"]
+# Every learner behind dbelief.learners.base.Learner; each must resume exactly. The overrides
+# keep each run to a couple of seconds. DQN's fill and wrap both replay buffers (the agent's and
+# the demonstrations') and take gradient steps and hard target updates on both sides of the
+# checkpoints; at the one after 40 episodes demonstrations are still being played and the
+# agent's buffer is empty, at the one after 80 both buffers have wrapped.
+LEARNER_OVERRIDES = {
+    "tabular": ["learner=tabular"],
+    "dqn": ["learner=dqn", "learner.hidden=[16]", "learner.batch_size=32",
+            "learner.buffer_size=300", "learner.learning_starts=64", "learner.demo_episodes=45",
+            "learner.target_update=hard", "learner.hard_update_interval=5", "env.max_steps=40"],
+}
+LEARNERS = list(LEARNER_OVERRIDES)
 TIMING_FIELDS = {"env_steps_per_s", "updates_per_s", "wall_time_s"}
 
 
@@ -72,7 +82,7 @@ def reference(tmp_path_factory):
     def get(learner: str) -> Path:
         if learner not in runs:
             out = tmp_path_factory.mktemp(f"reference_{learner}")
-            assert train(tiny(*REF, f"learner={learner}", tmp_path=out)) is not None
+            assert train(tiny(*REF, *LEARNER_OVERRIDES[learner], tmp_path=out)) is not None
             runs[learner] = out
         return runs[learner]
 
@@ -82,7 +92,8 @@ def reference(tmp_path_factory):
 @pytest.mark.parametrize("learner", LEARNERS)
 def test_resume_in_sessions_is_the_same_run(learner, reference, tmp_path):
     """N + M episodes in one go == N, then resumed to N + M (by rerunning the same command)."""
-    chunked = tiny(*REF, f"learner={learner}", "train.episodes_per_session=40", tmp_path=tmp_path)
+    chunked = tiny(*REF, *LEARNER_OVERRIDES[learner], "train.episodes_per_session=40",
+                   tmp_path=tmp_path)
     assert train(chunked) is None  # stopped after >= 40 episodes, checkpoint written
     stopped = load_checkpoint(tmp_path / "checkpoint.pt")
     assert 40 <= stopped["episodes"] < 100 and not (tmp_path / "eval.json").exists()
@@ -105,12 +116,12 @@ def test_resume_after_crash_is_the_same_run(learner, reference, tmp_path):
             raise Crash("simulated crash")
 
     with pytest.raises(Crash):
-        train(tiny(*REF, f"learner={learner}", tmp_path=tmp_path), on_log=crash_at_50)
+        train(tiny(*REF, *LEARNER_OVERRIDES[learner], tmp_path=tmp_path), on_log=crash_at_50)
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
     assert 40 <= ckpt["episodes"] < 50  # the checkpoint of the 40-episode interval
     assert int(metric_rows(tmp_path / "metrics.csv")[-1]["episodes"]) >= 50
 
-    train(tiny(*REF, f"learner={learner}", f"train.resume={tmp_path}"))
+    train(tiny(*REF, *LEARNER_OVERRIDES[learner], f"train.resume={tmp_path}"))
     assert_runs_identical(reference(learner), tmp_path)
 
 
@@ -263,6 +274,29 @@ def test_checkpoint_that_does_not_fit_the_learner(run_copy):
     with pytest.raises(CheckpointError, match="does not fit"):
         _rerun(run_copy)
     assert snapshot(run_copy) == before
+
+
+def test_dqn_checkpoint_of_another_network_is_refused(reference, env_kwargs, tmp_path):
+    """A DQN checkpoint whose networks have other hidden sizes is refused: by the config check
+    when the config says so, by the learner's load (wrapped by the loop) when only the state
+    does."""
+    from dbelief.learners import DQNLearner
+
+    out = tmp_path / "run"
+    shutil.copytree(reference("dqn"), out)
+    cfg = [*REF, *LEARNER_OVERRIDES["dqn"]]
+    before = snapshot(out)
+    with pytest.raises(CheckpointError, match=r"different config[\s\S]*learner.hidden"):
+        train(tiny(*cfg, "learner.hidden=[8]", tmp_path=out))
+    assert snapshot(out) == before
+    data = load_checkpoint(out / "checkpoint.pt")
+    other = DQNLearner({"x": 13, "y": 13, "l": 4}, hidden=[8], demo_episodes=45, env=env_kwargs)
+    data["learner"] = other.state_dict()
+    save_checkpoint(out / "checkpoint.pt", {k: v for k, v in data.items() if k != "format"})
+    before = snapshot(out)
+    with pytest.raises(CheckpointError, match=r"does not fit this run[\s\S]*Q-network has"):
+        train(tiny(*cfg, tmp_path=out))
+    assert snapshot(out) == before
 
 
 def test_outputs_without_checkpoint_are_not_overwritten(run_copy):

@@ -23,7 +23,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, EGreedyModule, QValueActor
@@ -163,6 +163,7 @@ class DQNLearner(Learner):
         device=None,
     ):
         hidden = list(hidden)
+        self.hidden = hidden
         if not hidden:
             raise ValueError("hidden must list at least one layer width, got []")
         for i, w in enumerate(hidden):
@@ -364,19 +365,88 @@ class DQNLearner(Learner):
         }
 
     def state_dict(self) -> dict:
+        """Everything a resumed run needs to be the same run (issue 7): the networks (online
+        and target, in the loss module), the optimizer, ε, the replay buffers' filled parts
+        and write cursors, the demonstration bookkeeping, the planner's tie-breaking
+        generator and the counters. The replay samplers and ``EGreedyModule`` draw from the
+        global torch generator, which the loop saves with the checkpoint."""
         return {
             "loss_module": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "egreedy": self.egreedy.state_dict(),
+            "target_counter": int(getattr(self.target, "counter", 0)),
+            "buffer": _buffer_state(self.buffer),
+            "demo_buffer": None if self.demo_buffer is None else _buffer_state(self.demo_buffer),
+            "demo_mask": None if self._demo is None else self._demo.cpu().clone(),
+            "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
+            "owed": self._owed,
+            "last_loss": float(self.last_loss),
             "episodes": self.episodes,
             "updates": self.updates,
             "demo_started": self.demo_started,
         }
 
     def load_state_dict(self, state: dict) -> None:
+        # Checks first, so that a checkpoint that does not fit raises before anything changes.
+        if (state["demo_buffer"] is None) != (self.demo_buffer is None):
+            raise ValueError("checkpoint and learner differ in having a demonstration buffer "
+                             f"(checkpoint: {state['demo_buffer'] is not None}, learner: "
+                             f"{self.demo_buffer is not None})")
+        if (state["planner_rng"] is None) != (self.planner is None):
+            raise ValueError("checkpoint and learner differ in having a demonstrator")
+        own, saved = self.loss.state_dict(), state["loss_module"]
+        if own.keys() != saved.keys() or any(
+                tuple(own[k].shape) != tuple(saved[k].shape) for k in own):
+            raise ValueError(f"checkpoint Q-network has parameter shapes {_net_shapes(saved)}, "
+                             f"this learner's (hidden={self.hidden}, outer_input="
+                             f"{self.net.outer}) {_net_shapes(own)}")
         self.loss.load_state_dict(state["loss_module"])
         self.optim.load_state_dict(state["optim"])
         self.egreedy.load_state_dict(state["egreedy"])
+        if hasattr(self.target, "counter"):
+            self.target.counter = int(state["target_counter"])
+        self.buffer = self._loaded_buffer(state["buffer"])
+        if self.demo_buffer is not None:
+            self.demo_buffer = self._loaded_buffer(state["demo_buffer"])
+        mask = state["demo_mask"]
+        self._demo = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
+        if self.planner is not None:
+            self.planner.rng.set_state(state["planner_rng"])
+        self._owed = int(state["owed"])
+        self.last_loss = float(state["last_loss"])
         self.episodes = int(state["episodes"])
         self.updates = int(state["updates"])
         self.demo_started = int(state["demo_started"])
+
+    def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
+        """A new buffer of this learner's capacity holding what :func:`_buffer_state` saved."""
+        capacity = self.buffer._storage.max_size
+        rb = self._replay_buffer(capacity)
+        n, data = int(state["len"]), state["data"]
+        if not 0 <= n <= capacity:
+            raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
+                             f"learner's buffer_size {capacity}")
+        if n:
+            td = TensorDict.from_dict(data, batch_size=[n], device=self.device)
+            missing = {*self.stored_keys, "index"} - set(td.keys(True, True))
+            if missing:
+                raise ValueError(f"checkpoint replay buffer lacks {sorted(map(str, missing))}")
+            rb._storage.set(torch.arange(n, device=self.device), td)
+        rb._writer.load_state_dict(state["writer"])
+        if len(rb) != n or not 0 <= rb._writer._cursor < capacity:
+            raise ValueError(f"checkpoint replay buffer is inconsistent (length {len(rb)} of "
+                             f"{n}, cursor {rb._writer._cursor} of capacity {capacity})")
+        return rb
+
+
+def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:
+    """The online network's parameter shapes in a ``DQNLoss`` state dict."""
+    return [tuple(v.shape) for k, v in loss_state.items() if k.startswith("value_network_params")]
+
+
+def _buffer_state(rb: TensorDictReplayBuffer) -> dict:
+    """A replay buffer as plain tensors: the filled part of its storage (copied, so that the
+    checkpoint does not hold the whole preallocated capacity), its length and write cursor."""
+    n = len(rb)
+    data = rb._storage._storage[:n].to("cpu").clone().to_dict() if n else None
+    return {"len": n, "data": data, "writer": dict(rb._writer.state_dict())}
