@@ -22,6 +22,11 @@ train:
   max_env_steps: null    # end training after this many env steps (all envs together); null: train.episodes alone decides
   progress: true         # tqdm bar over episodes
 
+logger:                  # TorchRL's logger (torchrl.record.loggers), besides metrics.csv
+  backend: csv           # csv | tensorboard | wandb | null
+  project: dbelief       # wandb project
+  mode: online           # wandb mode: online | offline
+
 eval:
   episodes: 1000         # greedy episodes, each counted once
   num_envs: 1000         # one episode per env: the whole evaluation is one batched pass

@@ -61,7 +61,7 @@ OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
 # is written and how the final evaluation is run, never what the training computes.
 RESUMABLE_KEYS = (
     "output_dir", "num_threads", "eval", "train.resume", "train.episodes_per_session",
-    "train.progress", "train.log_interval", "train.checkpoint_interval",
+    "train.progress", "train.log_interval", "train.checkpoint_interval", "logger",
 )
 RECENT = 500  # episodes behind the progress bar's success rate
 
@@ -156,6 +156,47 @@ def resume_command(out: Path) -> str:
 
 
 # ---------------------------------------------------------------------------- outputs
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb")
+
+
+def _logger_backend(cfg: DictConfig) -> str | None:
+    backend = (cfg.get("logger") or {}).get("backend")
+    if backend and backend not in LOGGER_BACKENDS:
+        raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS} or null, got {backend!r}")
+    return backend or None
+
+
+def make_logger(cfg: DictConfig, out: Path):
+    """TorchRL's logger for ``logger.backend`` (``csv``, ``tensorboard``, ``wandb``, or null for
+    none), writing under ``<run dir>/logs``; every metrics row goes to it as ``train/...``
+    scalars and the evaluation as ``eval/...``. ``metrics.csv`` stays the run's own record."""
+    from torchrl.record.loggers import get_logger
+
+    spec = cfg.get("logger") or {}
+    backend = _logger_backend(cfg)
+    if backend is None:
+        return None
+    name = f"{cfg.method.name}_{cfg.learner.name}_seed{cfg.seed}"
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["wandb_kwargs"] = {"project": spec.get("project", "dbelief"), "mode": spec.get("mode", "online")}
+    try:
+        return get_logger(backend, logger_name=str(out / "logs"), experiment_name=name, **kwargs)
+    except ImportError as e:
+        raise ValueError(
+            f"logger.backend={backend} needs its package ({e}); install it with "
+            f"pip install -e '.[{backend}]'"
+        ) from None
+
+
+def log_scalars(logger, prefix: str, row: dict, step: int) -> None:
+    if logger is None:
+        return
+    for k, v in row.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            logger.log_scalar(f"{prefix}/{k}", float(v), step=step)
+
+
 def write_json(path: Path, data: dict) -> None:
     atomic_write(path, lambda f: f.write((json.dumps(data, indent=2) + "\n").encode()))
 
@@ -442,6 +483,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
     """
     budget = Budget.from_cfg(cfg)
+    _logger_backend(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(_positive_int("num_threads", cfg.num_threads))
     # Seeded once here for library parts that draw from the global generator (TorchRL's
@@ -455,11 +497,17 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     learner = make_learner(cfg, env, budget.episodes)
     out = run_dir(cfg)
     st, metrics = _open_run(cfg, env, learner, budget, out)
+    logger = make_logger(cfg, out)
+
+    def on_row(row, learner):
+        log_scalars(logger, "train", row, row["episodes"])
+        if on_log is not None:
+            on_log(row, learner)
     log.info("run dir %s: method=%s learner=%s seed=%s, %d episodes on %d envs",
              out, cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
 
     with StopOnSignal() as stop:
-        finished = _train_loop(cfg, env, learner, st, budget, out, metrics, stop, on_log)
+        finished = _train_loop(cfg, env, learner, st, budget, out, metrics, stop, on_row)
     # A signal that came after the last step still stops the run (before the evaluation).
     if not finished or stop.signum is not None:
         command = resume_command(out)
@@ -483,6 +531,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         **{f"final_{k}": v for k, v in learner.metrics().items()},
     }
     write_json(out / "eval.json", record)
+    log_scalars(logger, "eval", result, st.episodes)
     write_json(out / "timing.json", {
         "train_time_s": round(st.train_time_s, 3),
         "train_env_steps_per_s": round(st.steps / max(st.train_time_s, 1e-9), 1),

@@ -72,3 +72,16 @@ def test_bad_sizes_before_training(tmp_path):
     with pytest.raises(ValueError, match="beta"):
         train(tiny("method.revision.beta=0", tmp_path=tmp_path / "b"))
     assert not (tmp_path / "b" / "metrics.csv").exists()
+
+
+def test_torchrl_csv_logger_gets_train_and_eval_scalars(tmp_path):
+    train(tiny("method=normal", tmp_path=tmp_path))
+    scalars = tmp_path / "logs" / "normal_tabular_seed0" / "scalars"
+    for name in ("train/success_rate", "train/mean_return", "train/env_steps", "eval/success_rate"):
+        assert (scalars / f"{name}.csv").stat().st_size > 0, name
+
+
+def test_logger_backend_is_validated(tmp_path):
+    with pytest.raises(ValueError, match="logger.backend"):
+        train(tiny("logger.backend=mlflowx", tmp_path=tmp_path))
+    assert not (tmp_path / "metrics.csv").exists()
