@@ -89,3 +89,11 @@ def test_joblib_and_submitit_local_sweeps_give_same_report(tmp_path):
     assert [list(r) for r in a] == [list(r) for r in b]
     # same seeds and config: the runs are the same runs whichever launcher ran them
     assert [r["mean_return"] for r in a] == [r["mean_return"] for r in b]
+
+
+@pytest.mark.parametrize("preset, learner", [("paper_table", "tabular"), ("dqn_table", "dqn"), ("optuna_revision", "tabular")])
+def test_experiment_presets_compose(preset, learner):
+    from conftest import make_cfg
+
+    cfg = make_cfg(f"+experiment={preset}")
+    assert cfg.learner.name == learner
