@@ -8,6 +8,7 @@ defaults:
 seed: 0
 device: cpu
 dtype: float32
+compile: false          # torch.compile the belief step (filter + revision); equal to eager up to rounding
 output_dir: null
 
 bench:

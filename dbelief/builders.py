@@ -137,6 +137,7 @@ def make_belief_transform(
         knowledge = Knowledge(knowledge.conditionals(), knowledge.attributes, learnable=True)
     return BeliefTransform(
         ffilter, revision, init=method.get("init", "uniform"), dtype=dtype, knowledge=knowledge,
+        compile=bool(cfg.get("compile", False)),
     )
 
 

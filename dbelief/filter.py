@@ -212,28 +212,65 @@ class FactoredFilter(nn.Module):
         """Inverse of :meth:`stack` (views into ``stacked``)."""
         return {a: stacked[..., k, : f.size] for k, (a, f) in enumerate(self.filters.items())}
 
-    def _update_stacked(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    def _fixed_tables(self, dtype):
+        """``(T, Z, identity)`` in ``dtype`` for fixed transitions, converted once per value of
+        the buffers (they change only through ``set_transitions``, ``load_state_dict`` or
+        ``.to``), where ``identity[c]`` says that condition ``c``'s ``T`` is the identity on
+        every attribute's values (zero on padding): its prediction leaves a belief unchanged.
+        In the map-derived filter only Move changes the position, so the other actions skip
+        the gather and the matmul, exactly."""
+        key = (dtype, self.T_stack.data_ptr(), self.T_stack._version,
+               self.Z_stack.data_ptr(), self.Z_stack._version)
+        cached = getattr(self, "_tables", None)
+        if cached is None or cached[0] != key:
+            n, K, M = len(self.filters), self._n_cond, self.max_size
+            eye = torch.zeros(n, M, M, dtype=self.T_stack.dtype, device=self.T_stack.device)
+            for k, f in enumerate(self.filters.values()):
+                eye[k, range(f.size), range(f.size)] = 1
+            T = self.T_stack.view(n, K, M, M)
+            identity = (T == eye.unsqueeze(1)).flatten(-2).all(-1).all(0)
+            cached = (key, self.T_stack.to(dtype), self.Z_stack.to(dtype), identity, bool(identity.any()))
+            self._tables = cached
+        return cached[1:]
+
+    def _update_stacked(self, prior: torch.Tensor, obs: torch.Tensor, Z=None) -> torch.Tensor:
         n = len(self.filters)
-        lik = self.Z_stack.to(prior.dtype)[torch.arange(n, device=obs.device), obs]
+        Z = self.Z_stack.to(prior.dtype) if Z is None else Z
+        lik = Z[torch.arange(n, device=obs.device), obs]
         return bayes_update(prior, lik)
 
     def step_stacked(self, belief, obs, action, heading, holding) -> torch.Tensor:
         """The filter step of every attribute at once on stacked beliefs.
 
         Args:
-            belief: ``(..., n_attr, M_max)`` (see :meth:`stack`).
+            belief: ``(..., n_attr, M_max)`` (see :meth:`stack`), zero on padded values.
             obs: ``(..., n_attr)`` observed values.
             action, heading, holding: ``(...)``.
         """
         f0 = next(iter(self.filters.values()))
         cond = (action * f0.n_headings + heading) * f0.n_holding + holding.long()
-        T = self.transitions().to(belief.dtype)[cond.unsqueeze(-1) + self.attr_offset]
-        prior = (belief.unsqueeze(-2) @ T).squeeze(-2)
-        return self._update_stacked(prior, obs)
+        if self.learnable_transitions:
+            T = self.transitions().to(belief.dtype)[cond.unsqueeze(-1) + self.attr_offset]
+            prior = (belief.unsqueeze(-2) @ T).squeeze(-2)
+            return self._update_stacked(prior, obs)
+        T_all, Z, identity, any_identity = self._fixed_tables(belief.dtype)
+        if not any_identity:
+            prior = (belief.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + self.attr_offset]).squeeze(-2)
+            return self._update_stacked(prior, obs, Z)
+        # Only the envs whose condition moves the belief get the gather and matmul; the
+        # others' prior is their belief (b @ I = b exactly, padded values being 0).
+        flat = belief.reshape(-1, *belief.shape[-2:])
+        cond = cond.reshape(-1)
+        idx = (~identity[cond]).nonzero().squeeze(-1)
+        T = T_all[cond[idx].unsqueeze(-1) + self.attr_offset]
+        moved = (flat[idx].unsqueeze(-2) @ T).squeeze(-2)
+        prior = flat.index_copy(0, idx, moved).reshape(belief.shape)
+        return self._update_stacked(prior, obs, Z)
 
     def reset_stacked(self, obs: torch.Tensor, init: torch.Tensor) -> torch.Tensor:
         """``b^0 ∝ Z(o^0 | f) b_init(f)`` on stacked beliefs; ``init`` is ``(n_attr, M_max)``."""
-        return self._update_stacked(init.expand(*obs.shape, init.shape[-1]), obs)
+        Z = None if self.learnable_transitions else self._fixed_tables(init.dtype)[1]
+        return self._update_stacked(init.expand(*obs.shape, init.shape[-1]), obs, Z)
 
     def sizes(self) -> dict[str, int]:
         return {a: f.size for a, f in self.filters.items()}

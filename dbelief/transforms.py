@@ -89,6 +89,24 @@ class BeliefTransformBase(Transform):
         return self.write_state(next_tensordict, state)
 
 
+def _fused_step(belief, obs, action, heading, holding, T_all, Z, offset, n_headings, n_holding,
+                bias, kind, beta, r, threshold):
+    """The eager step's math (``FactoredFilter.step_stacked`` then the revision) as one
+    function of tensors, for ``torch.compile``."""
+    from dbelief.filter import bayes_update
+    from dbelief.revision import jeffrey, normalize
+
+    cond = (action * n_headings + heading) * n_holding + holding.long()
+    prior = (belief.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + offset]).squeeze(-2)
+    lik = Z[torch.arange(Z.shape[0], device=obs.device), obs]
+    b = bayes_update(prior, lik)
+    if kind in ("jeffrey", "proposed"):
+        b = jeffrey(b, bias, beta, r, threshold.to(b))
+    if kind in ("normalize", "proposed"):
+        b = normalize(b, bias, beta, r)
+    return b
+
+
 class BeliefTransform(BeliefTransformBase):
     """Runs the factored filter and the method's revision on each observation.
 
@@ -111,6 +129,11 @@ class BeliefTransform(BeliefTransformBase):
         knowledge: a :class:`~dbelief.knowledge.Knowledge`. If it is learnable, the biases are
             recomputed from its current parameters (differentiably) whenever they changed or
             gradients are on; fixed knowledge just gives the buffers once.
+        compile: compute the belief step (filter and revision) with one ``torch.compile``d
+            function. It applies to fixed transitions, fixed knowledge and the built-in hard
+            revisions (``NoRevision``, ``Normalization``, ``JeffreyRevision`` and
+            ``JeffreyNormalization`` with temperature 0, not learnable) with gradients off;
+            anything else runs eagerly. Equal to the eager step up to float rounding.
 
     Examples:
         >>> from omegaconf import OmegaConf
@@ -129,6 +152,7 @@ class BeliefTransform(BeliefTransformBase):
         init: str = "uniform",
         dtype: torch.dtype = torch.float32,
         knowledge: nn.Module | None = None,
+        compile: bool = False,
     ):
         if init not in ("uniform", "bias"):
             raise ValueError(f"init must be 'uniform' or 'bias', got {init!r}")
@@ -161,6 +185,8 @@ class BeliefTransform(BeliefTransformBase):
                 )
             self.register_buffer(f"bias_{a}", b.detach().to(dtype))
         self.register_buffer("bias_stack", filter.stack({a: getattr(self, f"bias_{a}") for a in attrs}))
+        self.compile = bool(compile)
+        self._compiled = None
         self.register_buffer("uniform_stack", filter.stack(
             {a: torch.full((M,), 1.0 / M, dtype=dtype) for a, M in sizes.items()}
         ))
@@ -220,7 +246,39 @@ class BeliefTransform(BeliefTransformBase):
 
     def next_state(self, state, obs, action, heading, holding) -> torch.Tensor:
         """One filter step (Eq. 1) and the revision, on stacked beliefs."""
+        if self.compile:
+            args = self._compiled_args()
+            if args is not None:
+                if self._compiled is None:
+                    self._compiled = torch.compile(_fused_step, dynamic=False)
+                return self._compiled(state, obs, action, heading, holding, *args)
         return self.revise(self.filter.step_stacked(state, obs, action, heading, holding))
+
+    def _compiled_args(self):
+        """The tensors and constants of the compiled step, or ``None`` where it does not apply
+        (the eager step runs then)."""
+        from dbelief.revision import JeffreyNormalization, JeffreyRevision, NoRevision, Normalization
+
+        ff, rev = self.filter, self.revision
+        if (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())) \
+                or ff.learnable_transitions or self.learnable_knowledge:
+            return None
+        kind = {NoRevision: "none", Normalization: "normalize", JeffreyRevision: "jeffrey",
+                JeffreyNormalization: "proposed"}.get(type(rev))
+        if kind is None or getattr(rev, "learnable", False):
+            return None
+        if kind == "none":
+            beta, r, threshold = None, 0.0, None
+        else:
+            if kind != "normalize" and rev.relaxed():
+                return None
+            beta, r = rev.beta, float(rev.r)
+            threshold = rev.threshold if kind != "normalize" else None
+        dtype = self.dtype
+        T_all, Z, _, _ = ff._fixed_tables(dtype)
+        f0 = next(iter(ff.filters.values()))
+        bias = self.current_bias_stack().to(dtype)
+        return (T_all, Z, ff.attr_offset, f0.n_headings, f0.n_holding, bias, kind, beta, r, threshold)
 
     def marginals(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.filter.unstack(state)

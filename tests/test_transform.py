@@ -126,3 +126,20 @@ def test_knowledge_from_config(fetch_map):
     cfg.knowledge = OmegaConf.create(neg)
     with pytest.raises(ValueError, match="negative"):
         make_env(cfg, batch_size=1)
+
+
+def test_compiled_step_equals_eager():
+    """compile=true: the torch.compile'd belief step gives the eager beliefs (to rounding)."""
+    eager = make_env(make_cfg("method=proposed"), 16)
+    compiled = make_env(make_cfg("method=proposed", "compile=true"), 16)
+    td_e, td_c = eager.reset(), compiled.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        a = torch.randint(4, (16,), generator=gen)
+        td_e["action"], td_c["action"] = a, a.clone()
+        s_e, td_e = eager.step_and_maybe_reset(td_e)
+        s_c, td_c = compiled.step_and_maybe_reset(td_c)
+        assert compiled.transform._compiled is not None
+        for k in ("belief_x", "belief_y", "belief_l"):
+            torch.testing.assert_close(s_c["next", k], s_e["next", k], rtol=1e-5, atol=1e-6)
+        td_c = td_e.clone()  # both continue from the same beliefs

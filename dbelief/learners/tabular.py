@@ -212,6 +212,7 @@ class TabularQLearner(Learner):
         self.rng.manual_seed(int(seed))
         self.episodes = 0
         self._cache = None
+        self._next_cache = None
 
     # ------------------------------------------------------------------ schedules
     @property
@@ -239,18 +240,29 @@ class TabularQLearner(Learner):
         return torch.where(seen.unsqueeze(-1), self.q[rows.clamp_min(0)], torch.zeros((), device=self.device))
 
     # ------------------------------------------------------------------ Learner
-    def _digits_of(self, td: TensorDictBase) -> torch.Tensor:
-        # step_and_maybe_reset returns the tensordict that act() saw, with "next" added, so
-        # its key is reused rather than quantized twice.
-        cached = self._cache
-        if cached is not None and cached[0] is td:
-            return cached[1]
-        return self.digits(td)
+    def _rows(self, digits: torch.Tensor) -> torch.Tensor:
+        """Row ids of ``digits`` (-1 where unseen), reusing the next-state rows that the last
+        :meth:`update` looked up: after ``step_and_maybe_reset`` every env that was not reset
+        has exactly that key. Keys are never removed and ids never change, so a found row
+        stays valid; only rows whose key differs (reset envs) or was unseen are looked up."""
+        cached = self._next_cache
+        if cached is None or cached[0] is not self.index or cached[1].shape != digits.shape:
+            return self.index.lookup(digits)
+        _, prev, rows = cached
+        redo = (rows < 0) | (prev != digits).any(-1)
+        if bool(redo.any()):
+            idx = redo.nonzero().squeeze(-1)
+            rows = rows.clone()
+            rows[idx] = self.index.lookup(digits[idx])
+        return rows
 
     def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
         digits = self.digits(td)
-        self._cache = (td, digits)
-        q = self.q_values(self.index.lookup(digits))
+        rows = self._rows(digits)
+        # step_and_maybe_reset returns the tensordict that act() saw, with "next" added, so
+        # update() reuses its key and rows rather than quantizing and looking up twice.
+        self._cache = (td, self.index, digits, rows)
+        q = self.q_values(rows)
         action = greedy(q, self.rng)
         if explore:
             B = action.shape[0]
@@ -259,14 +271,31 @@ class TabularQLearner(Learner):
             action = torch.where(coin, rand, action)
         return action
 
+    def _add_rows(self, transition: TensorDictBase) -> torch.Tensor:
+        """Row ids of the transition's keys, adding the unseen ones (as ``index.add`` would,
+        with the same ids: only keys act() did not find are passed on)."""
+        cached, self._cache = self._cache, None
+        if cached is None or cached[0] is not transition or cached[1] is not self.index:
+            return self.index.add(self.digits(transition))
+        _, _, digits, rows = cached
+        miss = rows < 0
+        if bool(miss.any()):
+            idx = miss.nonzero().squeeze(-1)
+            rows = rows.clone()
+            rows[idx] = self.index.add(digits[idx])
+        return rows
+
     def update(self, transition: TensorDictBase) -> None:
         nxt = transition.get("next")
-        rows = self.index.add(self._digits_of(transition))
-        self._cache = None
+        rows = self._add_rows(transition)
+        self._next_cache = None
         self._grow(len(self.index))
         target = nxt.get("reward").reshape(-1).to(self.q.dtype)
         if self.gamma > 0:
-            q_next = self.q_values(self.index.lookup(self.digits(nxt))).max(-1).values
+            next_digits = self.digits(nxt)
+            next_rows = self.index.lookup(next_digits)
+            self._next_cache = (self.index, next_digits, next_rows)
+            q_next = self.q_values(next_rows).max(-1).values
             alive = ~nxt.get("terminated").reshape(-1)
             target = target + self.gamma * q_next * alive
         flat = rows * self.n_actions + transition.get("action").reshape(-1).long()
@@ -311,6 +340,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
+        self._cache = self._next_cache = None
         q = state["q"].to(self.device)
         self.q = torch.zeros(max(1024, q.shape[0]), self.n_actions, dtype=q.dtype, device=self.device)
         self.q[: q.shape[0]] = q
