@@ -87,12 +87,12 @@ def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
     return statistics.median(rates)
 
 
-def _method_cfg(method: str, device) -> DictConfig:
-    return compose("config", overrides=[f"method={method}", f"device={device}"])
+def _method_cfg(method: str, device, compile: bool = False) -> DictConfig:
+    return compose("config", overrides=[f"method={method}", f"device={device}", f"compile={bool(compile)}"])
 
 
 def bench_make_env(cfg, method, B, device):
-    env = make_env(_method_cfg(method, device), B)
+    env = make_env(_method_cfg(method, device, cfg.get("compile", False)), B)
     td = env.reset()
     gen = torch.Generator(device=env.device).manual_seed(0)
     state = {"td": td}
@@ -173,7 +173,7 @@ def bench_numpy(cfg):
 
 
 def bench_tabular(cfg, B, device):
-    mcfg = _method_cfg("proposed", device)
+    mcfg = _method_cfg("proposed", device, cfg.get("compile", False))
     env = make_env(mcfg, B)
     learner = make_learner(mcfg, env, total_episodes=10**9)
     state = {"td": env.reset()}
