@@ -22,7 +22,7 @@ bench:
   warmup: 5
   repeats: 5
   min_time_s: 0.3
-  num_threads: null      # null: torch's default (all cores)
+  num_threads: 1         # as training; the numpy baseline is single-threaded too. null: all cores
 
 hydra:
   run:
