@@ -19,6 +19,9 @@ bench:
   train_sizes: [64, 1024, 4096]
   quick_sizes: [1, 64]
   quick_train_sizes: [64]
+  dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s)
+  quick_dqn_sizes: [8]
+  dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
   warmup: 5
   repeats: 5
   min_time_s: 0.3

@@ -87,8 +87,9 @@ def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
     return statistics.median(rates)
 
 
-def _method_cfg(method: str, device, compile: bool = False) -> DictConfig:
-    return compose("config", overrides=[f"method={method}", f"device={device}", f"compile={bool(compile)}"])
+def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> DictConfig:
+    return compose("config", overrides=[f"method={method}", f"device={device}",
+                                        f"compile={bool(compile)}", *extra])
 
 
 def bench_make_env(cfg, method, B, device):
@@ -188,6 +189,30 @@ def bench_tabular(cfg, B, device):
     return rate, learner
 
 
+def bench_dqn(cfg, B, device) -> tuple[float, float]:
+    """DQN's training step (act, env step, replay write, gradient updates): env steps/s and
+    gradient updates/s, after the replay buffer holds ``learning_starts`` transitions.
+    Demonstrations are off, so every step is the learner's own."""
+    mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",
+                       "learner.demo_episodes=0", *cfg.bench.get("dqn_overrides", []))
+    env = make_env(mcfg, B)
+    learner = make_learner(mcfg, env, total_episodes=10**9)
+    state = {"td": env.reset()}
+
+    def step():
+        td = state["td"]
+        td.set("action", learner.act(td, explore=True))
+        stepped, state["td"] = env.step_and_maybe_reset(td)
+        learner.update(stepped)
+
+    while learner.updates == 0:  # fill the buffer up to learning_starts
+        step()
+    u0, t0 = learner.updates, time.perf_counter()
+    rate = timed(step, B, cfg, device)
+    elapsed = time.perf_counter() - t0
+    return rate, (learner.updates - u0) / elapsed
+
+
 def run(cfg: DictConfig) -> dict:
     device = resolve_device(cfg.device)
     if cfg.bench.get("num_threads"):
@@ -223,6 +248,10 @@ def run(cfg: DictConfig) -> dict:
         rate, learner = bench_tabular(cfg, B, device)
         add("tabular_train", "proposed", B, rate, table_keys=learner.table_size,
             table_mb=round(learner.table_bytes() / 2**20, 2))
+    for B in list(cfg.bench.quick_dqn_sizes if quick else cfg.bench.dqn_sizes):
+        _reset_peak()
+        rate, updates = bench_dqn(cfg, B, device)
+        add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
     return {"records": records, "numpy_max_abs_diff": worst}
 
 
