@@ -173,8 +173,8 @@ def bench_numpy(cfg):
     return timed(step, 1, cfg)
 
 
-def bench_tabular(cfg, B, device):
-    mcfg = _method_cfg("proposed", device, cfg.get("compile", False))
+def _training_step(mcfg: DictConfig, B: int):
+    """The training loop's step (act, env step, update) on a fresh env and learner."""
     env = make_env(mcfg, B)
     learner = make_learner(mcfg, env, total_episodes=10**9)
     state = {"td": env.reset()}
@@ -185,8 +185,12 @@ def bench_tabular(cfg, B, device):
         stepped, state["td"] = env.step_and_maybe_reset(td)
         learner.update(stepped)
 
-    rate = timed(step, B, cfg, device)
-    return rate, learner
+    return step, learner
+
+
+def bench_tabular(cfg, B, device):
+    step, learner = _training_step(_method_cfg("proposed", device, cfg.get("compile", False)), B)
+    return timed(step, B, cfg, device), learner
 
 
 def bench_dqn(cfg, B, device) -> tuple[float, float]:
@@ -195,22 +199,12 @@ def bench_dqn(cfg, B, device) -> tuple[float, float]:
     Demonstrations are off, so every step is the learner's own."""
     mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",
                        "learner.demo_episodes=0", *cfg.bench.get("dqn_overrides", []))
-    env = make_env(mcfg, B)
-    learner = make_learner(mcfg, env, total_episodes=10**9)
-    state = {"td": env.reset()}
-
-    def step():
-        td = state["td"]
-        td.set("action", learner.act(td, explore=True))
-        stepped, state["td"] = env.step_and_maybe_reset(td)
-        learner.update(stepped)
-
+    step, learner = _training_step(mcfg, B)
     while learner.updates == 0:  # fill the buffer up to learning_starts
         step()
     u0, t0 = learner.updates, time.perf_counter()
     rate = timed(step, B, cfg, device)
-    elapsed = time.perf_counter() - t0
-    return rate, (learner.updates - u0) / elapsed
+    return rate, (learner.updates - u0) / (time.perf_counter() - t0)
 
 
 def run(cfg: DictConfig) -> dict:
