@@ -45,10 +45,20 @@ class Run:
         return self.config.get("seed")
 
     def setting(self) -> tuple:
-        """What must agree across the seeds of one group for their mean to mean something."""
+        """What must agree across the seeds of one group for their mean to mean something.
+        A key set to null counts as absent (configs gain optional keys over versions)."""
         train, ev = self.config.get("train", {}), self.config.get("eval", {})
-        return (train.get("episodes"), ev.get("episodes"), json.dumps(self.config.get("env", {}), sort_keys=True),
-                json.dumps(self.config.get("method", {}), sort_keys=True))
+        return (train.get("episodes"), ev.get("episodes"), _canonical(self.config.get("env", {})),
+                _canonical(self.config.get("method", {})))
+
+
+def _canonical(node) -> str:
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if v is not None}
+        return x
+
+    return json.dumps(strip(node), sort_keys=True)
 
 
 def _read_curve(path: Path) -> dict[str, np.ndarray]:
