@@ -18,8 +18,12 @@ def successor_table(fetch_map: FetchMap) -> dict[str, torch.Tensor]:
 
     Returns ``x, y, d, h`` (the next state, shape ``(H, W, 4, 2, 4)``, int64 / bool for ``h``),
     ``reward`` (float64) and ``terminal`` (bool: a collision that ends the episode, or the goal).
-    Walls get self-loops.
+    Walls get self-loops. Derived once per map (the tables are shared: do not modify them).
     """
+    return fetch_map._cached("successors", lambda: _build_successors(fetch_map))
+
+
+def _build_successors(fetch_map: FetchMap) -> dict[str, torch.Tensor]:
     H, W = fetch_map.shape
     shape = (H, W, 4, 2, 4)
     nx = torch.zeros(shape, dtype=torch.long)
