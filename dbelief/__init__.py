@@ -1,51 +1,59 @@
-"""dbelief: POMDP belief estimation with domain knowledge (Nguyen & Takeuchi), in PyTorch.
+"""dbelief: POMDP belief estimation with domain knowledge, in PyTorch.
 
-The operators are plain ``nn.Module``s on ``(..., M)`` belief tensors; the fetch task is a
-batched TorchRL env, and :class:`BeliefTransform` joins the two.
+Revises a factored belief with domain knowledge through a bias belief, power-mean
+normalization and Jeffrey's rule ("Belief revision with domain knowledge for POMDPs", Nguyen &
+Takeuchi; see ``docs/model.md``). The operators and filters are plain ``nn.Module``s on
+``(..., M)`` belief tensors in :mod:`dbelief.core`, which imports torch alone; the fetch task is
+a batched TorchRL env, and :class:`BeliefTransform` joins the two.
+
+The package is lazy: ``import dbelief`` loads nothing heavy, and each name below imports its
+module on first use, so ``dbelief.JeffreyNormalization`` costs a torch import and no more.
 """
 
-from dbelief.builders import make_env
-from dbelief.envs import FetchEnv, FetchMap
-from dbelief.exact import ExactBeliefTransform, ExactFilter
-from dbelief.filter import BayesFilter, FactoredFilter
-from dbelief.knowledge import Knowledge, bias_belief, knowledge_from_counts
-from dbelief.modules import FilterModule, RevisionModule
-from dbelief.revision import (
-    JeffreyNormalization,
-    JeffreyRevision,
-    NoRevision,
-    Normalization,
-    jeffrey,
-    jeffrey_relaxed,
-    normalize,
-    power_mean,
-)
-from dbelief.transforms import BeliefTransform
+from __future__ import annotations
 
-__all__ = [
-    "BayesFilter",
-    "BeliefTransform",
-    "ExactBeliefTransform",
-    "ExactFilter",
-    "FactoredFilter",
-    "FetchEnv",
-    "FetchMap",
-    "FilterModule",
-    "JeffreyNormalization",
-    "JeffreyRevision",
-    "Knowledge",
-    "NoRevision",
-    "Normalization",
-    "RevisionModule",
-    "bias_belief",
-    "jeffrey",
-    "jeffrey_relaxed",
-    "knowledge_from_counts",
-    "make_env",
-    "normalize",
-    "power_mean",
-]
+import importlib
 
-from dbelief.envs.gym import register as _register_gym
+_EXPORTS = {
+    # torch-only core
+    "Normalization": "dbelief.core.revision",
+    "JeffreyRevision": "dbelief.core.revision",
+    "JeffreyNormalization": "dbelief.core.revision",
+    "NoRevision": "dbelief.core.revision",
+    "jeffrey": "dbelief.core.revision",
+    "jeffrey_relaxed": "dbelief.core.revision",
+    "normalize": "dbelief.core.revision",
+    "power_mean": "dbelief.core.revision",
+    "Knowledge": "dbelief.core.knowledge",
+    "bias_belief": "dbelief.core.knowledge",
+    "knowledge_from_counts": "dbelief.core.knowledge",
+    "BayesFilter": "dbelief.core.factored",
+    "FactoredFilter": "dbelief.core.factored",
+    "ExactFilter": "dbelief.core.exact",
+    "FetchMap": "dbelief.envs.grid",
+    # TorchRL side
+    "FetchEnv": "dbelief.envs.fetch",
+    "BeliefTransform": "dbelief.rl.transforms",
+    "ExactBeliefTransform": "dbelief.rl.exact_transform",
+    "FilterModule": "dbelief.rl.modules",
+    "RevisionModule": "dbelief.rl.modules",
+    "make_env": "dbelief.rl.builders",
+}
+__all__ = sorted(_EXPORTS)
 
-_register_gym()
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'dbelief' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+from dbelief import _gym_registration
+
+_gym_registration.install()

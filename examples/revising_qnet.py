@@ -20,7 +20,7 @@ from torch import nn
 
 from dbelief import FactoredFilter, JeffreyNormalization, Knowledge
 from dbelief.envs import FetchEnv
-from dbelief.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
+from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
 
 
 class RevisingQNet(nn.Module):

@@ -1,12 +1,12 @@
-"""dbelief.belief_eval (issue 3): every method on one held-out recording, its outputs, and
+"""dbelief.cli.belief_eval (issue 3): every method on one held-out recording, its outputs, and
 that a bad params file fails before anything is written."""
 
 import json
 
 import pytest
 
-from dbelief.belief_eval import belief_eval
-from dbelief.params import ParamsError
+from dbelief.cli.belief_eval import belief_eval
+from dbelief.runtime.params import ParamsError
 
 from conftest import make_cfg
 

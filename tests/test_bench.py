@@ -4,7 +4,7 @@ import json
 
 from hydra import compose, initialize_config_dir
 
-from dbelief import bench
+from dbelief.cli import bench
 
 from conftest import CONF
 

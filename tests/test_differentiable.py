@@ -10,10 +10,10 @@ from torch.func import functional_call
 
 from dbelief import FactoredFilter, JeffreyNormalization, JeffreyRevision, Knowledge, Normalization
 from dbelief.envs import FetchMap
-from dbelief.exact import ExactFilter
-from dbelief.knowledge import bias_belief
-from dbelief.modules import FilterModule, RevisionModule
-from dbelief.revision import jeffrey, jeffrey_relaxed
+from dbelief.core.exact import ExactFilter
+from dbelief.core.knowledge import bias_belief
+from dbelief.rl.modules import FilterModule, RevisionModule
+from dbelief.core.revision import jeffrey, jeffrey_relaxed
 
 D = torch.float64
 SMALL = dict(map=["11#22", "11c22", "hhhhh", "hhhhh"], areas="1c2h", hall="h", target=[0, 0], object=[0, 4])
@@ -240,7 +240,7 @@ def test_tensordict_modules():
 
 
 def test_transform_with_learnable_knowledge(fetch_map):
-    from dbelief.builders import make_belief_transform
+    from dbelief.rl.builders import make_belief_transform
 
     from conftest import make_cfg
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dbelief.learners import DQNLearner
-from dbelief.train import METRIC_FIELDS, train
+from dbelief.rl.learners import DQNLearner
+from dbelief.cli.train import METRIC_FIELDS, train
 
 from conftest import tiny
 
@@ -67,7 +67,7 @@ def test_short_dqn_run_through_the_loop(tmp_path):
 
 
 def test_demonstrations_are_played_by_the_planner_and_flagged(env_kwargs):
-    from dbelief.learners import QMDPPlanner
+    from dbelief.rl.learners import QMDPPlanner
 
     learner = DQNLearner(SIZES, hidden=[8], batch_size=4, learning_starts=10**6,
                          demo_episodes=3, env=env_kwargs, epsilon_start=1.0)
@@ -121,7 +121,7 @@ def test_state_dict_round_trip_and_epsilon_annealing():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_cuda_run_puts_env_belief_and_network_on_the_gpu(tmp_path):
-    from dbelief.builders import make_env, make_learner
+    from dbelief.rl.builders import make_env, make_learner
 
     cfg = tiny(*SMALL, "device=cuda", tmp_path=tmp_path)
     env = make_env(cfg, 4)
@@ -134,7 +134,7 @@ def test_cuda_run_puts_env_belief_and_network_on_the_gpu(tmp_path):
 
 
 def test_outer_product_input():
-    from dbelief.learners.dqn import BeliefQNet
+    from dbelief.rl.learners.dqn import BeliefQNet
 
     net = BeliefQNet(SIZES, 4, [8], outer=True)
     assert net.n_in == 13 * 13 + 4 + 4 + 1

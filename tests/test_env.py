@@ -35,7 +35,7 @@ def test_scripted_shortest_path(env_kwargs):
 
 
 def test_shortest_path_planner_agrees(fetch_map):
-    from dbelief.planning import shortest_path_lengths
+    from dbelief.envs.planning import shortest_path_lengths
 
     assert shortest_path_lengths(fetch_map)[6, 6, 0, 0] == 33
 

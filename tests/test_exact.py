@@ -7,10 +7,11 @@ from torchrl.envs.utils import check_env_specs
 
 from dbelief import FactoredFilter, make_env
 from dbelief.envs import FetchMap
-from dbelief.exact import CELL_KEY, ExactFilter
-from dbelief.fit import fetch_map_of, record
-from dbelief.train import train
-from dbelief.trajectories import belief_metrics, belief_rollout
+from dbelief.core.exact import ExactFilter
+from dbelief.rl.exact_transform import CELL_KEY
+from dbelief.cli.fit import fetch_map_of, record
+from dbelief.cli.train import train
+from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
 from conftest import make_cfg, tiny
 

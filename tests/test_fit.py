@@ -1,4 +1,4 @@
-"""dbelief.fit (issue 3): a tiny fit end to end, loading its params into methods, the
+"""dbelief.cli.fit (issue 3): a tiny fit end to end, loading its params into methods, the
 behaviour policies, knowledge from co-occurrence counts, and the bad-input errors."""
 
 import json
@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from dbelief import Knowledge, make_env
-from dbelief.fit import compare_knowledge, fetch_map_of, fit, record
-from dbelief.knowledge import knowledge_from_counts, row_total_variation
-from dbelief.params import ParamsError
-from dbelief.train import train
+from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
+from dbelief.runtime.params import ParamsError
+from dbelief.cli.train import train
 
 from conftest import make_cfg, tiny
 
@@ -63,7 +63,7 @@ def test_fit_resumes_from_params_and_any_method(fitted, tmp_path):
     env = make_env(make_cfg("method=bias_combine", f"method.params={tmp_path / 'a' / 'params.pt'}"), 2)
     assert abs(env.transform.revision.beta.item() - r["fitted"]["beta"]) < 1e-6
     # a params file fitted for another revision is refused
-    with pytest.raises(ParamsError, match="fitted for dbelief.revision.JeffreyNormalization"):
+    with pytest.raises(ParamsError, match="fitted for dbelief.core.revision.JeffreyNormalization"):
         make_env(make_cfg("method=bias_combine", f"method.params={out / 'params.pt'}"), 2)
 
 

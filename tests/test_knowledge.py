@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dbelief import Knowledge, bias_belief
-from dbelief.knowledge import check_conditional
+from dbelief.core.knowledge import check_conditional
 
 
 def test_single_pair_hand_computed():

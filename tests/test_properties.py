@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
-from dbelief.builders import make_belief_transform
-from dbelief.revision import (
+from dbelief.rl.builders import make_belief_transform
+from dbelief.core.revision import (
     JeffreyNormalization,
     JeffreyRevision,
     NoRevision,
@@ -101,7 +101,7 @@ OPERATORS = {
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=R, threshold=THRESHOLD)
 def test_every_operator_returns_a_distribution(pair, beta, r, threshold):
-    """Each operator of dbelief.revision on the same drawn example (500 examples each)."""
+    """Each operator of dbelief.core.revision on the same drawn example (500 examples each)."""
     b, bias = pair
     for name, make in OPERATORS.items():
         out = make(beta, r, threshold)(b, bias)

@@ -8,9 +8,9 @@ import torch
 from tensordict import TensorDict
 
 from dbelief.envs import FetchEnv
-from dbelief.learners import QMDPPlanner
-from dbelief.planning import shortest_path_lengths, value_iteration
-from dbelief.train import train
+from dbelief.rl.learners import QMDPPlanner
+from dbelief.envs.planning import shortest_path_lengths, value_iteration
+from dbelief.cli.train import train
 
 from conftest import tiny
 

@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from dbelief.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
-from dbelief.train import Interrupted, train
+from dbelief.runtime.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from dbelief.cli.train import Interrupted, train
 
 from conftest import TINY, tiny
 
 ROOT = Path(__file__).resolve().parents[1]
-# Every learner behind dbelief.learners.base.Learner; each must resume exactly. The overrides
+# Every learner behind dbelief.rl.learners.base.Learner; each must resume exactly. The overrides
 # keep each run to a couple of seconds. DQN's fill and wrap both replay buffers (the agent's and
 # the demonstrations') and take gradient steps and hard target updates on both sides of the
 # checkpoints; at the one after 40 episodes demonstrations are still being played and the
@@ -154,7 +154,7 @@ def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
 
 # ---------------------------------------------------------------------------- signals
 def _start(out: Path, overrides):
-    cmd = [sys.executable, "-m", "dbelief.train", *overrides, f"output_dir={out}",
+    cmd = [sys.executable, "-m", "dbelief.cli.train", *overrides, f"output_dir={out}",
            f"hydra.run.dir={out / 'hydra'}"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -280,7 +280,7 @@ def test_dqn_checkpoint_of_another_network_is_refused(reference, env_kwargs, tmp
     """A DQN checkpoint whose networks have other hidden sizes is refused: by the config check
     when the config says so, by the learner's load (wrapped by the loop) when only the state
     does."""
-    from dbelief.learners import DQNLearner
+    from dbelief.rl.learners import DQNLearner
 
     out = tmp_path / "run"
     shutil.copytree(reference("dqn"), out)
@@ -334,7 +334,7 @@ def test_bad_budget_is_rejected_before_any_output(key, tmp_path):
 
 
 def test_soak_command_runs(tmp_path):
-    from dbelief.soak import soak
+    from dbelief.cli.soak import soak
 
     summary = soak(["train.num_envs=8", "train.max_env_steps=1500", "train.log_interval=10",
                     *TINY[-2:], f"output_dir={tmp_path}"])

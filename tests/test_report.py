@@ -1,4 +1,4 @@
-"""dbelief.report and the sweep launchers (issue: experiments at scale)."""
+"""dbelief.cli.report and the sweep launchers (issue: experiments at scale)."""
 
 import json
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dbelief.report import collect_runs, write_report
+from dbelief.cli.report import collect_runs, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -70,7 +70,7 @@ def test_half_written_and_mixed_runs_are_named(tmp_path):
 def sweep(tmp_path: Path, launcher: str) -> Path:
     out = tmp_path / launcher
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "dbelief.train", "-m", "method=normal,proposed", "seed=0",
+    cmd = [sys.executable, "-m", "dbelief.cli.train", "-m", "method=normal,proposed", "seed=0",
            f"hydra/launcher={launcher}", f"hydra.sweep.dir={out}", *TINY]
     subprocess.run(cmd, cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
     return out

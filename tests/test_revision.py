@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dbelief import JeffreyNormalization, JeffreyRevision, NoRevision, Normalization
-from dbelief.revision import power_mean
+from dbelief.core.revision import power_mean
 
 t = torch.tensor
 

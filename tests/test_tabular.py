@@ -4,8 +4,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dbelief.learners.base import EpsilonSchedule, greedy
-from dbelief.learners.tabular import BeliefKeyIndex, SortedVocab, TabularQLearner
+from dbelief.rl.learners.base import EpsilonSchedule, greedy
+from dbelief.rl.learners.tabular import BeliefKeyIndex, SortedVocab, TabularQLearner
 
 SIZES = {"x": 3, "y": 2, "l": 2}
 

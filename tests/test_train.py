@@ -6,8 +6,8 @@ import json
 import pytest
 import torch
 
-from dbelief.evaluate import evaluate
-from dbelief.train import METRIC_FIELDS, train
+from dbelief.rl.evaluate import evaluate
+from dbelief.cli.train import METRIC_FIELDS, train
 
 from conftest import make_cfg, tiny
 

@@ -5,7 +5,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from dbelief import make_env
-from dbelief.transforms import belief_key
+from dbelief.rl.transforms import belief_key
 
 from conftest import make_cfg
 

@@ -1,6 +1,6 @@
 # @package _global_
 # Optuna search over the revision's beta, r and threshold; the objective is the success rate
-# that dbelief.train returns. In-memory storage (the plugin's RDB storage breaks with SQLAlchemy 2).
+# that dbelief.cli.train returns. In-memory storage (the plugin's RDB storage breaks with SQLAlchemy 2).
 #   python -m dbelief.train -m +experiment=optuna_revision
 defaults:
   - override /hydra/sweeper: optuna

@@ -1,5 +1,5 @@
 # DQN on the continuous belief from TorchRL's parts (issue 4); see dbelief/learners/dqn.py.
-_target_: dbelief.learners.DQNLearner
+_target_: dbelief.rl.learners.DQNLearner
 name: dqn
 train_episodes: 6000     # default of train.episodes for this learner
 hidden: [128, 128]       # MLP hidden widths

@@ -1,5 +1,5 @@
 # Tabular Q-learning on quantized beliefs (SPEC §7).
-_target_: dbelief.learners.TabularQLearner
+_target_: dbelief.rl.learners.TabularQLearner
 name: tabular
 train_episodes: 20000    # default of train.episodes for this learner
 alpha: 0.1               # learning rate

@@ -3,6 +3,6 @@ name: bias_combine
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
-  _target_: dbelief.revision.Normalization
+  _target_: dbelief.core.revision.Normalization
   beta: 0.5
   r: 1.0

@@ -3,4 +3,4 @@ name: bias_init
 init: bias
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
-  _target_: dbelief.revision.NoRevision
+  _target_: dbelief.core.revision.NoRevision

@@ -3,4 +3,4 @@
 name: exact
 init: uniform            # uniform over free cells (the knowledge the other methods get) | start
 transform:
-  _target_: dbelief.exact.ExactBeliefTransform.from_map
+  _target_: dbelief.rl.exact_transform.ExactBeliefTransform.from_map

@@ -3,7 +3,7 @@ name: jeffrey
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
-  _target_: dbelief.revision.JeffreyRevision
+  _target_: dbelief.core.revision.JeffreyRevision
   beta: 0.5
   r: 1.0
   threshold: 0.1

@@ -4,9 +4,9 @@
 # `method=learned method.params=PATH`; any other method takes `method.params=PATH` too.
 name: learned
 init: uniform
-params: null             # path to a params.pt written by dbelief.fit (required outside fit)
+params: null             # path to a params.pt written by dbelief.cli.fit (required outside fit)
 revision:
-  _target_: dbelief.revision.JeffreyNormalization
+  _target_: dbelief.core.revision.JeffreyNormalization
   beta: 0.5
   r: 1.0
   threshold: 0.1

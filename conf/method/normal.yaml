@@ -3,4 +3,4 @@ name: normal
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
-  _target_: dbelief.revision.NoRevision
+  _target_: dbelief.core.revision.NoRevision

@@ -3,7 +3,7 @@ name: proposed
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)
 revision:
-  _target_: dbelief.revision.JeffreyNormalization
+  _target_: dbelief.core.revision.JeffreyNormalization
   beta: 0.5
   r: 1.0
   threshold: 0.1

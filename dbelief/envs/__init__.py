@@ -1,6 +1,26 @@
-"""Environments: the fetch map (SPEC §1-4) and the batched fetch env."""
+"""Environments: the fetch map and its MDP (SPEC §1-4), the batched TorchRL fetch env, the
+gymnasium wrapper and planning on the map. Lazy, so that ``dbelief.envs.grid`` costs torch
+alone."""
 
-from dbelief.envs.fetch import FetchEnv
-from dbelief.envs.grid import ACTIONS, ATTRIBUTES, HEADINGS, FetchMap
+from __future__ import annotations
 
-__all__ = ["FetchEnv", "FetchMap", "ACTIONS", "ATTRIBUTES", "HEADINGS"]
+import importlib
+
+_EXPORTS = {
+    "FetchEnv": "dbelief.envs.fetch",
+    "FetchMap": "dbelief.envs.grid",
+    "ACTIONS": "dbelief.envs.grid",
+    "ATTRIBUTES": "dbelief.envs.grid",
+    "HEADINGS": "dbelief.envs.grid",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'dbelief.envs' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

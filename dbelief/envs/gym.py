@@ -13,11 +13,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from dbelief import _gym_registration
 from dbelief.envs.fetch import FetchEnv
 
 __all__ = ["FetchGymEnv", "default_env_config", "ENV_ID"]
 
-ENV_ID = "dbelief/Fetch-v0"
+ENV_ID = _gym_registration.ENV_ID
 _CONF = Path(__file__).resolve().parents[2] / "conf" / "env" / "fetch.yaml"
 
 
@@ -90,5 +91,5 @@ class FetchGymEnv(gym.Env):
 
 
 def register() -> None:
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="dbelief.envs.gym:FetchGymEnv")
+    """Register ``dbelief/Fetch-v0`` (``import dbelief`` already does, cheaply)."""
+    _gym_registration.register(gym)

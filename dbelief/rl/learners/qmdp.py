@@ -3,7 +3,7 @@
 QMDP (Littman, Cassandra & Kaelbling 1995) assumes that all uncertainty disappears after one
 step, so it values an action under a belief as the belief-average of the MDP's Q-values. It
 needs no training: it shows what each method's beliefs (SPEC §6) are worth to a policy that
-knows the map, and it is the demonstrator of the DQN learner (``dbelief.learners.dqn``).
+knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learners.dqn``).
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import torch
 from tensordict import TensorDictBase
 
 from dbelief.envs.grid import FetchMap
-from dbelief.learners.base import Learner, greedy
-from dbelief.planning import value_iteration
-from dbelief.transforms import belief_key
+from dbelief.rl.learners.base import Learner, greedy
+from dbelief.envs.planning import value_iteration
+from dbelief.rl.transforms import belief_key
 
 __all__ = ["QMDPPlanner", "fetch_map_from_config"]
 
@@ -34,7 +34,7 @@ def fetch_map_from_config(env: Mapping) -> FetchMap:
 class QMDPPlanner(Learner):
     """Each step, the action maximizing ``Σ_cell b(cell) · Q(cell, d, h, a)``.
 
-    ``Q`` is :func:`~dbelief.planning.value_iteration` on the map of ``env`` (undiscounted,
+    ``Q`` is :func:`~dbelief.envs.planning.value_iteration` on the map of ``env`` (undiscounted,
     horizon ``env.max_steps``, with its ``move_success`` and ``collision_ends_episode``);
     ``b(cell) = b_x(x) · b_y(y)`` renormalized over the free cells (uniform over them where
     the product puts no mass on any); ``d`` and ``h`` are observed exactly (SPEC §2). The

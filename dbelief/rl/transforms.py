@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs import Transform
 
-from dbelief.filter import FactoredFilter
+from dbelief.core.factored import FactoredFilter
 
 __all__ = ["BeliefTransform", "BeliefTransformBase", "belief_key", "OBS_KEYS"]
 
@@ -31,7 +31,7 @@ class BeliefTransformBase(Transform):
     (one filter step and the revision), :meth:`read_state` / :meth:`write_state` (where the
     state lives in the tensordict), :meth:`marginals` (the ``belief_x``, ``belief_y``,
     ``belief_l`` that policies see) and :meth:`transform_observation_spec`. The same methods
-    serve offline filtering of recorded trajectories (``dbelief.trajectories``), so a belief
+    serve offline filtering of recorded trajectories (``dbelief.rl.trajectories``), so a belief
     computed there is the one the transform would give in RL.
     """
 
@@ -93,8 +93,8 @@ def _fused_step(belief, obs, action, heading, holding, T_all, Z, offset, n_headi
                 bias, kind, beta, r, threshold):
     """The eager step's math (``FactoredFilter.step_stacked`` then the revision) as one
     function of tensors, for ``torch.compile``."""
-    from dbelief.filter import bayes_update
-    from dbelief.revision import jeffrey, normalize
+    from dbelief.core.factored import bayes_update
+    from dbelief.core.revision import jeffrey, normalize
 
     cond = (action * n_headings + heading) * n_holding + holding.long()
     prior = (belief.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + offset]).squeeze(-2)
@@ -119,14 +119,14 @@ class BeliefTransform(BeliefTransformBase):
     beliefs. The state is the zero-padded stack ``(..., n_attr, M_max)``.
 
     Args:
-        filter: the :class:`~dbelief.filter.FactoredFilter`.
+        filter: the :class:`~dbelief.core.factored.FactoredFilter`.
         revision: a module called as ``revision(belief, bias)`` (e.g.
-            :class:`~dbelief.revision.JeffreyNormalization`).
+            :class:`~dbelief.core.revision.JeffreyNormalization`).
         biases: the bias belief ``b*`` of each attribute (Eq. 6), ``(M,)`` each; fixed buffers.
             Leave it out when ``knowledge`` is given.
         init: ``"uniform"`` or ``"bias"`` (the initial belief, SPEC §6).
         dtype: dtype of the beliefs in the tensordict.
-        knowledge: a :class:`~dbelief.knowledge.Knowledge`. If it is learnable, the biases are
+        knowledge: a :class:`~dbelief.core.knowledge.Knowledge`. If it is learnable, the biases are
             recomputed from its current parameters (differentiably) whenever they changed or
             gradients are on; fixed knowledge just gives the buffers once.
         compile: compute the belief step (filter and revision) with one ``torch.compile``d
@@ -257,7 +257,7 @@ class BeliefTransform(BeliefTransformBase):
     def _compiled_args(self):
         """The tensors and constants of the compiled step, or ``None`` where it does not apply
         (the eager step runs then)."""
-        from dbelief.revision import JeffreyNormalization, JeffreyRevision, NoRevision, Normalization
+        from dbelief.core.revision import JeffreyNormalization, JeffreyRevision, NoRevision, Normalization
 
         ff, rev = self.filter, self.revision
         if (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())) \

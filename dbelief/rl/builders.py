@@ -10,10 +10,10 @@ from torchrl.envs import TransformedEnv
 
 from dbelief.envs.fetch import FetchEnv
 from dbelief.envs.grid import FetchMap
-from dbelief.filter import FactoredFilter
-from dbelief.knowledge import Knowledge
-from dbelief.params import ParamsError, apply_revision_params, load_params
-from dbelief.transforms import BeliefTransform
+from dbelief.core.factored import FactoredFilter
+from dbelief.core.knowledge import Knowledge
+from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
+from dbelief.rl.transforms import BeliefTransform
 
 __all__ = ["make_env", "make_belief_transform", "make_learner", "resolve_device"]
 

@@ -5,7 +5,7 @@ plain tensors.
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from dbelief.revision import Normalization
+    >>> from dbelief.core.revision import Normalization
     >>> m = RevisionModule(Normalization(0.5, 1.0), in_keys=["belief_x", "bias_x"], out_keys=["belief_x"])
     >>> td = TensorDict({"belief_x": torch.tensor([[1.0, 0.0]]), "bias_x": torch.tensor([[0.5, 0.5]])}, [1])
     >>> m(td)["belief_x"]
@@ -26,7 +26,7 @@ class RevisionModule(TensorDictModule):
     """A revision (``revision(belief, bias)``, SPEC §5) reading and writing tensordict keys.
 
     Args:
-        revision: e.g. :class:`~dbelief.revision.JeffreyNormalization`.
+        revision: e.g. :class:`~dbelief.core.revision.JeffreyNormalization`.
         in_keys: the belief's key and the bias's key, in that order.
         out_keys: where the revised belief goes (may be the belief's key).
     """
@@ -39,8 +39,8 @@ class RevisionModule(TensorDictModule):
 
 
 class FilterModule(TensorDictModule):
-    """One filter step (paper Eq. 1, SPEC §3) of a :class:`~dbelief.filter.BayesFilter` (or
-    :class:`~dbelief.exact.ExactFilter`) reading and writing tensordict keys.
+    """One filter step (paper Eq. 1, SPEC §3) of a :class:`~dbelief.core.factored.BayesFilter` (or
+    :class:`~dbelief.core.exact.ExactFilter`) reading and writing tensordict keys.
 
     Args:
         filter: called as ``filter(belief, obs, action, heading, holding)``.

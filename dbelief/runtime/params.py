@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from dbelief.checkpoint import atomic_write
+from dbelief.runtime.checkpoint import atomic_write
 from dbelief.envs.grid import ATTRIBUTES
 
 __all__ = ["FORMAT", "ParamsError", "save_params", "load_params", "apply_revision_params", "target_of"]
@@ -27,7 +27,7 @@ class ParamsError(ValueError):
 
 
 def target_of(module: nn.Module) -> str:
-    """The ``_target_`` path of a module's class, e.g. ``dbelief.revision.Normalization``."""
+    """The ``_target_`` path of a module's class, e.g. ``dbelief.core.revision.Normalization``."""
     return f"{type(module).__module__}.{type(module).__qualname__}"
 
 

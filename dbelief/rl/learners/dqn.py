@@ -10,7 +10,7 @@ a TD(0) target, ``SoftUpdate`` or ``HardUpdate`` of the target network, a
 Exploration (issue 4): the reward is sparse and a collision ends the episode, so ε-greedy alone
 rarely reaches the object. Two remedies are config: ``env.start=any`` for training (the loop
 always evaluates from the hall), and ``demo_episodes``: the first training episodes are played
-by the QMDP planner (:class:`~dbelief.learners.qmdp.QMDPPlanner`) on the same beliefs, so the
+by the QMDP planner (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`) on the same beliefs, so the
 replay buffer starts with successful trajectories. As in DQfD (Hester et al. 2018) the
 demonstrations are kept for the whole run in a buffer of their own, a share of every batch
 (at least ``demo_ratio``) comes from it, and a large-margin loss (their Eq. 2) on those
@@ -29,9 +29,9 @@ from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
 
-from dbelief.learners.base import Learner
-from dbelief.learners.qmdp import QMDPPlanner
-from dbelief.transforms import belief_key
+from dbelief.rl.learners.base import Learner
+from dbelief.rl.learners.qmdp import QMDPPlanner
+from dbelief.rl.transforms import belief_key
 
 __all__ = ["BeliefQNet", "DQNLearner"]
 
@@ -95,7 +95,7 @@ class DQNLearner(Learner):
 
     Args:
         sizes, n_actions, total_episodes, seed, device: given by
-            :func:`~dbelief.builders.make_learner`.
+            :func:`~dbelief.rl.builders.make_learner`.
         hidden: hidden-layer widths of the Q-network.
         outer_input: feed ``b_x ⊗ b_y`` instead of ``b_x, b_y`` (:class:`BeliefQNet`).
         lr: Adam learning rate.
@@ -115,7 +115,7 @@ class DQNLearner(Learner):
         demo_episodes: the first this many training episodes are played by the QMDP planner
             (needs ``env``); 0 turns demonstrations off.
         demo_rule: the planner's rule, ``"qmdp"`` or ``"mls"``
-            (:class:`~dbelief.learners.qmdp.QMDPPlanner`).
+            (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`).
         demo_ratio: the least share of each batch drawn from the demonstrations (DQfD keeps
             them, instead of letting the agent's own transitions overwrite them).
         demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,

@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from torchrl.envs import EnvBase
 
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
-from dbelief.planning import shortest_path_actions
+from dbelief.envs.planning import shortest_path_actions
 
 __all__ = [
     "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
@@ -38,7 +38,7 @@ def _shortest_path_table(fetch_map: FetchMap) -> torch.Tensor:
 
 class ShortestPathPolicy:
     """The first action of a shortest path to success from the *true* ``(x, y, d, h)``
-    (:func:`~dbelief.planning.shortest_path_actions`). Needs ``return_state=True``."""
+    (:func:`~dbelief.envs.planning.shortest_path_actions`). Needs ``return_state=True``."""
 
     def __init__(self, fetch_map: FetchMap, device=None):
         self.table = _shortest_path_table(fetch_map).to(device)

@@ -8,8 +8,8 @@ import math
 import torch
 from tensordict import TensorDictBase
 
-from dbelief.learners.base import EpsilonSchedule, Learner, greedy
-from dbelief.transforms import belief_key
+from dbelief.rl.learners.base import EpsilonSchedule, Learner, greedy
+from dbelief.rl.transforms import belief_key
 
 __all__ = ["SortedVocab", "BeliefKeyIndex", "TabularQLearner"]
 
@@ -153,7 +153,7 @@ class TabularQLearner(Learner):
     The key is each belief probability of ``x, y, l`` quantized as ``floor(levels · b + 0.5)``,
     with the heading and the holding flag. Unseen keys have Q = 0. The table grows as keys
     appear. α decays by ``alpha_decay`` every ``alpha_decay_every`` training episodes; ε is
-    linear (:class:`~dbelief.learners.base.EpsilonSchedule`). A truncated episode bootstraps
+    linear (:class:`~dbelief.rl.learners.base.EpsilonSchedule`). A truncated episode bootstraps
     from its last observation, a terminated one does not.
 
     Batched update: where several envs update the same ``(key, action)`` in one step, the

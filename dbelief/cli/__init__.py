@@ -1,0 +1,1 @@
+"""The commands: ``python -m dbelief.<name>`` runs ``dbelief.cli.<name>.main``."""

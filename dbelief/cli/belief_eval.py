@@ -1,0 +1,168 @@
+"""Belief quality of every method on the same held-out trajectories:
+``python -m dbelief.belief_eval``.
+
+One recording of the behaviour policy of ``fit.behaviour`` (seeded by ``seed +
+belief_eval.seed_offset``, disjoint from the fit's) is filtered offline by every method in
+``belief_eval.methods`` (SPEC §6, the fitted ``learned`` one and the ``exact`` joint filter), so
+all see the same seeds, actions and observations. For each: the mean NLL of the true ``x, y, l``
+(nats per step, summed over the three attributes), the Brier score, top-1 accuracy and the
+expected calibration error (:func:`~dbelief.rl.trajectories.belief_metrics`). Writes into the run
+dir: ``belief_eval.json`` (``{method: {nll, brier, accuracy, ece}}``), ``belief_eval.md`` (the
+table), ``belief_eval_details.json`` (per attribute, reliability bins), ``reliability.png``,
+``knowledge.json`` (co-occurrence knowledge of the held-out states vs the map's) and, unless
+``belief_eval.params`` is given, the ``fit/`` run of the learned method.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from dbelief.rl.builders import make_belief_transform
+from dbelief.runtime.checkpoint import atomic_write
+from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.rl.trajectories import belief_metrics, belief_rollout
+
+log = logging.getLogger("dbelief.cli.belief_eval")
+
+__all__ = ["belief_eval", "method_config", "markdown_table"]
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
+METRICS = ("nll", "brier", "accuracy", "ece")
+
+
+def method_config(name: str) -> DictConfig:
+    """The config of ``conf/method/<name>.yaml``."""
+    path = CONF / "method" / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in (CONF / "method").glob("*.yaml"))
+        raise ValueError(f"belief_eval.methods: unknown method {name!r} (known: {known})")
+    return OmegaConf.load(path)
+
+
+def markdown_table(results: dict, header: str = "") -> str:
+    lines = [header, ""] if header else []
+    lines += [
+        "| method | NLL (nats/step) | NLL x | NLL y | NLL l | Brier | top-1 accuracy | ECE |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, r in results.items():
+        pa = r["per_attribute"]
+        lines.append(
+            f"| {name} | {r['nll']:.4f} | {pa['x']['nll']:.4f} | {pa['y']['nll']:.4f} | "
+            f"{pa['l']['nll']:.4f} | {r['brier']:.4f} | {r['accuracy']:.4f} | {r['ece']:.4f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def reliability_plot(path: Path, results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    for name, r in results.items():
+        bins = [b for b in r["reliability"] if b["count"] > 0]
+        ax.plot([b["confidence"] for b in bins], [b["accuracy"] for b in bins], marker="o", ms=3,
+                label=f"{name} (ECE {r['ece']:.3f})")
+    ax.set_xlabel("top-1 confidence")
+    ax.set_ylabel("accuracy")
+    ax.set_title("Reliability of the beliefs of x, y, l (held-out)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _write_json(path: Path, data) -> None:
+    atomic_write(path, lambda fh: fh.write((json.dumps(data, indent=2) + "\n").encode()))
+
+
+def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
+    """Evaluate every method's belief on one held-out recording; returns ``belief_eval.json``'s
+    content. Every method config (and the params file) is checked before anything is run."""
+    from dbelief.cli.train import run_dir
+
+    if cfg.get("num_threads"):
+        torch.set_num_threads(int(cfg.num_threads))
+    be = cfg.belief_eval
+    names = list(be.methods)
+    if not names:
+        raise ValueError("belief_eval.methods is empty")
+    for key in ("num_envs", "steps", "bins"):
+        if not (isinstance(be[key], int) and be[key] >= 1):
+            raise ValueError(f"belief_eval.{key} must be an integer >= 1, got {be[key]!r}")
+    fetch_map = fetch_map_of(cfg)
+    configs = {}
+    for name in names:
+        mcfg = cfg.copy()
+        OmegaConf.set_struct(mcfg, False)
+        mcfg.method = method_config(name)
+        if name == "learned":
+            mcfg.method.params = be.params
+        configs[name] = mcfg
+    params_needed = "learned" in names and not be.get("params")
+    if not params_needed:
+        # Built now so that a bad params file fails before the recording and any output.
+        transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
+    out = Path(out) if out is not None else run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    if params_needed:
+        log.info("fitting the learned method first (belief_eval.params is null)")
+        fit_result = fit(cfg, out=out / "fit")
+        configs["learned"].method.params = str(out / "fit" / "params.pt")
+        transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
+    seed = int(cfg.seed) + int(be.seed_offset)
+    data = record(cfg, int(be.num_envs), int(be.steps), seed, cfg.fit.start)
+    floor = float(cfg.fit.prob_floor)
+    results, timings = {}, {}
+    for name, transform in transforms.items():
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            marg, _ = belief_rollout(transform, data)
+        results[name] = belief_metrics(marg, data["state"], floor=floor, bins=int(be.bins))
+        timings[name] = round(time.perf_counter() - t0, 3)
+        log.info("%-13s NLL %.4f  Brier %.4f  accuracy %.4f  ECE %.4f", name, results[name]["nll"],
+                 results[name]["brier"], results[name]["accuracy"], results[name]["ece"])
+    wall = time.perf_counter() - t_start
+    summary = {n: {k: r[k] for k in METRICS} for n, r in results.items()}
+    beh = cfg.fit.behaviour
+    header = (
+        f"Belief quality on {int(be.num_envs)} held-out streams x {int(be.steps)} steps "
+        f"({int(be.num_envs) * int(be.steps)} scored steps; seed {seed}; behaviour "
+        f"{beh.policy} with epsilon {beh.epsilon}; start {cfg.fit.start}). NLL: mean over steps of "
+        f"-sum over x, y, l of log b(true value), probabilities floored at {floor:g}; Brier and "
+        f"accuracy averaged over x, y, l; ECE of the top-1 confidence in {int(be.bins)} bins."
+    )
+    _write_json(out / "belief_eval.json", summary)
+    _write_json(out / "belief_eval_details.json", {
+        "results": results, "seconds_per_method": timings, "wall_time_s": round(wall, 3),
+        "learned_params": configs["learned"].method.params if "learned" in configs else None,
+        "fit": None if not params_needed else {k: v for k, v in fit_result.items() if k != "history"},
+    })
+    atomic_write(out / "belief_eval.md", lambda fh: fh.write(markdown_table(results, header).encode()))
+    reliability_plot(out / "reliability.png", results)
+    _write_json(out / "knowledge.json", compare_knowledge(data["state"], fetch_map, int(cfg.fit.min_row_samples)))
+    log.info("wrote %s (wall time %.1f s)", out / "belief_eval.json", wall)
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="belief_eval")
+def main(cfg: DictConfig) -> float:
+    summary = belief_eval(cfg)
+    return min(r["nll"] for r in summary.values())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,289 @@
+"""Throughput benchmark: ``python -m dbelief.bench`` (``bench.quick=true`` for a small subset).
+
+Measures, in one run and side by side (warm-up, then the median of ``bench.repeats`` timed
+repeats):
+
+- ``make_env``: env + belief filter + revision steps/s through the TorchRL env and transform;
+- ``bare``: the same filter and revision modules on plain tensors (no env, no TorchRL), so the
+  framework's overhead shows as the ratio of the two;
+- ``numpy_loop``: the per-env numpy loop of :mod:`dbelief.envs.baseline` (env, observation, filter,
+  proposed revision, quantized key), checked first to produce the same beliefs as the torch
+  code on the same observations;
+- ``tabular_train``: the training loop's step (act, env step, Q-update) and the table's memory.
+
+Prints a markdown table and writes ``bench.json`` (one record per row: what, method, B,
+steps_per_s, peak_rss_mb, ...) into its run dir, and prints that path.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from hydra import compose
+from omegaconf import DictConfig, OmegaConf
+
+from dbelief.envs.baseline import NumpyFetchBelief
+from dbelief.rl.builders import make_env, make_learner, resolve_device
+from dbelief.envs.grid import ATTRIBUTES
+from dbelief.rl.transforms import belief_key
+
+log = logging.getLogger("dbelief.cli.bench")
+
+
+def _rss_mb(field: str = "VmRSS") -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _reset_peak() -> None:
+    """Reset the kernel's peak-RSS mark (Linux), so each row reports its own peak."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
+    """Median steps/s of ``step()`` over repeats of at least ``bench.min_time_s`` each."""
+    for _ in range(cfg.bench.warmup):
+        step()
+    _sync(device)
+    n = 1
+    while True:  # calibrate the number of calls per repeat
+        t = time.perf_counter()
+        for _ in range(n):
+            step()
+        _sync(device)
+        dt = time.perf_counter() - t
+        if dt >= cfg.bench.min_time_s or n >= 1 << 16:
+            break
+        n *= 2
+    rates = [n * steps_per_call / dt]
+    for _ in range(cfg.bench.repeats - 1):
+        t = time.perf_counter()
+        for _ in range(n):
+            step()
+        _sync(device)
+        rates.append(n * steps_per_call / (time.perf_counter() - t))
+    return statistics.median(rates)
+
+
+def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> DictConfig:
+    return compose("config", overrides=[f"method={method}", f"device={device}",
+                                        f"compile={bool(compile)}", *extra])
+
+
+def bench_make_env(cfg, method, B, device):
+    env = make_env(_method_cfg(method, device, cfg.get("compile", False)), B)
+    td = env.reset()
+    gen = torch.Generator(device=env.device).manual_seed(0)
+    state = {"td": td}
+
+    def step():
+        td = state["td"]
+        td.set("action", torch.randint(4, (B,), generator=gen, device=env.device))
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return timed(step, B, cfg, device)
+
+
+def bench_bare(cfg, method, B, device):
+    """Filter step + revision on stacked tensors: the operator pipeline with no framework."""
+    env = make_env(_method_cfg(method, device), 1)
+    t = env.transform
+    ff = t.filter
+    dev = env.device
+    gen = torch.Generator(device=dev).manual_seed(0)
+    sizes = torch.tensor([ff.sizes()[a] for a in ATTRIBUTES], device=dev)
+    b = t.init_stack.expand(B, *t.init_stack.shape).clone()
+    state = {"b": b}
+
+    def step():
+        obs = (torch.rand(B, len(sizes), generator=gen, device=dev) * sizes).long()
+        a = torch.randint(4, (B,), generator=gen, device=dev)
+        d = torch.randint(4, (B,), generator=gen, device=dev)
+        h = torch.randint(2, (B,), generator=gen, device=dev).bool()
+        state["b"] = t.revise(ff.step_stacked(state["b"], obs, a, d, h))
+
+    return timed(step, B, cfg, device)
+
+
+def _numpy_model(cfg) -> NumpyFetchBelief:
+    mcfg = _method_cfg("proposed", "cpu")
+    env = make_env(mcfg, 1)
+    rev = mcfg.method.revision
+    return NumpyFetchBelief(
+        env.base_env.map, {a: b.double().numpy() for a, b in env.transform.biases().items()},
+        beta=rev.beta, r=rev.r, threshold=rev.threshold, max_steps=mcfg.env.max_steps,
+    ), env
+
+
+def check_numpy_matches(cfg, steps: int = 300) -> float:
+    """Run the numpy loop's belief on the torch env's own observations and actions; return the
+    largest difference between the two beliefs (both in float64)."""
+    model, _ = _numpy_model(cfg)
+    env = make_env(compose("config", overrides=["method=proposed", "dtype=float64"]), 1)
+    gen = torch.Generator().manual_seed(1)
+    td = env.reset()
+    obs = lambda t: {a: int(t[f"obs_{a}"].item()) for a in ATTRIBUTES}  # noqa: E731
+    b = model.belief_reset(obs(td))
+    worst = 0.0
+    for _ in range(steps):
+        worst = max(worst, max(float(abs(td[belief_key(a)][0].numpy() - b[a]).max()) for a in ATTRIBUTES))
+        a = int(torch.randint(4, (1,), generator=gen))
+        td["action"] = torch.tensor([a])
+        stepped, nxt = env.step_and_maybe_reset(td)
+        if stepped["next", "done"].item():
+            b = model.belief_reset(obs(nxt))
+        else:
+            b = model.belief_step(b, obs(stepped["next"]), a, int(td["heading"].item()), bool(td["holding"].item()))
+        td = nxt
+    return worst
+
+
+def bench_numpy(cfg):
+    model, _ = _numpy_model(cfg)
+    rng = model.rng
+    model.reset()
+
+    def step():
+        _, _, done = model.step(int(rng.integers(4)))
+        if done:
+            model.reset()
+
+    return timed(step, 1, cfg)
+
+
+def _training_step(mcfg: DictConfig, B: int):
+    """The training loop's step (act, env step, update) on a fresh env and learner."""
+    env = make_env(mcfg, B)
+    learner = make_learner(mcfg, env, total_episodes=10**9)
+    state = {"td": env.reset()}
+
+    def step():
+        td = state["td"]
+        td.set("action", learner.act(td, explore=True))
+        stepped, state["td"] = env.step_and_maybe_reset(td)
+        learner.update(stepped)
+
+    return step, learner
+
+
+def bench_tabular(cfg, B, device):
+    step, learner = _training_step(_method_cfg("proposed", device, cfg.get("compile", False)), B)
+    return timed(step, B, cfg, device), learner
+
+
+def bench_dqn(cfg, B, device) -> tuple[float, float]:
+    """DQN's training step (act, env step, replay write, gradient updates): env steps/s and
+    gradient updates/s, after the replay buffer holds ``learning_starts`` transitions.
+    Demonstrations are off, so every step is the learner's own."""
+    mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",
+                       "learner.demo_episodes=0", *cfg.bench.get("dqn_overrides", []))
+    step, learner = _training_step(mcfg, B)
+    while learner.updates == 0:  # fill the buffer up to learning_starts
+        step()
+    u0, t0 = learner.updates, time.perf_counter()
+    rate = timed(step, B, cfg, device)
+    return rate, (learner.updates - u0) / (time.perf_counter() - t0)
+
+
+def run(cfg: DictConfig) -> dict:
+    device = resolve_device(cfg.device)
+    if cfg.bench.get("num_threads"):
+        torch.set_num_threads(int(cfg.bench.num_threads))
+    quick = bool(cfg.bench.quick)
+    sizes = list(cfg.bench.quick_sizes if quick else cfg.bench.sizes)
+    if device.type == "cuda" and not quick:
+        sizes = sorted(set(sizes) | set(cfg.bench.cuda_sizes))
+    methods = list(cfg.bench.methods)
+    records = []
+
+    def add(what, method, B, rate, **extra):
+        rec = {"what": what, "method": method, "B": B, "steps_per_s": round(rate, 1),
+               "peak_rss_mb": round(_rss_mb("VmHWM"), 1), "device": str(device), **extra}
+        records.append(rec)
+        log.info("%-14s %-9s B=%-8d %12.0f steps/s  peak RSS %.0f MB", what, method, B, rate, rec["peak_rss_mb"])
+
+    worst = check_numpy_matches(cfg, steps=100 if quick else 300)
+    log.info("numpy loop vs torch beliefs on the same observations: max |diff| = %.2e", worst)
+    if worst > 1e-6:
+        raise RuntimeError(f"the numpy baseline does not reproduce the torch beliefs (max diff {worst:.3g})")
+    if device.type == "cpu":
+        _reset_peak()
+        add("numpy_loop", "proposed", 1, bench_numpy(cfg))
+    for method in methods:
+        for B in sizes:
+            _reset_peak()
+            add("make_env", method, B, bench_make_env(cfg, method, B, device))
+            _reset_peak()
+            add("bare", method, B, bench_bare(cfg, method, B, device))
+    for B in list(cfg.bench.quick_train_sizes if quick else cfg.bench.train_sizes):
+        _reset_peak()
+        rate, learner = bench_tabular(cfg, B, device)
+        add("tabular_train", "proposed", B, rate, table_keys=learner.table_size,
+            table_mb=round(learner.table_bytes() / 2**20, 2))
+    for B in list(cfg.bench.quick_dqn_sizes if quick else cfg.bench.dqn_sizes):
+        _reset_peak()
+        rate, updates = bench_dqn(cfg, B, device)
+        add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
+    return {"records": records, "numpy_max_abs_diff": worst}
+
+
+def markdown(records: list[dict]) -> str:
+    base = {r["method"]: r["steps_per_s"] for r in records if r["what"] == "numpy_loop"}
+    numpy_rate = next(iter(base.values()), None)
+    bare = {(r["method"], r["B"]): r["steps_per_s"] for r in records if r["what"] == "bare"}
+    lines = ["| what | method | B | steps/s | × numpy loop | ÷ bare pipeline | peak RSS MB |",
+             "|---|---|---|---|---|---|---|"]
+    for r in records:
+        x_np = f"{r['steps_per_s'] / numpy_rate:.1f}" if numpy_rate else "–"
+        b = bare.get((r["method"], r["B"])) if r["what"] in ("make_env", "tabular_train") else None
+        ratio = f"{r['steps_per_s'] / b:.2f}" if b else "–"
+        lines.append(f"| {r['what']} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | {x_np} | {ratio} | {r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="bench")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    out = Path(cfg.output_dir) if cfg.get("output_dir") else Path(HydraConfig.get().runtime.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = run(cfg)
+    meta = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "config": OmegaConf.to_container(cfg.bench, resolve=True),
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+        "numpy_max_abs_diff": result["numpy_max_abs_diff"],
+    }
+    (out / "bench.json").write_text(json.dumps({"meta": meta, "records": result["records"]}, indent=2) + "\n")
+    print(markdown(result["records"]))
+    print(f"bench.json written to {out / 'bench.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,289 @@
+"""Results report over sweep dirs: ``python -m dbelief.report PATH [PATH ...]``.
+
+Collects every run's ``eval.json`` and ``metrics.csv`` under the given dirs and writes, into the
+first one: ``report.md`` and ``report.csv`` (method × learner: mean return ± SEM over seeds,
+success rate ± SEM, episodes to reach half of the final training success rate) and
+``learning_curves.png`` (success rate and return against training episodes, mean and a ±SEM
+band over seeds, one line per method and learner). Runs that failed or are missing, and runs
+whose settings differ from the rest of their group, are named, never silently averaged in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+__all__ = ["Run", "collect_runs", "summarize_groups", "write_report", "main"]
+
+
+@dataclass
+class Run:
+    """One run dir: its resolved config, evaluation and training curve."""
+
+    path: Path
+    config: dict
+    eval: dict | None = None
+    curve: dict[str, np.ndarray] = field(default_factory=dict)
+    problem: str | None = None
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (str(self.config.get("method", {}).get("name", "?")),
+                str(self.config.get("learner", {}).get("name", "?")))
+
+    @property
+    def seed(self):
+        return self.config.get("seed")
+
+    def setting(self) -> tuple:
+        """What must agree across the seeds of one group for their mean to mean something.
+        A key set to null counts as absent (configs gain optional keys over versions)."""
+        train, ev = self.config.get("train", {}), self.config.get("eval", {})
+        return (train.get("episodes"), ev.get("episodes"), _canonical(self.config.get("env", {})),
+                _canonical(self.config.get("method", {})))
+
+
+def _canonical(node) -> str:
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if v is not None}
+        return x
+
+    return json.dumps(strip(node), sort_keys=True)
+
+
+def _read_curve(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for k in ("episodes", "mean_return", "success_rate"):
+        try:
+            out[k] = np.array([float(r[k]) for r in rows])
+        except (KeyError, ValueError):
+            return {}
+    return out
+
+
+def _run_dirs(root: Path) -> list[Path]:
+    """Dirs holding a run: the ``config.yaml`` that dbelief.cli.train writes, or Hydra's ``.hydra``
+    (present from the start, so a run that crashed early is still found)."""
+    dirs = {p.parent for p in root.rglob("config.yaml") if p.parent.name != ".hydra"}
+    dirs |= {p.parent for p in root.rglob(".hydra") if p.is_dir()}
+    return sorted(dirs)
+
+
+def _load_config(d: Path) -> dict | None:
+    for p in (d / "config.yaml", d / ".hydra" / "config.yaml"):
+        if p.is_file():
+            try:
+                return yaml.safe_load(p.read_text()) or {}
+            except yaml.YAMLError:
+                return None
+    return None
+
+
+def collect_runs(paths) -> tuple[list[Run], list[str]]:
+    """All runs under ``paths`` and a list of problems (failed, missing, unreadable runs)."""
+    runs, problems = [], []
+    for root in map(Path, paths):
+        if not root.is_dir():
+            problems.append(f"{root}: not a directory")
+            continue
+        found = 0
+        for d in _run_dirs(root):
+            cfg = _load_config(d)
+            if cfg is None:
+                problems.append(f"{d}: unreadable config")
+                continue
+            found += 1
+            run = Run(d, cfg)
+            ev = d / "eval.json"
+            if not ev.is_file():
+                run.problem = "no eval.json (failed or still running)"
+            else:
+                try:
+                    run.eval = json.loads(ev.read_text())
+                    float(run.eval["mean_return"]), float(run.eval["success_rate"])
+                except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+                    run.problem = f"eval.json is half-written or malformed ({type(e).__name__})"
+                    run.eval = None
+            if (d / "metrics.csv").is_file():
+                run.curve = _read_curve(d / "metrics.csv")
+            runs.append(run)
+        expected = _expected_jobs(root)
+        if expected is not None and found < expected:
+            problems.append(f"{root}: {expected - found} of {expected} sweep runs are missing")
+        if found == 0:
+            problems.append(f"{root}: no runs found")
+    for r in runs:
+        if r.problem:
+            problems.append(f"{r.path}: {r.problem}")
+    return runs, problems
+
+
+def _expected_jobs(root: Path) -> int | None:
+    """Number of jobs of a basic Hydra grid sweep, from its ``multirun.yaml``."""
+    p = root / "multirun.yaml"
+    if not p.is_file():
+        return None
+    try:
+        task = yaml.safe_load(p.read_text())["hydra"]["overrides"]["task"]
+    except (yaml.YAMLError, KeyError, TypeError):
+        return None
+    n = 1
+    for override in task:
+        _, _, value = str(override).partition("=")
+        if any(c in value for c in "()[]{}"):  # range/interval/choice syntax: not counted here
+            return None
+        n *= len(value.split(","))
+    return n
+
+
+def _sem(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def _half_final(curve: dict[str, np.ndarray]) -> float:
+    """Training episodes until the interval success rate first reaches half its final value."""
+    if not curve or len(curve["episodes"]) == 0:
+        return float("nan")
+    s, e = curve["success_rate"], curve["episodes"]
+    final = s[-1]
+    if final <= 0:
+        return float("nan")
+    return float(e[np.argmax(s >= final / 2)])
+
+
+def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
+    """Rows of the table, the sound runs of each group, and problems with mixed settings."""
+    groups: dict[tuple, list[Run]] = defaultdict(list)
+    for r in runs:
+        if r.eval is not None:
+            groups[r.key].append(r)
+    rows, sound, problems = [], {}, []
+    for key in sorted(groups):
+        members = groups[key]
+        settings = Counter(r.setting() for r in members)
+        main_setting, _ = settings.most_common(1)[0]
+        odd = [r for r in members if r.setting() != main_setting]
+        if odd:
+            problems.append(
+                f"{key[0]}/{key[1]}: {len(odd)} run(s) with other settings than the rest "
+                f"(episodes/env/method differ), left out: " + ", ".join(str(r.path) for r in odd)
+            )
+        members = [r for r in members if r.setting() == main_setting]
+        sound[key] = members
+        ret = np.array([r.eval["mean_return"] for r in members], dtype=float)
+        suc = np.array([r.eval["success_rate"] for r in members], dtype=float)
+        half = np.array([_half_final(r.curve) for r in members], dtype=float)
+        rows.append({
+            "method": key[0], "learner": key[1], "seeds": len(members),
+            "seed_list": " ".join(str(r.seed) for r in sorted(members, key=lambda r: str(r.seed))),
+            "train_episodes": main_setting[0],
+            "mean_return": float(ret.mean()), "return_sem": _sem(ret),
+            "success_rate": float(suc.mean()), "success_sem": _sem(suc),
+            "episodes_to_half_final": float(np.nanmean(half)) if np.isfinite(half).any() else float("nan"),
+        })
+    return rows, sound, problems
+
+
+def _fmt(x: float, nd: int = 2) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = [
+        "| method | learner | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['learner']} | {r['seeds']} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
+            f"| {_fmt(100 * r['success_rate'], 1)} % ± {_fmt(100 * r['success_sem'], 1)} "
+            f"| {_fmt(r['episodes_to_half_final'], 0)} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_curves(sound: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for (method, learner), members in sorted(sound.items()):
+        # A planner (train.episodes=0) has no training curve: it has nothing to plot.
+        curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
+        if not curves:
+            continue
+        end = min(c["episodes"][-1] for c in curves)
+        grid = np.linspace(min(c["episodes"][0] for c in curves), end, 60)
+        for ax, k in zip(axes, ("success_rate", "mean_return")):
+            ys = np.stack([np.interp(grid, c["episodes"], c[k]) for c in curves])
+            mean = ys.mean(0)
+            band = ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
+            (line,) = ax.plot(grid, mean, label=f"{method}/{learner} (n={len(ys)})")
+            ax.fill_between(grid, mean - band, mean + band, color=line.get_color(), alpha=0.2)
+    for ax, title in zip(axes, ("success rate (training episodes)", "mean return (training episodes)")):
+        ax.set_xlabel("training episodes")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(paths, out_dir=None) -> dict:
+    """Write report.md, report.csv and learning_curves.png; return paths, rows and problems."""
+    paths = [Path(p) for p in paths]
+    runs, problems = collect_runs(paths)
+    rows, sound, mixed = summarize_groups(runs)
+    problems += mixed
+    if not rows:
+        raise SystemExit(
+            "dbelief.cli.report: no complete runs under " + ", ".join(map(str, paths))
+            + ("\n  " + "\n  ".join(problems) if problems else "")
+        )
+    out = Path(out_dir) if out_dir else paths[0]
+    out.mkdir(parents=True, exist_ok=True)
+    fields = list(rows[0])
+    with open(out / "report.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    md = ["# dbelief report", "", "Sources: " + ", ".join(f"`{p}`" for p in paths), "",
+          markdown_table(rows), ""]
+    if problems:
+        md += ["## Problems", ""] + [f"- {p}" for p in problems] + [""]
+    md += ["![learning curves](learning_curves.png)", ""]
+    (out / "report.md").write_text("\n".join(md))
+    plot_curves(sound, out / "learning_curves.png")
+    return {"dir": out, "rows": rows, "problems": problems}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dbelief.report", description=__doc__.splitlines()[0])
+    parser.add_argument("paths", nargs="+", help="sweep or run dirs (searched recursively)")
+    parser.add_argument("--out", default=None, help="where to write the report (default: the first path)")
+    args = parser.parse_args(argv)
+    result = write_report(args.paths, args.out)
+    print(markdown_table(result["rows"]))
+    for p in result["problems"]:
+        print(f"warning: {p}", file=sys.stderr)
+    print(f"report written to {result['dir'] / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Run-time plumbing for the commands: checkpoints, fitted parameter files."""
