@@ -24,6 +24,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform
 from dbelief.runtime.checkpoint import atomic_write
 from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
@@ -33,7 +34,7 @@ log = logging.getLogger("dbelief.cli.belief_eval")
 
 __all__ = ["belief_eval", "method_config", "markdown_table"]
 
-CONF = Path(__file__).resolve().parents[2] / "conf"
+CONF = CONF_DIR
 METRICS = ("nll", "brier", "accuracy", "ece")
 
 
@@ -158,7 +159,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     return summary
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="belief_eval")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="belief_eval")
 def main(cfg: DictConfig) -> float:
     summary = belief_eval(cfg)
     return min(r["nll"] for r in summary.values())

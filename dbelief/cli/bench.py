@@ -29,6 +29,7 @@ import torch
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.envs.baseline import NumpyFetchBelief
 from dbelief.rl.builders import make_env, make_learner, resolve_device
 from dbelief.envs.grid import ATTRIBUTES
@@ -263,7 +264,7 @@ def markdown(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="bench")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="bench")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -27,6 +27,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform, make_env, make_learner
 from dbelief.runtime.checkpoint import atomic_write, load_checkpoint
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
@@ -288,7 +289,7 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     return result
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="fit")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="fit")
 def main(cfg: DictConfig) -> float:
     return fit(cfg)["val_nll"]
 

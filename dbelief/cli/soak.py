@@ -30,9 +30,10 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.cli.train import train
 
-CONF = Path(__file__).resolve().parents[2] / "conf"
+CONF = CONF_DIR
 DEFAULTS = [
     "train.num_envs=4096", "train.max_env_steps=2000000", "train.episodes=100000000",
     "train.log_interval=2000", "train.checkpoint_interval=10000", "train.progress=false",

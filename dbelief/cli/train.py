@@ -38,6 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.runtime.checkpoint import (
     CheckpointError,
@@ -545,7 +546,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     return result["success_rate"]
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> float | None:
     try:
         return train(cfg)
