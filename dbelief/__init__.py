@@ -1,8 +1,8 @@
 """dbelief: POMDP belief estimation with domain knowledge, in PyTorch.
 
 Revises a factored belief with domain knowledge through a bias belief, power-mean
-normalization and Jeffrey's rule ("Belief revision with domain knowledge for POMDPs", Nguyen &
-Takeuchi; see ``docs/model.md``). The operators and filters are plain ``nn.Module``s on
+normalization and Jeffrey's rule (T. Nguyen and J. Takeuchi, "Utilization of domain knowledge to
+improve POMDP belief estimation"; see ``docs/model.md``). The operators and filters are plain ``nn.Module``s on
 ``(..., M)`` belief tensors in :mod:`dbelief.core`, which imports torch alone; the fetch task is
 a batched TorchRL env, and :class:`BeliefTransform` joins the two.
 
