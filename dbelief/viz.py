@@ -1,0 +1,190 @@
+"""Pictures of the fetch map and of beliefs over it (matplotlib, off-screen).
+
+A *frame* is one step of one episode: the true cell and heading, whether the object is held, the
+belief (the three marginals of §3/§3b, and the joint over free cells for the exact filter of
+§3c), the action that led there and its reward. :func:`draw_frames` turns a list of frames into
+RGB arrays; several lists (methods or filters run on the same seed) are drawn side by side.
+:func:`save_strip` writes a PNG strip, :func:`save_gif` an animated GIF.
+
+The belief over cells shown for a factored belief is ``b_x ⊗ b_y`` restricted to the free cells
+and renormalized, which is what a policy that trusts the factored belief would believe about
+its cell.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dbelief.envs.grid import ACTIONS, ATTRIBUTES, FetchMap
+
+__all__ = ["Frame", "cell_belief", "draw_frames", "save_strip", "save_gif", "ansi"]
+
+# Area tints in index order (room1, corridor, room2, hall), then walls.
+_AREA_RGB = ((0.98, 0.85, 0.90), (0.80, 0.88, 0.98), (0.99, 0.95, 0.75), (0.85, 0.95, 0.85))
+_WALL_RGB = (0.25, 0.25, 0.25)
+_ARROW = ("^", ">", "v", "<")
+
+
+@dataclass
+class Frame:
+    """One drawn step.
+
+    Args:
+        cell: the true ``(x, y)``.
+        heading: 0..3 (N, E, S, W).
+        holding: whether the object is held.
+        belief: ``{"x": (13,), "y": (13,), "l": (4,)}`` marginals (tensors or arrays).
+        joint: optional ``(rows, cols)`` belief over cells (the exact filter's), else derived.
+        action: the action that led to this step (``None`` at reset).
+        reward: its reward.
+        label: a title, e.g. ``"projected/normal"``.
+    """
+
+    cell: tuple[int, int]
+    heading: int
+    holding: bool
+    belief: dict
+    joint: np.ndarray | None = None
+    action: int | None = None
+    reward: float = 0.0
+    label: str = ""
+
+
+def _np(t) -> np.ndarray:
+    if isinstance(t, torch.Tensor):
+        return t.detach().to("cpu", torch.float64).numpy()
+    return np.asarray(t, dtype=np.float64)
+
+
+def cell_belief(fetch_map: FetchMap, b_x, b_y) -> np.ndarray:
+    """``b_x ⊗ b_y`` on the map's free cells, renormalized; ``(rows, cols)``, 0 on walls."""
+    free = np.array([[fetch_map.is_free(x, y) for y in range(fetch_map.shape[1])]
+                     for x in range(fetch_map.shape[0])], dtype=np.float64)
+    joint = np.outer(_np(b_x), _np(b_y)) * free
+    total = joint.sum()
+    return joint / total if total > 0 else free / free.sum()
+
+
+def _map_rgb(fetch_map: FetchMap) -> np.ndarray:
+    rows, cols = fetch_map.shape
+    img = np.empty((rows, cols, 3))
+    for x in range(rows):
+        for y in range(cols):
+            img[x, y] = _AREA_RGB[fetch_map.area_of(x, y) % 4] if fetch_map.is_free(x, y) else _WALL_RGB
+    return img
+
+
+def _draw_one(fig, gs_col, fetch_map: FetchMap, fr: Frame) -> None:
+    import matplotlib.colors as mcolors
+
+    ax = fig.add_subplot(gs_col[0])
+    ax.imshow(_map_rgb(fetch_map), interpolation="nearest")
+    joint = fr.joint if fr.joint is not None else cell_belief(fetch_map, fr.belief["x"], fr.belief["y"])
+    joint = _np(joint)
+    peak = joint.max() if joint.max() > 0 else 1.0
+    overlay = np.zeros(joint.shape + (4,))
+    overlay[..., :3] = mcolors.to_rgb("tab:purple")
+    overlay[..., 3] = 0.85 * joint / peak
+    ax.imshow(overlay, interpolation="nearest")
+    tx, ty = fetch_map.target
+    ax.plot(ty, tx, marker="s", ms=9, mfc="none", mec="red", mew=2)
+    if not fr.holding:
+        ox, oy = fetch_map.object
+        ax.plot(oy, ox, marker="o", ms=8, color="blue")
+    x, y = fr.cell
+    ax.plot(y, x, marker=_ARROW[fr.heading], ms=9, color="black" if not fr.holding else "blue")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    act = "reset" if fr.action is None else ACTIONS[fr.action]
+    ax.set_title(f"{fr.label}\n{act}  r={fr.reward:+g}", fontsize=8)
+    truth = {"x": fr.cell[0], "y": fr.cell[1], "l": fetch_map.area_of(*fr.cell)}
+    for k, a in enumerate(ATTRIBUTES):
+        bx = fig.add_subplot(gs_col[1 + k])
+        b = _np(fr.belief[a])
+        colors = ["tab:orange" if i == truth[a] else "tab:gray" for i in range(len(b))]
+        bx.bar(range(len(b)), b, color=colors, width=0.85)
+        bx.set_ylim(0, 1)
+        bx.set_yticks([])
+        bx.set_xticks([])
+        bx.set_ylabel(f"b_{a}", fontsize=7, rotation=0, labelpad=8)
+
+
+def draw_frames(fetch_map: FetchMap, columns: Sequence[Sequence[Frame]], dpi: int = 80) -> list[np.ndarray]:
+    """One RGB image ``(H, W, 3)`` uint8 per step; ``columns[k]`` is one episode (a method or a
+    filter), drawn side by side. Shorter episodes repeat their last frame."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.gridspec import GridSpec, GridSpecFromSubplotSpec
+
+    if not columns or any(len(c) == 0 for c in columns):
+        raise ValueError("draw_frames needs at least one non-empty episode")
+    steps = max(len(c) for c in columns)
+    images = []
+    for t in range(steps):
+        fig = plt.figure(figsize=(2.4 * len(columns), 3.6), dpi=dpi)
+        outer = GridSpec(1, len(columns), figure=fig, wspace=0.15)
+        for k, col in enumerate(columns):
+            fr = col[min(t, len(col) - 1)]
+            inner = GridSpecFromSubplotSpec(4, 1, subplot_spec=outer[k], height_ratios=[4, 1, 1, 1], hspace=0.25)
+            _draw_one(fig, inner, fetch_map, fr)
+        fig.suptitle(f"step {t}", fontsize=8)
+        fig.canvas.draw()
+        images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        plt.close(fig)
+    return images
+
+
+def save_strip(images: Sequence[np.ndarray], path, max_frames: int = 12) -> Path:
+    """The first ``max_frames`` images side by side as one PNG."""
+    from PIL import Image
+
+    chosen = list(images[:max_frames])
+    strip = np.concatenate(chosen, axis=1)
+    path = Path(path)
+    Image.fromarray(strip).save(path)
+    return path
+
+
+def save_gif(images: Sequence[np.ndarray], path, ms_per_frame: int = 300) -> Path:
+    """An animated GIF, one image per step, looping."""
+    from PIL import Image
+
+    frames = [Image.fromarray(im) for im in images]
+    path = Path(path)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
+    return path
+
+
+def ansi(fetch_map: FetchMap, cell, heading: int, holding: bool) -> str:
+    """The map as text: walls ``#``, areas by their letter, target ``T``, object ``O`` (until
+    held), the robot as an arrow for its heading.
+
+    Examples:
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> print(ansi(m, (1, 1), 0, False))
+        T#O
+        h^h
+    """
+    rows, cols = fetch_map.shape
+    lines = []
+    for x in range(rows):
+        line = []
+        for y in range(cols):
+            if (x, y) == tuple(cell):
+                ch = _ARROW[heading]
+            elif (x, y) == tuple(fetch_map.target):
+                ch = "T"
+            elif (x, y) == tuple(fetch_map.object) and not holding:
+                ch = "O"
+            else:
+                ch = fetch_map.map[x][y]
+            line.append(ch)
+        lines.append("".join(line))
+    return "\n".join(lines)
