@@ -20,6 +20,7 @@ from torch import nn
 
 from dbelief import FactoredFilter, JeffreyNormalization, Knowledge
 from dbelief.envs import FetchEnv
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
 
 
@@ -66,7 +67,7 @@ def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dic
     """Record ``envs`` x ``steps`` expert steps, train for ``iters`` updates; return β, r and the
     loss before and after."""
     torch.manual_seed(seed)
-    env_cfg = OmegaConf.to_container(OmegaConf.load("conf/env/fetch.yaml"), resolve=True)
+    env_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / "fetch.yaml"), resolve=True)
     env = FetchEnv(**env_cfg, batch_size=[envs], seed=seed, return_state=True)
     shortest = ShortestPathPolicy(env.map)
     data = collect(env, EpsilonPolicy(shortest, 0.2, 4, torch.Generator().manual_seed(seed)), steps)

@@ -6,8 +6,6 @@ dynamics are the same code. Its default map is the one in ``conf/env/fetch.yaml`
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 import torch
@@ -15,11 +13,12 @@ from gymnasium import spaces
 
 from dbelief import _gym_registration
 from dbelief.envs.fetch import FetchEnv
+from dbelief.runtime.paths import CONF_DIR
 
 __all__ = ["FetchGymEnv", "default_env_config", "ENV_ID"]
 
 ENV_ID = _gym_registration.ENV_ID
-_CONF = Path(__file__).resolve().parents[2] / "conf" / "env" / "fetch.yaml"
+_CONF = CONF_DIR / "env" / "fetch.yaml"
 
 
 def default_env_config() -> dict:

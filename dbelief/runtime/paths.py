@@ -1,8 +1,45 @@
-"""Where the packaged Hydra config lives."""
+"""Where the Hydra config lives, installed or not.
+
+The config stays at the repository's top level (``conf/``) and ships inside the wheel as the
+package ``dbelief.conf`` (pyproject's ``package-dir`` maps one onto the other), so an installed
+run and a run from a checkout read the same files.
+"""
 
 from __future__ import annotations
 
+import importlib.resources
 from pathlib import Path
 
-#: The Hydra config folder (``conf/`` at the repository's top level).
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+__all__ = ["CONF_DIR", "find_conf_dir"]
+
+
+def find_conf_dir() -> Path:
+    """The config folder: ``conf/`` of the checkout this code runs from, else ``dbelief.conf``.
+
+    A checkout (an editable install, or the repository root on ``sys.path``) is looked at first:
+    with the repository root merely on ``sys.path`` ``dbelief.conf`` does not import at all, and
+    when several checkouts share one interpreter an editable install of another one would map
+    ``dbelief.conf`` to *its* ``conf/``, not to the one beside the code that runs. Otherwise
+    (an installed wheel) it is read with :mod:`importlib.resources`.
+
+    Raises:
+        FileNotFoundError: if neither exists, or the package sits in an archive (Hydra needs a
+            folder on disk).
+    """
+    checkout = Path(__file__).resolve().parents[2]
+    if (checkout / "pyproject.toml").is_file() and (checkout / "conf" / "config.yaml").is_file():
+        return checkout / "conf"
+    try:
+        packaged = importlib.resources.files("dbelief.conf")
+    except ModuleNotFoundError:
+        packaged = None
+    if not isinstance(packaged, Path) or not (packaged / "config.yaml").is_file():
+        raise FileNotFoundError(
+            f"dbelief's Hydra config not found: no conf/ in a checkout at {checkout} and no "
+            f"package dbelief.conf on disk (got {packaged!r}); reinstall dbelief"
+        )
+    return packaged
+
+
+#: The Hydra config folder, an absolute path (as Hydra's ``config_path`` wants it).
+CONF_DIR = find_conf_dir()
