@@ -9,6 +9,8 @@ import torch
 from dbelief import Knowledge, make_env
 from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
 from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
+from dbelief.envs.grid import ATTRIBUTES
+from dbelief.rl.trajectories import belief_rollout, check_recording, nll_per_step, split_streams
 from dbelief.runtime.params import ParamsError
 from dbelief.cli.train import train
 
@@ -33,12 +35,31 @@ def test_fit_writes_its_outputs(fitted):
     for name in ("config.yaml", "trajectories.pt", "params.pt", "fit.json", "knowledge.json"):
         assert (out / name).is_file(), name
     saved = json.loads((out / "fit.json").read_text())
-    assert saved["val_nll"] == result["val_nll"] and saved["val_nll"] <= saved["initial_val_nll"]
+    assert saved["val_nll"] == result["val_nll"] and saved["best_epoch"] == result["best_epoch"]
     assert saved["train_streams"] == 6 and saved["val_streams"] == 2 and saved["epochs"] == 2
     assert set(saved["fitted"]) == {"beta", "r", "threshold", "temperature"}
     assert saved["fitted"]["r"] != 1.0  # it moved
     kn = json.loads((out / "knowledge.json").read_text())
     assert kn["states"] == 160 and {"visits", "distinct"} <= set(kn)
+
+
+def test_fit_improves_and_saves_its_best_epoch(fitted, fetch_map):
+    """The reported NLL is the best epoch's, it beats the initial values by more than min_delta,
+    and params.pt holds that epoch: filtering the recorded validation streams again with the
+    saved parameters gives the same NLL."""
+    out, result = fitted
+    best = result["history"][result["best_epoch"]]
+    assert result["best_epoch"] >= 1 and best["val_nll"] == result["val_nll"]
+    assert result["val_nll"] < result["initial_val_nll"] - tiny_fit().fit.min_delta
+    assert result["fitted"] == {k: best[k] for k in ("beta", "r", "threshold", "temperature")}
+    recorded = torch.load(out / "trajectories.pt", weights_only=True)
+    data = check_recording(recorded, dict(zip(ATTRIBUTES, fetch_map.sizes)))
+    _, val = split_streams(data, tiny_fit().fit.val_fraction)
+    assert val.batch_size[0] == result["val_streams"]
+    env = make_env(make_cfg("method=learned", f"method.params={out / 'params.pt'}"), batch_size=1)
+    with torch.no_grad():
+        marginals, _ = belief_rollout(env.transform, val)
+    assert float(nll_per_step(marginals, val["state"]).mean()) == pytest.approx(result["val_nll"], abs=1e-6)
 
 
 def test_learned_method_loads_the_params(fitted):

@@ -38,7 +38,8 @@ class FetchEnv(EnvBase):
 
     Examples:
         >>> from omegaconf import OmegaConf
-        >>> cfg = OmegaConf.load("conf/env/fetch.yaml")
+        >>> from dbelief.runtime.paths import CONF_DIR
+        >>> cfg = OmegaConf.load(CONF_DIR / "env" / "fetch.yaml")
         >>> env = FetchEnv(**cfg, batch_size=[4], seed=0)
         >>> td = env.reset()
         >>> td["obs_x"].shape

@@ -136,11 +136,13 @@ class BeliefTransform(BeliefTransformBase):
             anything else runs eagerly. Equal to the eager step up to float rounding.
 
     Examples:
-        >>> from omegaconf import OmegaConf
+        >>> from hydra import compose, initialize_config_dir
         >>> from dbelief import make_env
-        >>> cfg = OmegaConf.load("conf/config.yaml")  # doctest: +SKIP
-        >>> env = make_env(cfg, batch_size=8)  # doctest: +SKIP
-        >>> env.reset()["belief_x"].shape  # doctest: +SKIP
+        >>> from dbelief.runtime.paths import CONF_DIR
+        >>> with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        ...     cfg = compose("config", overrides=["method=proposed"])
+        >>> env = make_env(cfg, batch_size=8)
+        >>> env.reset()["belief_x"].shape
         torch.Size([8, 13])
     """
 

@@ -54,7 +54,8 @@ class QMDPPlanner(Learner):
 
     Examples:
         >>> from omegaconf import OmegaConf
-        >>> env = OmegaConf.to_container(OmegaConf.load("conf/env/fetch.yaml"))
+        >>> from dbelief.runtime.paths import CONF_DIR
+        >>> env = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / "fetch.yaml"))
         >>> planner = QMDPPlanner(env, sizes={"x": 13, "y": 13, "l": 4})
         >>> planner.q.shape
         torch.Size([13, 13, 4, 2, 4])
