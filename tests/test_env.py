@@ -6,7 +6,6 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from dbelief.envs import FetchEnv
-from dbelief.envs.grid import MOVE
 
 L, R, M, G = 0, 1, 2, 3
 # From (6, 6) facing North: up the corridor, east along row 2, north to (1, 12), grab the
@@ -38,6 +37,23 @@ def test_shortest_path_planner_agrees(fetch_map):
     from dbelief.envs.planning import shortest_path_lengths
 
     assert shortest_path_lengths(fetch_map)[6, 6, 0, 0] == 33
+
+
+def test_action_indices(env_kwargs):
+    """0 turns left, 1 right, 2 moves ahead, 3 grabs (SPEC §1), from (1, 12) facing North."""
+    outcomes = {}
+    for a in (L, R, M, G):
+        for holding in (False, True):
+            env = FetchEnv(**{**env_kwargs, "start": [1, 12, 0]}, batch_size=[1], seed=0)
+            env.reset()
+            env.load_state({**env.state(), "h": torch.tensor([holding])})
+            nxt = env.step(TensorDict({"action": torch.tensor([a])}, [1]))["next"]
+            s = env.state()
+            outcomes[a, holding] = (s["x"].item(), s["y"].item(), s["d"].item(), s["h"].item(), nxt["reward"].item())
+    assert outcomes[L, False] == (1, 12, 3, False, -1.0)  # North -> West
+    assert outcomes[R, False] == (1, 12, 1, False, -1.0)  # North -> East
+    assert outcomes[M, True] == (0, 12, 0, True, -1.0)    # onto the (held) object's cell
+    assert outcomes[G, False] == (1, 12, 0, True, 20.0)
 
 
 def test_collision_ends_episode(env_kwargs):
@@ -81,7 +97,7 @@ def test_move_success(env_kwargs):
     env = FetchEnv(**{**env_kwargs, "start": [10, 6, 0], "move_success": 0.25}, batch_size=[4000], seed=1)
     env.reset()
     nxt = env.step(TensorDict({"action": torch.full((4000,), M)}, [4000]))["next"]
-    moved = (env._x == 9).float().mean().item()
+    moved = (env.state()["x"] == 9).float().mean().item()
     assert abs(moved - 0.25) < 0.03
     assert (nxt["reward"] == -1).all()
 
@@ -95,9 +111,10 @@ def test_transition_tensors_match_env_step(fetch_map, env_kwargs):
     env = FetchEnv(**env_kwargs, batch_size=[B], seed=0)
     env.reset()
     c = torch.tensor(combos)
-    env._x, env._y, env._d, env._h = c[:, 0], c[:, 1], c[:, 2], c[:, 3].bool()
+    env.load_state({**env.state(), "x": c[:, 0], "y": c[:, 1], "d": c[:, 2], "h": c[:, 3].bool()})
     env.step(TensorDict({"action": c[:, 4]}, [B]))
-    nxt = {"x": env._x, "y": env._y, "l": env.map.tensors()["area"][env._x, env._y]}
+    s = env.state()
+    nxt = {"x": s["x"], "y": s["y"], "l": env.map.tensors()["area"][s["x"], s["y"]]}
     cur = {"x": c[:, 0], "y": c[:, 1], "l": env.map.tensors()["area"][c[:, 0], c[:, 1]]}
     for attr in ("x", "y", "l"):
         T = fetch_map.transition_tensor(attr)
@@ -113,7 +130,6 @@ def test_transition_tensors_match_env_step(fetch_map, env_kwargs):
         assert torch.allclose(emp[seen], T[seen], atol=1e-12), attr
         # values no free cell has get identity rows
         assert torch.equal(T[~seen], torch.eye(Msz, dtype=torch.float64).expand(*T.shape[:3], Msz, Msz)[~seen])
-        assert MOVE == 2
 
 
 def test_observation_likelihood_edges(fetch_map):

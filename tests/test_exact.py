@@ -9,7 +9,8 @@ from dbelief import FactoredFilter, make_env
 from dbelief.envs import FetchMap
 from dbelief.core.exact import ExactFilter
 from dbelief.rl.exact_transform import CELL_KEY
-from dbelief.cli.fit import fetch_map_of, record
+from dbelief.cli.fit import record
+from dbelief.envs.grid import fetch_map
 from dbelief.cli.train import train
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
@@ -83,7 +84,7 @@ def test_exact_method_in_rl(tmp_path):
 def test_exact_is_an_oracle_on_recorded_data():
     cfg = make_cfg("method=normal")
     data = record(make_cfg("method=normal", config="fit"), 16, 60, seed=3)
-    m = fetch_map_of(cfg)
+    m = fetch_map(cfg.env)
     nll = {}
     for method in ("normal", "exact"):
         t = make_env(make_cfg(f"method={method}"), 1).transform

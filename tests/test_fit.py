@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from dbelief import Knowledge, make_env
-from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.cli.fit import compare_knowledge, fit, record
+from dbelief.envs.grid import fetch_map
 from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
 from dbelief.runtime.params import ParamsError
 from dbelief.cli.train import train
@@ -116,7 +117,7 @@ def test_knowledge_from_visited_states_of_an_exploring_policy():
     # episodes: every free cell is visited, so the distinct-state estimate is the map's.
     cfg = tiny_fit("fit.behaviour.epsilon=1.0", "env.collision_ends_episode=false")
     data = record(cfg, 500, 200, seed=0, start="any")
-    rep = compare_knowledge(data["state"], fetch_map_of(cfg))
+    rep = compare_knowledge(data["state"], fetch_map(cfg.env))
     assert rep["states"] == 100_000 and rep["distinct"]["max_tv"] <= 0.05
 
 

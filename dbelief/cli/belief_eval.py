@@ -27,7 +27,8 @@ from omegaconf import DictConfig, OmegaConf
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform
 from dbelief.runtime.checkpoint import atomic_write
-from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.cli.fit import compare_knowledge, fit, record
+from dbelief.envs import grid
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
 log = logging.getLogger("dbelief.cli.belief_eval")
@@ -103,7 +104,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     for key in ("num_envs", "steps", "bins"):
         if not (isinstance(be[key], int) and be[key] >= 1):
             raise ValueError(f"belief_eval.{key} must be an integer >= 1, got {be[key]!r}")
-    fetch_map = fetch_map_of(cfg)
+    fetch_map = grid.fetch_map(cfg.env)
     configs = {}
     for name in names:
         mcfg = cfg.copy()

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform, make_env, make_learner
 from dbelief.runtime.checkpoint import atomic_write, load_checkpoint
+from dbelief.envs import grid
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.core.knowledge import Knowledge, knowledge_from_counts, row_total_variation
 from dbelief.runtime.params import save_params
@@ -40,14 +41,7 @@ from dbelief.rl.trajectories import (
 
 log = logging.getLogger("dbelief.cli.fit")
 
-__all__ = ["fit", "fetch_map_of", "record", "compare_knowledge", "revision_values"]
-
-
-def fetch_map_of(cfg: DictConfig) -> FetchMap:
-    """The :class:`FetchMap` of ``cfg.env`` (the same one ``FetchEnv`` builds)."""
-    kw = OmegaConf.to_container(cfg.env, resolve=True)
-    keys = ("map", "areas", "hall", "target", "object", "p", "obs_radius", "move_success")
-    return FetchMap(**{k: kw[k] for k in keys if k in kw})
+__all__ = ["fit", "record", "compare_knowledge", "revision_values"]
 
 
 def _positive_int(name: str, value) -> int:
@@ -196,7 +190,7 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     if cfg.get("num_threads"):
         torch.set_num_threads(_positive_int("num_threads", cfg.num_threads))
     f = cfg.fit
-    fetch_map = fetch_map_of(cfg)
+    fetch_map = grid.fetch_map(cfg.env)
     sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
     learn = {k: bool(f.learn.get(k, False)) for k in ("revision", "knowledge", "transitions")}
     transform = make_belief_transform(

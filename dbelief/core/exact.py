@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dbelief.envs.grid import _DX, _DY, ATTRIBUTES, MOVE, FetchMap
+from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.core.factored import bayes_update
 
 __all__ = ["ExactFilter"]
@@ -20,10 +20,10 @@ class ExactFilter(nn.Module):
     """Predict/update on the joint belief over the ``N`` free cells (SPEC §3 without the
     factorization).
 
-    The dynamics are the env's: a Move that is not blocked goes to the front cell with
-    probability ``move_success`` (otherwise the robot stays), every other action leaves the
-    cell unchanged; the observation likelihood is the product of the three Eq. 8 windows,
-    ``Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l(cell))``. Beliefs are ``(..., N)`` in the order of
+    The dynamics are the env's, read off :meth:`FetchMap.mdp`: a Move that is not blocked goes
+    to the front cell with probability ``move_success`` (otherwise the robot stays), every
+    other action leaves the cell unchanged; the observation likelihood is the product of the
+    three Eq. 8 windows, ``Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l(cell))``. Beliefs are ``(..., N)`` in the order of
     :attr:`FetchMap.free_cells`.
 
     Args:
@@ -40,21 +40,16 @@ class ExactFilter(nn.Module):
     def __init__(self, fetch_map: FetchMap):
         super().__init__()
         cells = fetch_map.free_cells
-        index = fetch_map.cell_index()
+        index = fetch_map.cell_index().view(-1)
         N = len(cells)
-        # successor[k, c]: the cell that action/heading/holding k = (a, d, h) leads to if the
-        # move succeeds; the cell itself for turns, grabs and blocked moves.
-        succ = torch.arange(N).repeat(4 * 4 * 2, 1)
-        p_move = torch.ones(4, 4, 2, dtype=torch.float64)
-        for d in range(4):
-            for h in (0, 1):
-                k = (MOVE * 4 + d) * 2 + h
-                p_move[MOVE, d, h] = fetch_map.move_success
-                for c, (x, y) in enumerate(cells):
-                    if not fetch_map.blocked(x, y, d, bool(h)):
-                        succ[k, c] = index[x + _DX[d], y + _DY[d]]
-        self.register_buffer("successor", succ)
-        self.register_buffer("p_move", p_move.reshape(-1))
+        mdp = fetch_map.mdp()
+        xs, ys = torch.tensor(cells, dtype=torch.long).unbind(-1)
+        # Row k = (a * 4 + d) * 2 + h of the MDP's (x, y, d, h, a) tables over the free cells:
+        # successor[k, c] is the cell that the action leads to when it succeeds (the cell
+        # itself for turns, grabs and blocked moves), p_move[k, c] the chance that it does.
+        rows = lambda t: t[xs, ys].permute(3, 1, 2, 0).reshape(4 * 4 * 2, N)  # noqa: E731
+        self.register_buffer("successor", index[rows(mdp.next_cell)])
+        self.register_buffer("p_move", rows(mdp.p_success).contiguous())
         xyl = torch.tensor([(x, y, fetch_map.area_of(x, y)) for x, y in cells], dtype=torch.long)
         self.register_buffer("cell_values", xyl)
         self.sizes_ = dict(zip(ATTRIBUTES, fetch_map.sizes))
@@ -80,9 +75,9 @@ class ExactFilter(nn.Module):
     def predict(self, belief, action, heading, holding) -> torch.Tensor:
         k = (action * 4 + heading) * 2 + holding.long()
         idx = self.successor[k]
-        moved = torch.zeros_like(belief).scatter_add(-1, idx.expand_as(belief), belief)
-        p = self.p_move.to(belief.dtype)[k].unsqueeze(-1)
-        return p * moved + (1 - p) * belief
+        p = self.p_move.to(belief.dtype)[k]
+        moved = torch.zeros_like(belief).scatter_add(-1, idx.expand_as(belief), belief * p)
+        return moved + (1 - p) * belief
 
     def update(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (SPEC §3)."""

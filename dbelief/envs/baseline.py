@@ -2,14 +2,16 @@
 
 One env at a time: the fetch dynamics (SPEC §1), an Eq. 8 observation, the factored filter
 (SPEC §3), the proposed revision (SPEC §5-6) and the quantized Q-learning key (SPEC §7), all on
-numpy arrays read off the same :class:`~dbelief.envs.grid.FetchMap` as the torch code.
+numpy arrays read off the same :class:`~dbelief.envs.grid.FetchMap` as the torch code (the
+dynamics from its :meth:`~dbelief.envs.grid.FetchMap.mdp` table, one lookup per step).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from dbelief.envs.grid import _DX, _DY, GRAB, MOVE, TURN_LEFT, TURN_RIGHT, ATTRIBUTES, FetchMap
+from dbelief.envs.grid import ATTRIBUTES, FetchMap
+from dbelief.envs.mdp import REWARD_STEP
 
 __all__ = ["NumpyFetchBelief"]
 
@@ -55,8 +57,13 @@ class NumpyFetchBelief:
         self.cdf = {a: np.cumsum(z, axis=1) for a, z in self.Z.items()}
         self.bias = {a: np.asarray(biases[a], dtype=np.float64) for a in ATTRIBUTES}
         t = fetch_map.tensors()
-        self.area, self.blocked = t["area"].numpy(), t["blocked"].numpy()
-        self.hall = t["hall_cells"].numpy()
+        self.area, self.hall = t["area"].numpy(), t["hall_cells"].numpy()
+        mdp = fetch_map.mdp()
+        # (x, y, d, h, a) -> (x', y', d', h', reward, terminated, p_success), as Python values
+        self.table = [
+            v.tolist() for v in (mdp.next_x, mdp.next_y, mdp.next_d, mdp.next_h, mdp.reward,
+                                 mdp.terminated, mdp.p_success)
+        ]
         self.beta, self.r, self.threshold, self.max_steps = beta, r, threshold, max_steps
         self.rng = np.random.default_rng(seed)
 
@@ -97,25 +104,11 @@ class NumpyFetchBelief:
     def step(self, action: int):
         """One env step, observation, filter step, revision and key; returns (key, reward, done)."""
         x, y, d, h, t = self.s
-        reward, done = -1.0, False
-        fx, fy = x + _DX[d], y + _DY[d]
-        nd = d
-        if action == MOVE:
-            if self.blocked[x, y, d, int(h)]:
-                reward, done = -10.0, True
-            else:
-                x, y = fx, fy
-                if h and (x, y) == self.m.target:
-                    reward, done = 100.0, True
-        elif action == GRAB:
-            if not h and (fx, fy) == self.m.object:
-                h, reward = True, 20.0
-        elif action == TURN_LEFT:
-            nd = (d + 3) % 4
-        elif action == TURN_RIGHT:
-            nd = (d + 1) % 4
+        nx, ny, nd, nh, reward, done, p = (v[x][y][d][int(h)][action] for v in self.table)
+        if p < 1 and self.rng.random() >= p:  # a Move that fails (SPEC §1): stay, -1
+            nx, ny, nd, nh, reward, done = x, y, d, h, REWARD_STEP, False
         t += 1
-        obs = self._observe((x, y, self.area[x, y]))
-        self.b = self.belief_step(self.b, obs, action, d, self.s[3])
-        self.s = [x, y, nd, h, t]
-        return self.key(self.b, nd, h), reward, done or t >= self.max_steps
+        obs = self._observe((nx, ny, self.area[nx, ny]))
+        self.b = self.belief_step(self.b, obs, action, d, h)
+        self.s = [nx, ny, nd, nh, t]
+        return self.key(self.b, nd, nh), reward, done or t >= self.max_steps

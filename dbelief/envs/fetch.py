@@ -9,11 +9,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from dbelief.envs.grid import _DX, _DY, GRAB, MOVE, TURN_LEFT, TURN_RIGHT, FetchMap
+from dbelief.envs.grid import ATTRIBUTES, FetchMap
+from dbelief.envs.mdp import REWARD_STEP
 
 __all__ = ["FetchEnv"]
-
-REWARD_STEP, REWARD_COLLISION, REWARD_GRAB, REWARD_GOAL = -1.0, -10.0, 20.0, 100.0
 
 
 class FetchEnv(EnvBase):
@@ -21,13 +20,14 @@ class FetchEnv(EnvBase):
 
     The robot's true state is ``(x, y, l, d, h)``; it observes ``obs_x, obs_y, obs_l`` through
     Eq. 8 and ``heading``, ``holding`` exactly. Rewards, collisions and termination follow
-    SPEC §1. Episodes that finish are reset through TorchRL's ``"_reset"`` mask.
+    SPEC §1: a step is a gather from the map's :class:`~dbelief.envs.mdp.FetchMDP` table, an
+    observation an inverse-CDF lookup, with no host synchronisation. Episodes that finish are
+    reset through TorchRL's ``"_reset"`` mask.
 
     Args:
-        map, areas, hall, target, object, p, obs_radius, move_success: see
-            :class:`~dbelief.envs.grid.FetchMap`.
+        map, areas, hall, target, object, p, obs_radius, move_success, collision_ends_episode:
+            see :class:`~dbelief.envs.grid.FetchMap`.
         max_steps: truncation length (>= 1).
-        collision_ends_episode: whether a collision terminates the episode (SPEC §1).
         start: ``"hall"`` (uniform free hall cell and heading), ``"any"`` (any free cell but the
             object's) or ``[x, y, d]`` (fixed).
         return_state: also write the true ``("state", "x" | "y" | "l")`` (for fitting and
@@ -66,6 +66,7 @@ class FetchEnv(EnvBase):
         self.map = FetchMap(
             map=list(map), areas=areas, hall=hall, target=list(target), object=list(object),
             p=p, obs_radius=obs_radius, move_success=move_success,
+            collision_ends_episode=collision_ends_episode,
         )
         if not (isinstance(max_steps, int) and max_steps >= 1):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
@@ -74,34 +75,79 @@ class FetchEnv(EnvBase):
             raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
         super().__init__(batch_size=batch_size, device=device)
         self.max_steps = max_steps
-        self.collision_ends_episode = bool(collision_ends_episode)
+        self.collision_ends_episode = self.map.collision_ends_episode
         self.return_state = bool(return_state)
         self.start = self._check_start(start)
-        dev = self.device
-        tables = self.map.tensors()
-        self._area = tables["area"].to(dev)
-        self._blocked = tables["blocked"].to(dev)
-        if self.start == "hall":
-            self._start_cells = tables["hall_cells"].to(dev)
-        elif self.start == "any":
-            self._start_cells = tables["start_cells"].to(dev)
-        else:
-            self._start_cells = torch.tensor([self.start[:2]], dtype=torch.long, device=dev)
-        self._dxy = torch.tensor([_DX, _DY], dtype=torch.long, device=dev)
-        # Inverse-CDF tables for sampling Eq. 8 observations: one row per true value.
-        self._cdf = {a: self.map.observation_matrix(a).cumsum(-1).to(dev, torch.float32)
-                     for a in ("x", "y", "l")}
-        self._target = torch.tensor(self.map.target, device=dev)
-        self._object = torch.tensor(self.map.object, device=dev)
-        self.rng = torch.Generator(device=dev)
+        self._make_tables()
+        self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(torch.seed() if seed is None else int(seed))
         self._make_specs()
         B = self.batch_size[0]
-        zeros = lambda dtype: torch.zeros(B, dtype=dtype, device=dev)  # noqa: E731
-        self._x, self._y, self._d = zeros(torch.long), zeros(torch.long), zeros(torch.long)
-        self._h = zeros(torch.bool)
-        self._t = zeros(torch.long)
-        self._obs = {a: zeros(torch.long) for a in ("x", "y", "l")}
+        # The state of env i is the flat index s = ((x * W + y) * 4 + d) * 2 + h of the MDP.
+        self._s = torch.zeros(B, dtype=torch.long, device=self.device)
+        self._t = torch.zeros(B, dtype=torch.long, device=self.device)
+        self._obs = torch.zeros(3, B, dtype=torch.long, device=self.device)
+
+    def _make_tables(self):
+        """The MDP and the observation sampler as flat lookup tables on the env's device."""
+        dev, mdp = self.device, self.map.mdp()
+        tables = self.map.tensors()
+        if self.start == "hall":
+            start_cells = tables["hall_cells"]
+        elif self.start == "any":
+            start_cells = tables["start_cells"]
+        else:
+            start_cells = torch.tensor([self.start[:2]], dtype=torch.long)
+        self._start_cells = start_cells.to(dev)
+        n = mdp.next_state.numel()
+        # Two outcomes per (s, a), k = s * 4 + a: column 1 the table's successor (with
+        # probability p_success), column 0 a failed Move's (stay, REWARD_STEP, not terminated).
+        s = torch.arange(n) // 4
+        two = lambda fail, ok: torch.stack([fail, ok.reshape(-1)], -1).reshape(-1).to(dev)  # noqa: E731
+        self._next = two(s, mdp.next_state)
+        self._reward = two(torch.full((n,), REWARD_STEP), mdp.reward.float())
+        self._terminated = two(torch.zeros(n, dtype=torch.bool), mdp.terminated)
+        self._goal = two(torch.zeros(n, dtype=torch.bool), mdp.goal)
+        # float32 like the uniforms it is compared with, as `u < move_success` rounds it
+        self._p_success = mdp.p_success.reshape(-1).to(dev, torch.float32)
+        H, W = self.map.shape
+        grid = torch.meshgrid(torch.arange(H), torch.arange(W), torch.arange(4), torch.arange(2), indexing="ij")
+        x, y, d, h = (g.reshape(-1) for g in grid)
+        area = tables["area"][x, y]
+        self._heading, self._holding = d.to(dev), h.bool().to(dev)
+        self._xyl = torch.stack([x, y, area]).to(dev)
+        # Inverse CDF of Eq. 8 per state and attribute: the observation is the number of
+        # entries of the value's CDF row (float32) that lie below a uniform u, clamped to M - 1.
+        # Stored compactly and exactly as distinct thresholds with their multiplicities,
+        # (3, S, m): the clamp drops the row's last entry (the row is sorted), and a threshold
+        # that no float32 u in [0, 1) lies above is dropped; padding is +inf with weight 0.
+        rows = [self._threshold_rows(a) for a in ATTRIBUTES]
+        m = max(t.shape[1] for t, _ in rows)
+        thresholds = torch.full((3, x.numel(), m), float("inf"))
+        weights = torch.zeros(3, x.numel(), m, dtype=torch.uint8)  # uint8: a fast product with bools
+        for k, ((t, w), v) in enumerate(zip(rows, (x, y, area.clamp_min(0)))):  # walls: never visited
+            thresholds[k, :, : t.shape[1]], weights[k, :, : w.shape[1]] = t[v], w[v].to(torch.uint8)
+        self._thresholds, self._weights = thresholds.to(dev), weights.to(dev)
+
+    def _threshold_rows(self, attribute: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per value ``v``: the distinct entries below 1 of ``cumsum(Z[v])[:-1]`` in float32
+        and how often each occurs, both ``(M, m)``, padded with +inf / 0."""
+        cdf = self.map.observation_matrix(attribute).cumsum(-1).to(torch.float32)[:, :-1]
+        below_one = torch.nextafter(torch.tensor(1.0), torch.tensor(0.0))  # the largest u
+        out = []
+        for row in cdf:
+            t, w = torch.unique_consecutive(row, return_counts=True)
+            keep = t < below_one
+            out.append((t[keep], w[keep]))
+        m = max(len(t) for t, _ in out)
+        pad = lambda v, fill: torch.cat([v, v.new_full((m - len(v),), fill)])  # noqa: E731
+        return (torch.stack([pad(t, float("inf")) for t, _ in out]),
+                torch.stack([pad(w, 0) for _, w in out]))
+
+    def _state_at(self, cells: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """Flat states of ``cells`` ``(B, 2)`` with headings ``d`` ``(B,)``, not holding."""
+        W = self.map.shape[1]
+        return ((cells[:, 0] * W + cells[:, 1]) * 4 + d.to(cells.device)) * 2
 
     # ------------------------------------------------------------------ config
     def _check_start(self, start):
@@ -149,29 +195,24 @@ class FetchEnv(EnvBase):
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed())
 
     # ------------------------------------------------------------------ dynamics
-    def _sample_obs(self, l: torch.Tensor, u: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. 8 by inverse CDF; ``u`` is ``(B, 3)`` uniform."""
-        out = {}
-        for k, (a, v) in enumerate((("x", self._x), ("y", self._y), ("l", l))):
-            cdf = self._cdf[a][v]
-            out[a] = (cdf < u[:, k : k + 1]).sum(-1).clamp_max(cdf.shape[-1] - 1)
-        return out
+    def _sample_obs(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Eq. 8 observations ``(3, B)`` of states ``s`` by inverse CDF; ``u`` is ``(B, 3)``
+        uniform, column k for attribute k."""
+        below = self._thresholds.index_select(1, s) < u.t().unsqueeze(-1)
+        return (below.view(torch.uint8) * self._weights.index_select(1, s)).sum(-1)  # int64
 
-    def _observation(self, success: torch.Tensor) -> TensorDict:
-        B = self.batch_size
+    def _observation(self, success: torch.Tensor, done: dict[str, torch.Tensor]) -> TensorDict:
+        B, s = self.batch_size, self._s
+        # A copy, so that writing into the returned tensordict never alters the env.
+        obs_x, obs_y, obs_l = self._obs.clone().unbind(0)
         data = {
-            "obs_x": self._obs["x"].clone(),
-            "obs_y": self._obs["y"].clone(),
-            "obs_l": self._obs["l"].clone(),
-            "heading": self._d.clone(),
-            "holding": self._h.clone(),
-            "success": success,
+            "obs_x": obs_x, "obs_y": obs_y, "obs_l": obs_l,
+            "heading": self._heading.index_select(0, s), "holding": self._holding.index_select(0, s),
+            "success": success, **done,
         }
         if self.return_state:
-            data["state"] = TensorDict(
-                {"x": self._x.clone(), "y": self._y.clone(), "l": self._area[self._x, self._y]},
-                batch_size=B,
-            )
+            x, y, l = self._xyl.index_select(1, s).unbind(0)
+            data["state"] = TensorDict({"x": x, "y": y, "l": l}, batch_size=B)
         return TensorDict(data, batch_size=B, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -188,65 +229,48 @@ class FetchEnv(EnvBase):
             if isinstance(self.start, tuple)
             else torch.randint(4, (B,), generator=self.rng, device=self.device)
         )
-        cells = self._start_cells[pick]
-        self._x = torch.where(mask, cells[:, 0], self._x)
-        self._y = torch.where(mask, cells[:, 1], self._y)
-        self._d = torch.where(mask, d, self._d)
-        self._h = self._h & ~mask
+        self._s = torch.where(mask, self._state_at(self._start_cells[pick], d), self._s)
         self._t = torch.where(mask, torch.zeros_like(self._t), self._t)
         u = torch.rand(B, 3, generator=self.rng, device=self.device)
-        obs = self._sample_obs(self._area[self._x, self._y], u)
-        self._obs = {a: torch.where(mask, obs[a], self._obs[a]) for a in obs}
-        out = self._observation(torch.zeros(B, 1, dtype=torch.bool, device=self.device))
+        self._obs = torch.where(mask, self._sample_obs(self._s, u), self._obs)
         falses = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
-        out.update({"done": falses, "terminated": falses.clone(), "truncated": falses.clone()})
-        return out
+        done = {"done": falses, "terminated": falses.clone(), "truncated": falses.clone()}
+        return self._observation(falses.clone(), done)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B = self.batch_size[0]
         a = tensordict.get("action").reshape(B).long()
-        x, y, d, h = self._x, self._y, self._d, self._h
         u = torch.rand(B, 4, generator=self.rng, device=self.device)
-        fx = x + self._dxy[0, d]
-        fy = y + self._dxy[1, d]
-        move = a == MOVE
-        blocked = self._blocked[x, y, d, h.long()]
-        collide = move & blocked
-        moved = move & ~blocked & (u[:, 3] < self.map.move_success)
-        nx = torch.where(moved, fx, x)
-        ny = torch.where(moved, fy, y)
-        grabbed = (a == GRAB) & ~h & (fx == self._object[0]) & (fy == self._object[1])
-        goal = moved & h & (nx == self._target[0]) & (ny == self._target[1])
-        nd = torch.where(a == TURN_LEFT, (d + 3) % 4, torch.where(a == TURN_RIGHT, (d + 1) % 4, d))
-        reward = torch.full((B,), REWARD_STEP, device=self.device)
-        reward = torch.where(collide, REWARD_COLLISION, reward)
-        reward = torch.where(grabbed, REWARD_GRAB, reward)
-        reward = torch.where(goal, REWARD_GOAL, reward)
-        terminated = goal | (collide & self.collision_ends_episode)
-        self._x, self._y, self._d, self._h = nx, ny, nd, h | grabbed
+        k = torch.add(a, self._s, alpha=4)
+        # The outcome column: 1 (the table's successor) unless a Move fails, u >= p_success.
+        j = torch.add(u[:, 3] < self._p_success.index_select(0, k), k, alpha=2)
+        self._s = self._next.index_select(0, j)
+        reward, terminated, goal = (t.index_select(0, j) for t in (self._reward, self._terminated, self._goal))
         self._t = self._t + 1
         truncated = (self._t >= self.max_steps) & ~terminated
-        self._obs = self._sample_obs(self._area[nx, ny], u[:, :3])
-        out = self._observation(goal.unsqueeze(-1))
-        out.update({
+        self._obs = self._sample_obs(self._s, u[:, :3])
+        done = {
             "reward": reward.unsqueeze(-1),
             "done": (terminated | truncated).unsqueeze(-1),
             "terminated": terminated.unsqueeze(-1),
             "truncated": truncated.unsqueeze(-1),
-        })
-        return out
+        }
+        return self._observation(goal.unsqueeze(-1), done)
 
     # ------------------------------------------------------------------ state for checkpoints
     def state(self) -> dict[str, torch.Tensor]:
-        """Everything needed to continue the envs exactly (for checkpoints)."""
+        """Everything needed to continue the envs exactly (for checkpoints): the true
+        ``x, y, d, h``, the step count ``t``, the last observations and the generator."""
+        x, y, _ = self._xyl[:, self._s]
         return {
-            "x": self._x, "y": self._y, "d": self._d, "h": self._h, "t": self._t,
-            **{f"obs_{a}": v for a, v in self._obs.items()},
+            "x": x, "y": y, "d": self._heading[self._s], "h": self._holding[self._s], "t": self._t,
+            **{f"obs_{a}": v for a, v in zip(ATTRIBUTES, self._obs)},
             "rng": self.rng.get_state(),
         }
 
     def load_state(self, state: dict[str, torch.Tensor]) -> None:
-        self._x, self._y, self._d = (state[k].to(self.device) for k in ("x", "y", "d"))
-        self._h, self._t = state["h"].to(self.device), state["t"].to(self.device)
-        self._obs = {a: state[f"obs_{a}"].to(self.device) for a in ("x", "y", "l")}
+        x, y, d, h = (state[k].to(self.device) for k in ("x", "y", "d", "h"))
+        self._s = self.map.mdp().state_index(x, y, d, h)
+        self._t = state["t"].to(self.device)
+        self._obs = torch.stack([state[f"obs_{a}"].to(self.device) for a in ATTRIBUTES])
         self.rng.set_state(state["rng"])

@@ -1,26 +1,24 @@
 """The fetch domain's map and every tensor derived from it (SPEC §1-4).
 
-One :class:`FetchMap` is built from the config's ASCII map; the environment dynamics, the
-observation model (Eq. 8), the factored transition tensors (SPEC §3) and the map's domain
-knowledge (SPEC §4) are all read off it, so nothing about the map is written twice.
+One :class:`FetchMap` is built from the config's ASCII map (:func:`fetch_map` reads it from the
+env config); the MDP's tables (:meth:`FetchMap.mdp`, SPEC §1), the observation model (Eq. 8),
+the factored transition tensors (SPEC §3) and the map's domain knowledge (SPEC §4) are all read
+off it, so nothing about the map or the rules is written twice.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
 
 import torch
 
-__all__ = ["FetchMap", "ACTIONS", "HEADINGS", "ATTRIBUTES"]
+from dbelief.envs.mdp import (  # noqa: F401  (the action names are re-exported)
+    ACTIONS, DX, DY, GRAB, HEADINGS, MOVE, TURN_LEFT, TURN_RIGHT, FetchMDP,
+)
 
-#: Action indices (SPEC §1).
-ACTIONS = ("turn_left", "turn_right", "move", "grab")
-TURN_LEFT, TURN_RIGHT, MOVE, GRAB = range(4)
-#: Headings: 0 North, 1 East, 2 South, 3 West; North is x - 1.
-HEADINGS = ("north", "east", "south", "west")
-_DX = (-1, 0, 1, 0)
-_DY = (0, 1, 0, -1)
+__all__ = ["FetchMap", "fetch_map", "ACTIONS", "HEADINGS", "ATTRIBUTES"]
+
 #: The partially observable attributes, in the order used everywhere.
 ATTRIBUTES = ("x", "y", "l")
 
@@ -50,12 +48,13 @@ class FetchMap:
         p: probability of observing the true value (Eq. 8), in (0, 1].
         obs_radius: half-width of the observation window (Eq. 8 uses 2).
         move_success: probability that a Move which would succeed does move (SPEC §1).
+        collision_ends_episode: whether a collision terminates the episode (SPEC §1).
 
     Raises:
         ValueError: on a malformed map (unknown character, rows of unequal length, no free hall
             cell, target or object on a wall, outside the grid, or the object unreachable
-            from the hall or the target unreachable from the object), or ``p``/``move_success``
-            outside (0, 1].
+            from the hall or the target unreachable from the object), ``p``/``move_success``
+            outside (0, 1], or ``collision_ends_episode`` not a bool.
 
     Examples:
         >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
@@ -71,6 +70,7 @@ class FetchMap:
     p: float = 0.3
     obs_radius: int = 2
     move_success: float = 1.0
+    collision_ends_episode: bool = True
     _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -98,6 +98,10 @@ class FetchMap:
         for name, value in (("p", self.p), ("move_success", self.move_success)):
             if not (isinstance(value, (int, float)) and 0.0 < float(value) <= 1.0):
                 raise ValueError(f"{name} must be in (0, 1], got {value!r}")
+        if not isinstance(self.collision_ends_episode, bool):
+            raise ValueError(
+                f"collision_ends_episode must be true or false, got {self.collision_ends_episode!r}"
+            )
         if not (isinstance(self.obs_radius, int) and self.obs_radius >= 0):
             raise ValueError(f"obs_radius must be an integer >= 0, got {self.obs_radius!r}")
         object.__setattr__(self, "map", tuple(rows))
@@ -153,26 +157,28 @@ class FetchMap:
         return self.areas.index(self.map[x][y])
 
     def blocked(self, x: int, y: int, d: int, holding: bool) -> bool:
-        """Whether Move from ``(x, y)`` facing ``d`` collides (SPEC §1)."""
-        fx, fy = x + _DX[d], y + _DY[d]
-        if not self.is_free(fx, fy):
-            return True
-        return (fx, fy) == self.object and not holding
+        """Whether a Move from the free cell ``(x, y)`` facing ``d`` collides (SPEC §1), read
+        off :meth:`mdp` (``~open``)."""
+        return not bool(self.mdp().open[x, y, d, int(holding)])
 
     def _reachable(self, sources, holding: bool) -> set[tuple[int, int]]:
+        mdp = self.mdp()
+        h = int(holding)
+        open_ = mdp.open[..., h].tolist()
+        front = torch.stack([mdp.front_x, mdp.front_y], -1).tolist()
         seen, frontier = set(sources), list(sources)
         while frontier:
             x, y = frontier.pop()
             for d in range(4):
-                if not self.blocked(x, y, d, holding):
-                    nxt = (x + _DX[d], y + _DY[d])
+                if open_[x][y][d]:
+                    nxt = tuple(front[x][y][d])
                     if nxt not in seen:
                         seen.add(nxt)
                         frontier.append(nxt)
         return seen
 
     def _adjacent_to(self, cell, cells) -> bool:
-        return any((cell[0] - _DX[d], cell[1] - _DY[d]) in cells for d in range(4))
+        return any((cell[0] - DX[d], cell[1] - DY[d]) in cells for d in range(4))
 
     # ------------------------------------------------------------------ derived tensors
     def _cached(self, name, fn):
@@ -180,28 +186,36 @@ class FetchMap:
             self._derived[name] = fn()
         return self._derived[name]
 
-    def tensors(self) -> dict[str, torch.Tensor]:
-        """Lookup tables for the batched dynamics (float64 / int64, CPU).
+    def mdp(self) -> FetchMDP:
+        """The fetch MDP's tables over ``(x, y, d, h, a)`` for this map, its ``move_success``
+        and ``collision_ends_episode`` (SPEC §1; see :class:`~dbelief.envs.mdp.FetchMDP`).
+        Built once per map and shared: do not modify the tensors."""
 
-        ``area`` (H, W) with -1 on walls; ``free`` (H, W) bool; ``blocked`` (H, W, 4, 2) bool,
-        indexed by heading and holding; ``hall_cells`` and ``start_cells`` (N, 2) int64 (the
-        latter: every free cell but the object's, for ``start='any'``).
+        def build():
+            free = torch.tensor([[c != WALL for c in row] for row in self.map])
+            return FetchMDP.build(
+                free, self.target, self.object, self.move_success, self.collision_ends_episode
+            )
+
+        return self._cached("mdp", build)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Lookup tables of the map (int64 / bool, CPU); the dynamics are in :meth:`mdp`.
+
+        ``area`` (H, W) with -1 on walls; ``free`` (H, W) bool; ``hall_cells`` and
+        ``start_cells`` (N, 2) int64 (the latter: every free cell but the object's, for
+        ``start='any'``).
         """
 
         def build():
             H, W = self.shape
             area = torch.full((H, W), -1, dtype=torch.long)
-            blocked = torch.ones(H, W, 4, 2, dtype=torch.bool)
             for x, y in self.free_cells:
                 area[x, y] = self.area_of(x, y)
-                for d in range(4):
-                    for h in (0, 1):
-                        blocked[x, y, d, h] = self.blocked(x, y, d, bool(h))
             others = [c for c in self.free_cells if c != self.object]
             return {
                 "area": area,
                 "free": area >= 0,
-                "blocked": blocked,
                 "hall_cells": torch.tensor(self.hall_cells, dtype=torch.long),
                 "start_cells": torch.tensor(others, dtype=torch.long),
             }
@@ -238,15 +252,20 @@ class FetchMap:
     def transition_tensor(self, attribute: str) -> torch.Tensor:
         """Factored transition ``T[a, d, h, f, f'] = P(f' | f, a, d, h)`` (SPEC §3), float64.
 
-        The other attributes are taken as uniform over the free cells with value ``f``;
-        ``move_success`` is folded in; a value that no free cell has gets an identity row.
-        Shape ``(4 actions, 4 headings, 2 holding, M, M)``.
+        Each free cell's two outcomes in :meth:`mdp` (its successor with ``p_success``, staying
+        with ``1 - p_success``) are averaged over the free cells with value ``f``, the other
+        attributes being uniform over them; a value that no free cell has gets an identity
+        row. Shape ``(4 actions, 4 headings, 2 holding, M, M)``.
         """
         k = ATTRIBUTES.index(attribute)
         M = self.sizes[k]
 
         def build():
-            T = torch.zeros(4, 4, 2, M, M, dtype=torch.float64)
+            mdp = self.mdp()
+            nx, ny, p = mdp.next_x.tolist(), mdp.next_y.tolist(), mdp.p_success.tolist()
+            # Accumulated in Python floats, cell by cell as the env visits them, so that the
+            # sums (hence every filter step downstream) round the same on every build.
+            acc = [[[[[0.0] * M for _ in range(M)] for _ in range(2)] for _ in range(4)] for _ in range(4)]
             counts = torch.zeros(M, dtype=torch.float64)
             for x, y in self.free_cells:
                 f = self._cell_values(x, y)[k]
@@ -254,12 +273,11 @@ class FetchMap:
                 for d in range(4):
                     for h in (0, 1):
                         for a in range(4):
-                            if a == MOVE and not self.blocked(x, y, d, bool(h)):
-                                g = self._cell_values(x + _DX[d], y + _DY[d])[k]
-                                T[a, d, h, f, g] += self.move_success
-                                T[a, d, h, f, f] += 1.0 - self.move_success
-                            else:
-                                T[a, d, h, f, f] += 1.0
+                            q = p[x][y][d][h][a]
+                            g = self._cell_values(nx[x][y][d][h][a], ny[x][y][d][h][a])[k]
+                            acc[a][d][h][f][g] += q
+                            acc[a][d][h][f][f] += 1.0 - q
+            T = torch.tensor(acc, dtype=torch.float64)
             seen = counts > 0
             T[..., seen, :] /= counts[seen, None]
             T[..., ~seen, :] = torch.eye(M, dtype=torch.float64)[~seen]
@@ -307,3 +325,30 @@ class FetchMap:
             return idx
 
         return self._cached("cell_index", build)
+
+
+_MAP_FIELDS = tuple(f.name for f in fields(FetchMap) if f.init)
+
+
+def fetch_map(env: Mapping) -> FetchMap:
+    """The :class:`FetchMap` of an env config (``conf/env/fetch.yaml``, as a config node or any
+    mapping): its map keys (``map``, ``areas``, ..., ``move_success``,
+    ``collision_ends_episode``); the env's other keys (``max_steps``, ``start``) are ignored.
+    The same map as ``FetchEnv(**env).map``.
+
+    Raises:
+        ValueError: if ``env`` is not a mapping with a ``map`` key, or the map is malformed.
+
+    Examples:
+        >>> fetch_map({"map": ["1#2", "hhh"], "areas": "12h", "target": [0, 0],
+        ...            "object": [0, 2], "max_steps": 50}).n_free
+        5
+    """
+    if not isinstance(env, Mapping) or "map" not in env:
+        raise ValueError(f"env must be the env config (a mapping with a 'map' key), got {env!r}")
+    kw = {k: env[k] for k in _MAP_FIELDS if k in env}
+    # Config nodes give ListConfig rows and cells; FetchMap wants plain sequences.
+    for k in ("map", "target", "object"):
+        if k in kw and not isinstance(kw[k], str):
+            kw[k] = list(kw[k])
+    return FetchMap(**kw)

@@ -8,27 +8,17 @@ knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learn
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
 
-from dbelief.envs.grid import FetchMap
+from dbelief.envs import grid
 from dbelief.rl.learners.base import Learner, greedy
 from dbelief.envs.planning import value_iteration
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["QMDPPlanner", "fetch_map_from_config"]
-
-_MAP_FIELDS = {f.name for f in dataclasses.fields(FetchMap) if f.init}
-
-
-def fetch_map_from_config(env: Mapping) -> FetchMap:
-    """The :class:`FetchMap` of an env config (``conf/env/fetch.yaml``): its map keys only."""
-    if not isinstance(env, Mapping) or "map" not in env:
-        raise ValueError(f"env must be the env config (with a 'map' key), got {env!r}")
-    return FetchMap(**{k: v for k, v in env.items() if k in _MAP_FIELDS})
+__all__ = ["QMDPPlanner"]
 
 
 class QMDPPlanner(Learner):
@@ -75,7 +65,7 @@ class QMDPPlanner(Learner):
         if rule not in ("qmdp", "mls"):
             raise ValueError(f"rule must be 'qmdp' or 'mls', got {rule!r}")
         self.rule = rule
-        fetch_map = fetch_map_from_config(env)
+        fetch_map = grid.fetch_map(env)
         H, W = fetch_map.shape
         if sizes is not None and (sizes.get("x"), sizes.get("y")) != (H, W):
             raise ValueError(f"sizes {dict(sizes)} do not match the map's {H}x{W} grid")
@@ -83,7 +73,7 @@ class QMDPPlanner(Learner):
             raise ValueError(f"n_actions must be 4 for the fetch task, got {n_actions!r}")
         horizon = env.get("max_steps", 200)
         self.device = torch.device(device or "cpu")
-        q = value_iteration(fetch_map, horizon, bool(env.get("collision_ends_episode", True)))
+        q = value_iteration(fetch_map, horizon)  # with the map's move_success and collision rule
         self.q = q.to(self.device)
         free = fetch_map.tensors()["free"].to(self.device)
         self.free = free.to(torch.float64)
