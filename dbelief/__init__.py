@@ -31,6 +31,8 @@ _EXPORTS = {
     "FactoredFilter": "dbelief.core.factored",
     "ExactFilter": "dbelief.core.exact",
     "FetchMap": "dbelief.envs.grid",
+    "fetch_map": "dbelief.envs.grid",
+    "FetchMDP": "dbelief.envs.mdp",
     # TorchRL side
     "FetchEnv": "dbelief.envs.fetch",
     "BeliefTransform": "dbelief.rl.transforms",

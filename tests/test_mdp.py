@@ -183,3 +183,17 @@ def test_fetch_map_from_config(env_kwargs):
     for bad in ({"p": 0.3}, ["11", "hh"]):
         with pytest.raises(ValueError, match="env must be the env config"):
             fetch_map_of_env(bad)
+
+
+def test_cell_dynamics_batched_step(fetch_map):
+    """The joint-over-cells step of the FetchMDP docstring (the projected filter's step 2)."""
+    mdp = dataclasses.replace(fetch_map, move_success=0.75).mdp()
+    dest, p = mdp.cell_dynamics()
+    assert dest.shape == p.shape == (4, 2, 4, 169)
+    q = torch.zeros(3, 169, dtype=D)
+    q[:, 1 * 13 + 12] = 1.0  # all on (1, 12), facing North, under the object
+    d, h, a = torch.tensor([N, N, N]), torch.tensor([0, 1, 1]), torch.tensor([MOVE, MOVE, GRAB])
+    nxt = torch.zeros_like(q).scatter_add(-1, dest[d, h, a], p[d, h, a] * q) + (1 - p[d, h, a]) * q
+    assert nxt[0, 1 * 13 + 12] == 1.0                                          # blocked by the object
+    assert (nxt[1, 12].item(), nxt[1, 1 * 13 + 12].item()) == (0.75, 0.25)     # held: moves with p
+    assert torch.equal(nxt[2], q[2])                                           # a Grab never moves

@@ -42,14 +42,14 @@ class ExactFilter(nn.Module):
         cells = fetch_map.free_cells
         index = fetch_map.cell_index().view(-1)
         N = len(cells)
-        mdp = fetch_map.mdp()
-        xs, ys = torch.tensor(cells, dtype=torch.long).unbind(-1)
-        # Row k = (a * 4 + d) * 2 + h of the MDP's (x, y, d, h, a) tables over the free cells:
+        free = index >= 0
+        # Row k = (a * 4 + d) * 2 + h of the MDP's cell dynamics over the free cells:
         # successor[k, c] is the cell that the action leads to when it succeeds (the cell
         # itself for turns, grabs and blocked moves), p_move[k, c] the chance that it does.
-        rows = lambda t: t[xs, ys].permute(3, 1, 2, 0).reshape(4 * 4 * 2, N)  # noqa: E731
-        self.register_buffer("successor", index[rows(mdp.next_cell)])
-        self.register_buffer("p_move", rows(mdp.p_success).contiguous())
+        rows = lambda t: t.permute(2, 0, 1, 3).reshape(4 * 4 * 2, -1)[:, free].contiguous()  # noqa: E731
+        dest, p = fetch_map.mdp().cell_dynamics()
+        self.register_buffer("successor", index[rows(dest)])
+        self.register_buffer("p_move", rows(p))
         xyl = torch.tensor([(x, y, fetch_map.area_of(x, y)) for x, y in cells], dtype=torch.long)
         self.register_buffer("cell_values", xyl)
         self.sizes_ = dict(zip(ATTRIBUTES, fetch_map.sizes))

@@ -9,6 +9,8 @@ import importlib
 _EXPORTS = {
     "FetchEnv": "dbelief.envs.fetch",
     "FetchMap": "dbelief.envs.grid",
+    "fetch_map": "dbelief.envs.grid",
+    "FetchMDP": "dbelief.envs.mdp",
     "ACTIONS": "dbelief.envs.grid",
     "ATTRIBUTES": "dbelief.envs.grid",
     "HEADINGS": "dbelief.envs.grid",

@@ -98,7 +98,8 @@ class FetchEnv(EnvBase):
             start_cells = tables["start_cells"]
         else:
             start_cells = torch.tensor([self.start[:2]], dtype=torch.long)
-        self._start_cells = start_cells.to(dev)
+        # the flat states of the start cells, facing North (d = 0), not holding
+        self._start_states = mdp.state_index(start_cells[:, 0], start_cells[:, 1], 0, 0).to(dev)
         n = mdp.next_state.numel()
         # Two outcomes per (s, a), k = s * 4 + a: column 1 the table's successor (with
         # probability p_success), column 0 a failed Move's (stay, REWARD_STEP, not terminated).
@@ -143,11 +144,6 @@ class FetchEnv(EnvBase):
         pad = lambda v, fill: torch.cat([v, v.new_full((m - len(v),), fill)])  # noqa: E731
         return (torch.stack([pad(t, float("inf")) for t, _ in out]),
                 torch.stack([pad(w, 0) for _, w in out]))
-
-    def _state_at(self, cells: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        """Flat states of ``cells`` ``(B, 2)`` with headings ``d`` ``(B,)``, not holding."""
-        W = self.map.shape[1]
-        return ((cells[:, 0] * W + cells[:, 1]) * 4 + d.to(cells.device)) * 2
 
     # ------------------------------------------------------------------ config
     def _check_start(self, start):
@@ -222,14 +218,15 @@ class FetchEnv(EnvBase):
             mask = tensordict.get("_reset").reshape(B)
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=self.device)
-        n = self._start_cells.shape[0]
+        n = self._start_states.shape[0]
         pick = torch.randint(n, (B,), generator=self.rng, device=self.device)
         d = (
             torch.full((B,), self.start[2], device=self.device)
             if isinstance(self.start, tuple)
             else torch.randint(4, (B,), generator=self.rng, device=self.device)
         )
-        self._s = torch.where(mask, self._state_at(self._start_cells[pick], d), self._s)
+        started = torch.add(self._start_states.index_select(0, pick), d, alpha=2)
+        self._s = torch.where(mask, started, self._s)
         self._t = torch.where(mask, torch.zeros_like(self._t), self._t)
         u = torch.rand(B, 3, generator=self.rng, device=self.device)
         self._obs = torch.where(mask, self._sample_obs(self._s, u), self._obs)

@@ -66,14 +66,24 @@ class FetchMDP:
         move_success, collision_ends_episode: the two options of SPEC §1 the tables were built
             with.
 
-    For the projected filter (SPEC §3b) the cell dynamics of one ``(d, h, a)`` are: the mass
-    of cell ``c = x * W + y`` goes to ``next_cell[x, y, d, h, a]`` with probability
-    ``p_success[x, y, d, h, a]`` and stays on ``c`` otherwise (turns and Grab always stay: their
-    ``next_cell`` is ``c``). With a learned knowledge ``K`` instead of the map, a Move from a
-    free cell goes to ``front_cell[x, y, d]`` with probability
-    ``move_success * K_free(front)`` where ``on_grid[x, y, d] & ~object_blocks[x, y, d, h]``,
-    and stays otherwise. For a gather over a batch, use the flat views
-    ``table.reshape(-1)[((x * W + y) * 4 + d) * 2 + h) * 4 + a]`` (see :meth:`state_index`).
+    Flat indices: a cell is ``c = x * W + y`` and a state ``((c * 4 + d) * 2 + h)``
+    (:meth:`state_index`), so ``table.reshape(-1)[state * 4 + a]`` gathers any table above
+    for a batch of states and actions.
+
+    For filters on a joint over cells (the exact filter; the projected filter of SPEC §3b,
+    step 2), :meth:`cell_dynamics` gives, for every ``(d, h, a)`` and cell, where a cell's mass
+    goes and with what probability: ``dest, p = mdp.cell_dynamics()``, both
+    ``(4, 2, 4, H * W)`` indexed ``[d, h, a, c]``; for a batch with ``q`` ``(B, H * W)`` and
+    ``d, h, a`` ``(B,)``::
+
+        q_next = torch.zeros_like(q).scatter_add(-1, dest[d, h, a], p[d, h, a] * q) + (1 - p[d, h, a]) * q
+
+    The front cell and the Move rule on their own: ``front_cell[x, y, d]`` (``(H, W, 4)``,
+    flat), ``open[x, y, d, h]`` (``(H, W, 4, 2)``: a Move there is allowed), the float
+    ``move_success``; ``dest`` is ``front_cell`` exactly where ``a`` is a Move and ``open``,
+    and ``c`` otherwise. With a learned knowledge ``K`` instead of the map (SPEC §3b), a Move
+    from ``c`` goes to ``front_cell`` with probability ``move_success * K_free(front)`` where
+    ``on_grid & ~object_blocks`` (``(H, W, 4)`` and ``(H, W, 4, 2)``), and stays otherwise.
 
     Examples:
         >>> from dbelief.envs.grid import FetchMap
@@ -174,6 +184,14 @@ class FetchMDP:
     def next_state(self) -> torch.Tensor:
         """``(H, W, 4, 2, 4)`` int64: the successor's flat state index (:meth:`state_index`)."""
         return self.state_index(self.next_x, self.next_y, self.next_d, self.next_h)
+
+    def cell_dynamics(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(dest, p)``, int64 and float64, both ``(4, 2, 4, H * W)`` indexed ``[d, h, a, c]``:
+        with probability ``p`` the mass on flat cell ``c`` moves to ``dest``, else it stays on
+        ``c`` (SPEC §1; see the class docstring for a batched step)."""
+        H, W = self.shape
+        flat = lambda t: t.permute(2, 3, 4, 0, 1).reshape(4, 2, 4, H * W)  # noqa: E731
+        return flat(self.next_cell), flat(self.p_success)
 
     def state_index(self, x, y, d, h) -> torch.Tensor:
         """The flat index ``((x * W + y) * 4 + d) * 2 + h`` of ``(x, y, d, h)`` into the
