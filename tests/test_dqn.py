@@ -7,14 +7,23 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
 from dbelief.rl.learners import DQNLearner
-from dbelief.cli.train import METRIC_FIELDS, train
+from dbelief.rl.loop import METRIC_FIELDS
+from dbelief.rl.training import train
+from dbelief.runtime.checkpoint import load_checkpoint
 
 from conftest import tiny
 
 SIZES = {"x": 13, "y": 13, "l": 4}
 SMALL = ["learner=dqn", "learner.hidden=[16]", "learner.batch_size=32",
          "learner.buffer_size=2000", "learner.learning_starts=64"]
+
+
+def greedy_action(learner, td):
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return learner.policy(td.clone())["action"]
 
 
 def belief_td(B, g):
@@ -50,10 +59,10 @@ def test_cuda_without_gpu_fails_before_training(tmp_path):
 
 
 def test_short_dqn_run_through_the_loop(tmp_path):
-    rate = train(tiny(*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8",
-                      "method=normal", tmp_path=tmp_path))
+    metrics = train(tiny(*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8",
+                         "method=normal", tmp_path=tmp_path))
     record = json.loads((tmp_path / "eval.json").read_text())
-    assert record["learner"] == "dqn" and record["success_rate"] == rate
+    assert record["learner"] == "dqn" and record == metrics
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert record["train_updates"] > 0 and timing["train_updates_per_s"] > 0
     assert record["final_demo_episodes_played"] == 8
@@ -62,7 +71,7 @@ def test_short_dqn_run_through_the_loop(tmp_path):
     assert {"epsilon", "loss", "buffer"} <= set(rows[0])
     assert int(rows[-1]["updates"]) == record["train_updates"]
     assert float(rows[-1]["updates_per_s"]) > 0 and float(rows[-1]["env_steps_per_s"]) > 0
-    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")  # torch.load(weights_only=True)
     assert ckpt["learner"]["updates"] == record["train_updates"]
 
 
@@ -74,9 +83,9 @@ def test_demonstrations_are_played_by_the_planner_and_flagged(env_kwargs):
     planner = QMDPPlanner(env_kwargs, SIZES)
     g = torch.Generator().manual_seed(0)
     td = belief_td(5, g)
-    a = learner.act(td, explore=True)
+    a = learner.policy(td.clone())["action"]
     # envs 0..2 play demonstrations (the planner has no ties on random beliefs)
-    assert torch.equal(a[:3], planner.act(td, explore=False)[:3])
+    assert torch.equal(a[:3], planner.policy(td.clone())["action"][:3])
     tr = td.clone()
     tr["action"] = a
     nxt = belief_td(5, g)
@@ -91,7 +100,10 @@ def test_demonstrations_are_played_by_the_planner_and_flagged(env_kwargs):
     batch = learner._sample()
     assert batch.shape == (4,) and int(batch["demo"].sum()) == 2  # share 3/5 of 4 -> 2
     # 3 demonstrations were handed out at the start; none is left for the envs that finished
-    assert learner.demo_started == 3 and learner._demo.tolist() == [False, True, True, False, False]
+    assert learner.demo_started == 3
+    assert learner.mixer.mask.tolist() == [False, True, True, False, False]
+    # greedy (exploration off): the network's own action, the demonstrator left out
+    assert torch.equal(greedy_action(learner, td), learner.actor(td.clone())["action"])
 
 
 def test_margin_loss_hand_computed():
@@ -102,7 +114,15 @@ def test_margin_loss_hand_computed():
     batch["action"] = torch.tensor([0, 0, 1])
     batch["demo"] = torch.tensor([True, True, False])
     # row 0: max(1, 2.5, .5, .5) - 1 = 1.5; row 1: max(3, .5, .5, .5) - 3 = 0; mean over 3
-    assert learner._margin_loss(batch).item() == pytest.approx(1.5 / 3)
+    loss = learner.margin_loss
+    assert loss(batch)["loss_margin"].item() == pytest.approx(1.5 / 3)
+    assert {"action", "demo", "belief_x", "heading"} <= set(loss.in_keys)
+    # the keys are declared, so they can be renamed (TorchRL's LossModule.set_keys)
+    renamed = batch.rename_key_("demo", "expert")
+    loss.set_keys(demo="expert")
+    assert loss(renamed)["loss_margin"].item() == pytest.approx(1.5 / 3)
+    renamed["expert"] = torch.zeros(3, dtype=torch.bool)
+    assert loss(renamed)["loss_margin"].item() == 0.0
 
 
 def test_state_dict_round_trip_and_epsilon_annealing():
@@ -115,7 +135,7 @@ def test_state_dict_round_trip_and_epsilon_annealing():
     other = DQNLearner(SIZES, hidden=[8], total_episodes=100, seed=4)
     other.load_state_dict(learner.state_dict())
     td = belief_td(6, torch.Generator().manual_seed(2))
-    assert torch.equal(learner.act(td, explore=False), other.act(td, explore=False))
+    assert torch.equal(greedy_action(learner, td), greedy_action(other, td))
     assert other.epsilon == pytest.approx(0.1) and other.episodes == 80
 
 

@@ -9,8 +9,8 @@ from dbelief import FactoredFilter, make_env
 from dbelief.envs import FetchMap
 from dbelief.core.exact import ExactFilter
 from dbelief.rl.exact_transform import CELL_KEY
-from dbelief.cli.fit import fetch_map_of, record
-from dbelief.cli.train import train
+from dbelief.rl.fitting import fetch_map_of, record
+from dbelief.rl.training import train
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
 from conftest import make_cfg, tiny

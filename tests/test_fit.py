@@ -1,4 +1,4 @@
-"""dbelief.cli.fit (issue 3): a tiny fit end to end, loading its params into methods, the
+"""dbelief.fit (issue 3): a tiny fit end to end, loading its params into methods, the
 behaviour policies, knowledge from co-occurrence counts, and the bad-input errors."""
 
 import json
@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from dbelief import Knowledge, make_env
-from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.rl.fitting import compare_knowledge, fetch_map_of, fit, record
 from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
 from dbelief.runtime.params import ParamsError
-from dbelief.cli.train import train
+from dbelief.rl.training import train
 
 from conftest import make_cfg, tiny
 
@@ -141,7 +141,7 @@ def test_bad_config_writes_nothing(overrides, match, tmp_path):
 
 def test_nan_in_data(fitted, tmp_path):
     out, _ = fitted
-    data = torch.load(out / "trajectories.pt", weights_only=False)
+    data = torch.load(out / "trajectories.pt", weights_only=True)
     data["obs"] = data["obs"].double()
     data["obs"][0, 3, 1] = float("nan")
     torch.save(data, tmp_path / "bad.pt")

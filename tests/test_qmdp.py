@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from dbelief.envs import FetchEnv
 from dbelief.rl.learners import QMDPPlanner
 from dbelief.envs.planning import shortest_path_lengths, value_iteration
-from dbelief.cli.train import train
+from dbelief.rl.training import train
 
 from conftest import tiny
 
@@ -53,7 +53,7 @@ def test_one_hot_belief_follows_a_shortest_path(env_kwargs):
         s = td.get("state")
         td.set("belief_x", torch.nn.functional.one_hot(s.get("x"), 13).float())
         td.set("belief_y", torch.nn.functional.one_hot(s.get("y"), 13).float())
-        td.set("action", planner.act(td, explore=True))
+        td = planner.policy(td)
         td = env.step(td).get("next")
         total += td.get("reward").item()
         steps += 1
@@ -102,9 +102,9 @@ def test_planner_config_errors(env_kwargs):
 
 def test_qmdp_through_the_loop_without_training(tmp_path):
     # learner=qmdp declares train_episodes: 0, so train.episodes defaults to 0.
-    rate = train(tiny("learner=qmdp", "method=normal", "train.episodes=${learner.train_episodes}", tmp_path=tmp_path))
+    metrics = train(tiny("learner=qmdp", "method=normal", "train.episodes=${learner.train_episodes}", tmp_path=tmp_path))
     record = json.loads((tmp_path / "eval.json").read_text())
     assert record["learner"] == "qmdp" and record["train_episodes"] == 0
     assert record["train_updates"] == 0 and record["episodes"] == 20
-    assert record["success_rate"] == rate
+    assert record == metrics
     assert (tmp_path / "checkpoint.pt").is_file()

@@ -5,9 +5,11 @@ import json
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModuleBase
 
 from dbelief.rl.evaluate import evaluate
-from dbelief.cli.train import METRIC_FIELDS, train
+from dbelief.rl.loop import METRIC_FIELDS
+from dbelief.rl.training import train
 
 from conftest import make_cfg, tiny
 
@@ -17,12 +19,13 @@ METHODS = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
 @pytest.mark.parametrize("method", METHODS)
 def test_short_run_every_method(method, tmp_path):
     cfg = tiny(f"method={method}", tmp_path=tmp_path)
-    rate = train(cfg)
+    metrics = train(cfg)
     record = json.loads((tmp_path / "eval.json").read_text())
+    assert record == metrics
     for key in ("method", "learner", "seed", "episodes", "mean_return", "return_sem", "success_rate"):
         assert key in record
     assert record["method"] == method and record["learner"] == "tabular"
-    assert record["episodes"] == 20 and record["success_rate"] == rate
+    assert record["episodes"] == 20
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "config.yaml").is_file()
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert list(rows[0])[: len(METRIC_FIELDS)] == METRIC_FIELDS
@@ -30,12 +33,15 @@ def test_short_run_every_method(method, tmp_path):
     assert float(rows[-1]["table_keys"]) > 0
 
 
-class CountingPolicy:
+class CountingPolicy(TensorDictModuleBase):
     """Crashes at once in even envs, turns forever in odd ones, so episode lengths differ."""
 
-    def act(self, td, explore):
+    in_keys, out_keys = [], ["action"]
+
+    def forward(self, td):
         B = td.batch_size[0]
-        return torch.where(torch.arange(B) % 2 == 0, torch.full((B,), 2), torch.zeros(B, dtype=torch.long))
+        return td.set("action", torch.where(torch.arange(B) % 2 == 0, torch.full((B,), 2),
+                                            torch.zeros(B, dtype=torch.long)))
 
 
 def test_evaluation_counts_each_episode_once():

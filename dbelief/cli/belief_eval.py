@@ -15,7 +15,6 @@ table), ``belief_eval_details.json`` (per attribute, reliability bins), ``reliab
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -26,9 +25,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform
-from dbelief.runtime.checkpoint import atomic_write
-from dbelief.cli.fit import compare_knowledge, fetch_map_of, fit, record
+from dbelief.rl.fitting import compare_knowledge, fetch_map_of, fit, record
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
+from dbelief.runtime.files import atomic_write, write_json
+from dbelief.runtime.rundir import run_dir
 
 log = logging.getLogger("dbelief.cli.belief_eval")
 
@@ -85,15 +85,9 @@ def reliability_plot(path: Path, results: dict) -> None:
     plt.close(fig)
 
 
-def _write_json(path: Path, data) -> None:
-    atomic_write(path, lambda fh: fh.write((json.dumps(data, indent=2) + "\n").encode()))
-
-
 def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     """Evaluate every method's belief on one held-out recording; returns ``belief_eval.json``'s
     content. Every method config (and the params file) is checked before anything is run."""
-    from dbelief.cli.train import run_dir
-
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     be = cfg.belief_eval
@@ -146,15 +140,15 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
         f"-sum over x, y, l of log b(true value), probabilities floored at {floor:g}; Brier and "
         f"accuracy averaged over x, y, l; ECE of the top-1 confidence in {int(be.bins)} bins."
     )
-    _write_json(out / "belief_eval.json", summary)
-    _write_json(out / "belief_eval_details.json", {
+    write_json(out / "belief_eval.json", summary)
+    write_json(out / "belief_eval_details.json", {
         "results": results, "seconds_per_method": timings, "wall_time_s": round(wall, 3),
         "learned_params": configs["learned"].method.params if "learned" in configs else None,
         "fit": None if not params_needed else {k: v for k, v in fit_result.items() if k != "history"},
     })
     atomic_write(out / "belief_eval.md", lambda fh: fh.write(markdown_table(results, header).encode()))
     reliability_plot(out / "reliability.png", results)
-    _write_json(out / "knowledge.json", compare_knowledge(data["state"], fetch_map, int(cfg.fit.min_row_samples)))
+    write_json(out / "knowledge.json", compare_knowledge(data["state"], fetch_map, int(cfg.fit.min_row_samples)))
     log.info("wrote %s (wall time %.1f s)", out / "belief_eval.json", wall)
     return summary
 

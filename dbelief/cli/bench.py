@@ -9,7 +9,7 @@ repeats):
 - ``numpy_loop``: the per-env numpy loop of :mod:`dbelief.envs.baseline` (env, observation, filter,
   proposed revision, quantized key), checked first to produce the same beliefs as the torch
   code on the same observations;
-- ``tabular_train``: the training loop's step (act, env step, Q-update) and the table's memory.
+- ``tabular_train``: the training loop's step (policy, env step, Q-update) and the table's memory.
 
 Prints a markdown table and writes ``bench.json`` (one record per row: what, method, B,
 steps_per_s, peak_rss_mb, ...) into its run dir, and prints that path.
@@ -33,6 +33,7 @@ from dbelief.runtime.paths import CONF_DIR
 from dbelief.envs.baseline import NumpyFetchBelief
 from dbelief.rl.builders import make_env, make_learner, resolve_device
 from dbelief.envs.grid import ATTRIBUTES
+from dbelief.rl.rollout import RandomPolicy, Rollout
 from dbelief.rl.transforms import belief_key
 
 log = logging.getLogger("dbelief.cli.bench")
@@ -95,16 +96,8 @@ def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> Dict
 
 def bench_make_env(cfg, method, B, device):
     env = make_env(_method_cfg(method, device, cfg.get("compile", False)), B)
-    td = env.reset()
-    gen = torch.Generator(device=env.device).manual_seed(0)
-    state = {"td": td}
-
-    def step():
-        td = state["td"]
-        td.set("action", torch.randint(4, (B,), generator=gen, device=env.device))
-        _, state["td"] = env.step_and_maybe_reset(td)
-
-    return timed(step, B, cfg, device)
+    rollout = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0)))
+    return timed(rollout.step, B, cfg, device)
 
 
 def bench_bare(cfg, method, B, device):
@@ -143,21 +136,19 @@ def check_numpy_matches(cfg, steps: int = 300) -> float:
     largest difference between the two beliefs (both in float64)."""
     model, _ = _numpy_model(cfg)
     env = make_env(compose("config", overrides=["method=proposed", "dtype=float64"]), 1)
-    gen = torch.Generator().manual_seed(1)
-    td = env.reset()
+    rollout = Rollout(env, RandomPolicy(4, torch.Generator().manual_seed(1)))
     obs = lambda t: {a: int(t[f"obs_{a}"].item()) for a in ATTRIBUTES}  # noqa: E731
-    b = model.belief_reset(obs(td))
+    b = model.belief_reset(obs(rollout.td))
     worst = 0.0
     for _ in range(steps):
+        td = rollout.td
         worst = max(worst, max(float(abs(td[belief_key(a)][0].numpy() - b[a]).max()) for a in ATTRIBUTES))
-        a = int(torch.randint(4, (1,), generator=gen))
-        td["action"] = torch.tensor([a])
-        stepped, nxt = env.step_and_maybe_reset(td)
+        stepped = rollout.step()
         if stepped["next", "done"].item():
-            b = model.belief_reset(obs(nxt))
+            b = model.belief_reset(obs(rollout.td))
         else:
-            b = model.belief_step(b, obs(stepped["next"]), a, int(td["heading"].item()), bool(td["holding"].item()))
-        td = nxt
+            b = model.belief_step(b, obs(stepped["next"]), int(stepped["action"].item()),
+                                  int(stepped["heading"].item()), bool(stepped["holding"].item()))
     return worst
 
 
@@ -175,16 +166,13 @@ def bench_numpy(cfg):
 
 
 def _training_step(mcfg: DictConfig, B: int):
-    """The training loop's step (act, env step, update) on a fresh env and learner."""
+    """The training loop's step (policy, env step, update) on a fresh env and learner."""
     env = make_env(mcfg, B)
     learner = make_learner(mcfg, env, total_episodes=10**9)
-    state = {"td": env.reset()}
+    rollout = Rollout(env, learner.policy)
 
     def step():
-        td = state["td"]
-        td.set("action", learner.act(td, explore=True))
-        stepped, state["td"] = env.step_and_maybe_reset(td)
-        learner.update(stepped)
+        learner.update(rollout.step())
 
     return step, learner
 
@@ -195,7 +183,7 @@ def bench_tabular(cfg, B, device):
 
 
 def bench_dqn(cfg, B, device) -> tuple[float, float]:
-    """DQN's training step (act, env step, replay write, gradient updates): env steps/s and
+    """DQN's training step (policy, env step, replay write, gradient updates): env steps/s and
     gradient updates/s, after the replay buffer holds ``learning_starts`` transitions.
     Demonstrations are off, so every step is the learner's own."""
     mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",

@@ -1,6 +1,6 @@
 """Soak run: ``python -m dbelief.soak [overrides ...]`` (issue 7).
 
-Trains through the real loop (``dbelief.cli.train.train``: checkpoints, metrics, evaluation) for
+Trains through the real loop (``dbelief.rl.training.train``: checkpoints, metrics, evaluation) for
 ``train.max_env_steps`` env steps (default 2,000,000) on ``train.num_envs`` envs (default
 4,096), and samples the process's memory at every metrics row. It prints, and writes to
 ``soak.json`` in the run dir, the peak RSS at the first row ("start") and at the last training
@@ -30,8 +30,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from dbelief.rl.training import train
 from dbelief.runtime.paths import CONF_DIR
-from dbelief.cli.train import train
 
 CONF = CONF_DIR
 DEFAULTS = [
@@ -96,7 +96,7 @@ def soak(overrides: list[str]) -> dict:
         print(json.dumps(samples[-1]), flush=True)
 
     t0 = time.perf_counter()
-    success = train(cfg, on_log=sample)
+    record = train(cfg, on_log=sample)
     wall = time.perf_counter() - t0
     if len(samples) < 2:
         raise ValueError("the soak logged fewer than 2 metrics rows: lower train.log_interval")
@@ -114,7 +114,7 @@ def soak(overrides: list[str]) -> dict:
         "rss_growth_mb": round(last["rss_mb"] - first["rss_mb"], 1),
         "learner_growth_mb": round(last["learner_mb"] - first["learner_mb"], 1),
         "learner_mb_end": last["learner_mb"],
-        "eval_success_rate": success,
+        "eval_success_rate": None if record is None else record["success_rate"],
         "samples": samples,
     }
     out = Path(cfg.output_dir)

@@ -6,6 +6,9 @@ import math
 
 import torch
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from dbelief.rl.rollout import EpisodeReturns, Rollout
 
 __all__ = ["evaluate", "summarize"]
 
@@ -24,8 +27,10 @@ def summarize(returns: torch.Tensor, success: torch.Tensor) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, learner, episodes: int) -> dict[str, float]:
-    """Run ``episodes`` greedy episodes on the batched ``env`` (its envs start from the hall).
+def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
+    """Run ``episodes`` episodes of ``policy`` (a learner's :attr:`policy`) on the batched
+    ``env`` (its envs start from the hall), with exploration off
+    (``ExplorationType.DETERMINISTIC``: the greedy policy).
 
     Episode ``k`` runs in env ``k mod B``: env ``j`` has a quota of its first
     ``ceil((episodes - j) / B)`` episodes and later ones are not counted. Which episodes count is
@@ -38,18 +43,14 @@ def evaluate(env: EnvBase, learner, episodes: int) -> dict[str, float]:
     device = env.device
     quota = (episodes - torch.arange(B, device=device) + B - 1).clamp_min(0) // B
     count = torch.zeros(B, dtype=torch.long, device=device)
-    ep_return = torch.zeros(B, device=device)
+    running = EpisodeReturns(batch_size=B, device=device)
     returns, successes = [], []
-    td = env.reset()
-    while bool((count < quota).any()):
-        td.set("action", learner.act(td, explore=False))
-        stepped, td = env.step_and_maybe_reset(td)
-        nxt = stepped.get("next")
-        ep_return += nxt.get("reward").reshape(B)
-        done = nxt.get("done").reshape(B)
-        record = done & (count < quota)
-        returns.append(ep_return[record])
-        successes.append(nxt.get("success").reshape(B)[record])
-        count += done.long()
-        ep_return = torch.where(done, torch.zeros_like(ep_return), ep_return)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = Rollout(env, policy)
+        while bool((count < quota).any()):
+            done, ret, success = running.add(rollout.step())
+            record = done & (count < quota)
+            returns.append(ret[record])
+            successes.append(success[record])
+            count += done.long()
     return summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())

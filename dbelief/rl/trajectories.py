@@ -15,11 +15,14 @@ import contextlib
 import functools
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.envs.planning import shortest_path_actions
+from dbelief.rl.rollout import Rollout
 
 __all__ = [
     "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
@@ -36,42 +39,65 @@ def _shortest_path_table(fetch_map: FetchMap) -> torch.Tensor:
     return shortest_path_actions(fetch_map)
 
 
-class ShortestPathPolicy:
+class ShortestPathPolicy(TensorDictModuleBase):
     """The first action of a shortest path to success from the *true* ``(x, y, d, h)``
-    (:func:`~dbelief.envs.planning.shortest_path_actions`). Needs ``return_state=True``."""
+    (:func:`~dbelief.envs.planning.shortest_path_actions`). Needs ``return_state=True``.
+
+    Reads ``("state", "x")``, ``("state", "y")``, ``heading``, ``holding``; writes ``"action"``.
+    """
+
+    in_keys = [("state", "x"), ("state", "y"), "heading", "holding"]
+    out_keys = ["action"]
 
     def __init__(self, fetch_map: FetchMap, device=None):
-        self.table = _shortest_path_table(fetch_map).to(device)
+        super().__init__()
+        self.register_buffer("table", _shortest_path_table(fetch_map).to(device))
 
-    def act(self, td, explore: bool = False) -> torch.Tensor:
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
         s = td.get("state")
-        return self.table[s.get("x"), s.get("y"), td.get("heading"), td.get("holding").long()]
+        return td.set("action", self.table[s.get("x"), s.get("y"), td.get("heading"),
+                                           td.get("holding").long()])
 
 
-class EpsilonPolicy:
-    """With probability ``epsilon`` a uniformly random action, else ``policy``'s (greedy).
+class EpsilonPolicy(TensorDictModuleBase):
+    """The behaviour policy of a recording: with probability ``epsilon`` a uniformly random
+    action, else ``policy``'s greedy one (``policy`` runs with exploration off). The random
+    actions are part of the behaviour, so they are drawn whatever the exploration type.
 
     The default behaviour of ``dbelief.fit`` is the shortest-path policy with ``epsilon = 0.2``:
     a uniformly random policy crashes into a wall within a few steps and never leaves the hall.
+
+    Args:
+        policy: a policy module (a learner's :attr:`policy`, :class:`ShortestPathPolicy`).
+        epsilon: probability of a random action.
+        n_actions: size of the action space.
+        generator: the source of the coins and random actions.
     """
+
+    out_keys = ["action"]
 
     def __init__(self, policy, epsilon: float, n_actions: int, generator: torch.Generator):
         if not 0.0 <= float(epsilon) <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+        super().__init__()
+        self.in_keys = list(policy.in_keys)
         self.policy, self.epsilon, self.n_actions, self.rng = policy, float(epsilon), n_actions, generator
 
-    def act(self, td, explore: bool = False) -> torch.Tensor:
-        a = self.policy.act(td, explore=False)
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = self.policy(td)
+        a = td.get("action")
         dev = a.device
         u = torch.rand(a.shape, generator=self.rng, device=dev)
         rand = torch.randint(self.n_actions, a.shape, generator=self.rng, device=dev)
-        return torch.where(u < self.epsilon, rand, a)
+        return td.set("action", torch.where(u < self.epsilon, rand, a))
 
 
 @torch.no_grad()
 def collect(env: EnvBase, policy, steps: int) -> TensorDict:
-    """Step the batched ``env`` (made with ``return_state=True``) for ``steps`` steps under
-    ``policy``; finished episodes are reset in place. Returns a ``(B, steps)`` recording.
+    """Step the batched ``env`` (made with ``return_state=True``) for ``steps`` steps under the
+    policy module ``policy``; finished episodes are reset in place
+    (:class:`~dbelief.rl.rollout.Rollout`). Returns a ``(B, steps)`` recording.
 
     The observation that ends an episode is not recorded (the next step holds the reset
     observation of the new episode), so every recorded step has a successor in its episode or
@@ -81,20 +107,18 @@ def collect(env: EnvBase, policy, steps: int) -> TensorDict:
         raise ValueError(f"steps must be >= 1, got {steps}")
     B = env.batch_size[0]
     rec = {k: [] for k in KEYS}
-    td = env.reset()
+    rollout = Rollout(env, policy)
     first = torch.ones(B, dtype=torch.bool, device=env.device)
     for _ in range(steps):
-        a = policy.act(td, explore=False)
-        td.set("action", a)
+        td = rollout.step()  # the observation at t with its action, and "next"
         s = td.get("state")
         rec["obs"].append(torch.stack([td.get("obs_x"), td.get("obs_y"), td.get("obs_l")], -1))
         rec["heading"].append(td.get("heading"))
         rec["holding"].append(td.get("holding"))
-        rec["action"].append(a)
+        rec["action"].append(td.get("action"))
         rec["first"].append(first)
         rec["state"].append(torch.stack([s.get("x"), s.get("y"), s.get("l")], -1))
-        stepped, td = env.step_and_maybe_reset(td)
-        first = stepped.get(("next", "done")).reshape(B)
+        first = td.get(("next", "done")).reshape(B)
     return TensorDict({k: torch.stack(v, 1).cpu() for k, v in rec.items()}, batch_size=[B, steps])
 
 

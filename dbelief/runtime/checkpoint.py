@@ -9,35 +9,22 @@ foreign file cannot run code.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "config_differences", "CheckpointError", "FORMAT"]
+from dbelief.runtime.files import atomic_write
+
+__all__ = [
+    "save_checkpoint", "load_checkpoint", "config_differences", "check_config", "rng_state",
+    "set_rng_state", "CheckpointError", "FORMAT", "atomic_write",
+]
 
 FORMAT = "dbelief-checkpoint-v1"
 
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, truncated, foreign or incompatible."""
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(file)`` on a temporary file in ``path``'s folder, then rename it to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_checkpoint(path, payload: dict) -> None:
@@ -89,3 +76,33 @@ def config_differences(saved, current, ignore=(), prefix: str = "") -> list[str]
                 out += config_differences(saved[k], current[k], ignore, key)
         return out
     return [] if saved == current else [f"{prefix}: {saved!r} in the checkpoint, now {current!r}"]
+
+
+def check_config(path, ckpt: dict, config: dict, ignore=()) -> None:
+    """Refuse to resume ``ckpt`` (loaded from ``path``) with a resolved ``config`` that differs
+    from the one it was saved with, except at the dotted keys ``ignore``.
+
+    Raises:
+        CheckpointError: listing the keys that differ.
+    """
+    diff = config_differences(ckpt.get("config"), config, ignore=ignore)
+    if diff:
+        raise CheckpointError(
+            f"{path} comes from a run with a different config, so it cannot be resumed with "
+            "this one:\n  " + "\n  ".join(diff)
+            + "\nresume with the overrides the run was started with (the 'Resume with:' line it "
+            "logged when it stopped), or choose another output_dir"
+        )
+
+
+def rng_state() -> dict:
+    """The global torch generators' states (CPU, and CUDA where initialized)."""
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+    return {"torch": torch.get_rng_state(), "cuda": cuda}
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

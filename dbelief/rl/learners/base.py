@@ -1,13 +1,23 @@
-"""The interface every learner offers to the one training loop (``dbelief.train``)."""
+"""The interface every learner offers to the one training loop (:mod:`dbelief.rl.loop`), and
+the exploration parts the learners share."""
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["Learner", "EpsilonSchedule", "greedy"]
+__all__ = ["Learner", "EpsilonSchedule", "EpsilonGreedy", "greedy", "exploring"]
+
+
+def exploring() -> bool:
+    """Whether exploration modules act now: TorchRL's rule (``EGreedyModule``'s), on under
+    ``ExplorationType.RANDOM`` and where no type is set, off under ``DETERMINISTIC`` etc."""
+    return exploration_type() in (ExplorationType.RANDOM, None)
 
 
 def greedy(q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -36,13 +46,47 @@ class EpsilonSchedule:
         return self.start + frac * (self.end - self.start)
 
 
+class EpsilonGreedy(TensorDictModuleBase):
+    """ε-greedy exploration as a policy's last module: with probability ``epsilon()`` the
+    ``"action"`` ``(B,)`` becomes a uniformly random one, drawn from ``generator`` (first the
+    random actions, then the coins). Acts only while :func:`exploring`.
+
+    TorchRL's ``EGreedyModule`` does the same from the global generator; this one keeps every
+    draw of a learner on the learner's own generator, so a run is determined by its seed
+    whatever else draws from the global one.
+
+    Args:
+        n_actions: size of the action space.
+        epsilon: called at each step for the current ε (a schedule of training progress).
+        generator: the source of the draws.
+    """
+
+    in_keys = ["action"]
+    out_keys = ["action"]
+
+    def __init__(self, n_actions: int, epsilon: Callable[[], float], generator: torch.Generator):
+        super().__init__()
+        self.n_actions, self.epsilon, self.rng = int(n_actions), epsilon, generator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not exploring():
+            return tensordict
+        action = tensordict.get("action")
+        B, dev = action.shape[0], action.device
+        rand = torch.randint(self.n_actions, (B,), generator=self.rng, device=dev)
+        coin = torch.rand(B, generator=self.rng, device=dev) < self.epsilon()
+        return tensordict.set("action", torch.where(coin, rand, action))
+
+
 class Learner(abc.ABC):
     """What the training loop needs of a learner.
 
-    The loop calls :meth:`act` on the transformed env's tensordict, steps the envs, then
-    :meth:`update` on the transition (the stepped tensordict with its ``"next"`` entry), and
-    :meth:`set_progress` with the number of completed training episodes so that schedules
-    (α, ε) advance by episode.
+    The loop runs :attr:`policy` on the transformed env's tensordict (it writes
+    ``"action"``), steps the envs, then calls :meth:`update` on the transition (the stepped
+    tensordict with its ``"next"`` entry) and :meth:`set_progress` with the number of
+    completed training episodes, so that schedules (α, ε) advance by episode. Evaluation runs
+    the same policy under ``set_exploration_type(ExplorationType.DETERMINISTIC)``, which turns
+    its exploration modules off.
     """
 
     name: str = "learner"
@@ -50,9 +94,12 @@ class Learner(abc.ABC):
     #: reports their rate next to the env steps' (issue 4, throughput).
     updates: int = 0
 
+    @property
     @abc.abstractmethod
-    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
-        """Actions ``(B,)`` int64 for the observations in ``td``."""
+    def policy(self) -> TensorDictModuleBase:
+        """The acting module (actor, then exploration): reads the belief keys, ``heading``
+        and ``holding`` and writes ``"action"`` ``(B,)`` int64, so ``env.rollout(policy=...)``
+        and TorchRL's collectors take it as it is."""
 
     def update(self, transition: TensorDictBase) -> None:  # noqa: B027 -- planners don't learn
         """Learn from one batched transition."""

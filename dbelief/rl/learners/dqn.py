@@ -21,19 +21,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, EGreedyModule, QValueActor
-from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
+from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import Learner
+from dbelief.rl.learners.base import Learner, exploring
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["BeliefQNet", "DQNLearner"]
+__all__ = ["BeliefQNet", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner"]
 
 N_HEADINGS = 4
 
@@ -78,6 +80,118 @@ class BeliefQNet(nn.Module):
         return self.mlp(torch.cat(feats, dim=-1))
 
 
+class DemonstrationMixer(TensorDictModuleBase):
+    """The demonstrations inside the DQN policy (DQfD, Hester et al. 2018): while exploring,
+    the envs that play a demonstration take the demonstrator's action instead of the
+    learner's.
+
+    The first ``episodes`` training episodes are demonstrations: at the first call on a batch
+    of ``B`` envs the first ``min(B, episodes)`` envs start one, and :meth:`advance` hands the
+    next ones, in env order, to the envs whose episode ended, while any are left.
+
+    Args:
+        demonstrator: the demonstrator's policy module (it writes ``"action"``); run on a
+            selection of the tensordict, so that it leaves the learner's entries alone.
+        episodes: how many demonstration episodes to play.
+        device: device of the mask.
+
+    Reads the demonstrator's ``in_keys`` and ``"action"``; writes ``"action"``.
+    """
+
+    out_keys = ["action"]
+
+    def __init__(self, demonstrator: TensorDictModuleBase, episodes: int, device=None):
+        super().__init__()
+        self.demonstrator = demonstrator
+        self.in_keys = [*demonstrator.in_keys, "action"]
+        self.episodes, self.device = int(episodes), torch.device(device or "cpu")
+        self.started = 0  # demonstration episodes handed out so far
+        self.mask: torch.Tensor | None = None  # (B,) bool: which envs play a demonstration now
+
+    def current(self, B: int) -> torch.Tensor:
+        """The ``(B,)`` mask of the envs playing a demonstration (started on first use)."""
+        if self.mask is None or self.mask.shape[0] != B:
+            n = min(B, self.episodes - self.started)
+            self.mask = torch.arange(B, device=self.device) < n
+            self.started += n
+        return self.mask
+
+    def advance(self, done: torch.Tensor) -> None:
+        """Envs whose episode ended (``done`` ``(B,)``) take the next demonstrations."""
+        left = self.episodes - self.started
+        rank = done.long().cumsum(0) - 1
+        new = done & (rank < left)
+        self.mask = torch.where(done, new, self.current(done.shape[0]))
+        self.started += int(new.sum())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not exploring():
+            return tensordict
+        action = tensordict.get("action")
+        demo = self.current(action.shape[0])
+        if bool(demo.any()):
+            shown = self.demonstrator(tensordict.select(*self.demonstrator.in_keys)).get("action")
+            tensordict.set("action", torch.where(demo, shown, action))
+        return tensordict
+
+
+class DemonstrationMarginLoss(LossModule):
+    """DQfD's large-margin loss ``J_E`` (Hester et al. 2018, Eq. 2) on the demonstrated
+    transitions of a batch of ``N``:
+
+    ``weight · Σ_{demo} (max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)) / N``
+
+    so that the greedy action matches the demonstrator's ``a_E`` by a margin ``l``; 0 where
+    the batch holds no demonstration. Q is the value network's output on those transitions
+    only.
+
+    Args:
+        value_network: writes ``Q(s, ·)`` ``(N, A)`` under the ``action_value`` key (the
+            ``QValueActor``'s first module, so its parameters are the DQN loss's).
+        margin: ``l`` (> 0).
+        weight: the factor next to the TD loss.
+
+    Keys (``set_keys``): ``action`` (``a_E``, int ``(N,)``), ``demo`` (bool ``(N,)``: which
+    transitions were demonstrated), ``action_value``. Writes ``"loss_margin"``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """The tensordict keys read (configurable with ``set_keys``)."""
+
+        action: NestedKey = "action"
+        demo: NestedKey = "demo"
+        action_value: NestedKey = "action_value"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    out_keys = ["loss_margin"]
+
+    def __init__(self, value_network: TensorDictModule, *, margin: float, weight: float = 1.0):
+        super().__init__()
+        self.q_network = value_network
+        self.margin, self.weight = float(margin), float(weight)
+
+    @property
+    def in_keys(self) -> list:
+        return [*self.q_network.in_keys, self.tensor_keys.action, self.tensor_keys.demo]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # a supervised loss: no value estimator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys = self.tensor_keys
+        demo = tensordict.get(keys.demo)
+        if not bool(demo.any()):
+            return TensorDict({"loss_margin": torch.zeros((), device=demo.device)})
+        shown = tensordict.select(*self.q_network.in_keys, keys.action)[demo]
+        a_e = shown.get(keys.action).long().unsqueeze(-1)
+        q = self.q_network(shown).get(keys.action_value)
+        margin = torch.full_like(q, self.margin).scatter_(-1, a_e, 0.0)
+        j_e = (q + margin).max(-1).values - q.gather(-1, a_e).squeeze(-1)
+        return TensorDict({"loss_margin": self.weight * (j_e.sum() / demo.numel())})
+
+
 def _check_positive(name: str, value, integer: bool = False) -> None:
     ok = isinstance(value, int) if integer else isinstance(value, (int, float))
     if not ok or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
@@ -87,6 +201,10 @@ def _check_positive(name: str, value, integer: bool = False) -> None:
 
 class DQNLearner(Learner):
     """Deep Q-learning on the continuous belief (issue 4), behind the loop's interface.
+
+    :attr:`policy` is ``TensorDictSequential(QValueActor, EGreedyModule)``, followed by the
+    :class:`DemonstrationMixer` where ``demo_episodes > 0``; the loss is ``DQNLoss`` plus, where
+    ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`.
 
     Each loop step stores the ``B`` transitions in the replay buffer and, once it holds
     ``learning_starts`` of them, takes one gradient step per ``transitions_per_update`` new
@@ -226,8 +344,8 @@ class DQNLearner(Learner):
         self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
         self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
                                      self.annealing, device=self.device)
-        self.batch_size = int(batch_size)
-        self.buffer = self._replay_buffer(int(buffer_size))
+        self.batch_size, self.buffer_size = int(batch_size), int(buffer_size)
+        self.buffer = self._replay_buffer(self.buffer_size)
         # Demonstrations only ever arrive in the first demo_episodes episodes, so this one
         # never fills up past what they hold (at most demo_episodes * max_steps transitions).
         self.demo_buffer = self._replay_buffer(int(buffer_size)) if demo_episodes else None
@@ -240,43 +358,36 @@ class DQNLearner(Learner):
         self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device,
                                     rule=demo_rule)
                         if demo_episodes else None)
-        self.demo_episodes = int(demo_episodes)
-        self.demo_margin, self.demo_loss_weight = float(demo_margin), float(demo_loss_weight)
-        self.demo_started = 0          # demonstration episodes handed out so far
-        self._demo = None              # (B,) bool: which envs play a demonstration now
+        self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
+                      if demo_episodes else None)
+        self.margin_loss = (DemonstrationMarginLoss(self.actor[0], margin=float(demo_margin),
+                                                    weight=float(demo_loss_weight))
+                            if float(demo_margin) > 0 else None)
         self.episodes = 0
         self.last_loss = float("nan")
+        # EGreedyModule draws from the global generator (seeded by the entry point and saved
+        # in checkpoints), the demonstrator's tie-breaking from the planner's own.
+        self._policy = TensorDictSequential(
+            self.actor, self.egreedy, *([self.mixer] if self.mixer is not None else []))
 
     def _replay_buffer(self, capacity: int) -> TensorDictReplayBuffer:
         # No batch size here: _sample() splits each batch between two buffers.
         return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=self.device))
 
     # ------------------------------------------------------------------ acting
-    def _demo_mask(self, B: int) -> torch.Tensor:
-        if self._demo is None or self._demo.shape[0] != B:
-            n = min(B, self.demo_episodes - self.demo_started)
-            self._demo = torch.arange(B, device=self.device) < n
-            self.demo_started += n
-        return self._demo
+    @property
+    def policy(self) -> TensorDictSequential:
+        return self._policy
 
-    @torch.no_grad()
-    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
-        sub = td.select(*self.in_keys)
-        self.actor(sub)
-        if not explore:
-            return sub.get("action")
-        self.egreedy(sub)
-        action = sub.get("action")
-        if self.planner is not None:
-            demo = self._demo_mask(action.shape[0])
-            if bool(demo.any()):
-                action = torch.where(demo, self.planner.act(td, explore=False), action)
-        return action
+    @property
+    def demo_started(self) -> int:
+        """Demonstration episodes handed out so far."""
+        return self.mixer.started if self.mixer is not None else 0
 
     # ------------------------------------------------------------------ learning
     def update(self, transition: TensorDictBase) -> None:
         B = transition.batch_size[0]
-        demo = (self._demo_mask(B) if self.planner is not None
+        demo = (self.mixer.current(B) if self.mixer is not None
                 else torch.zeros(B, dtype=torch.bool, device=self.device))
         transition.set("demo", demo.clone())
         data = transition.select(*self.stored_keys)
@@ -285,14 +396,8 @@ class DQNLearner(Learner):
             data = data[~demo]
         if data.batch_size[0]:
             self.buffer.extend(data)
-        if self.planner is not None:
-            # Envs whose episode ended take the next demonstrations while any are left.
-            done = transition.get(("next", "done")).reshape(B)
-            left = self.demo_episodes - self.demo_started
-            rank = done.long().cumsum(0) - 1
-            new = done & (rank < left)
-            self._demo = torch.where(done, new, self._demo)
-            self.demo_started += int(new.sum())
+        if self.mixer is not None:
+            self.mixer.advance(transition.get(("next", "done")).reshape(B))
         if self.stored < self.learning_starts:
             return
         self._owed += B
@@ -320,21 +425,10 @@ class DQNLearner(Learner):
             parts.append(self.buffer.sample(batch_size=self.batch_size - k))
         return torch.cat(parts)
 
-    def _margin_loss(self, batch: TensorDictBase) -> torch.Tensor:
-        """DQfD's ``J_E`` on the demonstrated transitions of ``batch`` (0 where none)."""
-        demo = batch.get("demo")
-        if not bool(demo.any()):
-            return torch.zeros((), device=self.device)
-        q = self.net(*(batch.get(k)[demo] for k in self.in_keys))
-        a_e = batch.get("action")[demo].long()
-        margin = torch.full_like(q, self.demo_margin).scatter_(-1, a_e.unsqueeze(-1), 0.0)
-        j_e = (q + margin).max(-1).values - q.gather(-1, a_e.unsqueeze(-1)).squeeze(-1)
-        return j_e.sum() / demo.numel()
-
     def _gradient_step(self, batch: TensorDictBase) -> None:
         loss = self.loss(batch)["loss"]
-        if self.demo_margin > 0:
-            loss = loss + self.demo_loss_weight * self._margin_loss(batch)
+        if self.margin_loss is not None:
+            loss = loss + self.margin_loss(batch)["loss_margin"]
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         if self.grad_clip is not None:
@@ -366,18 +460,20 @@ class DQNLearner(Learner):
 
     def state_dict(self) -> dict:
         """Everything a resumed run needs to be the same run (issue 7): the networks (online
-        and target, in the loss module), the optimizer, ε, the replay buffers' filled parts
-        and write cursors, the demonstration bookkeeping, the planner's tie-breaking
-        generator and the counters. The replay samplers and ``EGreedyModule`` draw from the
-        global torch generator, which the loop saves with the checkpoint."""
+        and target, in the loss module), the optimizer, ε, the replay buffers (their own
+        ``state_dict``: storage, writer, sampler), the demonstration bookkeeping, the
+        planner's tie-breaking generator and the counters. The replay samplers and
+        ``EGreedyModule`` draw from the global torch generator, which the loop saves with the
+        checkpoint. Tensors and plain containers only (``torch.load(weights_only=True)``)."""
+        mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask
         return {
             "loss_module": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "egreedy": self.egreedy.state_dict(),
             "target_counter": int(getattr(self.target, "counter", 0)),
-            "buffer": _buffer_state(self.buffer),
-            "demo_buffer": None if self.demo_buffer is None else _buffer_state(self.demo_buffer),
-            "demo_mask": None if self._demo is None else self._demo.cpu().clone(),
+            "buffer": self.buffer.state_dict(),
+            "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
+            "demo_mask": None if mask is None else mask.cpu().clone(),
             "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
             "owed": self._owed,
             "last_loss": float(self.last_loss),
@@ -408,34 +504,42 @@ class DQNLearner(Learner):
         self.buffer = self._loaded_buffer(state["buffer"])
         if self.demo_buffer is not None:
             self.demo_buffer = self._loaded_buffer(state["demo_buffer"])
-        mask = state["demo_mask"]
-        self._demo = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
-        if self.planner is not None:
+        if self.mixer is not None:
+            mask = state["demo_mask"]
+            self.mixer.mask = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
+            self.mixer.started = int(state["demo_started"])
             self.planner.rng.set_state(state["planner_rng"])
         self._owed = int(state["owed"])
         self.last_loss = float(state["last_loss"])
         self.episodes = int(state["episodes"])
         self.updates = int(state["updates"])
-        self.demo_started = int(state["demo_started"])
 
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
-        """A new buffer of this learner's capacity holding what :func:`_buffer_state` saved."""
-        capacity = self.buffer._storage.max_size
-        rb = self._replay_buffer(capacity)
-        n, data = int(state["len"]), state["data"]
+        """A new buffer of this learner's capacity loaded from a replay buffer's
+        ``state_dict``, checked first: its capacity and entries must be this learner's."""
+        capacity = self.buffer_size
+        try:
+            storage = state["_storage"]
+            n, data = int(storage["_len"]), storage["_storage"] if storage["initialized"] else {}
+        except (KeyError, TypeError):
+            raise ValueError("checkpoint replay buffer is not a replay buffer's state_dict") from None
         if not 0 <= n <= capacity:
             raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
                              f"learner's buffer_size {capacity}")
-        if n:
-            td = TensorDict.from_dict(data, batch_size=[n], device=self.device)
-            missing = {*self.stored_keys, "index"} - set(td.keys(True, True))
+        leaves = dict(_leaves(data))
+        if leaves:
+            missing = {k if isinstance(k, tuple) else (k,) for k in (*self.stored_keys, "index")}
+            missing -= leaves.keys()
             if missing:
                 raise ValueError(f"checkpoint replay buffer lacks {sorted(map(str, missing))}")
-            rb._storage.set(torch.arange(n, device=self.device), td)
-        rb._writer.load_state_dict(state["writer"])
-        if len(rb) != n or not 0 <= rb._writer._cursor < capacity:
-            raise ValueError(f"checkpoint replay buffer is inconsistent (length {len(rb)} of "
-                             f"{n}, cursor {rb._writer._cursor} of capacity {capacity})")
+            sizes = {v.shape[0] for v in leaves.values()}
+            if sizes != {capacity}:
+                raise ValueError(f"checkpoint replay buffer has capacity {sorted(sizes)}, this "
+                                 f"learner's buffer_size is {capacity}")
+        rb = self._replay_buffer(capacity)
+        rb.load_state_dict(_to_device(state, self.device))
+        if len(rb) != n:
+            raise ValueError(f"checkpoint replay buffer is inconsistent (length {len(rb)} of {n})")
         return rb
 
 
@@ -444,9 +548,21 @@ def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:
     return [tuple(v.shape) for k, v in loss_state.items() if k.startswith("value_network_params")]
 
 
-def _buffer_state(rb: TensorDictReplayBuffer) -> dict:
-    """A replay buffer as plain tensors: the filled part of its storage (copied, so that the
-    checkpoint does not hold the whole preallocated capacity), its length and write cursor."""
-    n = len(rb)
-    data = rb._storage._storage[:n].to("cpu").clone().to_dict() if n else None
-    return {"len": n, "data": data, "writer": dict(rb._writer.state_dict())}
+def _leaves(tree: Mapping, prefix: tuple = ()):
+    """``(key path, tensor)`` of every tensor in a nested state dict."""
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            yield from _leaves(v, (*prefix, k))
+        elif isinstance(v, torch.Tensor):
+            yield (*prefix, k), v
+
+
+def _to_device(obj, device):
+    """``obj`` (nested dicts, lists, tuples) with its tensors on ``device``."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, Mapping):
+        return type(obj)((k, _to_device(v, device)) for k, v in obj.items())
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_device(v, device) for v in obj)
+    return obj

@@ -13,13 +13,14 @@ from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 from dbelief.envs.grid import FetchMap
 from dbelief.rl.learners.base import Learner, greedy
 from dbelief.envs.planning import value_iteration
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["QMDPPlanner", "fetch_map_from_config"]
+__all__ = ["QMDPPlanner", "QMDPActor", "fetch_map_from_config"]
 
 _MAP_FIELDS = {f.name for f in dataclasses.fields(FetchMap) if f.init}
 
@@ -29,6 +30,24 @@ def fetch_map_from_config(env: Mapping) -> FetchMap:
     if not isinstance(env, Mapping) or "map" not in env:
         raise ValueError(f"env must be the env config (with a 'map' key), got {env!r}")
     return FetchMap(**{k: v for k, v in env.items() if k in _MAP_FIELDS})
+
+
+class QMDPActor(TensorDictModuleBase):
+    """The planner's policy: the argmax of :meth:`QMDPPlanner.q_values`, ties broken at random
+    (the planner's generator). Reads ``belief_x``, ``belief_y``, ``heading``, ``holding``;
+    writes ``"action"`` and ``"action_value"`` ``(B, 4)`` float64. A planner has nothing to
+    explore for: it acts the same under every exploration type."""
+
+    out_keys = ["action", "action_value"]
+
+    def __init__(self, planner: QMDPPlanner):
+        super().__init__()
+        self.in_keys = [belief_key("x"), belief_key("y"), "heading", "holding"]
+        self.planner = planner
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = self.planner.q_values(tensordict)
+        return tensordict.update({"action": greedy(q, self.planner.rng), "action_value": q})
 
 
 class QMDPPlanner(Learner):
@@ -91,6 +110,11 @@ class QMDPPlanner(Learner):
         self._q_cells = self.q.reshape(H * W, -1)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
+        self._policy = QMDPActor(self)
+
+    @property
+    def policy(self) -> QMDPActor:
+        return self._policy
 
     def cell_belief(self, td: TensorDictBase) -> torch.Tensor:
         """``b(cell)``, ``(B, H, W)`` float64: the product of the x and y beliefs on free cells."""
@@ -112,11 +136,6 @@ class QMDPPlanner(Learner):
         d = td.get("heading").long().reshape(-1)
         h = td.get("holding").long().reshape(-1)
         return q_all[torch.arange(d.numel(), device=d.device), d, h]
-
-    @torch.no_grad()
-    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
-        # A planner has nothing to explore for: the same action with or without exploration.
-        return greedy(self.q_values(td), self.rng)
 
     def state_dict(self) -> dict:
         return {"q": self.q.cpu(), "rng": self.rng.get_state()}

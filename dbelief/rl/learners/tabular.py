@@ -4,14 +4,20 @@ vectorized over the batch of envs."""
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
-from dbelief.rl.learners.base import EpsilonSchedule, Learner, greedy
+from dbelief.rl.learners.base import EpsilonGreedy, EpsilonSchedule, Learner, greedy
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["SortedVocab", "BeliefKeyIndex", "TabularQLearner"]
+__all__ = ["KeyIndex", "SortedVocab", "BeliefKeyIndex", "TabularActor", "TabularQLearner"]
+
+#: Where the actor leaves the quantized key ``(B, n_digits)`` and its table row ``(B,)`` (-1:
+#: unseen), so that :meth:`TabularQLearner.update` need not look the key up again.
+KEY, ROW = "table_key", "table_row"
 
 _ID_BITS = 31  # ids of one vocabulary stay below 2^31, so two of them pack into one int64
 
@@ -94,6 +100,26 @@ class SortedVocab:
         self.recent_keys, self.recent_ids = self.keys[:0], self.ids[:0]
 
 
+class KeyIndex(Protocol):
+    """The key → row map of the Q-table: rows are dense ids ``0, 1, ...`` in order of
+    arrival, and a key's row never changes. :class:`BeliefKeyIndex` is the one in use; any
+    object with these methods can replace it (:meth:`TabularQLearner.make_index`)."""
+
+    def lookup(self, digits: torch.Tensor) -> torch.Tensor:
+        """Rows ``(B,)`` of the keys ``(B, n_digits)``, -1 where unseen."""
+
+    def add(self, digits: torch.Tensor) -> torch.Tensor:
+        """Rows ``(B,)`` of the keys, giving unseen ones the next free rows."""
+
+    def __len__(self) -> int: ...
+
+    def nbytes(self) -> int: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
 class BeliefKeyIndex:
     """Exact map from a quantized state key (a row of base-``base`` digits) to a dense row id.
 
@@ -147,6 +173,32 @@ class BeliefKeyIndex:
             v.load_state_dict(s)
 
 
+class TabularActor(TensorDictModuleBase):
+    """The greedy half of the tabular policy: the quantized key of each env's belief (SPEC §7),
+    its Q-values, and their argmax with ties broken at random (the learner's generator).
+
+    Reads the belief keys, ``heading`` and ``holding``; writes ``"action"``,
+    ``"action_value"`` ``(B, A)`` and the key and row it looked up (``"table_key"``,
+    ``"table_row"``), which :meth:`TabularQLearner.update` reuses where the transition's key is
+    that one.
+    """
+
+    def __init__(self, learner: TabularQLearner):
+        super().__init__()
+        self.in_keys = [belief_key(a) for a in learner.attributes] + ["heading", "holding"]
+        self.out_keys = ["action", "action_value", KEY, ROW]
+        self.learner = learner
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        learner = self.learner
+        digits = learner.digits(tensordict)
+        rows = learner.rows(digits)
+        q = learner.q_values(rows)
+        tensordict.update({"action": greedy(q, learner.rng), "action_value": q,
+                           KEY: digits, ROW: rows})
+        return tensordict
+
+
 class TabularQLearner(Learner):
     """Q-learning over the quantized belief key (SPEC §7).
 
@@ -159,6 +211,9 @@ class TabularQLearner(Learner):
     Batched update: where several envs update the same ``(key, action)`` in one step, the
     entry moves by α times their mean TD error (one update toward the mean target), so a batch
     never overshoots the way a sum of B updates would.
+
+    :attr:`policy` is ``TensorDictSequential(TabularActor, EpsilonGreedy)``: greedy on the
+    table with random tie-breaking, then ε-greedy while exploring.
 
     Args:
         sizes: number of values of each attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
@@ -206,13 +261,24 @@ class TabularQLearner(Learner):
         self.epsilon = EpsilonSchedule(epsilon_start, epsilon_end, epsilon_fraction, total_episodes)
         self.device = torch.device(device or "cpu")
         n_digits = sum(sizes.values()) + 2  # + heading + holding
-        self.index = BeliefKeyIndex(n_digits, base=max(levels + 1, 4), device=self.device)
+        self.index: KeyIndex = self.make_index(n_digits, base=max(levels + 1, 4))
         self.q = torch.zeros(1024, n_actions, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
-        self._cache = None
         self._next_cache = None
+        # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
+        # actions and the coins), in that order.
+        self._policy = TensorDictSequential(
+            TabularActor(self), EpsilonGreedy(n_actions, lambda: self.eps, self.rng))
+
+    def make_index(self, n_digits: int, base: int) -> KeyIndex:
+        """The key → row map (:class:`KeyIndex`) of keys of ``n_digits`` base-``base`` digits."""
+        return BeliefKeyIndex(n_digits, base=base, device=self.device)
+
+    @property
+    def policy(self) -> TensorDictSequential:
+        return self._policy
 
     # ------------------------------------------------------------------ schedules
     @property
@@ -240,11 +306,12 @@ class TabularQLearner(Learner):
         return torch.where(seen.unsqueeze(-1), self.q[rows.clamp_min(0)], torch.zeros((), device=self.device))
 
     # ------------------------------------------------------------------ Learner
-    def _rows(self, digits: torch.Tensor) -> torch.Tensor:
+    def rows(self, digits: torch.Tensor) -> torch.Tensor:
         """Row ids of ``digits`` (-1 where unseen), reusing the next-state rows that the last
-        :meth:`update` looked up: after ``step_and_maybe_reset`` every env that was not reset
-        has exactly that key. Keys are never removed and ids never change, so a found row
-        stays valid; only rows whose key differs (reset envs) or was unseen are looked up."""
+        :meth:`update` looked up where the key is the same (after a step every env that was
+        not reset has exactly that key). Keys are never removed and ids never change, so a
+        found row stays valid; only rows whose key differs (reset envs) or was unseen are
+        looked up."""
         cached = self._next_cache
         if cached is None or cached[0] is not self.index or cached[1].shape != digits.shape:
             return self.index.lookup(digits)
@@ -256,32 +323,19 @@ class TabularQLearner(Learner):
             rows[idx] = self.index.lookup(digits[idx])
         return rows
 
-    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
-        digits = self.digits(td)
-        rows = self._rows(digits)
-        # step_and_maybe_reset returns the tensordict that act() saw, with "next" added, so
-        # update() reuses its key and rows rather than quantizing and looking up twice.
-        self._cache = (td, self.index, digits, rows)
-        q = self.q_values(rows)
-        action = greedy(q, self.rng)
-        if explore:
-            B = action.shape[0]
-            rand = torch.randint(self.n_actions, (B,), generator=self.rng, device=self.device)
-            coin = torch.rand(B, generator=self.rng, device=self.device) < self.eps
-            action = torch.where(coin, rand, action)
-        return action
-
     def _add_rows(self, transition: TensorDictBase) -> torch.Tensor:
-        """Row ids of the transition's keys, adding the unseen ones (as ``index.add`` would,
-        with the same ids: only keys act() did not find are passed on)."""
-        cached, self._cache = self._cache, None
-        if cached is None or cached[0] is not transition or cached[1] is not self.index:
-            return self.index.add(self.digits(transition))
-        _, _, digits, rows = cached
+        """Row ids of the transition's keys, adding the unseen ones. The rows the actor left
+        in the transition are reused where its key is the transition's own; the others are
+        passed to ``index.add``, which gives the same ids as adding them all would (a key
+        that was found has every part already in the index)."""
+        digits = self.digits(transition)
+        key, rows = transition.get(KEY, None), transition.get(ROW, None)
+        if key is None or rows is None or key.shape != digits.shape:
+            return self.index.add(digits)
+        rows = torch.where((key == digits).all(-1), rows, torch.full_like(rows, -1))
         miss = rows < 0
         if bool(miss.any()):
             idx = miss.nonzero().squeeze(-1)
-            rows = rows.clone()
             rows[idx] = self.index.add(digits[idx])
         return rows
 
@@ -340,7 +394,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
-        self._cache = self._next_cache = None
+        self._next_cache = None
         q = state["q"].to(self.device)
         self.q = torch.zeros(max(1024, q.shape[0]), self.n_actions, dtype=q.dtype, device=self.device)
         self.q[: q.shape[0]] = q

@@ -1,0 +1,152 @@
+"""One training run from a composed config: ``train(cfg) -> metrics`` (``python -m
+dbelief.train`` wraps it).
+
+Builds the transformed env, the learner and the evaluation env, trains for ``train.episodes``
+completed episodes over ``train.num_envs`` batched envs (:class:`~dbelief.rl.loop.TrainingLoop`),
+then evaluates greedily on seeds disjoint from training. Writes into the run dir:
+``config.yaml`` (resolved), ``metrics.csv``, ``checkpoint.pt``, ``eval.json`` (results only, so
+that the same config and seed give the same file) and ``timing.json`` (wall times).
+
+Reliability (issue 7): a checkpoint is written at the start, every
+``train.checkpoint_interval`` episodes and at the end, so ``train.resume=RUN_DIR`` -- or
+rerunning into a run dir that holds a checkpoint -- continues as if the run had never stopped.
+SIGINT or SIGTERM finish the current step, write a checkpoint, log the command that resumes,
+and raise :class:`~dbelief.runtime.signals.Interrupted`; during the final evaluation they act as
+usual (the last checkpoint is on disk, and rerunning the command evaluates again).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from dbelief.rl.builders import make_env, make_learner
+from dbelief.rl.evaluate import evaluate
+from dbelief.rl.loop import TrainingLoop, metric_fields
+from dbelief.runtime.budget import Budget, positive_int
+from dbelief.runtime.files import write_json
+from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
+from dbelief.runtime.metrics import MetricsCSV
+from dbelief.runtime.rundir import CHECKPOINT, resume_command, run_dir
+from dbelief.runtime.signals import Interrupted, StopOnSignal
+
+__all__ = ["train", "RESUMABLE_KEYS", "OUTPUTS"]
+
+log = logging.getLogger("dbelief.train")
+
+OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
+# Config keys that may change when a run is resumed: they steer where output goes, how often it
+# is written and how the final evaluation is run, never what the training computes.
+RESUMABLE_KEYS = (
+    "output_dir", "num_threads", "eval", "train.resume", "train.episodes_per_session",
+    "train.progress", "train.log_interval", "train.checkpoint_interval", "logger",
+)
+
+
+def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None) -> dict | None:
+    """Train, evaluate and write the run's outputs.
+
+    Args:
+        cfg: a config composed from ``conf/config.yaml``.
+        on_log: called as ``on_log(row, learner)`` after each metrics row is written (e.g. by
+            ``dbelief.soak``, to measure memory).
+
+    Returns:
+        The evaluation record (what ``eval.json`` holds: ``success_rate``, ``mean_return``,
+        ...), or ``None`` where ``train.episodes_per_session`` stopped the run before the end
+        (rerunning into the same run dir continues it).
+
+    Raises:
+        Interrupted: on SIGINT/SIGTERM, after the checkpoint is written.
+        CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
+    """
+    budget = Budget.from_cfg(cfg)
+    logger_backend(cfg)
+    if cfg.get("num_threads"):
+        torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
+    # Seeded once here for library parts that draw from the global generator (TorchRL's
+    # EGreedyModule, a network's initial weights); a resume restores its state from the
+    # checkpoint. dbelief's own draws use their own generators.
+    torch.manual_seed(int(cfg.seed))
+    # Everything is built (and validated) before the first step.
+    env = make_env(cfg, budget.num_envs)
+    eval_env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset),
+                        start="hall")
+    learner = make_learner(cfg, env, budget.episodes)
+    out = run_dir(cfg)
+    metrics: MetricsCSV | None = None
+    logger = None
+
+    def on_row(row: dict) -> None:
+        metrics.write(row)
+        log_scalars(logger, "train", row, row["episodes"])
+        if on_log is not None:
+            on_log(row, learner)
+
+    loop = TrainingLoop(env, learner, budget, out / CHECKPOINT,
+                        OmegaConf.to_container(cfg, resolve=True), on_row=on_row,
+                        progress=cfg.train.get("progress", True),
+                        desc=f"{cfg.method.name}/{cfg.learner.name}")
+    st, metrics = _open_run(cfg, loop, out)
+    logger = make_logger(cfg, out)
+    log.info("run dir %s: method=%s learner=%s seed=%s, %d episodes on %d envs",
+             out, cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
+    with StopOnSignal() as stop:
+        finished = loop.run(st, stop)
+    # A signal that came after the last step still stops the run (before the evaluation).
+    if not finished or stop.signum is not None:
+        command = resume_command(out)
+        log.warning("stopped at episode %d (%d env steps); checkpoint %s. Resume with: %s",
+                    st.episodes, st.steps, out / CHECKPOINT, command)
+        if stop.signum is not None:
+            raise Interrupted(stop.signum, out, command)
+        return None
+
+    t1 = time.perf_counter()
+    result = evaluate(eval_env, learner.policy, budget.eval_episodes)
+    eval_time = time.perf_counter() - t1
+    record = {
+        "method": cfg.method.name, "learner": cfg.learner.name, "seed": int(cfg.seed), **result,
+        "train_episodes": st.episodes, "train_env_steps": st.steps,
+        "train_updates": learner.updates,
+        **{f"final_{k}": v for k, v in learner.metrics().items()},
+    }
+    write_json(out / "eval.json", record)
+    log_scalars(logger, "eval", result, st.episodes)
+    train_s = max(st.train_time_s, 1e-9)
+    write_json(out / "timing.json", {
+        "train_time_s": round(st.train_time_s, 3),
+        "train_env_steps_per_s": round(st.steps / train_s, 1),
+        "train_updates_per_s": round(learner.updates / train_s, 1),
+        "eval_time_s": round(eval_time, 3),
+        "sessions": st.sessions,
+    })
+    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %d sessions)",
+             result["episodes"], result["mean_return"], result["return_sem"],
+             result["success_rate"], st.train_time_s, st.sessions)
+    return record
+
+
+def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
+    """The loop state and metrics file of a fresh or a resumed run; nothing is written before
+    the checkpoint (if any) has been loaded and checked."""
+    fields = metric_fields(loop.learner)
+    if loop.checkpoint.exists():
+        st = loop.resume(ignore=RESUMABLE_KEYS)
+        log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
+        return st, MetricsCSV(out / "metrics.csv", fields, resumed_at=st.episodes)
+    present = [name for name in OUTPUTS if (out / name).exists()]
+    if present:
+        raise ValueError(
+            f"{out} already holds outputs of another run ({', '.join(present)}) but no "
+            f"{CHECKPOINT} to resume from; choose another output_dir or remove them"
+        )
+    st = loop.start_state()
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    loop.save(st)
+    return st, MetricsCSV(out / "metrics.csv", fields)
