@@ -528,10 +528,10 @@ class DQNLearner(Learner):
                              f"learner's buffer_size {capacity}")
         leaves = dict(_leaves(data))
         if leaves:
-            missing = {k if isinstance(k, tuple) else (k,) for k in (*self.stored_keys, "index")}
-            missing -= leaves.keys()
+            missing = {".".join(k) if isinstance(k, tuple) else k
+                       for k in (*self.stored_keys, "index")} - leaves.keys()
             if missing:
-                raise ValueError(f"checkpoint replay buffer lacks {sorted(map(str, missing))}")
+                raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
             sizes = {v.shape[0] for v in leaves.values()}
             if sizes != {capacity}:
                 raise ValueError(f"checkpoint replay buffer has capacity {sorted(sizes)}, this "
@@ -548,21 +548,26 @@ def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:
     return [tuple(v.shape) for k, v in loss_state.items() if k.startswith("value_network_params")]
 
 
-def _leaves(tree: Mapping, prefix: tuple = ()):
-    """``(key path, tensor)`` of every tensor in a nested state dict."""
+def _leaves(tree: Mapping, prefix: str = ""):
+    """``(dotted key, tensor)`` of every tensor in a state dict (a TensorDict's state dict
+    names nested entries ``"next.reward"``)."""
     for k, v in tree.items():
         if isinstance(v, Mapping):
-            yield from _leaves(v, (*prefix, k))
+            yield from _leaves(v, f"{prefix}{k}.")
         elif isinstance(v, torch.Tensor):
-            yield (*prefix, k), v
+            yield f"{prefix}{k}", v
 
 
 def _to_device(obj, device):
-    """``obj`` (nested dicts, lists, tuples) with its tensors on ``device``."""
+    """``obj`` (nested dicts, lists, tuples) with its tensors on ``device``; state dicts keep
+    their ``_metadata``."""
     if isinstance(obj, torch.Tensor):
         return obj.to(device)
     if isinstance(obj, Mapping):
-        return type(obj)((k, _to_device(v, device)) for k, v in obj.items())
+        out = type(obj)((k, _to_device(v, device)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # a state dict's batch sizes and devices
+            out._metadata = obj._metadata
+        return out
     if isinstance(obj, (list, tuple)):
         return type(obj)(_to_device(v, device) for v in obj)
     return obj
