@@ -334,13 +334,34 @@ def test_bad_budget_is_rejected_before_any_output(key, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_soak_command_runs(tmp_path):
+def test_soak_samples_memory_at_every_metrics_row(tmp_path):
     from dbelief.cli.soak import soak
 
     summary = soak(["train.num_envs=8", "train.max_env_steps=1500", "train.log_interval=10",
                     *TINY[-2:], f"output_dir={tmp_path}"])
-    assert summary["env_steps"] >= 1500 and summary["peak_rss_end_mb"] >= summary["peak_rss_start_mb"]
-    assert summary["learner_mb_end"] > 0 and (tmp_path / "soak.json").is_file()
+    samples = summary["samples"]
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    # one sample per metrics row of the real loop, which train.max_env_steps ended
+    assert [s["env_steps"] for s in samples] == [int(r["env_steps"]) for r in rows]
+    assert [s["episodes"] for s in samples] == [int(r["episodes"]) for r in rows]
+    assert 1500 <= summary["env_steps"] == samples[-1]["env_steps"] < 1500 + 8
+    first, last = samples[0], samples[-1]
+    assert summary["peak_rss_growth_mb"] == round(last["peak_rss_mb"] - first["peak_rss_mb"], 1)
+    assert summary["learner_growth_mb"] == round(last["learner_mb"] - first["learner_mb"], 1)
+    assert summary["learner_mb_end"] == last["learner_mb"] > 0
+    assert json.loads((tmp_path / "soak.json").read_text()) == summary
+
+
+def test_held_bytes_counts_each_storage_once():
+    from types import SimpleNamespace
+
+    from dbelief.cli.soak import held_bytes
+
+    q = torch.zeros(10)  # 40 bytes; a view of it adds nothing
+    obj = SimpleNamespace(q=q, view=q[2:5], parts={"k": torch.zeros(3, dtype=torch.float64)},
+                          rows=[torch.zeros(2, dtype=torch.long)], net=torch.nn.Linear(2, 1),
+                          name="ignored", count=3)
+    assert held_bytes(obj) == 40 + 24 + 16 + (2 + 1) * 4
 
 
 # ---------------------------------------------------------------------------- determinism

@@ -9,6 +9,7 @@ knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learn
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 
 import torch
@@ -23,6 +24,13 @@ from dbelief.rl.transforms import belief_key
 __all__ = ["QMDPPlanner", "QMDPActor", "fetch_map_from_config"]
 
 _MAP_FIELDS = {f.name for f in dataclasses.fields(FetchMap) if f.init}
+
+
+@functools.lru_cache(maxsize=8)
+def _mdp_q(fetch_map: FetchMap, horizon: int, collision_ends_episode: bool) -> torch.Tensor:
+    # Value iteration takes seconds; a map is frozen and hashable, so each (map, horizon, rule)
+    # is solved once per process (the DQN learner's demonstrator builds a planner too).
+    return value_iteration(fetch_map, horizon, collision_ends_episode)
 
 
 def fetch_map_from_config(env: Mapping) -> FetchMap:
@@ -102,8 +110,8 @@ class QMDPPlanner(Learner):
             raise ValueError(f"n_actions must be 4 for the fetch task, got {n_actions!r}")
         horizon = env.get("max_steps", 200)
         self.device = torch.device(device or "cpu")
-        q = value_iteration(fetch_map, horizon, bool(env.get("collision_ends_episode", True)))
-        self.q = q.to(self.device)
+        q = _mdp_q(fetch_map, int(horizon), bool(env.get("collision_ends_episode", True)))
+        self.q = q.to(self.device, copy=True)
         free = fetch_map.tensors()["free"].to(self.device)
         self.free = free.to(torch.float64)
         # Q as a (cells, (d, h, a)) matrix, so one matmul gives every (d, h)'s belief average.
