@@ -38,6 +38,8 @@ _EXPORTS = {
     "FilterModule": "dbelief.rl.modules",
     "RevisionModule": "dbelief.rl.modules",
     "make_env": "dbelief.rl.builders",
+    "make_learner": "dbelief.rl.builders",
+    "Rollout": "dbelief.rl.rollout",
 }
 __all__ = sorted(_EXPORTS)
 

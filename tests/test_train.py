@@ -91,3 +91,19 @@ def test_logger_backend_is_validated(tmp_path):
     with pytest.raises(ValueError, match="logger.backend"):
         train(tiny("logger.backend=mlflowx", tmp_path=tmp_path))
     assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_entry_points_do_not_import_one_another():
+    """What two commands share lives in dbelief.rl or dbelief.runtime, never in a command."""
+    import ast
+    from pathlib import Path
+
+    import dbelief.cli
+
+    offenders = []
+    for path in Path(dbelief.cli.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.name}: {n}" for n in names if n.startswith("dbelief.cli")]
+    assert offenders == []
