@@ -464,7 +464,9 @@ class DQNLearner(Learner):
         ``state_dict``: storage, writer, sampler), the demonstration bookkeeping, the
         planner's tie-breaking generator and the counters. The replay samplers and
         ``EGreedyModule`` draw from the global torch generator, which the loop saves with the
-        checkpoint. Tensors and plain containers only (``torch.load(weights_only=True)``)."""
+        checkpoint. Tensors and plain containers only (``torch.load(weights_only=True)``);
+        like ``nn.Module.state_dict`` it shares the live tensors, so save it before training
+        on. The buffers' state dicts hold their whole preallocated capacity."""
         mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask
         return {
             "loss_module": self.loss.state_dict(),
