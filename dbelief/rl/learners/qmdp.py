@@ -8,17 +8,45 @@ knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learn
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 from dbelief.envs import grid
 from dbelief.rl.learners.base import Learner, greedy
 from dbelief.envs.planning import value_iteration
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["QMDPPlanner"]
+__all__ = ["QMDPPlanner", "QMDPActor"]
+
+
+@functools.lru_cache(maxsize=8)
+def _mdp_q(fetch_map: grid.FetchMap, horizon: int) -> torch.Tensor:
+    # Value iteration takes seconds; a map is frozen and hashable (its move_success and collision
+    # rule included), so each (map, horizon) is solved once per process (the DQN learner's
+    # demonstrator builds a planner too).
+    return value_iteration(fetch_map, horizon)
+
+
+class QMDPActor(TensorDictModuleBase):
+    """The planner's policy: the argmax of :meth:`QMDPPlanner.q_values`, ties broken at random
+    (the planner's generator). Reads ``belief_x``, ``belief_y``, ``heading``, ``holding``;
+    writes ``"action"`` and ``"action_value"`` ``(B, 4)`` float64. A planner has nothing to
+    explore for: it acts the same under every exploration type."""
+
+    out_keys = ["action", "action_value"]
+
+    def __init__(self, planner: QMDPPlanner):
+        super().__init__()
+        self.in_keys = [belief_key("x"), belief_key("y"), "heading", "holding"]
+        self.planner = planner
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = self.planner.q_values(tensordict)
+        return tensordict.update({"action": greedy(q, self.planner.rng), "action_value": q})
 
 
 class QMDPPlanner(Learner):
@@ -74,14 +102,19 @@ class QMDPPlanner(Learner):
             raise ValueError(f"n_actions must be 4 for the fetch task, got {n_actions!r}")
         horizon = env.get("max_steps", 200)
         self.device = torch.device(device or "cpu")
-        q = value_iteration(fetch_map, horizon)  # with the map's move_success and collision rule
-        self.q = q.to(self.device)
+        q = _mdp_q(fetch_map, int(horizon))  # with the map's move_success and collision rule
+        self.q = q.to(self.device, copy=True)
         free = fetch_map.tensors()["free"].to(self.device)
         self.free = free.to(torch.float64)
         # Q as a (cells, (d, h, a)) matrix, so one matmul gives every (d, h)'s belief average.
         self._q_cells = self.q.reshape(H * W, -1)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
+        self._policy = QMDPActor(self)
+
+    @property
+    def policy(self) -> QMDPActor:
+        return self._policy
 
     def cell_belief(self, td: TensorDictBase) -> torch.Tensor:
         """``b(cell)``, ``(B, H, W)`` float64: the product of the x and y beliefs on free cells."""
@@ -103,11 +136,6 @@ class QMDPPlanner(Learner):
         d = td.get("heading").long().reshape(-1)
         h = td.get("holding").long().reshape(-1)
         return q_all[torch.arange(d.numel(), device=d.device), d, h]
-
-    @torch.no_grad()
-    def act(self, td: TensorDictBase, explore: bool) -> torch.Tensor:
-        # A planner has nothing to explore for: the same action with or without exploration.
-        return greedy(self.q_values(td), self.rng)
 
     def state_dict(self) -> dict:
         return {"q": self.q.cpu(), "rng": self.rng.get_state()}
