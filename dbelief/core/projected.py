@@ -1,0 +1,524 @@
+"""The projected (Boyen–Koller) filter: a factored belief, predicted and updated on the joint
+that the knowledge ``K(x, y, l)`` allows (SPEC §3b).
+
+Between steps the belief is the same three marginals as the factored filter's (SPEC §3),
+``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)``. One step:
+
+1. ``q(x, y, l) ∝ K(x, y, l) b_x(x) b_y(y) b_l(l)``;
+2. ``q'(c') = Σ_c T(c' | c, a, d, h) q(c)``: a Move from cell ``(x, y)`` goes to the front cell
+   ``(x', y')`` with probability ``move_prob(x, y, d, h) · φ(x', y')`` and stays otherwise, where
+   ``move_prob`` is ``move_success`` where SPEC §1 lets the Move happen apart from walls (inside
+   the grid, and not into the object's cell while not holding it; 0 elsewhere) and
+   ``φ(x', y') = min(1, Σ_l K(x', y', l))`` is the probability that ``K`` gives the front cell
+   (1 on a free cell and 0 on a wall for the map's ``K``). The area of the cell arrived at is
+   ``κ(x', y', l') = K(x', y', l') / Σ_l K(x', y', l)``; a robot that stays keeps its ``l``.
+   Turns and Grab leave the cell unchanged;
+3. ``q''(c) ∝ q'(c) Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l)`` (paper Eq. 8);
+4. the new belief is the marginals of ``q''``.
+
+At reset, ``q ∝ K · b_init,x · b_init,y · b_init,l`` is updated with the first observation
+(steps 3-4, no prediction). The joint is never stored, nor even formed: ``Z`` and ``K`` factor
+through the joint, so a step costs a few ``(..., M_x M_y)`` element-wise ops, two gathers and
+four ``(M_x M_y) × M_l`` matrix products (:func:`projected_step`).
+
+Fallbacks (the normalizers that can be 0, never with the map's ``K`` on the env's own data):
+
+- where ``K`` rules out every combination that ``b_x ⊗ b_y ⊗ b_l`` allows (step 1's normalizer
+  is 0, e.g. after a revision zeroed the true values), ``q ∝ K``: the belief is dropped, not the
+  knowledge, as at a reset with a uniform initial belief;
+- where the prediction rules the observation out (step 3's normalizer is 0), each marginal
+  becomes its normalized likelihood ``Z_i(o_i | ·)``, as the factored filter does (SPEC §3), and
+  the predictive log-likelihood is ``log`` of the dtype's smallest normal number.
+
+Knowledge ``K``, shape ``(M_x, M_y, M_l)``, non-negative: from the map (:func:`map_knowledge`);
+from pairwise conditionals ``P(u | v)`` as their *support* (:func:`knowledge_support`: a
+combination is compatible where every pair allows it; this equals the map's ``K`` on the
+default map, while the conditionals' values are frequencies of a uniform draw over cells, not
+compatibilities); uniform (all ones: every combination compatible, no walls); or learnable
+(``learnable_knowledge=True``): each cell holds a categorical over its ``M_l`` areas and "wall",
+``softmax(K_logits[x, y])`` of shape ``M_l + 1``, and ``K(x, y, l)`` is its area entries, so
+``Σ_l K ≤ 1`` and ``φ = 1 - P(wall)``. This is the same reading of ``K`` as the map's (a one-hot
+area on a free cell, zeros on a wall) and keeps every entry in (0, 1).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+__all__ = [
+    "ProjectedFilter", "projected_step", "match_marginals", "move_tables", "map_knowledge",
+    "knowledge_support", "move_geometry", "STAY",
+]
+
+ATTRS = ("x", "y", "l")
+#: The row of the move tables that every non-Move action uses (nothing moves). Rows
+#: ``d * 2 + h`` are a Move with heading ``d`` and holding ``h``.
+STAY = 8
+_MOVE = 2  # action index of Move (SPEC §1); dbelief.envs.grid.MOVE
+
+
+def move_geometry(fetch_map) -> tuple[torch.Tensor, torch.Tensor]:
+    """Front cell and Move rule per (heading, holding, cell), ``(4, 2, H W)`` each.
+
+    Returns ``front`` (int64: the flat index ``x' W + y'`` of the front cell, -1 off the grid)
+    and ``allowed`` (bool: SPEC §1 lets a Move from this cell happen, apart from walls: inside
+    the grid and not into the object's cell while not holding it). A wall in front is left to
+    the knowledge (``φ`` of the module docstring).
+
+    TO BE REPLACED by the map's one MDP table (issue 10). Until it lands this reads the table
+    that ``FetchEnv._step`` reads (``FetchMap.tensors()["blocked"]``) and the same front-cell
+    offsets, so the semantics are the env's by construction.
+    """
+    from dbelief.envs.grid import _DX, _DY
+
+    H, W = fetch_map.shape
+    blocked = fetch_map.tensors()["blocked"].permute(2, 3, 0, 1)  # (4, 2, H, W)
+    free = fetch_map.tensors()["free"]
+    x = torch.arange(H).view(H, 1).expand(H, W)
+    y = torch.arange(W).view(1, W).expand(H, W)
+    front = torch.empty(4, 2, H, W, dtype=torch.long)
+    allowed = torch.empty(4, 2, H, W, dtype=torch.bool)
+    for d in range(4):
+        fx, fy = x + _DX[d], y + _DY[d]
+        inside = (fx >= 0) & (fx < H) & (fy >= 0) & (fy < W)
+        idx = torch.where(inside, fx * W + fy, torch.full_like(fx, -1))
+        front_free = free.view(-1)[idx.clamp_min(0)] & inside
+        front[d] = idx
+        # blocked = off the grid | wall in front | the object's cell while not holding; a
+        # blocked Move into a free cell inside the grid is the object rule.
+        allowed[d] = inside & ~(blocked[d] & front_free)
+    return front.reshape(4, 2, H * W), allowed.reshape(4, 2, H * W)
+
+
+def map_knowledge(fetch_map) -> torch.Tensor:
+    """The map's ``K(x, y, l)``: 1 on each free cell with its own area, 0 elsewhere;
+    ``(M_x, M_y, M_l)`` float64."""
+    H, W, L = fetch_map.sizes
+    area = fetch_map.tensors()["area"]
+    K = torch.zeros(H, W, L, dtype=torch.float64)
+    free = area >= 0
+    K[free.nonzero(as_tuple=True) + (area[free],)] = 1.0
+    return K
+
+
+def knowledge_support(knowledge) -> torch.Tensor:
+    """``K`` from pairwise conditionals as their support: ``K(x, y, l) = 1`` where every ordered
+    pair allows its two values (``P(v = j | u = i) > 0``), else 0; ``(M_x, M_y, M_l)`` float64.
+
+    Args:
+        knowledge: a :class:`~dbelief.core.knowledge.Knowledge` over ``x, y, l`` (or a mapping
+            ``(given, of) -> P[i, j] = P(of = j | given = i)`` with every ordered pair).
+    """
+    cond = knowledge.conditionals() if hasattr(knowledge, "conditionals") else dict(knowledge)
+    for pair in (("x", "y"), ("y", "x"), ("x", "l"), ("l", "x"), ("y", "l"), ("l", "y")):
+        if pair not in cond:
+            raise ValueError(f"knowledge lacks P({pair[1]} | {pair[0]})")
+
+    def allowed(u, v):  # (M_u, M_v): both directions of the pair allow (u, v)
+        return (cond[(u, v)] > 0) & (cond[(v, u)] > 0).transpose(0, 1)
+
+    xy, xl, yl = allowed("x", "y"), allowed("x", "l"), allowed("y", "l")
+    return (xy[:, :, None] & xl[:, None, :] & yl[None, :, :]).double()
+
+
+def _safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
+    """``num / den`` where ``den > 0``, else 0, with finite gradients everywhere."""
+    pos = den > 0
+    return torch.where(pos, num / torch.where(pos, den, torch.ones_like(den)), torch.zeros_like(num))
+
+
+def move_tables(K: torch.Tensor, move_prob: torch.Tensor, front: torch.Tensor,
+                pred: torch.Tensor, pred_ok: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The step's per-condition tables for knowledge ``K`` (SPEC §3b step 2).
+
+    Args:
+        K: ``(M_x, M_y, M_l)`` knowledge, non-negative.
+        move_prob: ``(C, N)`` probability that a Move from cell ``c`` under condition ``k``
+            moves, before the knowledge's ``φ`` of the front cell (``N = M_x M_y``).
+        front: ``(C, N)`` int64 front cell (any valid index where ``move_prob`` is 0).
+        pred: ``(C, N)`` int64, the cell whose front cell is ``c'`` (any valid index where
+            ``pred_ok`` is false).
+        pred_ok: ``(C, N)`` bool, ``c'`` has such a cell.
+
+    Returns ``K`` ``(N, M_l)``, ``kappa`` (the arrival area ``K / Σ_l K``, ``(N, M_l)``),
+    ``inflow`` (``(C, N)``: the probability that the robot in ``pred[c']`` moves into ``c'``),
+    ``stay`` (``(C, N)``: that the robot in ``c`` stays) and ``pred``.
+    """
+    Kf = K.reshape(-1, K.shape[-1])
+    ksum = Kf.sum(-1)
+    phi = ksum.clamp(max=1.0)
+    kappa = _safe_div(Kf, ksum.unsqueeze(-1))
+    m = move_prob * phi[front]
+    inflow = m.gather(-1, pred) * pred_ok
+    return {"K": Kf, "kappa": kappa, "inflow": inflow, "stay": 1.0 - m, "pred": pred}
+
+
+def match_marginals(bx, by, bl, K, sweeps: int):
+    """Factors ``f_x, f_y, f_l`` whose ``K f_x f_y f_l`` has the marginals ``b_x, b_y, b_l``,
+    by ``sweeps`` sweeps of iterative proportional fitting from ``f = b`` (``sweeps = 0``
+    returns ``b``).
+
+    Each sweep refits one attribute at a time: the ``x`` marginal of ``K f_x f_y f_l`` is
+    ``f_x g_x`` with ``g_x(x) = Σ_y f_y(y) Σ_l K(x, y, l) f_l(l)``, so ``f_x ← b_x / g_x``
+    matches it exactly; then ``y``, then ``l``. Values that ``K`` and the other factors rule out
+    (``g = 0``) get factor 0. ``K`` is ``(M_x M_y, M_l)``; beliefs ``(B, M_i)``.
+    """
+    B, H = bx.shape
+    W = by.shape[-1]
+    fx, fy, fl = bx, by, bl
+    for _ in range(sweeps):
+        kl = (fl @ K.t()).reshape(B, H, W)
+        fx = _normalized(_safe_div(bx, (kl @ fy.unsqueeze(-1)).squeeze(-1)))
+        fy = _normalized(_safe_div(by, (fx.unsqueeze(-2) @ kl).squeeze(-2)))
+        p = (fx.unsqueeze(-1) * fy.unsqueeze(-2)).reshape(B, H * W)
+        fl = _normalized(_safe_div(bl, p @ K))
+    return fx, fy, fl
+
+
+def _normalized(f: torch.Tensor) -> torch.Tensor:
+    # Only the factors' ratios matter; normalizing keeps float32 far from overflow.
+    return _safe_div(f, f.sum(-1, keepdim=True))
+
+
+def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
+    """One projected step (SPEC §3b steps 1-4) on flat batches.
+
+    Args:
+        bx, by, bl: ``(B, M_x)``, ``(B, M_y)``, ``(B, M_l)`` beliefs.
+        zx, zy, zl: ``(B, M_x)``, ``(B, M_y)``, ``(B, M_l)`` likelihoods ``Z_i(o_i | ·)``.
+        cond: ``(B,)`` int64 row of the move tables (``d * 2 + h`` for a Move, :data:`STAY`
+            for anything else, and for a reset).
+        tables: :func:`move_tables`, in the beliefs' dtype.
+        sweeps: step 1's joint is ``K f_x f_y f_l`` with the factors of :func:`match_marginals`
+            (``0``: ``K b_x b_y b_l``, SPEC §3b literally).
+
+    Returns ``(bx', by', bl', log_lik)``, ``log_lik`` ``(B,)`` the predictive log-likelihood
+    ``log Σ_c Z(o | c) q'(c)`` of the observation (step 3's normalizer).
+
+    Written through the factorization of ``K`` and ``Z`` instead of the joint: with
+    ``p(c) = b_x(x) b_y(y)`` and ``u(c) = Z_x Z_y``, the unnormalized posterior mass of cell
+    ``c'`` is ``r(c') = u(c') [in(c') (κ Z_l)(c') + stay(c') p(c') (K (b_l Z_l))(c')]`` with
+    ``in(c')`` the mass that moves into ``c'``; the marginals of ``x`` and ``y`` are sums of ``r``
+    and that of ``l`` is ``Z_l · (Σ_c' u in κ + b_l Σ_c' u stay p K)``.
+    """
+    B, H = bx.shape
+    W = by.shape[-1]
+    Kf, kappa = tables["K"], tables["kappa"]
+    if sweeps:
+        bx, by, bl = match_marginals(bx, by, bl, Kf, sweeps)
+    p = (bx.unsqueeze(-1) * by.unsqueeze(-2)).reshape(B, H * W)
+    q = p * (bl @ Kf.t())                                # step 1, unnormalized, summed over l
+    z1 = q.sum(-1, keepdim=True)
+    ok = z1 > 0
+    # Where K rules the belief out: q ∝ K (the belief dropped, b_x b_y b_l -> 1).
+    p = torch.where(ok, p, torch.ones_like(p))
+    bl = torch.where(ok, bl, torch.ones_like(bl))
+    q = torch.where(ok, q, Kf.sum(-1).expand_as(q))
+    z1 = torch.where(ok, z1, Kf.sum().expand_as(z1))
+    moved = tables["inflow"][cond] * q.gather(-1, tables["pred"][cond])   # step 2
+    u = (zx.unsqueeze(-1) * zy.unsqueeze(-2)).reshape(B, H * W)
+    a = moved * u
+    s = tables["stay"][cond] * p * u
+    r = a * (zl @ kappa.t()) + s * ((bl * zl) @ Kf.t())  # step 3, summed over l
+    z = r.sum(-1, keepdim=True)
+    pos = z > 0
+    zs = torch.where(pos, z, torch.ones_like(z))
+    r2 = r.reshape(B, H, W)
+    ml = zl * (a @ kappa + bl * (s @ Kf))
+    out = []
+    for m, lik in ((r2.sum(-1), zx), (r2.sum(-2), zy), (ml, zl)):   # step 4
+        fallback = lik / lik.sum(-1, keepdim=True)
+        out.append(torch.where(pos, m / zs, fallback))
+    tiny = torch.finfo(r.dtype).tiny
+    log_lik = torch.log(torch.where(pos, z, torch.full_like(z, tiny))) - torch.log(z1)
+    return out[0], out[1], out[2], log_lik.squeeze(-1)
+
+
+class ProjectedFilter(nn.Module):
+    """The projected (Boyen–Koller) filter of SPEC §3b (see the module docstring).
+
+    Beliefs are ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)`` over any leading
+    dims, in any floating dtype and on any device (the module's tables follow the beliefs'
+    dtype); actions, headings, holding flags are ``(...)``, observations ``(..., 3)`` in
+    ``x, y, l`` order (or a dict by attribute). Differentiable in the beliefs, the knowledge
+    (``K`` or ``K_logits``) and the transition (``move_prob``).
+
+    Args:
+        observation: ``{a: Z_a}`` with ``Z_a[f, o] = P(o | f)`` (Eq. 8), ``(M_a, M_o)``.
+        knowledge: ``K(x, y, l)`` ``(M_x, M_y, M_l)``, non-negative, not all 0.
+        front: ``(4, 2, M_x M_y)`` int64 front cell per (heading, holding, cell), -1 off the
+            grid (:func:`move_geometry`).
+        move_prob: ``(4, 2, M_x M_y)``: probability that a Move from the cell moves, before the
+            knowledge's ``φ`` of the front cell (``move_success`` where allowed, else 0).
+        learnable_knowledge: hold ``K`` as the trainable ``K_logits`` ``(M_x, M_y, M_l + 1)``
+            (areas and "wall", a softmax per cell), initialized from ``knowledge`` (rows with
+            ``Σ_l K > 1`` scaled to 1, "wall" ``1 - Σ_l K``) mixed with ``smoothing`` of the
+            uniform distribution, so that no entry starts at 0.
+        smoothing: see ``learnable_knowledge``, in [0, 1).
+        sweeps: how step 1 builds the joint from the stored marginals: ``0`` (the default,
+            SPEC §3b literally) ``q ∝ K b_x b_y b_l``; ``n > 0``: ``q = K f_x f_y f_l`` with the
+            factors of ``n`` sweeps of iterative proportional fitting
+            (:func:`match_marginals`), so that ``q``'s marginals are the stored beliefs (the
+            Boyen–Koller projection proper). ``K b_x b_y b_l`` counts the knowledge twice:
+            the marginals already carry it (e.g. ``b_l`` is the area of the cells that
+            ``b_x, b_y`` favour), so it is over-confident. The reset never sweeps: its
+            ``b_init`` is a prior factor, not a marginal.
+
+    Raises:
+        ValueError: on shapes that do not match, a negative or all-zero ``K``, ``move_prob``
+            outside [0, 1], or two cells with the same front cell.
+
+    Examples:
+        >>> from dbelief.envs.grid import FetchMap
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> f = ProjectedFilter.from_map(m)
+        >>> b = f.reset(torch.tensor([[1, 1, 2]]))
+        >>> {a: tuple(v.shape) for a, v in b.items()}
+        {'x': (1, 2), 'y': (1, 3), 'l': (1, 3)}
+        >>> at = {"x": torch.tensor([0., 1.]), "y": torch.tensor([0., 1., 0.]),
+        ...       "l": torch.tensor([0., 0., 1.])}  # hall cell (1, 1); (0, 1) is a wall
+        >>> move, north, west = torch.tensor(2), torch.tensor(0), torch.tensor(3)
+        >>> f.joint_prediction(at, move, north, torch.tensor(False))[1, 1, 2]  # stays
+        tensor(1.)
+        >>> f.joint_prediction(at, move, west, torch.tensor(False))[1, 0, 2]  # moves
+        tensor(1.)
+    """
+
+    def __init__(
+        self,
+        observation: Mapping[str, torch.Tensor],
+        knowledge: torch.Tensor,
+        front: torch.Tensor,
+        move_prob: torch.Tensor,
+        learnable_knowledge: bool = False,
+        smoothing: float = 1e-3,
+        sweeps: int = 0,
+    ):
+        super().__init__()
+        if not (isinstance(sweeps, int) and sweeps >= 0):
+            raise ValueError(f"sweeps must be an integer >= 0, got {sweeps!r}")
+        self.sweeps = sweeps
+        K = torch.as_tensor(knowledge, dtype=torch.float64)
+        if K.ndim != 3:
+            raise ValueError(f"knowledge must have shape (M_x, M_y, M_l), got {tuple(K.shape)}")
+        if not torch.isfinite(K).all() or (K < 0).any() or not (K > 0).any():
+            raise ValueError("knowledge must be finite, non-negative and not all 0")
+        H, W, L = K.shape
+        N = H * W
+        self.sizes_ = dict(zip(ATTRS, (H, W, L)))
+        for a in ATTRS:
+            if a not in observation:
+                raise ValueError(f"observation lacks Z_{a}")
+            Z = torch.as_tensor(observation[a], dtype=torch.float64)
+            if Z.ndim != 2 or Z.shape[0] != self.sizes_[a]:
+                raise ValueError(
+                    f"observation Z_{a} must have shape ({self.sizes_[a]}, M_o), got {tuple(Z.shape)}"
+                )
+            # Stored as Z^T so the likelihood of observation o is the row Z_t[o].
+            self.register_buffer(f"Z_{a}", Z.t().contiguous())
+        front = torch.as_tensor(front)
+        move_prob = torch.as_tensor(move_prob, dtype=torch.float64)
+        for name, t in (("front", front), ("move_prob", move_prob)):
+            if tuple(t.shape) != (4, 2, N):
+                raise ValueError(f"{name} must have shape (4, 2, {N}), got {tuple(t.shape)}")
+        if front.is_floating_point() or ((front < -1) | (front >= N)).any():
+            raise ValueError(f"front must hold integer cell indices in -1..{N - 1}")
+        if not torch.isfinite(move_prob).all() or (move_prob < 0).any() or (move_prob > 1).any():
+            raise ValueError("move_prob must lie in [0, 1]")
+        move_prob = torch.where(front >= 0, move_prob, torch.zeros_like(move_prob))
+        # The STAY row (every other action) moves nothing.
+        front = torch.cat([front.reshape(8, N), torch.full((1, N), -1, dtype=torch.long)])
+        move_prob = torch.cat([move_prob.reshape(8, N), torch.zeros(1, N, dtype=torch.float64)])
+        valid = front >= 0
+        # The prediction gathers the mass that enters each cell from its one predecessor
+        # (cheaper than a scatter), so no two cells may share a front cell.
+        counts = torch.zeros(9, N + 1, dtype=torch.long).scatter_add_(
+            1, torch.where(valid, front, N), torch.ones_like(front))[:, :N]
+        if (counts > 1).any():
+            raise ValueError("two cells have the same front cell; the projected step needs "
+                             "at most one predecessor per cell and condition")
+        cells = torch.arange(N).expand(9, N)
+        # Column N collects the cells without a front cell and is dropped.
+        pred = torch.cat([cells, cells[:, :1]], 1).scatter(1, torch.where(valid, front, N), cells)[:, :N]
+        self.register_buffer("front", torch.where(valid, front, cells).contiguous())
+        self.register_buffer("pred", pred.contiguous())
+        self.register_buffer("pred_ok", counts > 0)
+        self.register_buffer("move_prob", move_prob)
+        self.learnable_knowledge = bool(learnable_knowledge)
+        if self.learnable_knowledge:
+            if not 0.0 <= float(smoothing) < 1.0:
+                raise ValueError(f"smoothing must be in [0, 1), got {smoothing!r}")
+            ksum = K.sum(-1, keepdim=True)
+            areas = K / ksum.clamp_min(1.0)
+            probs = torch.cat([areas, 1.0 - areas.sum(-1, keepdim=True)], -1)
+            probs = (1 - smoothing) * probs + smoothing / (L + 1)
+            self.K_logits = nn.Parameter(torch.log(probs))
+        else:
+            self.register_buffer("K", K)
+
+    @classmethod
+    def from_map(cls, fetch_map, knowledge="map", learnable_knowledge: bool = False,
+                 smoothing: float = 1e-3, sweeps: int = 0) -> ProjectedFilter:
+        """The filter of a :class:`~dbelief.envs.grid.FetchMap`: its Eq. 8 observation model and
+        Move rule (:func:`move_geometry`, ``move_success``) and the knowledge ``knowledge``:
+
+        - ``"map"``: :func:`map_knowledge`;
+        - ``"uniform"``: all ones (every combination compatible, no walls known);
+        - a :class:`~dbelief.core.knowledge.Knowledge`: :func:`knowledge_support`;
+        - a tensor ``(M_x, M_y, M_l)``: used as given.
+        """
+        H, W, L = fetch_map.sizes
+        if isinstance(knowledge, str):
+            if knowledge == "map":
+                K = map_knowledge(fetch_map)
+            elif knowledge == "uniform":
+                K = torch.ones(H, W, L, dtype=torch.float64)
+            else:
+                raise ValueError(f"knowledge must be 'map', 'uniform', a Knowledge or a tensor, got {knowledge!r}")
+        elif hasattr(knowledge, "conditionals"):
+            K = knowledge_support(knowledge)
+        else:
+            K = torch.as_tensor(knowledge, dtype=torch.float64)
+        if tuple(K.shape) != (H, W, L):
+            raise ValueError(f"knowledge has shape {tuple(K.shape)}, the map needs {(H, W, L)}")
+        front, allowed = move_geometry(fetch_map)
+        return cls(
+            {a: fetch_map.observation_matrix(a) for a in ATTRS}, K, front,
+            allowed.double() * fetch_map.move_success,
+            learnable_knowledge=learnable_knowledge, smoothing=smoothing, sweeps=sweeps,
+        )
+
+    # ------------------------------------------------------------------ knowledge and tables
+    @property
+    def attributes(self) -> tuple[str, ...]:
+        return ATTRS
+
+    def sizes(self) -> dict[str, int]:
+        return dict(self.sizes_)
+
+    @property
+    def max_size(self) -> int:
+        return max(self.sizes_.values())
+
+    def knowledge(self) -> torch.Tensor:
+        """``K(x, y, l)``, ``(M_x, M_y, M_l)`` (differentiable in ``K_logits`` if learnable)."""
+        if self.learnable_knowledge:
+            return torch.softmax(self.K_logits, -1)[..., :-1]
+        return self.K
+
+    def tables(self, dtype=None) -> dict[str, torch.Tensor]:
+        """:func:`move_tables` for the current knowledge and ``move_prob``, in ``dtype``.
+
+        Cached while nothing they depend on needs a gradient and no in-place update (an
+        optimizer step, ``load_state_dict``, ``.to``) has changed them."""
+        dtype = dtype or torch.get_default_dtype()
+        src = [self.K_logits if self.learnable_knowledge else self.K, self.move_prob]
+        if torch.is_grad_enabled() and any(t.requires_grad for t in src):
+            return self._build_tables(dtype)
+        key = (dtype,) + tuple((t.data_ptr(), t._version, t.device) for t in src)
+        cached = getattr(self, "_tables_cache", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                cached = (key, self._build_tables(dtype))
+            self._tables_cache = cached
+        return cached[1]
+
+    def _build_tables(self, dtype):
+        t = move_tables(self.knowledge().to(dtype), self.move_prob.to(dtype), self.front,
+                        self.pred, self.pred_ok)
+        return t
+
+    def likelihoods(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``Z_i(o_i | ·)`` for ``x, y, l``: ``(..., M_i)`` each; ``obs`` is ``(..., 3)``."""
+        return tuple(getattr(self, f"Z_{a}")[obs[..., k]] for k, a in enumerate(ATTRS))
+
+    # ------------------------------------------------------------------ filtering
+    def _run(self, beliefs, obs, cond, sweeps):
+        if isinstance(obs, Mapping):
+            obs = torch.stack([obs[a] for a in ATTRS], -1)
+        bx = beliefs["x"]
+        batch = bx.shape[:-1]
+        flat = [beliefs[a].reshape(-1, self.sizes_[a]) for a in ATTRS]
+        n = flat[0].shape[0]
+        tables = self.tables(bx.dtype)
+        lik = [z.to(bx.dtype).reshape(n, -1) for z in self.likelihoods(obs.reshape(-1, 3))]
+        *b, log_lik = projected_step(*flat, *lik, cond.reshape(n), tables, sweeps)
+        out = {a: v.reshape(*batch, self.sizes_[a]) for a, v in zip(ATTRS, b)}
+        return out, log_lik.reshape(batch)
+
+    @staticmethod
+    def condition(action, heading, holding) -> torch.Tensor:
+        """The move-table row of each env: ``d * 2 + h`` for a Move, :data:`STAY` otherwise."""
+        return torch.where(action == _MOVE, heading * 2 + holding.long(), torch.full_like(heading, STAY))
+
+    def step(self, beliefs, obs, action, heading, holding):
+        """One filter step (SPEC §3b 1-4): ``({a: (..., M_a)}, log_lik (...))``, with
+        ``log_lik = log Σ_c Z(o | c) q'(c)`` the predictive log-likelihood of ``obs``."""
+        return self._run(beliefs, obs, self.condition(action, heading, holding), self.sweeps)
+
+    def forward(self, beliefs, obs, action, heading, holding) -> dict[str, torch.Tensor]:
+        """One filter step; the new beliefs ``{a: (..., M_a)}``."""
+        return self.step(beliefs, obs, action, heading, holding)[0]
+
+    def reset_step(self, obs, init: Mapping[str, torch.Tensor | None] | None = None, dtype=None):
+        """``q ∝ K b_init Z(o^0 | ·)``, its marginals and the log-likelihood of ``o^0`` under
+        ``K b_init``. ``init`` defaults to uniform per attribute; ``obs`` is ``(..., 3)``."""
+        init = dict(init or {})
+        if isinstance(obs, Mapping):
+            obs = torch.stack([obs[a] for a in ATTRS], -1)
+        given = [v for v in init.values() if v is not None]
+        dtype = dtype or (given[0].dtype if given else torch.get_default_dtype())
+        batch = obs.shape[:-1]
+        b = {}
+        for a, M in self.sizes_.items():
+            v = init.get(a)
+            v = torch.full((M,), 1.0 / M, dtype=dtype, device=obs.device) if v is None else v.to(dtype)
+            b[a] = v.expand(*batch, M)
+        return self._run(b, obs, torch.full(batch, STAY, dtype=torch.long, device=obs.device), 0)
+
+    def reset(self, obs, init=None, dtype=None) -> dict[str, torch.Tensor]:
+        """The reset update (SPEC §3b); the beliefs ``{a: (..., M_a)}``."""
+        return self.reset_step(obs, init, dtype)[0]
+
+    def joint_prediction(self, beliefs, action, heading, holding) -> torch.Tensor:
+        """The normalized predicted joint ``q'(x, y, l)`` of steps 1-2, ``(..., M_x, M_y, M_l)``,
+        computed on the joint (a reference for tests and diagnostics; the step never forms it)."""
+        H, W, L = (self.sizes_[a] for a in ATTRS)
+        dtype = beliefs["x"].dtype
+        t = self.tables(dtype)
+        K = t["K"].reshape(H, W, L)
+        b = [beliefs[a] for a in ATTRS]
+        if self.sweeps:
+            batch = b[0].shape[:-1]
+            b = [f.reshape(*batch, -1) for f in match_marginals(
+                *(v.reshape(-1, v.shape[-1]) for v in b), t["K"], self.sweeps)]
+        q = K * b[0][..., :, None, None] * b[1][..., None, :, None] * b[2][..., None, None, :]
+        q = q / q.sum((-3, -2, -1), keepdim=True)
+        q = q.reshape(*q.shape[:-3], H * W, L)
+        cond = self.condition(action, heading, holding)
+        pred = t["pred"][cond].unsqueeze(-1).expand(*cond.shape, H * W, L)
+        mass = q.sum(-1, keepdim=True).expand_as(q).gather(-2, pred)[..., :1]
+        q2 = t["inflow"][cond].unsqueeze(-1) * mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
+        return q2.reshape(*q2.shape[:-2], H, W, L)
+
+    # ------------------------------------------------------------------ stacked layout
+    def stack(self, beliefs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``{a: (..., M_a)}`` -> zero-padded ``(..., 3, M_max)`` (the layout of
+        :meth:`~dbelief.core.factored.FactoredFilter.stack`)."""
+        M = self.max_size
+        return torch.stack([nn.functional.pad(beliefs[a], (0, M - self.sizes_[a])) for a in ATTRS], -2)
+
+    def unstack(self, stacked: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {a: stacked[..., k, : self.sizes_[a]] for k, a in enumerate(ATTRS)}
+
+    def step_stacked(self, belief, obs, action, heading, holding) -> torch.Tensor:
+        """:meth:`forward` on stacked ``(..., 3, M_max)`` beliefs, ``obs`` ``(..., 3)``."""
+        return self.stack(self.forward(self.unstack(belief), obs, action, heading, holding))
+
+    def reset_stacked(self, obs: torch.Tensor, init: torch.Tensor) -> torch.Tensor:
+        """:meth:`reset` with a stacked ``(3, M_max)`` initial belief."""
+        return self.stack(self.reset(obs, self.unstack(init)))
