@@ -30,6 +30,7 @@ _EXPORTS = {
     "BayesFilter": "dbelief.core.factored",
     "FactoredFilter": "dbelief.core.factored",
     "ExactFilter": "dbelief.core.exact",
+    "ProjectedFilter": "dbelief.core.projected",
     "FetchMap": "dbelief.envs.grid",
     # TorchRL side
     "FetchEnv": "dbelief.envs.fetch",

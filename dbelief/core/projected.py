@@ -132,29 +132,33 @@ def _safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
 
 
 def move_tables(K: torch.Tensor, move_prob: torch.Tensor, front: torch.Tensor,
-                pred: torch.Tensor, pred_ok: torch.Tensor) -> dict[str, torch.Tensor]:
+                front_ok: torch.Tensor, pred: torch.Tensor) -> dict[str, torch.Tensor]:
     """The step's per-condition tables for knowledge ``K`` (SPEC §3b step 2).
 
     Args:
         K: ``(M_x, M_y, M_l)`` knowledge, non-negative.
         move_prob: ``(C, N)`` probability that a Move from cell ``c`` under condition ``k``
             moves, before the knowledge's ``φ`` of the front cell (``N = M_x M_y``).
-        front: ``(C, N)`` int64 front cell (any valid index where ``move_prob`` is 0).
-        pred: ``(C, N)`` int64, the cell whose front cell is ``c'`` (any valid index where
-            ``pred_ok`` is false).
-        pred_ok: ``(C, N)`` bool, ``c'`` has such a cell.
+        front: ``(C, N)`` int64 front cell (any valid index where ``front_ok`` is false).
+        front_ok: ``(C, N)`` bool: the cell has a front cell (inside the grid).
+        pred: ``(C, N)`` int64, the cell whose front cell is ``c'``, or one without a front
+            cell where ``c'`` has none (so that the mass gathered from it is 0).
 
-    Returns ``K`` ``(N, M_l)``, ``kappa`` (the arrival area ``K / Σ_l K``, ``(N, M_l)``),
-    ``inflow`` (``(C, N)``: the probability that the robot in ``pred[c']`` moves into ``c'``),
-    ``stay`` (``(C, N)``: that the robot in ``c`` stays) and ``pred``.
+    Returns ``K`` ``(N, M_l)`` and ``K_t`` (its transpose), ``K_rows`` ``(M_x, M_y M_l)``,
+    ``kappa`` (the arrival area ``K / Σ_l K``, ``(N, M_l)``) and ``kappa_t``, ``move`` (``(C, N)``:
+    the probability that the robot in ``c`` moves, ``move_prob · φ(front)``, 0 without a front
+    cell), ``stay`` (``1 - move``) and ``pred``.
     """
+    H = K.shape[0]
     Kf = K.reshape(-1, K.shape[-1])
     ksum = Kf.sum(-1)
-    phi = ksum.clamp(max=1.0)
     kappa = _safe_div(Kf, ksum.unsqueeze(-1))
-    m = move_prob * phi[front]
-    inflow = m.gather(-1, pred) * pred_ok
-    return {"K": Kf, "kappa": kappa, "inflow": inflow, "stay": 1.0 - m, "pred": pred}
+    m = torch.where(front_ok, move_prob * ksum.clamp(max=1.0)[front], torch.zeros_like(move_prob))
+    return {
+        "K": Kf, "K_t": Kf.t().contiguous(), "K_rows": K.reshape(H, -1),
+        "kappa": kappa, "kappa_t": kappa.t().contiguous(),
+        "move": m, "stay": 1.0 - m, "pred": pred,
+    }
 
 
 def match_marginals(bx, by, bl, K, sweeps: int):
@@ -171,9 +175,9 @@ def match_marginals(bx, by, bl, K, sweeps: int):
     W = by.shape[-1]
     fx, fy, fl = bx, by, bl
     for _ in range(sweeps):
-        kl = (fl @ K.t()).reshape(B, H, W)
-        fx = _normalized(_safe_div(bx, (kl @ fy.unsqueeze(-1)).squeeze(-1)))
-        fy = _normalized(_safe_div(by, (fx.unsqueeze(-2) @ kl).squeeze(-2)))
+        kl = (fl @ K.t()).view(B, H, W)
+        fx = _normalized(_safe_div(bx, (kl * fy.unsqueeze(-2)).sum(-1)))
+        fy = _normalized(_safe_div(by, (kl * fx.unsqueeze(-1)).sum(-2)))
         p = (fx.unsqueeze(-1) * fy.unsqueeze(-2)).reshape(B, H * W)
         fl = _normalized(_safe_div(bl, p @ K))
     return fx, fy, fl
@@ -200,39 +204,41 @@ def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
     ``log Σ_c Z(o | c) q'(c)`` of the observation (step 3's normalizer).
 
     Written through the factorization of ``K`` and ``Z`` instead of the joint: with
-    ``p(c) = b_x(x) b_y(y)`` and ``u(c) = Z_x Z_y``, the unnormalized posterior mass of cell
-    ``c'`` is ``r(c') = u(c') [in(c') (κ Z_l)(c') + stay(c') p(c') (K (b_l Z_l))(c')]`` with
-    ``in(c')`` the mass that moves into ``c'``; the marginals of ``x`` and ``y`` are sums of ``r``
-    and that of ``l`` is ``Z_l · (Σ_c' u in κ + b_l Σ_c' u stay p K)``.
+    ``p(c) = b_x(x) b_y(y)``, ``q(c) = p(c) Σ_l K(c, l) b_l(l)`` and ``u(c) = Z_x Z_y``, the mass
+    that moves into ``c'`` is ``in(c') = (move · q)(pred(c'))`` (one gather: a cell has one
+    predecessor per heading) and the unnormalized posterior mass of ``c'`` is
+    ``r(c') = u(c') [in(c') (κ Z_l)(c') + stay(c') p(c') (K (b_l Z_l))(c')]``; the marginals of
+    ``x`` and ``y`` are sums of ``r`` and that of ``l`` is
+    ``Z_l · (Σ_c' u in κ + b_l Σ_c' u stay p K)``. Every op is over ``(B, M_x M_y)`` or smaller.
     """
     B, H = bx.shape
-    W = by.shape[-1]
-    Kf, kappa = tables["K"], tables["kappa"]
+    W, L = by.shape[-1], bl.shape[-1]
+    N = H * W
+    Kf, Kt, kappa = tables["K"], tables["K_t"], tables["kappa"]
     if sweeps:
         bx, by, bl = match_marginals(bx, by, bl, Kf, sweeps)
-    p = (bx.unsqueeze(-1) * by.unsqueeze(-2)).reshape(B, H * W)
-    q = p * (bl @ Kf.t())                                # step 1, unnormalized, summed over l
-    z1 = q.sum(-1, keepdim=True)
+    # Step 1's normalizer Σ K b_x b_y b_l, from (B, M_y M_l) products; where it is 0 the
+    # belief is dropped (b -> 1, so q ∝ K). Deciding this on the small tensors keeps every
+    # (B, N) op free of a torch.where.
+    z1 = (((bx @ tables["K_rows"]).view(B, W, L) * by.unsqueeze(-1)).sum(1) * bl).sum(-1, keepdim=True)
     ok = z1 > 0
-    # Where K rules the belief out: q ∝ K (the belief dropped, b_x b_y b_l -> 1).
-    p = torch.where(ok, p, torch.ones_like(p))
-    bl = torch.where(ok, bl, torch.ones_like(bl))
-    q = torch.where(ok, q, Kf.sum(-1).expand_as(q))
-    z1 = torch.where(ok, z1, Kf.sum().expand_as(z1))
-    moved = tables["inflow"][cond] * q.gather(-1, tables["pred"][cond])   # step 2
-    u = (zx.unsqueeze(-1) * zy.unsqueeze(-2)).reshape(B, H * W)
-    a = moved * u
-    s = tables["stay"][cond] * p * u
-    r = a * (zl @ kappa.t()) + s * ((bl * zl) @ Kf.t())  # step 3, summed over l
+    one = torch.ones((), dtype=bx.dtype, device=bx.device)
+    bx, by, bl = torch.where(ok, bx, one), torch.where(ok, by, one), torch.where(ok, bl, one)
+    z1 = torch.where(ok, z1, Kf.sum())
+    p = (bx.unsqueeze(-1) * by.unsqueeze(-2)).view(B, N)
+    q = p * (bl @ Kt)                                   # step 1, summed over l
+    moved = (tables["move"].index_select(0, cond) * q).gather(-1, tables["pred"].index_select(0, cond))
+    u = (zx.unsqueeze(-1) * zy.unsqueeze(-2)).view(B, N)
+    a = moved * u                                        # step 2-3: arrived, times Z_x Z_y
+    s = tables["stay"].index_select(0, cond) * p * u     # stayed (its l kept), times Z_x Z_y
+    r = torch.addcmul(a * (zl @ tables["kappa_t"]), s, (bl * zl) @ Kt)
     z = r.sum(-1, keepdim=True)
     pos = z > 0
-    zs = torch.where(pos, z, torch.ones_like(z))
-    r2 = r.reshape(B, H, W)
-    ml = zl * (a @ kappa + bl * (s @ Kf))
+    zs = torch.where(pos, z, one)
+    r3 = r.view(B, H, W)
     out = []
-    for m, lik in ((r2.sum(-1), zx), (r2.sum(-2), zy), (ml, zl)):   # step 4
-        fallback = lik / lik.sum(-1, keepdim=True)
-        out.append(torch.where(pos, m / zs, fallback))
+    for m, lik in ((r3.sum(-1), zx), (r3.sum(-2), zy), (zl * (a @ kappa + bl * (s @ Kf)), zl)):
+        out.append(torch.where(pos, m / zs, lik / lik.sum(-1, keepdim=True)))   # step 4
     tiny = torch.finfo(r.dtype).tiny
     log_lik = torch.log(torch.where(pos, z, torch.full_like(z, tiny))) - torch.log(z1)
     return out[0], out[1], out[2], log_lik.squeeze(-1)
@@ -267,6 +273,9 @@ class ProjectedFilter(nn.Module):
             the marginals already carry it (e.g. ``b_l`` is the area of the cells that
             ``b_x, b_y`` favour), so it is over-confident. The reset never sweeps: its
             ``b_init`` is a prior factor, not a marginal.
+        chunk: on the CPU, step this many envs at a time (cache blocking; the result is the
+            same); ``None``: the whole batch at once. Not used on other devices or when
+            compiled.
 
     Raises:
         ValueError: on shapes that do not match, a negative or all-zero ``K``, ``move_prob``
@@ -297,8 +306,12 @@ class ProjectedFilter(nn.Module):
         learnable_knowledge: bool = False,
         smoothing: float = 1e-3,
         sweeps: int = 0,
+        chunk: int | None = 512,
     ):
         super().__init__()
+        if chunk is not None and not (isinstance(chunk, int) and chunk >= 1):
+            raise ValueError(f"chunk must be an integer >= 1 or None, got {chunk!r}")
+        self.chunk = chunk
         if not (isinstance(sweeps, int) and sweeps >= 0):
             raise ValueError(f"sweeps must be an integer >= 0, got {sweeps!r}")
         self.sweeps = sweeps
@@ -342,11 +355,14 @@ class ProjectedFilter(nn.Module):
             raise ValueError("two cells have the same front cell; the projected step needs "
                              "at most one predecessor per cell and condition")
         cells = torch.arange(N).expand(9, N)
-        # Column N collects the cells without a front cell and is dropped.
-        pred = torch.cat([cells, cells[:, :1]], 1).scatter(1, torch.where(valid, front, N), cells)[:, :N]
+        # Column N collects the cells without a front cell and is dropped. A cell without a
+        # predecessor gathers from a cell without a front cell (whose move probability is 0);
+        # one exists in any row where some cell lacks a predecessor, fronts being one-to-one.
+        still = (~valid).to(torch.long).argmax(-1, keepdim=True).expand(9, N)
+        pred = torch.cat([still, still[:, :1]], 1).scatter(1, torch.where(valid, front, N), cells)[:, :N]
         self.register_buffer("front", torch.where(valid, front, cells).contiguous())
+        self.register_buffer("front_ok", valid)
         self.register_buffer("pred", pred.contiguous())
-        self.register_buffer("pred_ok", counts > 0)
         self.register_buffer("move_prob", move_prob)
         self.learnable_knowledge = bool(learnable_knowledge)
         if self.learnable_knowledge:
@@ -362,7 +378,7 @@ class ProjectedFilter(nn.Module):
 
     @classmethod
     def from_map(cls, fetch_map, knowledge="map", learnable_knowledge: bool = False,
-                 smoothing: float = 1e-3, sweeps: int = 0) -> ProjectedFilter:
+                 smoothing: float = 1e-3, sweeps: int = 0, chunk: int | None = 512) -> ProjectedFilter:
         """The filter of a :class:`~dbelief.envs.grid.FetchMap`: its Eq. 8 observation model and
         Move rule (:func:`move_geometry`, ``move_success``) and the knowledge ``knowledge``:
 
@@ -390,6 +406,7 @@ class ProjectedFilter(nn.Module):
             {a: fetch_map.observation_matrix(a) for a in ATTRS}, K, front,
             allowed.double() * fetch_map.move_success,
             learnable_knowledge=learnable_knowledge, smoothing=smoothing, sweeps=sweeps,
+            chunk=chunk,
         )
 
     # ------------------------------------------------------------------ knowledge and tables
@@ -428,9 +445,8 @@ class ProjectedFilter(nn.Module):
         return cached[1]
 
     def _build_tables(self, dtype):
-        t = move_tables(self.knowledge().to(dtype), self.move_prob.to(dtype), self.front,
-                        self.pred, self.pred_ok)
-        return t
+        return move_tables(self.knowledge().to(dtype), self.move_prob.to(dtype), self.front,
+                           self.front_ok, self.pred)
 
     def likelihoods(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``Z_i(o_i | ·)`` for ``x, y, l``: ``(..., M_i)`` each; ``obs`` is ``(..., 3)``."""
@@ -446,9 +462,17 @@ class ProjectedFilter(nn.Module):
         n = flat[0].shape[0]
         tables = self.tables(bx.dtype)
         lik = [z.to(bx.dtype).reshape(n, -1) for z in self.likelihoods(obs.reshape(-1, 3))]
-        *b, log_lik = projected_step(*flat, *lik, cond.reshape(n), tables, sweeps)
-        out = {a: v.reshape(*batch, self.sizes_[a]) for a, v in zip(ATTRS, b)}
-        return out, log_lik.reshape(batch)
+        args = (*flat, *lik, cond.reshape(n))
+        c = self.chunk
+        if c and n > c and bx.device.type == "cpu" and not torch.compiler.is_compiling():
+            # Chunks of envs whose (chunk, M_x M_y) intermediates stay in the CPU's cache: at
+            # B = 4096 this is several times faster than one pass over the whole batch.
+            parts = [projected_step(*(v[i:i + c] for v in args), tables, sweeps) for i in range(0, n, c)]
+            res = [torch.cat(v) for v in zip(*parts)]
+        else:
+            res = projected_step(*args, tables, sweeps)
+        out = {a: v.reshape(*batch, self.sizes_[a]) for a, v in zip(ATTRS, res[:3])}
+        return out, res[3].reshape(batch)
 
     @staticmethod
     def condition(action, heading, holding) -> torch.Tensor:
@@ -500,9 +524,8 @@ class ProjectedFilter(nn.Module):
         q = q / q.sum((-3, -2, -1), keepdim=True)
         q = q.reshape(*q.shape[:-3], H * W, L)
         cond = self.condition(action, heading, holding)
-        pred = t["pred"][cond].unsqueeze(-1).expand(*cond.shape, H * W, L)
-        mass = q.sum(-1, keepdim=True).expand_as(q).gather(-2, pred)[..., :1]
-        q2 = t["inflow"][cond].unsqueeze(-1) * mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
+        mass = (t["move"][cond].unsqueeze(-1) * q).sum(-1, keepdim=True).gather(-2, t["pred"][cond].unsqueeze(-1))
+        q2 = mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
         return q2.reshape(*q2.shape[:-2], H, W, L)
 
     # ------------------------------------------------------------------ stacked layout
