@@ -381,3 +381,11 @@ def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
         nll["projected"] += nll_per_step(bp, truth).mean().item() / data.batch_size[1]
         nll["factored"] += nll_per_step(bf, truth).mean().item() / data.batch_size[1]
     assert nll["projected"] < nll["factored"] - 0.6, nll
+
+
+def test_docstring_examples():
+    import doctest
+
+    import dbelief.core.projected as module
+
+    assert doctest.testmod(module).failed == 0

@@ -4,7 +4,9 @@ that the knowledge ``K(x, y, l)`` allows (SPEC §3b).
 Between steps the belief is the same three marginals as the factored filter's (SPEC §3),
 ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)``. One step:
 
-1. ``q(x, y, l) ∝ K(x, y, l) b_x(x) b_y(y) b_l(l)``;
+1. ``q(x, y, l) ∝ K(x, y, l) b_x(x) b_y(y) b_l(l)`` (option ``sweeps = n > 0``:
+   ``q = K f_x f_y f_l`` with factors fitted by ``n`` sweeps of iterative proportional fitting
+   so that ``q``'s marginals are the stored ``b``; see :class:`ProjectedFilter`);
 2. ``q'(c') = Σ_c T(c' | c, a, d, h) q(c)``: a Move from cell ``(x, y)`` goes to the front cell
    ``(x', y')`` with probability ``move_prob(x, y, d, h) · φ(x', y')`` and stays otherwise, where
    ``move_prob`` is ``move_success`` where SPEC §1 lets the Move happen apart from walls (inside
@@ -18,8 +20,12 @@ Between steps the belief is the same three marginals as the factored filter's (S
 
 At reset, ``q ∝ K · b_init,x · b_init,y · b_init,l`` is updated with the first observation
 (steps 3-4, no prediction). The joint is never stored, nor even formed: ``Z`` and ``K`` factor
-through the joint, so a step costs a few ``(..., M_x M_y)`` element-wise ops, two gathers and
-four ``(M_x M_y) × M_l`` matrix products (:func:`projected_step`).
+through the joint, so a step costs a few ``(..., M_x M_y)`` element-wise ops, one gather and
+four ``(M_x M_y) × M_l`` matrix products (:func:`projected_step`). The Move is a gather: each
+cell has at most one predecessor per (heading, holding), so the mass that enters a cell is read
+from one index per env and cell (on one CPU thread at B = 4,096 faster than a scatter, than
+(169 x 169) dense or sparse matrices applied per condition, and far faster than all conditions'
+dense matrices at once).
 
 Fallbacks (the normalizers that can be 0, never with the map's ``K`` on the env's own data):
 
@@ -43,7 +49,6 @@ area on a free cell, zeros on a wall) and keeps every entry in (0, 1).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import torch
@@ -359,7 +364,8 @@ class ProjectedFilter(nn.Module):
         # predecessor gathers from a cell without a front cell (whose move probability is 0);
         # one exists in any row where some cell lacks a predecessor, fronts being one-to-one.
         still = (~valid).to(torch.long).argmax(-1, keepdim=True).expand(9, N)
-        pred = torch.cat([still, still[:, :1]], 1).scatter(1, torch.where(valid, front, N), cells)[:, :N]
+        pred = torch.cat([still, still[:, :1]], 1)
+        pred = pred.scatter(1, torch.where(valid, front, N), cells)[:, :N]
         self.register_buffer("front", torch.where(valid, front, cells).contiguous())
         self.register_buffer("front_ok", valid)
         self.register_buffer("pred", pred.contiguous())
@@ -394,7 +400,8 @@ class ProjectedFilter(nn.Module):
             elif knowledge == "uniform":
                 K = torch.ones(H, W, L, dtype=torch.float64)
             else:
-                raise ValueError(f"knowledge must be 'map', 'uniform', a Knowledge or a tensor, got {knowledge!r}")
+                raise ValueError("knowledge must be 'map', 'uniform', a Knowledge or a tensor, "
+                                 f"got {knowledge!r}")
         elif hasattr(knowledge, "conditionals"):
             K = knowledge_support(knowledge)
         else:
@@ -524,7 +531,10 @@ class ProjectedFilter(nn.Module):
         q = q / q.sum((-3, -2, -1), keepdim=True)
         q = q.reshape(*q.shape[:-3], H * W, L)
         cond = self.condition(action, heading, holding)
-        mass = (t["move"][cond].unsqueeze(-1) * q).sum(-1, keepdim=True).gather(-2, t["pred"][cond].unsqueeze(-1))
+        # Pushed along the front cells (the step pulls from predecessors instead).
+        moving = (t["move"][cond].unsqueeze(-1) * q).sum(-1, keepdim=True)
+        front = self.front[cond].unsqueeze(-1)
+        mass = torch.zeros_like(moving).scatter_add(-2, front, moving)
         q2 = mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
         return q2.reshape(*q2.shape[:-2], H, W, L)
 
