@@ -115,20 +115,20 @@ def test_reset_is_knowledge_times_likelihood(fetch_map):
 
 # ---------------------------------------------------------------- dynamics = the env's
 def test_moves_are_the_env_steps_for_every_cell(env_kwargs):
-    """A point-mass prediction lands where FetchEnv._step moves, for every free cell, heading
+    """A point-mass prediction lands where a FetchEnv step moves, for every free cell, heading
     and holding flag (move_success 1)."""
     env = FetchEnv(**env_kwargs, batch_size=[1], seed=0)
     m = env.map
     states = [(x, y, d, h) for x, y in m.free_cells for d in range(4) for h in (0, 1)
               if (x, y) != m.object or h]
     B = len(states)
-    env = FetchEnv(**env_kwargs, batch_size=[B], seed=0)
-    env.reset()
+    env = FetchEnv(**env_kwargs, batch_size=[B], seed=0, return_state=True)
+    td = env.reset()
     x, y, d, h = (torch.tensor(v) for v in zip(*states))
     st = env.state()
     st.update(x=x, y=y, d=d, h=h.bool(), t=torch.zeros(B, dtype=torch.long))
     env.load_state(st)
-    nxt = env._step(env.full_action_spec.zero().set("action", torch.full((B,), MOVE)))
+    nxt = env.step(td.set("action", torch.full((B,), MOVE)))["next"]
     f = ProjectedFilter.from_map(m)
     H, W, L = m.sizes
     area = torch.tensor([m.area_of(int(a), int(b)) for a, b in zip(x, y)])
@@ -137,7 +137,7 @@ def test_moves_are_the_env_steps_for_every_cell(env_kwargs):
     q = f.joint_prediction(b, torch.full((B,), MOVE), d, h.bool())
     cell = q.sum(-1).flatten(1).argmax(-1)
     assert torch.equal(q.flatten(1).max(-1).values, torch.ones(B, dtype=D))
-    assert torch.equal(cell, env._x * W + env._y)
+    assert torch.equal(cell, nxt["state", "x"] * W + nxt["state", "y"])
     assert nxt["terminated"].any()  # collisions among them: the table's blocked moves
 
 

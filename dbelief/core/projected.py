@@ -54,49 +54,50 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from dbelief.envs.grid import ATTRIBUTES as ATTRS, MOVE
+
 __all__ = [
     "ProjectedFilter", "projected_step", "match_marginals", "move_tables", "map_knowledge",
     "knowledge_support", "move_geometry", "STAY",
 ]
 
-ATTRS = ("x", "y", "l")
 #: The row of the move tables that every non-Move action uses (nothing moves). Rows
 #: ``d * 2 + h`` are a Move with heading ``d`` and holding ``h``.
 STAY = 8
-_MOVE = 2  # action index of Move (SPEC §1); dbelief.envs.grid.MOVE
 
 
 def move_geometry(fetch_map) -> tuple[torch.Tensor, torch.Tensor]:
-    """Front cell and Move rule per (heading, holding, cell), ``(4, 2, H W)`` each.
+    """Front cell and Move rule per (heading, holding, cell), ``(4, 2, H W)`` each, from the
+    map's MDP table (SPEC §1).
 
     Returns ``front`` (int64: the flat index ``x' W + y'`` of the front cell, -1 off the grid)
     and ``allowed`` (bool: SPEC §1 lets a Move from this cell happen, apart from walls: inside
-    the grid and not into the object's cell while not holding it). A wall in front is left to
-    the knowledge (``φ`` of the module docstring).
-
-    TO BE REPLACED by the map's one MDP table (issue 10). Until it lands this reads the table
-    that ``FetchEnv._step`` reads (``FetchMap.tensors()["blocked"]``) and the same front-cell
-    offsets, so the semantics are the env's by construction.
+    the grid and not into the object's cell while not holding it), on every cell, walls
+    included (a learned ``K`` may put the robot there). A wall in front is left to the
+    knowledge (``φ`` of the module docstring).
     """
-    from dbelief.envs.grid import _DX, _DY
-
     H, W = fetch_map.shape
-    blocked = fetch_map.tensors()["blocked"].permute(2, 3, 0, 1)  # (4, 2, H, W)
-    free = fetch_map.tensors()["free"]
-    x = torch.arange(H).view(H, 1).expand(H, W)
-    y = torch.arange(W).view(1, W).expand(H, W)
-    front = torch.empty(4, 2, H, W, dtype=torch.long)
-    allowed = torch.empty(4, 2, H, W, dtype=torch.bool)
-    for d in range(4):
-        fx, fy = x + _DX[d], y + _DY[d]
-        inside = (fx >= 0) & (fx < H) & (fy >= 0) & (fy < W)
-        idx = torch.where(inside, fx * W + fy, torch.full_like(fx, -1))
-        front_free = free.view(-1)[idx.clamp_min(0)] & inside
-        front[d] = idx
-        # blocked = off the grid | wall in front | the object's cell while not holding; a
-        # blocked Move into a free cell inside the grid is the object rule.
-        allowed[d] = inside & ~(blocked[d] & front_free)
-    return front.reshape(4, 2, H * W), allowed.reshape(4, 2, H * W)
+    if hasattr(fetch_map, "mdp"):
+        mdp = fetch_map.mdp()
+        front = torch.where(mdp.on_grid, mdp.front_cell, -1).unsqueeze(-1).expand(H, W, 4, 2)
+        allowed = mdp.on_grid.unsqueeze(-1) & ~mdp.object_blocks
+    else:
+        # TO BE REMOVED when the MDP table (FetchMap.mdp, issue 10) is merged: the same rule
+        # read off the table that FetchEnv._step reads today.
+        from dbelief.envs.grid import _DX, _DY
+
+        blocked = fetch_map.tensors()["blocked"]  # (H, W, 4, 2)
+        free = fetch_map.tensors()["free"]
+        x = torch.arange(H).view(H, 1, 1)
+        y = torch.arange(W).view(1, W, 1)
+        fx, fy = x + torch.tensor(_DX), y + torch.tensor(_DY)  # (H, W, 4)
+        on_grid = (fx >= 0) & (fx < H) & (fy >= 0) & (fy < W)
+        front_free = on_grid & free[fx.clamp(0, H - 1), fy.clamp(0, W - 1)]
+        front = torch.where(on_grid, fx * W + fy, -1).unsqueeze(-1).expand(H, W, 4, 2)
+        # blocked = off the grid | a wall in front | the object's cell while not holding.
+        allowed = on_grid.unsqueeze(-1) & ~(blocked & front_free.unsqueeze(-1))
+    return (front.permute(2, 3, 0, 1).reshape(4, 2, H * W),
+            allowed.permute(2, 3, 0, 1).reshape(4, 2, H * W))
 
 
 def map_knowledge(fetch_map) -> torch.Tensor:
@@ -484,7 +485,7 @@ class ProjectedFilter(nn.Module):
     @staticmethod
     def condition(action, heading, holding) -> torch.Tensor:
         """The move-table row of each env: ``d * 2 + h`` for a Move, :data:`STAY` otherwise."""
-        return torch.where(action == _MOVE, heading * 2 + holding.long(), torch.full_like(heading, STAY))
+        return torch.where(action == MOVE, heading * 2 + holding.long(), torch.full_like(heading, STAY))
 
     def step(self, beliefs, obs, action, heading, holding):
         """One filter step (SPEC §3b 1-4): ``({a: (..., M_a)}, log_lik (...))``, with
