@@ -312,7 +312,7 @@ class ProjectedFilter(nn.Module):
         learnable_knowledge: bool = False,
         smoothing: float = 1e-3,
         sweeps: int = 0,
-        chunk: int | None = 512,
+        chunk: int | None = 1024,
     ):
         super().__init__()
         if chunk is not None and not (isinstance(chunk, int) and chunk >= 1):
@@ -385,7 +385,7 @@ class ProjectedFilter(nn.Module):
 
     @classmethod
     def from_map(cls, fetch_map, knowledge="map", learnable_knowledge: bool = False,
-                 smoothing: float = 1e-3, sweeps: int = 0, chunk: int | None = 512) -> ProjectedFilter:
+                 smoothing: float = 1e-3, sweeps: int = 0, chunk: int | None = 1024) -> ProjectedFilter:
         """The filter of a :class:`~dbelief.envs.grid.FetchMap`: its Eq. 8 observation model and
         Move rule (:func:`move_geometry`, ``move_success``) and the knowledge ``knowledge``:
 
