@@ -261,7 +261,7 @@ def test_match_marginals_reproduces_the_beliefs(fetch_map):
         return [q.sum(dims) for dims in ((2, 3), (1, 3), (1, 2))]
 
     assert not torch.allclose(marginals(b)[2], b[2], atol=1e-2)
-    matched = marginals(match_marginals(*b, K.reshape(169, 4), 50))
+    matched = marginals(match_marginals(*b, K, 50))
     for got, want in zip(matched, b):
         assert torch.allclose(got, want, atol=1e-6)
 

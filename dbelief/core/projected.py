@@ -173,19 +173,19 @@ def match_marginals(bx, by, bl, K, sweeps: int):
     returns ``b``).
 
     Each sweep refits one attribute at a time: the ``x`` marginal of ``K f_x f_y f_l`` is
-    ``f_x g_x`` with ``g_x(x) = Σ_y f_y(y) Σ_l K(x, y, l) f_l(l)``, so ``f_x ← b_x / g_x``
+    ``f_x g_x`` with ``g_x(x) = Σ_{y, l} K(x, y, l) f_y(y) f_l(l)``, so ``f_x ← b_x / g_x``
     matches it exactly; then ``y``, then ``l``. Values that ``K`` and the other factors rule out
-    (``g = 0``) get factor 0. ``K`` is ``(M_x M_y, M_l)``; beliefs ``(B, M_i)``.
+    (``g = 0``) get factor 0. ``K`` is ``(M_x, M_y, M_l)``; beliefs ``(B, M_i)``. Each ``g`` is
+    one ``(B, M_j M_l) × (M_j M_l, M_i)`` product, never a ``(B, M_x M_y)`` tensor.
     """
-    B, H = bx.shape
-    W = by.shape[-1]
+    B, (H, W, L) = bx.shape[0], K.shape
+    rows = K.reshape(H, W * L)
+    cols = K.permute(1, 0, 2).reshape(W, H * L)
     fx, fy, fl = bx, by, bl
     for _ in range(sweeps):
-        kl = (fl @ K.t()).view(B, H, W)
-        fx = _normalized(_safe_div(bx, (kl * fy.unsqueeze(-2)).sum(-1)))
-        fy = _normalized(_safe_div(by, (kl * fx.unsqueeze(-1)).sum(-2)))
-        p = (fx.unsqueeze(-1) * fy.unsqueeze(-2)).reshape(B, H * W)
-        fl = _normalized(_safe_div(bl, p @ K))
+        fx = _normalized(_safe_div(bx, (fy.unsqueeze(-1) * fl.unsqueeze(-2)).view(B, W * L) @ rows.t()))
+        fy = _normalized(_safe_div(by, (fx.unsqueeze(-1) * fl.unsqueeze(-2)).view(B, H * L) @ cols.t()))
+        fl = _normalized(_safe_div(bl, ((fx @ rows).view(B, W, L) * fy.unsqueeze(-1)).sum(1)))
     return fx, fy, fl
 
 
@@ -222,7 +222,7 @@ def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
     N = H * W
     Kf, Kt, kappa = tables["K"], tables["K_t"], tables["kappa"]
     if sweeps:
-        bx, by, bl = match_marginals(bx, by, bl, Kf, sweeps)
+        bx, by, bl = match_marginals(bx, by, bl, tables["K_rows"].view(H, W, L), sweeps)
     # Step 1's normalizer Σ K b_x b_y b_l, from (B, M_y M_l) products; where it is 0 the
     # belief is dropped (b -> 1, so q ∝ K). Deciding this on the small tensors keeps every
     # (B, N) op free of a torch.where.
@@ -527,7 +527,7 @@ class ProjectedFilter(nn.Module):
         if self.sweeps:
             batch = b[0].shape[:-1]
             b = [f.reshape(*batch, -1) for f in match_marginals(
-                *(v.reshape(-1, v.shape[-1]) for v in b), t["K"], self.sweeps)]
+                *(v.reshape(-1, v.shape[-1]) for v in b), K, self.sweeps)]
         q = K * b[0][..., :, None, None] * b[1][..., None, :, None] * b[2][..., None, None, :]
         q = q / q.sum((-3, -2, -1), keepdim=True)
         q = q.reshape(*q.shape[:-3], H * W, L)
