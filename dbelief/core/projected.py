@@ -77,25 +77,9 @@ def move_geometry(fetch_map) -> tuple[torch.Tensor, torch.Tensor]:
     knowledge (``φ`` of the module docstring).
     """
     H, W = fetch_map.shape
-    if hasattr(fetch_map, "mdp"):
-        mdp = fetch_map.mdp()
-        front = torch.where(mdp.on_grid, mdp.front_cell, -1).unsqueeze(-1).expand(H, W, 4, 2)
-        allowed = mdp.on_grid.unsqueeze(-1) & ~mdp.object_blocks
-    else:
-        # TO BE REMOVED when the MDP table (FetchMap.mdp, issue 10) is merged: the same rule
-        # read off the table that FetchEnv._step reads today.
-        from dbelief.envs.grid import _DX, _DY
-
-        blocked = fetch_map.tensors()["blocked"]  # (H, W, 4, 2)
-        free = fetch_map.tensors()["free"]
-        x = torch.arange(H).view(H, 1, 1)
-        y = torch.arange(W).view(1, W, 1)
-        fx, fy = x + torch.tensor(_DX), y + torch.tensor(_DY)  # (H, W, 4)
-        on_grid = (fx >= 0) & (fx < H) & (fy >= 0) & (fy < W)
-        front_free = on_grid & free[fx.clamp(0, H - 1), fy.clamp(0, W - 1)]
-        front = torch.where(on_grid, fx * W + fy, -1).unsqueeze(-1).expand(H, W, 4, 2)
-        # blocked = off the grid | a wall in front | the object's cell while not holding.
-        allowed = on_grid.unsqueeze(-1) & ~(blocked & front_free.unsqueeze(-1))
+    mdp = fetch_map.mdp()
+    front = torch.where(mdp.on_grid, mdp.front_cell, -1).unsqueeze(-1).expand(H, W, 4, 2)
+    allowed = mdp.on_grid.unsqueeze(-1) & ~mdp.object_blocks
     return (front.permute(2, 3, 0, 1).reshape(4, 2, H * W),
             allowed.permute(2, 3, 0, 1).reshape(4, 2, H * W))
 
