@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDictBase
 
 from dbelief.rl.learners.base import EpsilonSchedule, Learner, greedy
+from dbelief.rl.qtable import DigitKeyTable
 from dbelief.rl.transforms import belief_key
 
 __all__ = ["SortedVocab", "BeliefKeyIndex", "TabularQLearner"]
@@ -206,7 +207,7 @@ class TabularQLearner(Learner):
         self.epsilon = EpsilonSchedule(epsilon_start, epsilon_end, epsilon_fraction, total_episodes)
         self.device = torch.device(device or "cpu")
         n_digits = sum(sizes.values()) + 2  # + heading + holding
-        self.index = BeliefKeyIndex(n_digits, base=max(levels + 1, 4), device=self.device)
+        self.index = DigitKeyTable(n_digits, base=max(levels + 1, 4), device=self.device)
         self.q = torch.zeros(1024, n_actions, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))

@@ -1,0 +1,283 @@
+"""An exact, vectorized hash table from fixed-width integer keys to dense row ids: the key
+index of the tabular learner's Q-table (SPEC §7, issue 12).
+
+A key is ``n_words`` int64 words (any bit pattern). The table is open addressing with linear
+probing in plain torch tensors: ``slot_keys (capacity, n_words)`` holds the keys where they
+landed and ``slot_ids (capacity,)`` their row ids (-1 = empty slot). Every stored key is
+compared word for word, so the table is exact: the hash only picks where a key's probe starts.
+A whole batch is looked up, or inserted, in a few tensor ops per probe round, and the rounds end
+when every key has found itself or an empty slot (a handful of rounds at load ≤ 1/2).
+
+:class:`DigitKeyTable` packs a row of base-``base`` digits (the quantized belief key) into such
+words exactly, and offers the ``lookup``/``add`` interface the tabular learner uses. Torch only.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["KeyTable", "DigitKeyTable", "pack_digits"]
+
+_LOW32 = 0xFFFFFFFF
+_SECOND_RUN = 16  # slots read per key in a lookup's second round
+
+
+def _multipliers(k: int) -> list[int]:
+    """``k`` fixed odd multipliers below 2^29 (the top bits of a Weyl sequence): a 32-bit half
+    of a word times one stays below 2^61 in magnitude, so the hash never overflows int64
+    (torch's integer multiply has no defined wrap-around to rely on)."""
+    return [(((i + 1) * 0x9E3779B97F4A7C15) % 2**64) >> 35 | 1 for i in range(k)]
+
+
+def pack_digits(digits: torch.Tensor, bits: int, n_words: int) -> torch.Tensor:
+    """Pack digits ``(B, D)`` int64, each in ``[0, 2^bits)``, into words ``(B, n_words)`` int64.
+
+    Digit ``i`` occupies bits ``bits·(i mod k) ...`` of word ``i // k`` with ``k = 64 // bits``
+    digits per word (the top field may set the sign bit: the words are bit patterns). The map is
+    injective on such digits; digits outside the range alias and are the caller's to prevent.
+    """
+    per_word = 64 // bits
+    B, D = digits.shape
+    pad = n_words * per_word - D
+    if pad < 0:
+        raise ValueError(f"{D} digits of {bits} bits do not fit in {n_words} int64 words")
+    if pad:
+        digits = torch.cat([digits, digits.new_zeros(B, pad)], dim=-1)
+    shifts = torch.arange(0, per_word * bits, bits, device=digits.device)
+    # The fields are disjoint, so their sum is their bitwise OR (no carries).
+    return (digits.view(B, n_words, per_word) << shifts).sum(-1)
+
+
+class KeyTable:
+    """Exact map from keys ``(B, n_words)`` int64 to dense row ids ``0, 1, 2, ...``.
+
+    Ids are given in order of first insertion: within one :meth:`insert` batch, new keys get
+    their ids in the order of their first occurrence in the batch, so the table assigns ids
+    exactly as a Python dict filled by iterating over the batches would. Ids never change.
+    The table doubles its capacity before an insertion could push the load past ``max_load``.
+
+    Args:
+        n_words: int64 words per key.
+        capacity: initial number of slots (rounded up to a power of two, at least 2).
+        max_load: largest fraction of occupied slots, in ``(0, 0.9]``.
+        device: torch device of the table.
+    """
+
+    def __init__(self, n_words: int, capacity: int = 1024, max_load: float = 0.5, device=None):
+        if not (isinstance(n_words, int) and n_words >= 1):
+            raise ValueError(f"n_words must be an integer >= 1, got {n_words!r}")
+        if not (isinstance(capacity, int) and capacity >= 1):
+            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
+        if not 0 < float(max_load) <= 0.9:
+            raise ValueError(f"max_load must be in (0, 0.9], got {max_load!r}")
+        self.n_words, self.max_load = n_words, float(max_load)
+        self.device = torch.device(device or "cpu")
+        mult = torch.tensor(_multipliers(2 * n_words), device=self.device)
+        self._mult_lo, self._mult_hi = mult[:n_words], mult[n_words:]
+        self.n = 0
+        self._allocate(max(2, 1 << (capacity - 1).bit_length()))
+
+    def _allocate(self, capacity: int) -> None:
+        self.capacity, self.mask = capacity, capacity - 1
+        self.slot_ids = torch.full((capacity,), -1, dtype=torch.long, device=self.device)
+        self.slot_keys = torch.zeros(capacity, self.n_words, dtype=torch.long, device=self.device)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def nbytes(self) -> int:
+        """Bytes held by the table's tensors (all slots, used or not)."""
+        return self.slot_ids.nbytes + self.slot_keys.nbytes
+
+    def _check(self, words: torch.Tensor) -> torch.Tensor:
+        if not isinstance(words, torch.Tensor) or words.dtype != torch.long:
+            raise TypeError(f"keys must be an int64 tensor, got {getattr(words, 'dtype', type(words))}")
+        if words.dim() != 2 or words.shape[1] != self.n_words:
+            raise ValueError(f"keys must have shape (B, {self.n_words}), got {tuple(words.shape)}")
+        return words
+
+    def _home(self, words: torch.Tensor) -> torch.Tensor:
+        """First probe slot of each key ``(B,)``: a multiply-xor hash of the words' 32-bit
+        halves, its high product bits folded onto the low ones that the mask keeps."""
+        p = (words & _LOW32) * self._mult_lo + (words >> 32) * self._mult_hi  # |p| < 2^62
+        h = p[:, 0]
+        for j in range(1, self.n_words):
+            h = h ^ p[:, j]
+        return (h ^ (h >> 29)) & self.mask
+
+    # ------------------------------------------------------------------ lookup
+    def _find(self, words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ids ``(B,)`` (-1 where absent) and the slot where each key's probe stopped: its own
+        slot, or for an absent key the empty slot where an insertion of it can start.
+
+        Round 1 reads each key's home slot, which settles most keys; round 2 reads the next
+        ``_SECOND_RUN`` slots of the few left, and each later round a run four times longer."""
+        end = self._home(words)
+        # A probe stops at its key or at an empty slot; either way the slot's id is the
+        # answer (-1 for empty).
+        ids = self.slot_ids[end]
+        stop = (self.slot_keys.index_select(0, end) == words).all(-1) | (ids < 0)
+        todo = (~stop).nonzero().squeeze(-1)
+        if todo.numel() == 0:
+            return ids, end
+        last, w, width = end[todo], words[todo], min(_SECOND_RUN, self.capacity)
+        while True:
+            s = (last.unsqueeze(-1) + torch.arange(1, width + 1, device=self.device)) & self.mask
+            v = self.slot_ids[s]  # (A, width)
+            k = self.slot_keys.index_select(0, s.flatten()).view(*s.shape, self.n_words)
+            stop = (k == w.unsqueeze(1)).all(-1) | (v < 0)
+            first = stop.to(torch.uint8).argmax(-1, keepdim=True)  # the first stop in the run
+            ids[todo] = v.gather(1, first).squeeze(1)
+            end[todo] = s.gather(1, first).squeeze(1)
+            more = (~stop.any(-1)).nonzero().squeeze(-1)
+            if more.numel() == 0:
+                return ids, end
+            todo, last, w = todo[more], s[more, -1], w[more]
+            width = min(4 * width, self.capacity)
+
+    def find(self, words: torch.Tensor) -> torch.Tensor:
+        """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
+        return self._find(self._check(words))[0]
+
+    # ------------------------------------------------------------------ insertion
+    def _place(self, words: torch.Tensor, tags: torch.Tensor, s: torch.Tensor, dedup: bool) -> torch.Tensor:
+        """Probe from slots ``s`` until each key ``words (K, n_words)``, absent from the
+        table, owns a slot or, with ``dedup``, meets an equal key placed in this call. An
+        empty slot wanted by several keys goes to the largest of their distinct ``tags``,
+        deterministically, and takes that tag and key at once, so the others compare against
+        it and move on. Returns the slot of each key ``(K,)``."""
+        out = torch.empty_like(s)
+        todo = torch.arange(words.shape[0], device=self.device)
+        t, w = tags, words
+        while True:
+            free = (self.slot_ids[s] == -1).nonzero().squeeze(-1)
+            if free.numel():
+                fs, ft = s[free], t[free]
+                self.slot_ids.scatter_reduce_(0, fs, ft, "amax", include_self=False)
+                won = self.slot_ids[fs] == ft
+                self.slot_keys[fs[won]] = w[free[won]]
+            v = self.slot_ids[s]
+            if dedup:  # tags are -2 - (position in the batch): the slot is this call's
+                done = (v <= -2) & (self.slot_keys.index_select(0, s) == w).all(-1)
+            else:
+                done = v == t
+            out[todo] = s
+            keep = (~done).nonzero().squeeze(-1)
+            if keep.numel() == 0:
+                return out
+            todo, s, t, w = todo[keep], (s[keep] + 1) & self.mask, t[keep], w[keep]
+
+    def insert(self, words: torch.Tensor) -> torch.Tensor:
+        """Row ids ``(B,)`` of the keys ``(B, n_words)``, inserting the absent ones first.
+
+        New keys get ids ``len(self), len(self) + 1, ...`` in the order of their first
+        occurrence in ``words``; repeated keys in the batch share one id."""
+        words = self._check(words)
+        ids, end = self._find(words)
+        miss = (ids < 0).nonzero().squeeze(-1)
+        if miss.numel() == 0:
+            return ids
+        if self.n + miss.numel() > self.max_load * self.capacity:
+            self._grow(self.n + miss.numel())
+            start = self._home(words[miss])
+        else:
+            start = end[miss]
+        # Pending slots carry the tag -2 - (position in the batch): the largest tag among a
+        # key's copies is its first occurrence, which wins the slot for all of them.
+        slots = self._place(words[miss], -2 - miss, start, dedup=True)
+        first = self.slot_ids[slots] == -2 - miss  # one per distinct new key, in batch order
+        k = int(first.sum())
+        self.slot_ids[slots[first]] = torch.arange(self.n, self.n + k, device=self.device)
+        self.n += k
+        ids[miss] = self.slot_ids[slots]
+        return ids
+
+    def _grow(self, n: int) -> None:
+        capacity = self.capacity
+        while n > self.max_load * capacity:
+            capacity *= 2
+        self._rebuild(self.keys(), capacity)
+
+    def _rebuild(self, keys: torch.Tensor, capacity: int) -> None:
+        """Fill a fresh table of ``capacity`` slots with the distinct ``keys (N, n_words)``,
+        row ``i`` of which has id ``i``, in one pass: with the keys sorted by home slot, linear
+        probing puts the ``i``-th at ``i + max_{j <= i} (home_j - j)`` (each takes its home or
+        the slot after the previous one). Only the keys pushed past the table's end are
+        placed by probing, from slot 0 on."""
+        self._allocate(capacity)
+        self.n = keys.shape[0]
+        home = self._home(keys)
+        order = torch.argsort(home, stable=True)
+        rank = torch.arange(self.n, device=self.device)
+        pos = rank + torch.cummax(home[order] - rank, 0).values
+        fits = pos < capacity
+        self.slot_ids[pos[fits]] = order[fits]
+        self.slot_keys[pos[fits]] = keys[order[fits]]
+        over = order[~fits]
+        if over.numel():
+            self._place(keys[over], over, torch.zeros_like(over), dedup=False)
+
+    # ------------------------------------------------------------------ state
+    def keys(self) -> torch.Tensor:
+        """The stored keys ``(len(self), n_words)`` int64, row ``i`` being the key of id ``i``."""
+        used = (self.slot_ids >= 0).nonzero().squeeze(-1)
+        out = torch.empty(self.n, self.n_words, dtype=torch.long, device=self.device)
+        out[self.slot_ids[used]] = self.slot_keys[used]
+        return out
+
+    def state_dict(self) -> dict:
+        """``{"keys": (N, n_words) int64}``, in id order: all a checkpoint needs."""
+        return {"keys": self.keys()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned (onto this table's device)."""
+        keys = state.get("keys") if isinstance(state, dict) else None
+        if not isinstance(keys, torch.Tensor) or keys.dtype != torch.long or keys.dim() != 2 \
+                or keys.shape[1] != self.n_words:
+            found = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"state must be {{'keys': int64 tensor (N, {self.n_words})}}, got {found} "
+                             f"with keys {getattr(keys, 'dtype', None)} {tuple(getattr(keys, 'shape', ()))}")
+        keys = keys.to(self.device)
+        capacity = self.capacity
+        while keys.shape[0] > self.max_load * capacity:
+            capacity *= 2
+        self._rebuild(keys, capacity)
+        if self.n and self.find(keys).ne(torch.arange(self.n, device=self.device)).any():
+            raise ValueError("state['keys'] holds repeated keys")
+
+
+class DigitKeyTable(KeyTable):
+    """A :class:`KeyTable` keyed by rows of ``n_digits`` base-``base`` digits, packed exactly
+    into int64 words (:func:`pack_digits`; 32 digits of base 11 fill two words).
+
+    The tabular learner's quantized belief key (SPEC §7: 30 digits ``floor(10 b + 0.5)`` of
+    ``x, y, l`` with heading and holding) is such a row; :meth:`lookup` and :meth:`add` take
+    it as ``(B, n_digits)`` int64 with every digit in ``[0, base)``.
+    """
+
+    def __init__(self, n_digits: int, base: int, **kwargs):
+        if not (isinstance(n_digits, int) and n_digits >= 1):
+            raise ValueError(f"n_digits must be an integer >= 1, got {n_digits!r}")
+        if not (isinstance(base, int) and base >= 2):
+            raise ValueError(f"base must be an integer >= 2, got {base!r}")
+        self.n_digits, self.base = n_digits, base
+        self.bits = (base - 1).bit_length()
+        per_word = 64 // self.bits
+        super().__init__(-(-n_digits // per_word), **kwargs)
+
+    def pack(self, digits: torch.Tensor) -> torch.Tensor:
+        """Words ``(B, n_words)`` of digit rows ``(B, n_digits)``."""
+        if not isinstance(digits, torch.Tensor) or digits.dtype != torch.long:
+            raise TypeError(f"digits must be an int64 tensor, got {getattr(digits, 'dtype', type(digits))}")
+        if digits.dim() != 2 or digits.shape[1] != self.n_digits:
+            raise ValueError(f"digits must have shape (B, {self.n_digits}), got {tuple(digits.shape)}")
+        return pack_digits(digits, self.bits, self.n_words)
+
+    def lookup(self, digits: torch.Tensor) -> torch.Tensor:
+        """Row ids ``(B,)`` of the digit rows, -1 where unseen."""
+        return self._find(self.pack(digits))[0]
+
+    def add(self, digits: torch.Tensor) -> torch.Tensor:
+        """Row ids ``(B,)`` of the digit rows, giving unseen ones the next ids (first
+        occurrence first)."""
+        return self.insert(self.pack(digits))
