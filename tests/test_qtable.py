@@ -169,3 +169,14 @@ def test_digit_key_is_exact():
         d2[:, col] = (d2[:, col] + 1) % 11
         assert (table.lookup(d2)[:50] != rows[:50]).all()
     assert torch.equal(table.lookup(d), rows)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU")
+def test_cuda_matches_cpu():
+    g = torch.Generator().manual_seed(4)
+    keys = torch.randint(-50, 50, (20_000, 2), generator=g)
+    cpu, gpu = KeyTable(2, capacity=16), KeyTable(2, capacity=16, device="cuda")
+    for batch in keys.split(3000):
+        assert torch.equal(gpu.insert(batch.cuda()).cpu(), cpu.insert(batch))
+    assert gpu.slot_ids.device.type == "cuda" and len(gpu) == len(cpu)
+    assert torch.equal(gpu.find(keys.cuda()).cpu(), cpu.find(keys))

@@ -29,6 +29,15 @@ def _multipliers(k: int) -> list[int]:
     return [(((i + 1) * 0x9E3779B97F4A7C15) % 2**64) >> 35 | 1 for i in range(k)]
 
 
+def _int64_rows(t, width: int, name: str) -> torch.Tensor:
+    """``t`` if it is an int64 tensor ``(B, width)``; else a TypeError/ValueError naming it."""
+    if not isinstance(t, torch.Tensor) or t.dtype != torch.long:
+        raise TypeError(f"{name} must be an int64 tensor, got {getattr(t, 'dtype', type(t))}")
+    if t.dim() != 2 or t.shape[1] != width:
+        raise ValueError(f"{name} must have shape (B, {width}), got {tuple(t.shape)}")
+    return t
+
+
 def pack_digits(digits: torch.Tensor, bits: int, n_words: int) -> torch.Tensor:
     """Pack digits ``(B, D)`` int64, each in ``[0, 2^bits)``, into words ``(B, n_words)`` int64.
 
@@ -45,7 +54,7 @@ def pack_digits(digits: torch.Tensor, bits: int, n_words: int) -> torch.Tensor:
         digits = torch.cat([digits, digits.new_zeros(B, pad)], dim=-1)
     shifts = torch.arange(0, per_word * bits, bits, device=digits.device)
     # The fields are disjoint, so their sum is their bitwise OR (no carries).
-    return (digits.view(B, n_words, per_word) << shifts).sum(-1)
+    return (digits.reshape(B, n_words, per_word) << shifts).sum(-1)
 
 
 class KeyTable:
@@ -89,13 +98,6 @@ class KeyTable:
         """Bytes held by the table's tensors (all slots, used or not)."""
         return self.slot_ids.nbytes + self.slot_keys.nbytes
 
-    def _check(self, words: torch.Tensor) -> torch.Tensor:
-        if not isinstance(words, torch.Tensor) or words.dtype != torch.long:
-            raise TypeError(f"keys must be an int64 tensor, got {getattr(words, 'dtype', type(words))}")
-        if words.dim() != 2 or words.shape[1] != self.n_words:
-            raise ValueError(f"keys must have shape (B, {self.n_words}), got {tuple(words.shape)}")
-        return words
-
     def _home(self, words: torch.Tensor) -> torch.Tensor:
         """First probe slot of each key ``(B,)``: a multiply-xor hash of the words' 32-bit
         halves, its high product bits folded onto the low ones that the mask keeps."""
@@ -137,7 +139,7 @@ class KeyTable:
 
     def find(self, words: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
-        return self._find(self._check(words))[0]
+        return self._find(_int64_rows(words, self.n_words, "keys"))[0]
 
     # ------------------------------------------------------------------ insertion
     def _place(self, words: torch.Tensor, tags: torch.Tensor, s: torch.Tensor, dedup: bool) -> torch.Tensor:
@@ -157,7 +159,7 @@ class KeyTable:
                 won = self.slot_ids[fs] == ft
                 self.slot_keys[fs[won]] = w[free[won]]
             v = self.slot_ids[s]
-            if dedup:  # tags are -2 - (position in the batch): the slot is this call's
+            if dedup:  # a tag <= -2 marks a slot claimed in this call (see insert)
                 done = (v <= -2) & (self.slot_keys.index_select(0, s) == w).all(-1)
             else:
                 done = v == t
@@ -172,20 +174,22 @@ class KeyTable:
 
         New keys get ids ``len(self), len(self) + 1, ...`` in the order of their first
         occurrence in ``words``; repeated keys in the batch share one id."""
-        words = self._check(words)
+        words = _int64_rows(words, self.n_words, "keys")
         ids, end = self._find(words)
         miss = (ids < 0).nonzero().squeeze(-1)
         if miss.numel() == 0:
             return ids
-        if self.n + miss.numel() > self.max_load * self.capacity:
+        if self.n + miss.numel() > self.max_load * self.capacity:  # (counting repeats)
             self._grow(self.n + miss.numel())
             start = self._home(words[miss])
         else:
             start = end[miss]
-        # Pending slots carry the tag -2 - (position in the batch): the largest tag among a
-        # key's copies is its first occurrence, which wins the slot for all of them.
-        slots = self._place(words[miss], -2 - miss, start, dedup=True)
-        first = self.slot_ids[slots] == -2 - miss  # one per distinct new key, in batch order
+        # A slot claimed in this call holds the tag -2 - (position in the batch) until the
+        # ids are dealt: the largest tag among a key's copies is its first occurrence, which
+        # claims the slot for all of them (they travel together: same key, same probe).
+        tags = -2 - miss
+        slots = self._place(words[miss], tags, start, dedup=True)
+        first = self.slot_ids[slots] == tags  # one per distinct new key, in batch order
         k = int(first.sum())
         self.slot_ids[slots[first]] = torch.arange(self.n, self.n + k, device=self.device)
         self.n += k
@@ -267,11 +271,7 @@ class DigitKeyTable(KeyTable):
 
     def pack(self, digits: torch.Tensor) -> torch.Tensor:
         """Words ``(B, n_words)`` of digit rows ``(B, n_digits)``."""
-        if not isinstance(digits, torch.Tensor) or digits.dtype != torch.long:
-            raise TypeError(f"digits must be an int64 tensor, got {getattr(digits, 'dtype', type(digits))}")
-        if digits.dim() != 2 or digits.shape[1] != self.n_digits:
-            raise ValueError(f"digits must have shape (B, {self.n_digits}), got {tuple(digits.shape)}")
-        return pack_digits(digits, self.bits, self.n_words)
+        return pack_digits(_int64_rows(digits, self.n_digits, "digits"), self.bits, self.n_words)
 
     def lookup(self, digits: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the digit rows, -1 where unseen."""
