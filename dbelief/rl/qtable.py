@@ -19,7 +19,9 @@ import torch
 __all__ = ["KeyTable", "DigitKeyTable", "pack_digits"]
 
 _LOW32 = 0xFFFFFFFF
-_SECOND_RUN = 16  # slots read per key in a lookup's second round
+# Slots read per lookup round after the first, shared among the keys still probing: a few
+# keys read long runs (one round settles them), many keys short ones (less wasted reading).
+_RUN_SLOTS = 4096
 
 
 def _multipliers(k: int) -> list[int]:
@@ -108,34 +110,49 @@ class KeyTable:
         return (h ^ (h >> 29)) & self.mask
 
     # ------------------------------------------------------------------ lookup
+    def _gather(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ids ``s.shape`` and keys ``(*s.shape, n_words)`` at slots ``s`` (``index_select``
+        on the flat slots: several times faster on the CPU than advanced indexing)."""
+        flat = s.reshape(-1)
+        return (self.slot_ids.index_select(0, flat).view(s.shape),
+                self.slot_keys.index_select(0, flat).view(*s.shape, self.n_words))
+
+    def _same(self, k: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Whether keys ``k (..., n_words)`` equal ``w`` (broadcast), word by word (a reduction
+        over the short last dim is several times slower)."""
+        eq = k[..., 0] == w[..., 0]
+        for j in range(1, self.n_words):
+            eq &= k[..., j] == w[..., j]
+        return eq
+
     def _find(self, words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ids ``(B,)`` (-1 where absent) and the slot where each key's probe stopped: its own
         slot, or for an absent key the empty slot where an insertion of it can start.
 
-        Round 1 reads each key's home slot, which settles most keys; round 2 reads the next
-        ``_SECOND_RUN`` slots of the few left, and each later round a run four times longer."""
+        Round 1 reads each key's home slot, which settles most keys (4 in 5 at load 1/2);
+        each later round reads the next run of slots of the keys left, at least twice as long
+        as the last run and about ``_RUN_SLOTS`` slots in all."""
         end = self._home(words)
         # A probe stops at its key or at an empty slot; either way the slot's id is the
         # answer (-1 for empty).
-        ids = self.slot_ids[end]
-        stop = (self.slot_keys.index_select(0, end) == words).all(-1) | (ids < 0)
+        ids, k = self._gather(end)
+        stop = self._same(k, words) | (ids < 0)
         todo = (~stop).nonzero().squeeze(-1)
         if todo.numel() == 0:
             return ids, end
-        last, w, width = end[todo], words[todo], min(_SECOND_RUN, self.capacity)
+        last, w, width = end.index_select(0, todo), words.index_select(0, todo), 1
         while True:
+            width = min(max(2 * width, _RUN_SLOTS // todo.numel()), self.capacity)
             s = (last.unsqueeze(-1) + torch.arange(1, width + 1, device=self.device)) & self.mask
-            v = self.slot_ids[s]  # (A, width)
-            k = self.slot_keys.index_select(0, s.flatten()).view(*s.shape, self.n_words)
-            stop = (k == w.unsqueeze(1)).all(-1) | (v < 0)
-            first = stop.to(torch.uint8).argmax(-1, keepdim=True)  # the first stop in the run
-            ids[todo] = v.gather(1, first).squeeze(1)
-            end[todo] = s.gather(1, first).squeeze(1)
+            v, k = self._gather(s)  # (A, width), (A, width, n_words)
+            stop = self._same(k, w.unsqueeze(1)) | (v < 0)
+            first = stop.to(torch.uint8).max(-1, keepdim=True).indices  # the first stop in the run
+            ids.index_copy_(0, todo, v.gather(1, first).squeeze(1))
+            end.index_copy_(0, todo, s.gather(1, first).squeeze(1))
             more = (~stop.any(-1)).nonzero().squeeze(-1)
             if more.numel() == 0:
                 return ids, end
-            todo, last, w = todo[more], s[more, -1], w[more]
-            width = min(4 * width, self.capacity)
+            todo, last, w = todo.index_select(0, more), s[:, -1].index_select(0, more), w.index_select(0, more)
 
     def find(self, words: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
@@ -152,22 +169,21 @@ class KeyTable:
         todo = torch.arange(words.shape[0], device=self.device)
         t, w = tags, words
         while True:
-            free = (self.slot_ids[s] == -1).nonzero().squeeze(-1)
+            free = (self.slot_ids.index_select(0, s) == -1).nonzero().squeeze(-1)
             if free.numel():
-                fs, ft = s[free], t[free]
+                fs, ft = s.index_select(0, free), t.index_select(0, free)
                 self.slot_ids.scatter_reduce_(0, fs, ft, "amax", include_self=False)
-                won = self.slot_ids[fs] == ft
-                self.slot_keys[fs[won]] = w[free[won]]
-            v = self.slot_ids[s]
-            if dedup:  # a tag <= -2 marks a slot claimed in this call (see insert)
-                done = (v <= -2) & (self.slot_keys.index_select(0, s) == w).all(-1)
-            else:
-                done = v == t
-            out[todo] = s
+                won = (self.slot_ids.index_select(0, fs) == ft).nonzero().squeeze(-1)
+                self.slot_keys.index_copy_(0, fs.index_select(0, won), w.index_select(0, free.index_select(0, won)))
+            v, k = self._gather(s)
+            # a tag <= -2 marks a slot claimed in this call (see insert)
+            done = (v <= -2) & self._same(k, w) if dedup else v == t
+            out.index_copy_(0, todo, s)
             keep = (~done).nonzero().squeeze(-1)
             if keep.numel() == 0:
                 return out
-            todo, s, t, w = todo[keep], (s[keep] + 1) & self.mask, t[keep], w[keep]
+            todo, t, w = todo.index_select(0, keep), t.index_select(0, keep), w.index_select(0, keep)
+            s = (s.index_select(0, keep) + 1) & self.mask
 
     def insert(self, words: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, inserting the absent ones first.
@@ -179,22 +195,22 @@ class KeyTable:
         miss = (ids < 0).nonzero().squeeze(-1)
         if miss.numel() == 0:
             return ids
+        new = words.index_select(0, miss)
         if self.n + miss.numel() > self.max_load * self.capacity:  # (counting repeats)
             self._grow(self.n + miss.numel())
-            start = self._home(words[miss])
+            start = self._home(new)
         else:
-            start = end[miss]
+            start = end.index_select(0, miss)
         # A slot claimed in this call holds the tag -2 - (position in the batch) until the
         # ids are dealt: the largest tag among a key's copies is its first occurrence, which
         # claims the slot for all of them (they travel together: same key, same probe).
         tags = -2 - miss
-        slots = self._place(words[miss], tags, start, dedup=True)
-        first = self.slot_ids[slots] == tags  # one per distinct new key, in batch order
-        k = int(first.sum())
-        self.slot_ids[slots[first]] = torch.arange(self.n, self.n + k, device=self.device)
+        slots = self._place(new, tags, start, dedup=True)
+        first = slots[self.slot_ids.index_select(0, slots) == tags]  # a slot per new key, in batch order
+        k = first.numel()
+        self.slot_ids.index_copy_(0, first, torch.arange(self.n, self.n + k, device=self.device))
         self.n += k
-        ids[miss] = self.slot_ids[slots]
-        return ids
+        return ids.index_copy_(0, miss, self.slot_ids.index_select(0, slots))
 
     def _grow(self, n: int) -> None:
         capacity = self.capacity
