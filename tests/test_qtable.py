@@ -23,7 +23,17 @@ def rows_of(t: torch.Tensor) -> list:
     return list(map(tuple, t.tolist()))
 
 
-def test_million_keys_match_a_dict():
+@pytest.fixture
+def one_thread():
+    """Torch on one thread, as the training loop runs it (``num_threads: 1``): these are many
+    small ops, which extra threads slow down on a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_million_keys_match_a_dict(one_thread):
     g = torch.Generator().manual_seed(0)
     n = 1_000_000
     keys = torch.randint(-(2**63), 2**63 - 1, (n, 2), generator=g)
