@@ -13,11 +13,11 @@ training; ε then stays near its start value, which keeps the agent exploring an
 growing: the harshest case for memory. Any config override can be added, e.g.
 ``python -m dbelief.soak method=normal train.max_env_steps=500000``.
 
-Reading the figures: the Q-table and key index grow by re-allocation (capacity doubling, sorted
-merges), and glibc's dynamic mmap threshold keeps some freed blocks in the heap, so RSS can
-grow in steps beyond the learner's tensors while staying flat between re-allocations. With
-``MALLOC_MMAP_THRESHOLD_=65536`` in the environment the threshold is fixed, and RSS minus the
-learner's tensors stays constant if nothing leaks.
+Reading the figures: the Q-table and key index grow by re-allocation (capacity doubling; the
+key index is rebuilt at twice its size), and glibc's dynamic mmap threshold keeps some freed
+blocks in the heap, so RSS can grow in steps beyond the learner's tensors while staying flat
+between re-allocations. With ``MALLOC_MMAP_THRESHOLD_=65536`` in the environment the threshold
+is fixed, and RSS minus the learner's tensors stays constant if nothing leaks.
 """
 
 from __future__ import annotations
