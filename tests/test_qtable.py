@@ -48,7 +48,8 @@ def test_million_keys_match_a_dict(one_thread):
     for size in [1, 7, 256, 4096, 4096, 4096, 30_000] * 100:  # uneven batches
         if i >= n:
             break
-        assert table.insert(keys[i : i + size]).tolist() == dict_ids(ref, rows[i : i + size], insert=True)
+        got = table.insert(keys[i : i + size]).tolist()
+        assert got == dict_ids(ref, rows[i : i + size], insert=True)
         i += size
     assert len(table) == len(ref) and len(table) <= table.max_load * table.capacity
     assert table.capacity & (table.capacity - 1) == 0  # doubled from 16
@@ -78,7 +79,8 @@ def test_keys_sharing_one_home_slot():
     assert same.shape[0] == 30
     order = torch.randperm(30, generator=torch.Generator().manual_seed(0))
     batch = torch.cat([same[order], same[order[:20]]])  # 50 rows: no growth at 0.9 · 64
-    assert table.insert(batch).tolist() == list(range(30)) + list(range(20)) and table.capacity == 64
+    assert table.insert(batch).tolist() == list(range(30)) + list(range(20))
+    assert table.capacity == 64
     assert table.find(same).tolist() == order.argsort().tolist()
     assert table.find(cand[home == 5][30:60]).tolist() == [-1] * 30
 
@@ -98,8 +100,11 @@ def test_empty_batch():
     assert table.find(torch.empty(0, 3, dtype=torch.long)).shape == (0,) and len(table) == 0
 
 
+KEY = st.tuples(st.integers(-3, 3), st.integers(-3, 3))
+
+
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.lists(st.tuples(st.integers(-3, 3), st.integers(-3, 3)), max_size=30), max_size=8))
+@given(st.lists(st.lists(KEY, max_size=30), max_size=8))
 def test_random_batches_match_a_dict(batches):
     table, ref = KeyTable(2, capacity=2, max_load=0.75), {}
     for rows in batches:

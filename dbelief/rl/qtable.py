@@ -129,7 +129,7 @@ class KeyTable:
         """Ids ``(B,)`` (-1 where absent) and the slot where each key's probe stopped: its own
         slot, or for an absent key the empty slot where an insertion of it can start.
 
-        Round 1 reads each key's home slot, which settles most keys (4 in 5 at load 1/2);
+        Round 1 reads each key's home slot, which settles most keys (4 in 5 at load 0.4);
         each later round reads the next run of slots of the keys left, at least twice as long
         as the last run and about ``_RUN_SLOTS`` slots in all."""
         end = self._home(words)
@@ -152,14 +152,16 @@ class KeyTable:
             more = (~stop.any(-1)).nonzero().squeeze(-1)
             if more.numel() == 0:
                 return ids, end
-            todo, last, w = todo.index_select(0, more), s[:, -1].index_select(0, more), w.index_select(0, more)
+            todo, w = todo.index_select(0, more), w.index_select(0, more)
+            last = s[:, -1].index_select(0, more)
 
     def find(self, words: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
         return self._find(_int64_rows(words, self.n_words, "keys"))[0]
 
     # ------------------------------------------------------------------ insertion
-    def _place(self, words: torch.Tensor, tags: torch.Tensor, s: torch.Tensor, dedup: bool) -> torch.Tensor:
+    def _place(self, words: torch.Tensor, tags: torch.Tensor, s: torch.Tensor,
+               dedup: bool) -> torch.Tensor:
         """Probe from slots ``s`` until each key ``words (K, n_words)``, absent from the
         table, owns a slot or, with ``dedup``, meets an equal key placed in this call. An
         empty slot wanted by several keys goes to the largest of their distinct ``tags``,
@@ -174,7 +176,8 @@ class KeyTable:
                 fs, ft = s.index_select(0, free), t.index_select(0, free)
                 self.slot_ids.scatter_reduce_(0, fs, ft, "amax", include_self=False)
                 won = (self.slot_ids.index_select(0, fs) == ft).nonzero().squeeze(-1)
-                self.slot_keys.index_copy_(0, fs.index_select(0, won), w.index_select(0, free.index_select(0, won)))
+                self.slot_keys.index_copy_(0, fs.index_select(0, won),
+                                           w.index_select(0, free.index_select(0, won)))
             v, k = self._gather(s)
             # a tag <= -2 marks a slot claimed in this call (see insert)
             done = (v <= -2) & self._same(k, w) if dedup else v == t
@@ -182,7 +185,8 @@ class KeyTable:
             keep = (~done).nonzero().squeeze(-1)
             if keep.numel() == 0:
                 return out
-            todo, t, w = todo.index_select(0, keep), t.index_select(0, keep), w.index_select(0, keep)
+            todo, t = todo.index_select(0, keep), t.index_select(0, keep)
+            w = w.index_select(0, keep)
             s = (s.index_select(0, keep) + 1) & self.mask
 
     def insert(self, words: torch.Tensor) -> torch.Tensor:
@@ -206,7 +210,8 @@ class KeyTable:
         # claims the slot for all of them (they travel together: same key, same probe).
         tags = -2 - miss
         slots = self._place(new, tags, start, dedup=True)
-        first = slots[self.slot_ids.index_select(0, slots) == tags]  # a slot per new key, in batch order
+        # the slot of each new key, in batch order
+        first = slots[self.slot_ids.index_select(0, slots) == tags]
         k = first.numel()
         self.slot_ids.index_copy_(0, first, torch.arange(self.n, self.n + k, device=self.device))
         self.n += k
@@ -255,8 +260,9 @@ class KeyTable:
         if not isinstance(keys, torch.Tensor) or keys.dtype != torch.long or keys.dim() != 2 \
                 or keys.shape[1] != self.n_words:
             found = sorted(state) if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"state must be {{'keys': int64 tensor (N, {self.n_words})}}, got {found} "
-                             f"with keys {getattr(keys, 'dtype', None)} {tuple(getattr(keys, 'shape', ()))}")
+            raise ValueError(f"state must be {{'keys': int64 tensor (N, {self.n_words})}}, got "
+                             f"{found} with keys {getattr(keys, 'dtype', None)} "
+                             f"{tuple(getattr(keys, 'shape', ()))}")
         keys = keys.to(self.device)
         capacity = self.capacity
         while keys.shape[0] > self.max_load * capacity:
