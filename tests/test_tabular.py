@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from dbelief.rl.learners.base import EpsilonSchedule, greedy
-from dbelief.rl.learners.tabular import BeliefKeyIndex, SortedVocab, TabularQLearner
+from dbelief.rl.learners.tabular import TabularQLearner
 
 SIZES = {"x": 3, "y": 2, "l": 2}
 
@@ -23,35 +23,6 @@ def test_quantized_key():
     td = state([[0.04, 0.05, 0.91]], [[0.449, 0.551]], [[1.0, 0.0]], [3], [True])
     # floor(10 b + 0.5): 0.04 -> 0, 0.05 -> 1 (rounds half up), 0.91 -> 9, 0.449 -> 4, 0.551 -> 6
     assert q.digits(td).tolist() == [[0, 1, 9, 4, 6, 10, 0, 3, 1]]
-
-
-def test_sorted_vocab_dense_ids_and_merging():
-    v = SortedVocab()
-    assert v.lookup(torch.tensor([5])).tolist() == [-1]
-    ids = v.add(torch.tensor([50, 7, 50, 9]))
-    assert ids[0] == ids[2] and len(set(ids.tolist())) == 3
-    # many insertions spill the recent buffer into the main array; ids never change
-    g = torch.Generator().manual_seed(0)
-    keys = torch.randint(-(2**62), 2**62, (20000,), generator=g)
-    first = v.add(keys)
-    again = v.lookup(keys)
-    assert torch.equal(first, again)
-    assert len(v) == 3 + torch.unique(keys).numel()
-    assert torch.equal(v.lookup(torch.tensor([50, 7, 9])), ids[[0, 1, 3]])
-
-
-def test_key_index_is_exact_across_words():
-    idx = BeliefKeyIndex(n_digits=40, base=11)  # 40 digits need 3 int64 words
-    assert len(idx.splits) == 3
-    g = torch.Generator().manual_seed(1)
-    d = torch.randint(11, (500, 40), generator=g)
-    d = torch.cat([d, d[:100]])  # duplicates
-    rows = idx.add(d)
-    assert torch.equal(rows[:100], rows[500:])
-    assert len(idx) == torch.unique(d, dim=0).shape[0]
-    d2 = d.clone()
-    d2[:, 39] = (d2[:, 39] + 1) % 11  # differ only in the last digit
-    assert (idx.lookup(d2)[:5] != rows[:5]).all()
 
 
 def test_q_update_hand_computed():

@@ -11,99 +11,21 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from dbelief.rl.learners.base import EpsilonGreedy, EpsilonSchedule, Learner, greedy
+from dbelief.rl.qtable import DigitKeyTable
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["KeyIndex", "SortedVocab", "BeliefKeyIndex", "TabularActor", "TabularQLearner"]
+__all__ = ["KeyIndex", "TabularActor", "TabularQLearner"]
 
 #: Where the actor leaves the quantized key ``(B, n_digits)`` and its table row ``(B,)`` (-1:
 #: unseen), so that :meth:`TabularQLearner.update` need not look the key up again.
 KEY, ROW = "table_key", "table_row"
 
-_ID_BITS = 31  # ids of one vocabulary stay below 2^31, so two of them pack into one int64
-
-
-def _merge_sorted(keys, ids, new_keys, new_ids):
-    """Merge sorted ``new_keys`` (absent from ``keys``) into sorted ``keys``, in one pass."""
-    n, k = keys.numel(), new_keys.numel()
-    pos = torch.searchsorted(keys, new_keys) + torch.arange(k, device=keys.device)
-    is_new = torch.zeros(n + k, dtype=torch.bool, device=keys.device)
-    is_new[pos] = True
-    out_keys = torch.empty(n + k, dtype=keys.dtype, device=keys.device)
-    out_keys[pos], out_keys[~is_new] = new_keys, keys
-    out_ids = torch.empty_like(out_keys)
-    out_ids[pos], out_ids[~is_new] = new_ids, ids
-    return out_keys, out_ids
-
-
-def _search(keys, ids, q):
-    n = keys.numel()
-    if n == 0:
-        return torch.full_like(q, -1)
-    pos = torch.searchsorted(keys, q).clamp_max(n - 1)
-    return torch.where(keys[pos] == q, ids[pos], torch.full_like(q, -1))
-
-
-class SortedVocab:
-    """A growing set of int64 keys with dense ids (in order of arrival), found by binary search.
-
-    Keys live in two sorted arrays: a large ``main`` one and a small ``recent`` one that new keys
-    are merged into. ``recent`` is folded into ``main`` once it holds a quarter as many keys, so
-    each insertion costs O(1) amortized instead of a pass over the whole table every step.
-    """
-
-    def __init__(self, device=None):
-        empty = lambda: torch.empty(0, dtype=torch.long, device=device)  # noqa: E731
-        self.keys, self.ids = empty(), empty()
-        self.recent_keys, self.recent_ids = empty(), empty()
-
-    def __len__(self) -> int:
-        return self.keys.numel() + self.recent_keys.numel()
-
-    def lookup(self, q: torch.Tensor) -> torch.Tensor:
-        """Ids of ``q``'s keys, -1 where unseen."""
-        ids = _search(self.keys, self.ids, q)
-        if self.recent_keys.numel():
-            ids = torch.where(ids >= 0, ids, _search(self.recent_keys, self.recent_ids, q))
-        return ids
-
-    def add(self, q: torch.Tensor) -> torch.Tensor:
-        """Ids of ``q``'s keys, giving new keys the next free ids."""
-        ids = self.lookup(q)
-        miss = ids < 0
-        if not bool(miss.any()):
-            return ids
-        new, inverse = torch.unique(q[miss], return_inverse=True)
-        n = len(self)
-        if n + new.numel() >= 2**_ID_BITS:
-            raise RuntimeError(f"vocabulary is full ({n + new.numel()} keys)")
-        new_ids = torch.arange(n, n + new.numel(), device=q.device)
-        self.recent_keys, self.recent_ids = _merge_sorted(
-            self.recent_keys, self.recent_ids, new, new_ids
-        )
-        if self.recent_keys.numel() * 4 > max(self.keys.numel(), 4096):
-            self.keys, self.ids = _merge_sorted(self.keys, self.ids, self.recent_keys, self.recent_ids)
-            self.recent_keys, self.recent_ids = self.recent_keys[:0], self.recent_ids[:0]
-        ids = ids.clone()
-        ids[miss] = new_ids[inverse]
-        return ids
-
-    def nbytes(self) -> int:
-        return len(self) * 16
-
-    def state_dict(self) -> dict:
-        keys, ids = _merge_sorted(self.keys, self.ids, self.recent_keys, self.recent_ids)
-        return {"keys": keys, "ids": ids}
-
-    def load_state_dict(self, state: dict) -> None:
-        device = self.keys.device  # checkpoints are loaded onto the CPU
-        self.keys, self.ids = state["keys"].to(device), state["ids"].to(device)
-        self.recent_keys, self.recent_ids = self.keys[:0], self.ids[:0]
-
 
 class KeyIndex(Protocol):
     """The key → row map of the Q-table: rows are dense ids ``0, 1, ...`` in order of
-    arrival, and a key's row never changes. :class:`BeliefKeyIndex` is the one in use; any
-    object with these methods can replace it (:meth:`TabularQLearner.make_index`)."""
+    arrival, and a key's row never changes. :class:`~dbelief.rl.qtable.DigitKeyTable` is the
+    one in use; any object with these methods can replace it
+    (:meth:`TabularQLearner.make_index`)."""
 
     def lookup(self, digits: torch.Tensor) -> torch.Tensor:
         """Rows ``(B,)`` of the keys ``(B, n_digits)``, -1 where unseen."""
@@ -118,59 +40,6 @@ class KeyIndex(Protocol):
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, state: dict) -> None: ...
-
-
-class BeliefKeyIndex:
-    """Exact map from a quantized state key (a row of base-``base`` digits) to a dense row id.
-
-    The digits are packed into int64 words (as many digits as fit in 62 bits); each word gets a
-    dense id from its own :class:`SortedVocab`, and the ids are folded pairwise into one id, so
-    the key is exact for any map size (no hashing, no collisions).
-    """
-
-    def __init__(self, n_digits: int, base: int, device=None):
-        self.base = base
-        per_word = max(1, int(62 // math.log2(base)))
-        self.splits = [min(per_word, n_digits - s) for s in range(0, n_digits, per_word)]
-        self.powers = [base ** torch.arange(k, device=device) for k in self.splits]
-        self.words = [SortedVocab(device) for _ in self.splits]
-        self.folds = [SortedVocab(device) for _ in self.splits[1:]]
-
-    def _ids(self, digits: torch.Tensor, add: bool) -> torch.Tensor:
-        chunks = torch.split(digits, self.splits, dim=-1)
-        word_ids = []
-        for chunk, powers, vocab in zip(chunks, self.powers, self.words):
-            w = (chunk * powers).sum(-1)
-            word_ids.append(vocab.add(w) if add else vocab.lookup(w))
-        row = word_ids[0]
-        for wid, vocab in zip(word_ids[1:], self.folds):
-            missing = (row < 0) | (wid < 0)
-            packed = torch.where(missing, torch.full_like(row, -1), (row << _ID_BITS) | wid)
-            row = vocab.add(packed) if add else vocab.lookup(packed)
-            row = torch.where(missing, torch.full_like(row, -1), row)
-        return row
-
-    def lookup(self, digits: torch.Tensor) -> torch.Tensor:
-        return self._ids(digits, add=False)
-
-    def add(self, digits: torch.Tensor) -> torch.Tensor:
-        return self._ids(digits, add=True)
-
-    def __len__(self) -> int:
-        return len(self.folds[-1]) if self.folds else len(self.words[0])
-
-    def nbytes(self) -> int:
-        return sum(v.nbytes() for v in self.words + self.folds)
-
-    def state_dict(self) -> dict:
-        return {"words": [v.state_dict() for v in self.words],
-                "folds": [v.state_dict() for v in self.folds]}
-
-    def load_state_dict(self, state: dict) -> None:
-        for v, s in zip(self.words, state["words"]):
-            v.load_state_dict(s)
-        for v, s in zip(self.folds, state["folds"]):
-            v.load_state_dict(s)
 
 
 class TabularActor(TensorDictModuleBase):
@@ -274,7 +143,7 @@ class TabularQLearner(Learner):
 
     def make_index(self, n_digits: int, base: int) -> KeyIndex:
         """The key → row map (:class:`KeyIndex`) of keys of ``n_digits`` base-``base`` digits."""
-        return BeliefKeyIndex(n_digits, base=base, device=self.device)
+        return DigitKeyTable(n_digits, base=base, device=self.device)
 
     @property
     def policy(self) -> TensorDictSequential:
