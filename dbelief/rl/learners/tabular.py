@@ -3,7 +3,6 @@ vectorized over the batch of envs."""
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import torch
