@@ -62,7 +62,7 @@ def test_stacked_step_equals_per_attribute(fetch_map):
     d = torch.randint(4, (B,), generator=g)
     h = torch.randint(2, (B,), generator=g).bool()
     ref = ff(beliefs, obs, act, d, h)
-    stacked = ff.step_stacked(ff.stack(beliefs), torch.stack([obs[a] for a in ff.attributes], -1), act, d, h)
+    stacked = ff.step(ff.stack(beliefs), act, torch.stack([obs[a] for a in ff.attributes], -1), d, h)
     for a, b in ff.unstack(stacked).items():
         assert torch.allclose(b, ref[a], atol=1e-12), a
     # padded entries stay exactly zero

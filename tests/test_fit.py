@@ -53,7 +53,7 @@ def test_learned_method_loads_the_params(fitted):
     # the fitted knowledge is the bias the transform uses
     data = torch.load(out / "params.pt", weights_only=True)
     kn = Knowledge(dict(((k.split("|")[1], k.split("|")[0]), v) for k, v in data["knowledge"].items()))
-    assert torch.allclose(env.transform.bias_x, kn.bias("x").float(), atol=1e-6)
+    assert torch.allclose(env.transform.biases()["x"], kn.bias("x").float(), atol=1e-6)
 
 
 def test_fit_resumes_from_params_and_any_method(fitted, tmp_path):

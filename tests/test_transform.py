@@ -52,7 +52,7 @@ def test_bias_init_starts_from_bias():
     td = env.reset()
     t = env.transform
     Z = t.filter.filters["l"].likelihood(td["obs_l"]).float()
-    expect = Z * t.bias_l
+    expect = Z * t.biases()["l"]
     assert torch.allclose(td["belief_l"], expect / expect.sum(-1, keepdim=True), atol=1e-6)
 
 
@@ -84,7 +84,7 @@ def test_step_and_maybe_reset_resets_only_done_envs():
         assert torch.equal(nxt[key][1:], stepped["next", key][1:])  # carried on
     # env 0 got a fresh reset belief from its new first observation
     t = env.transform
-    b0 = t.revise(t.filter.reset_stacked(t._observations(nxt), t.init_stack))
+    b0 = t.update.reset(t.observations(nxt))
     assert torch.allclose(nxt["belief_x"][0], b0[0, 0, :13])
 
 
@@ -110,7 +110,7 @@ def test_knowledge_from_config(fetch_map):
     cfg = make_cfg()
     cfg.knowledge = OmegaConf.create(mats)
     same = make_env(cfg, batch_size=2)
-    assert torch.allclose(same.transform.bias_x, env.transform.bias_x)
+    assert torch.allclose(same.transform.biases()["x"], env.transform.biases()["x"])
     bad = dict(mats)
     bad["P_y_given_x"] = [row[:-1] + [row[-1] + 0.5] for row in mats["P_y_given_x"]]
     cfg.knowledge = OmegaConf.create(bad)

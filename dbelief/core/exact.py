@@ -9,14 +9,15 @@ product of marginals. Comparing the two shows what the factorization costs.
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from dbelief.envs.grid import _DX, _DY, ATTRIBUTES, MOVE, FetchMap
 from dbelief.core.factored import bayes_update
+from dbelief.core.filter import BeliefFilter
+from dbelief.envs.grid import _DX, _DY, ATTRIBUTES, MOVE, FetchMap
 
 __all__ = ["ExactFilter"]
 
-class ExactFilter(nn.Module):
+
+class ExactFilter(BeliefFilter):
     """Predict/update on the joint belief over the ``N`` free cells (SPEC §3 without the
     factorization).
 
@@ -24,7 +25,8 @@ class ExactFilter(nn.Module):
     probability ``move_success`` (otherwise the robot stays), every other action leaves the
     cell unchanged; the observation likelihood is the product of the three Eq. 8 windows,
     ``Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l(cell))``. Beliefs are ``(..., N)`` in the order of
-    :attr:`FetchMap.free_cells`.
+    :attr:`FetchMap.free_cells`: this is the filter's state in
+    :class:`~dbelief.core.update.BeliefUpdate` (a joint, so it takes no revision).
 
     Args:
         fetch_map: the :class:`~dbelief.envs.grid.FetchMap`.
@@ -70,8 +72,17 @@ class ExactFilter(nn.Module):
     def size(self) -> int:
         return self.successor.shape[-1]
 
+    @property
+    def attributes(self) -> tuple[str, ...]:
+        return ATTRIBUTES
+
     def sizes(self) -> dict[str, int]:
         return dict(self.sizes_)
+
+    def uniform_prior(self, dtype=None, device=None) -> torch.Tensor:
+        """Uniform over the free cells, ``(N,)``."""
+        return torch.full((self.size,), 1.0 / self.size, dtype=dtype or torch.get_default_dtype(),
+                          device=device)
 
     def likelihood(self, obs: torch.Tensor) -> torch.Tensor:
         """``P(o_x, o_y, o_l | cell)`` for every cell, ``(..., N)``; ``obs`` is ``(..., 3)``."""
@@ -88,15 +99,22 @@ class ExactFilter(nn.Module):
         """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (SPEC §3)."""
         return bayes_update(prior, self.likelihood(obs).to(prior.dtype))
 
+    def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """``b^0 ∝ P(o^0 | cell) prior(cell)``; ``obs`` ``(..., 3)``, ``prior`` ``(N,)``."""
+        return self.update(prior.expand(*obs.shape[:-1], self.size), obs)
+
+    def step(self, state, action, obs, heading, holding) -> torch.Tensor:
+        """Predict with ``(a, d, h)`` of ``t - 1``, update with ``obs`` of ``t``."""
+        return self.update(self.predict(state, action, heading, holding), obs)
+
     def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
-        """``b^0 ∝ P(o^0 | cell) b_init(cell)``; ``init`` defaults to uniform over free cells."""
+        """:meth:`init`; ``init`` defaults to uniform over free cells."""
         dtype = dtype or (init.dtype if init is not None else torch.get_default_dtype())
-        if init is None:
-            init = torch.full((self.size,), 1.0 / self.size, dtype=dtype, device=obs.device)
-        return self.update(init.to(dtype).expand(*obs.shape[:-1], self.size), obs)
+        prior = self.uniform_prior(dtype, obs.device) if init is None else init.to(dtype)
+        return self.init(obs, prior)
 
     def forward(self, belief, obs, action, heading, holding) -> torch.Tensor:
-        return self.update(self.predict(belief, action, heading, holding), obs)
+        return self.step(belief, action, obs, heading, holding)
 
     def marginals(self, belief: torch.Tensor) -> dict[str, torch.Tensor]:
         """``belief_x``, ``belief_y``, ``belief_l`` of a joint belief (sums over cells).

@@ -5,7 +5,9 @@ For each partially observable attribute ``i``::
     b_i^t(f') ∝ Z_i(o_i^t | f') · Σ_f T_i(f' | f, a^{t-1}, d^{t-1}, h^{t-1}) · b_i^{t-1}(f)
 
 Beliefs are ``(..., M)`` tensors; actions, headings, holding flags and observations are integer
-(or bool) tensors of the batch shape ``(...)``.
+(or bool) tensors of the batch shape ``(...)``. :class:`FactoredFilter` is the
+:class:`~dbelief.core.filter.FactoredBeliefFilter` that :class:`~dbelief.core.update.BeliefUpdate`
+drives: its state is the zero-padded stack ``(..., n_attr, M_max)`` of every attribute's belief.
 """
 
 from __future__ import annotations
@@ -16,16 +18,27 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from dbelief.core.filter import FactoredBeliefFilter
+
 __all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
 
 
 def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     """``prior · lik``, normalized over the last dim; where that is 0 everywhere (the
-    observation is ruled out by the prediction) the normalized likelihood (SPEC §3)."""
+    observation is ruled out by the prediction) the normalized likelihood (SPEC §3).
+
+    The fallback is added as ``lik · [Σ = 0]`` rather than chosen by ``torch.where``: where the
+    sum is not 0 that adds exact zeros (the result is bit for bit ``post / Σ post``), and a
+    ``where`` over the whole belief costs far more than a multiply on the CPU.
+    """
     post = lik * prior
-    z = post.sum(-1, keepdim=True)
-    return torch.where(z > 0, post / torch.where(z > 0, z, torch.ones_like(z)),
-                       lik / lik.sum(-1, keepdim=True))
+    ruled_out = (post.sum(-1, keepdim=True) == 0).to(post.dtype)
+    post = post + lik * ruled_out
+    return post / post.sum(-1, keepdim=True)
+
+
+def _after_load(module, incompatible_keys) -> None:
+    module.refresh()
 
 
 class BayesFilter(nn.Module):
@@ -104,8 +117,8 @@ class BayesFilter(nn.Module):
         return self.update(self.predict(belief, action, heading, holding), obs)
 
 
-class FactoredFilter(nn.Module):
-    """One :class:`BayesFilter` per partially observable attribute (SPEC §3).
+class FactoredFilter(FactoredBeliefFilter):
+    """One :class:`BayesFilter` per partially observable attribute (SPEC §3), stepped together.
 
     Args:
         filters: maps attribute name (``"x"``, ``"y"``, ``"l"``) to its filter.
@@ -114,8 +127,20 @@ class FactoredFilter(nn.Module):
             can only reach its neighbours, so the map's support contains every real
             transition). Otherwise they are the fixed buffer ``T_stack``.
 
-    ``forward`` and ``reset`` take and return dicts keyed by attribute. Every step is
-    differentiable in the beliefs (and in ``T_logits``).
+    :meth:`init` and :meth:`step` act on the stacked state ``(..., n_attr, M_max)``
+    (:meth:`stack`) in one gather, one batched matrix product and one update for every
+    attribute; :meth:`reset` and ``forward`` take and return dicts keyed by attribute. Every
+    step is differentiable in the beliefs (and in ``T_logits``).
+
+    Examples:
+        >>> from dbelief.envs.grid import FetchMap
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> f = FactoredFilter.from_map(m)
+        >>> b0 = f.init(torch.tensor([[0, 0, 2]]), f.uniform_prior())
+        >>> b0.shape  # (batch, n_attr, M_max)
+        torch.Size([1, 3, 3])
+        >>> f.step(b0, torch.tensor([2]), torch.tensor([[1, 0, 2]]), torch.tensor([2]), torch.tensor([False]))[0, 0]
+        tensor([0.4118, 0.5882])
     """
 
     def __init__(self, filters: Mapping[str, BayesFilter], learnable_transitions: bool = False):
@@ -124,9 +149,10 @@ class FactoredFilter(nn.Module):
         shapes = {(f.n_actions, f.n_headings, f.n_holding) for f in self.filters.values()}
         if len(shapes) != 1:
             raise ValueError(f"all attributes need the same (A, D, 2) conditioning, got {shapes}")
+        self.n_actions, self.n_headings, self.n_holding = shapes.pop()
         # Zero-padded stacks of every attribute's T and Z^T, so the batched step is one gather,
-        # one matmul and one update for all attributes (see step_stacked). Padded values have
-        # zero probability and zero likelihood, so they stay at zero.
+        # one matmul and one update for all attributes. Padded values have zero probability and
+        # zero likelihood, so they stay at zero.
         M = self.max_size
         K = next(iter(self.filters.values())).T.shape[0]
         n = len(self.filters)
@@ -143,8 +169,14 @@ class FactoredFilter(nn.Module):
         else:
             self.register_buffer("T_stack", T)
         self.register_buffer("Z_stack", Z)
+        self.register_buffer("attr_index", torch.arange(n))
         self.register_buffer("attr_offset", torch.arange(n) * K)
         self._n_cond = K
+        # Derived from T_stack, refreshed where it changes (set_transitions, load_state_dict).
+        self.register_buffer("identity", torch.zeros(K, dtype=torch.bool), persistent=False)
+        self._any_identity = False
+        self.refresh()
+        self.register_load_state_dict_post_hook(_after_load)
 
     @classmethod
     def from_map(cls, fetch_map, learnable_transitions: bool = False) -> FactoredFilter:
@@ -155,6 +187,22 @@ class FactoredFilter(nn.Module):
             a: BayesFilter(fetch_map.transition_tensor(a), fetch_map.observation_matrix(a))
             for a in ATTRIBUTES
         }, learnable_transitions=learnable_transitions)
+
+    def refresh(self) -> None:
+        """Re-derive :attr:`identity` from the fixed transitions: ``identity[c]`` says that
+        condition ``c``'s ``T`` is the identity on every attribute's values, so its prediction
+        leaves a belief unchanged (in the map-derived filter, every action but Move). Called on
+        construction, by :meth:`set_transitions` and after ``load_state_dict``."""
+        if self.learnable_transitions:
+            return
+        n, K, M = len(self.filters), self._n_cond, self.max_size
+        eye = torch.zeros(n, M, M, dtype=self.T_stack.dtype, device=self.T_stack.device)
+        for k, f in enumerate(self.filters.values()):
+            eye[k, range(f.size), range(f.size)] = 1
+        T = self.T_stack.view(n, K, M, M)
+        identity = (T == eye.unsqueeze(1)).flatten(-2).all(-1).all(0)
+        self.identity = identity.to(self.identity.device)
+        self._any_identity = bool(identity.any())
 
     def transitions(self) -> torch.Tensor:
         """The stacked ``T``, ``(n_attr * K, M_max, M_max)``; zero rows on padded values."""
@@ -191,99 +239,71 @@ class FactoredFilter(nn.Module):
         self.T_stack.copy_(T)
         for k, f in enumerate(self.filters.values()):
             f.T.copy_(T[k * K:(k + 1) * K, : f.size, : f.size].to(f.T))
+        self.refresh()
 
     @property
     def attributes(self) -> tuple[str, ...]:
         return tuple(self.filters.keys())
 
-    @property
-    def max_size(self) -> int:
-        return max(f.size for f in self.filters.values())
-
-    def stack(self, beliefs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``{attr: (..., M_attr)}`` -> zero-padded ``(..., n_attr, M_max)``."""
-        M = self.max_size
-        return torch.stack(
-            [torch.nn.functional.pad(beliefs[a], (0, M - f.size)) for a, f in self.filters.items()],
-            dim=-2,
-        )
-
-    def unstack(self, stacked: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Inverse of :meth:`stack` (views into ``stacked``)."""
-        return {a: stacked[..., k, : f.size] for k, (a, f) in enumerate(self.filters.items())}
-
-    def _fixed_tables(self, dtype):
-        """``(T, Z, identity)`` in ``dtype`` for fixed transitions, converted once per value of
-        the buffers (they change only through ``set_transitions``, ``load_state_dict`` or
-        ``.to``), where ``identity[c]`` says that condition ``c``'s ``T`` is the identity on
-        every attribute's values (zero on padding): its prediction leaves a belief unchanged.
-        In the map-derived filter only Move changes the position, so the other actions skip
-        the gather and the matmul, exactly."""
-        key = (dtype, self.T_stack.data_ptr(), self.T_stack._version,
-               self.Z_stack.data_ptr(), self.Z_stack._version)
-        cached = getattr(self, "_tables", None)
-        if cached is None or cached[0] != key:
-            n, K, M = len(self.filters), self._n_cond, self.max_size
-            eye = torch.zeros(n, M, M, dtype=self.T_stack.dtype, device=self.T_stack.device)
-            for k, f in enumerate(self.filters.values()):
-                eye[k, range(f.size), range(f.size)] = 1
-            T = self.T_stack.view(n, K, M, M)
-            identity = (T == eye.unsqueeze(1)).flatten(-2).all(-1).all(0)
-            cached = (key, self.T_stack.to(dtype), self.Z_stack.to(dtype), identity, bool(identity.any()))
-            self._tables = cached
-        return cached[1:]
-
-    def _update_stacked(self, prior: torch.Tensor, obs: torch.Tensor, Z=None) -> torch.Tensor:
-        n = len(self.filters)
-        Z = self.Z_stack.to(prior.dtype) if Z is None else Z
-        lik = Z[torch.arange(n, device=obs.device), obs]
-        return bayes_update(prior, lik)
-
-    def step_stacked(self, belief, obs, action, heading, holding) -> torch.Tensor:
-        """The filter step of every attribute at once on stacked beliefs.
-
-        Args:
-            belief: ``(..., n_attr, M_max)`` (see :meth:`stack`), zero on padded values.
-            obs: ``(..., n_attr)`` observed values.
-            action, heading, holding: ``(...)``.
-        """
-        f0 = next(iter(self.filters.values()))
-        cond = (action * f0.n_headings + heading) * f0.n_holding + holding.long()
-        if self.learnable_transitions:
-            T = self.transitions().to(belief.dtype)[cond.unsqueeze(-1) + self.attr_offset]
-            prior = (belief.unsqueeze(-2) @ T).squeeze(-2)
-            return self._update_stacked(prior, obs)
-        T_all, Z, identity, any_identity = self._fixed_tables(belief.dtype)
-        if not any_identity:
-            prior = (belief.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + self.attr_offset]).squeeze(-2)
-            return self._update_stacked(prior, obs, Z)
-        # Only the envs whose condition moves the belief get the gather and matmul; the
-        # others' prior is their belief (b @ I = b exactly, padded values being 0).
-        flat = belief.reshape(-1, *belief.shape[-2:])
-        cond = cond.reshape(-1)
-        idx = (~identity[cond]).nonzero().squeeze(-1)
-        T = T_all[cond[idx].unsqueeze(-1) + self.attr_offset]
-        moved = (flat[idx].unsqueeze(-2) @ T).squeeze(-2)
-        prior = flat.index_copy(0, idx, moved).reshape(belief.shape)
-        return self._update_stacked(prior, obs, Z)
-
-    def reset_stacked(self, obs: torch.Tensor, init: torch.Tensor) -> torch.Tensor:
-        """``b^0 ∝ Z(o^0 | f) b_init(f)`` on stacked beliefs; ``init`` is ``(n_attr, M_max)``."""
-        Z = None if self.learnable_transitions else self._fixed_tables(init.dtype)[1]
-        return self._update_stacked(init.expand(*obs.shape, init.shape[-1]), obs, Z)
-
     def sizes(self) -> dict[str, int]:
         return {a: f.size for a, f in self.filters.items()}
 
+    def condition(self, action, heading, holding) -> torch.Tensor:
+        """The index ``(a, d, h)`` of each env's transition matrix, ``(...)``."""
+        return (action * self.n_headings + heading) * self.n_holding + holding.long()
+
+    def likelihood(self, obs: torch.Tensor, dtype) -> torch.Tensor:
+        """``Z_i(o_i | f)`` of every attribute, ``(..., n_attr, M_max)``; ``obs`` ``(..., n_attr)``."""
+        return self.Z_stack.to(dtype)[self.attr_index, obs]
+
+    def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """``b^0 ∝ Z(o^0 | f) b_init(f)`` on stacked beliefs; ``prior`` is ``(n_attr, M_max)``
+        (or batched like ``obs``)."""
+        return bayes_update(prior.expand(*obs.shape, prior.shape[-1]), self.likelihood(obs, prior.dtype))
+
+    def step(self, state, action, obs, heading, holding) -> torch.Tensor:
+        """The filter step of every attribute at once on stacked beliefs (paper Eq. 1).
+
+        Args:
+            state: ``(..., n_attr, M_max)`` (see :meth:`stack`), zero on padded values.
+            action, heading, holding: ``(...)``, of the step before ``obs``.
+            obs: ``(..., n_attr)`` observed values.
+        """
+        cond = self.condition(action, heading, holding)
+        T_all = self.transitions().to(state.dtype)
+        if self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling():
+            prior = self._predict_moving(state, cond, T_all)
+        else:
+            prior = (state.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + self.attr_offset]).squeeze(-2)
+        return bayes_update(prior, self.likelihood(obs, state.dtype))
+
+    def _predict_moving(self, state, cond, T_all) -> torch.Tensor:
+        """The prediction computed only for the envs whose condition moves the belief; the
+        others' prior is their belief (``b @ I = b`` exactly, padded values being 0).
+
+        Eager CPU only: on the default map three actions in four skip the gather and the
+        matrix product. The subset has a data-dependent size, which would cost a GPU a host
+        synchronization and ``torch.compile`` a graph break, so there every env is predicted.
+        ``torch.bmm`` of one env's matrices does not depend on the others, so both give the
+        same bits."""
+        flat = state.reshape(-1, *state.shape[-2:])
+        cond = cond.reshape(-1)
+        idx = (~self.identity[cond]).nonzero().squeeze(-1)
+        T = T_all[cond[idx].unsqueeze(-1) + self.attr_offset]
+        moved = (flat[idx].unsqueeze(-2) @ T).squeeze(-2)
+        return flat.index_copy(0, idx, moved).reshape(state.shape)
+
     def reset(self, obs: Mapping[str, torch.Tensor], init: Mapping[str, torch.Tensor | None], dtype=None):
+        """:meth:`BayesFilter.reset` of every attribute, on dicts keyed by attribute."""
         return {a: f.reset(obs[a], init.get(a), dtype) for a, f in self.filters.items()}
 
     def forward(self, beliefs, obs, action, heading, holding):
+        """One step on dicts keyed by attribute (``beliefs``, ``obs``)."""
         if self.learnable_transitions:
             # The per-attribute filters hold the initial T; the learned one is in the stack.
-            stacked = self.step_stacked(
-                self.stack(beliefs), torch.stack([obs[a] for a in self.attributes], -1),
-                action, heading, holding,
+            stacked = self.step(
+                self.stack(beliefs), action, torch.stack([obs[a] for a in self.attributes], -1),
+                heading, holding,
             )
             return self.unstack(stacked)
         return {

@@ -9,6 +9,15 @@ Every operator is differentiable in the belief, the bias and its parameters: zer
 masked rather than passed through ``log 0`` (so gradients stay finite where filter beliefs are
 exactly 0), ``r`` is smooth through 0, and Algorithm 1's hard argmax and threshold have a relaxed
 form (:func:`jeffrey_relaxed`, ``JeffreyRevision(temperature=τ > 0)``) that is exact at ``τ = 0``.
+
+Fast paths. An operator whose β, r (and threshold) are fixed picks its arithmetic once, when it
+is built or a value is loaded (:meth:`~_PowerMeanRevision.refresh`), never per step: at r = 1 Eq.
+7 is a weighted arithmetic mean and one division, at r = 0 a weighted geometric mean, at any other
+r the log-space mean of the general path; none of them calls ``softmax``, and SPEC §5's zero rules
+are applied by multiplying with 0/1 masks (``sign`` of a non-negative tensor) instead of
+``torch.where`` over the whole belief, which on the CPU costs ~40 multiplies. Hard Jeffrey
+(Algorithm 1) with fixed values is written the same way. They are differentiable in the belief
+and the bias. Learnable operators keep the general path.
 """
 
 from __future__ import annotations
@@ -184,6 +193,120 @@ def jeffrey_relaxed(belief, bias, beta, r, threshold, temperature) -> torch.Tens
     return gate * revised + (1 - gate) * belief
 
 
+def _positive(t: torch.Tensor) -> torch.Tensor:
+    """``1`` where ``t > 0``, ``0`` where ``t = 0``, for ``t >= 0``, in ``t``'s dtype."""
+    return torch.sign(t)
+
+
+def _fixed_mean_unnormalized(belief, bias, beta, beta_f: float, r: float):
+    """For r != 1: Eq. 7's power mean of ``belief`` and ``bias`` up to a positive factor per row (the
+    renormalization removes it), at fixed β and r, with SPEC §5's zero rules; ``bias`` is
+    already in ``belief``'s dtype and broadcastable.
+
+    Work on ``bias`` alone (its logs, masks and weights) is done on its own, usually unbatched,
+    shape. Zero entries are masked by multiplication: their logs are taken of 1 (finite values
+    and gradients), and the mask zeroes them afterwards. At r = 0 the mean of two entries lies
+    between them, so it cannot underflow; at any other r a side alone is scaled by
+    ``(1 - β)^(1/r)`` or ``β^(1/r)`` (e.g. ``0.5^1000`` at r = 0.001), so the log-mean is shifted
+    by its row maximum before ``exp``, as a softmax would.
+    """
+    pu, pv = _positive(belief), _positive(bias)
+    if r == 0.0:
+        # u^(1 - β) v^β: 0 where either side is 0.
+        lu, lv = torch.log(belief + (1 - pu)), torch.log(bias + (1 - pv))
+        return torch.exp(lu * (1.0 - beta_f) + lv * beta_f) * (pu * pv)
+    if abs(r) < _R_EPS:
+        log_m = _log_power_mean(belief, bias, beta, r)
+        keep = pu * pv if r < 0 else pu + pv - pu * pv
+    else:
+        lu, lv = torch.log(belief + (1 - pu)), torch.log(bias + (1 - pv))
+        beta = beta.to(belief.dtype)
+        a = r * lu + torch.log1p(-beta)
+        b = r * lv + torch.log(beta)
+        if r < 0:
+            keep = pu * pv  # 0 where either side is 0
+        else:
+            # A side that is 0 drops out: its term is exp(-inf) in the log-sum. Where both are
+            # 0 both terms stay finite (logaddexp(-inf, -inf) has a NaN gradient) and the mask
+            # zeroes the entry.
+            keep = pu + pv - pu * pv
+            a = a + torch.log(1 - (1 - pu) * pv)
+            b = b + torch.log(1 - (1 - pv) * pu)
+        # logaddexp of a broadcast operand takes a scalar loop whose last bit differs from the
+        # vectorized one, and ``/ r`` magnifies a bit by 1 / |r|: b gets a's full layout.
+        log_m = torch.logaddexp(a, b.expand_as(a).contiguous()) / r
+    log_m = log_m + torch.log(keep)  # -inf where the mean is 0
+    top = log_m.amax(-1, keepdim=True).clamp_min(torch.finfo(log_m.dtype).min)
+    return torch.exp(log_m - top)
+
+
+def _renormalize(m: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``m / Σ m`` over the last dim; ``bias`` where ``Σ m = 0`` (SPEC §5). The fallback is
+    added with a 0/1 row factor, which leaves every other row bit for bit ``m / Σ m``."""
+    total = m.sum(-1, keepdim=True)
+    empty = (total == 0).to(m.dtype)
+    return torch.addcmul(m / (total + empty), bias, empty)
+
+
+def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tensor:
+    """:func:`normalize` at fixed β and r (the fast paths of the module docstring)."""
+    bias = bias.to(belief)
+    if r == 1.0:
+        # (1 - β) b + β b*: where one side is 0 it drops out by itself (SPEC §5, r > 0).
+        m = torch.add(bias * beta_f, belief, alpha=1.0 - beta_f)
+    else:
+        m = _fixed_mean_unnormalized(belief, bias, beta, beta_f, r)
+    return _renormalize(m, bias)
+
+
+def _spread_table(bias: torch.Tensor) -> torch.Tensor:
+    """``D[..., i, j]``: where ``b(i) = 1``, the share of the remaining mass that ``j`` gets
+    (SPEC §5): ``b*(j) / Σ_{k≠i} b*(k)`` off ``i``, or ``1 / (M - 1)`` where that sum is 0;
+    ``D[..., i, i] = 0``. ``(..., M, M)`` from ``bias`` ``(..., M)``: computed on the bias's own
+    (usually unbatched) shape, like :func:`_spread` for every ``i`` at once."""
+    M = bias.shape[-1]
+    others = 1 - torch.eye(M, dtype=bias.dtype, device=bias.device)
+    prior = bias.unsqueeze(-2) * others
+    mass = prior.sum(-1, keepdim=True)
+    return torch.where(mass > 0, prior / mass.clamp_min(torch.finfo(bias.dtype).tiny), others / max(M - 1, 1))
+
+
+def _rows_of(table: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+    """``table[..., i, :]`` for an index ``i`` of a (possibly larger) batch shape: one row
+    lookup into the flattened table (``take_along_dim`` would broadcast the table first)."""
+    M = table.shape[-1]
+    batch = table.shape[:-2]
+    n = math.prod(batch)
+    rows = torch.arange(n, device=i.device).reshape(batch) * table.shape[-2]
+    return table.reshape(-1, M)[rows + i]
+
+
+def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float) -> torch.Tensor:
+    """:func:`jeffrey` at fixed β, r and threshold, with its choices made by 0/1 row factors.
+
+    With ``g = [δ > threshold]`` per row: ``b̂ = b · s`` with ``s = g (1 - b̂(i)) / Σ_{j≠i} b(j)
+    + 1 - g``, then entry ``i`` set to ``g b̂(i) + (1 - g) b(i)`` (one small scatter), plus
+    ``g [b(i) = 1] (1 - b̂(i)) D[i]`` (:func:`_spread_table`). Each factor is exactly 0 or 1
+    where it selects, so every entry is bit for bit what :func:`jeffrey` computes. On the CPU an op between a ``(..., 1)`` row and a ``(..., M)`` tensor takes a
+    slow scalar loop; there are two here.
+    """
+    bias = bias.to(belief)
+    delta, i = (bias - belief).abs().max(-1, keepdim=True)  # the first index on ties, as argmax
+    b_i = belief.gather(-1, i)
+    # Algorithm 1 line 4 on one entry per row: the general log-space mean (its branch fixed by
+    # the float r) costs little there and keeps b̂(i) bit for bit that of :func:`jeffrey`.
+    new_i = power_mean(b_i, bias.expand_as(belief).gather(-1, i), beta, r)
+    rest = belief.scatter(-1, i, 0.0).sum(-1, keepdim=True)  # 1 - b(i) without its cancellation
+    fire = (delta > threshold).to(belief.dtype)
+    certain = (rest <= 0).to(belief.dtype)
+    # (1 - b̂(i)) / (1 - b(i)); clamped so that a row that does not fire never meets inf * 0.
+    scale = ((1 - new_i) / (rest + certain)).clamp_max(torch.finfo(belief.dtype).max)
+    out = belief * (fire * scale + (1 - fire))
+    out = out.scatter(-1, i, fire * new_i + (1 - fire) * b_i)
+    spread = _rows_of(_spread_table(bias), i.squeeze(-1))
+    return torch.addcmul(out, spread, fire * certain * (1 - new_i))
+
+
 def _check_beta(beta) -> float:
     b = float(beta)
     if not (0.0 < b < 1.0):
@@ -212,6 +335,10 @@ def _check_temperature(temperature) -> float:
     return t
 
 
+def _after_load(module, incompatible_keys) -> None:
+    module.refresh()
+
+
 class NoRevision(nn.Module):
     """The identity revision (methods ``normal`` and ``bias_init``)."""
 
@@ -227,6 +354,10 @@ class _PowerMeanRevision(nn.Module):
 
     ``padding_safe``: the operators give the same result on a belief zero-padded with values
     whose belief and bias are both 0 (so several attributes can be revised in one call).
+
+    Fixed values (``learnable=False``) are read once into Python numbers, which select the fast
+    path (module docstring): at construction, after ``load_state_dict`` and ``.to(...)``. Call
+    :meth:`refresh` after writing the buffers in place.
     """
 
     padding_safe = True
@@ -239,6 +370,17 @@ class _PowerMeanRevision(nn.Module):
         self.learnable = bool(learnable)
         self._register("beta_logit", logit, self.learnable)
         self._register("r", r, self.learnable)
+        self.refresh()
+        self.register_load_state_dict_post_hook(_after_load)
+
+    def refresh(self) -> None:
+        """Re-read fixed β and r into the fast path's constants (``None``: the general path)."""
+        self._fixed = None if self.learnable else (float(self.beta), float(self.r))
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self.refresh()
+        return out
 
     def _register(self, name: str, value: torch.Tensor, learnable: bool) -> None:
         # Same names either way, so a state_dict fitted with learnable=True loads into a fixed
@@ -277,7 +419,9 @@ class Normalization(_PowerMeanRevision):
     """
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        return normalize(belief, bias, self.beta, self.r)
+        if self._fixed is None:
+            return normalize(belief, bias, self.beta, self.r)
+        return _normalize_fixed(belief, bias, self.beta, *self._fixed)
 
 
 class JeffreyRevision(_PowerMeanRevision):
@@ -311,27 +455,32 @@ class JeffreyRevision(_PowerMeanRevision):
         relaxed = self.learnable and tau > 0
         self._register("threshold", torch.tensor(_check_threshold(threshold)), relaxed)
         self._register("log_temperature", torch.tensor(math.log(tau) if tau > 0 else -math.inf), relaxed)
+        self.refresh()
 
     @property
     def temperature(self) -> torch.Tensor:
         return torch.exp(self.log_temperature)
 
-    def relaxed(self) -> bool:
-        """Whether the relaxed form is used (τ > 0). A learnable τ is > 0 and stays so; a fixed
-        one is read once per value (loading fitted values changes it), not every step, which
-        would synchronize a GPU."""
+    def refresh(self) -> None:
+        """Also re-read whether the relaxed form is used (τ > 0; a learnable τ stays > 0) and
+        the fixed threshold: once per value, not every step, which would synchronize a GPU."""
+        super().refresh()
+        if not hasattr(self, "log_temperature"):  # called from the base class's __init__
+            return
         t = self.log_temperature
-        if isinstance(t, nn.Parameter):
-            return True
-        key = (t._version, t.data_ptr())
-        if getattr(self, "_relaxed_key", None) != key:
-            self._relaxed_key, self._relaxed_value = key, bool(t > -math.inf)
-        return self._relaxed_value
+        self._relaxed = isinstance(t, nn.Parameter) or bool(t > -math.inf)
+        self._threshold = None if isinstance(self.threshold, nn.Parameter) else float(self.threshold)
+
+    def relaxed(self) -> bool:
+        """Whether the relaxed form :func:`jeffrey_relaxed` is used (τ > 0)."""
+        return self._relaxed
 
     def _jeffrey(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        if self.relaxed():
+        if self._relaxed:
             return jeffrey_relaxed(belief, bias, self.beta, self.r, self.threshold, self.temperature)
-        return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
+        if self._fixed is None:
+            return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
+        return _jeffrey_fixed(belief, bias, self.beta, *self._fixed, self._threshold)
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         return self._jeffrey(belief, bias)
@@ -355,4 +504,7 @@ class JeffreyNormalization(JeffreyRevision):
     """
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        return normalize(self._jeffrey(belief, bias), bias, self.beta, self.r)
+        revised = self._jeffrey(belief, bias)
+        if self._fixed is None:
+            return normalize(revised, bias, self.beta, self.r)
+        return _normalize_fixed(revised, bias, self.beta, *self._fixed)

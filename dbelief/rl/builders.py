@@ -12,6 +12,7 @@ from dbelief.envs.fetch import FetchEnv
 from dbelief.envs.grid import FetchMap
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
+from dbelief.core.update import BeliefUpdate
 from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
 from dbelief.rl.transforms import BeliefTransform
 
@@ -99,13 +100,15 @@ def make_belief_transform(
     dtype = _DTYPES.get(cfg.get("dtype", "float32"))
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
+    compile = bool(cfg.get("compile", False))
     if method.get("transform") is not None:
         start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall")
         node = OmegaConf.to_container(method.transform, resolve=True)
         target = get_object(node.pop("_target_"))
         # Called directly, not through instantiate: Hydra would turn the FetchMap into a dict.
         try:
-            return target(fetch_map, init=method.get("init", "uniform"), dtype=dtype, start=start, **node)
+            return target(fetch_map, init=method.get("init", "uniform"), dtype=dtype, start=start,
+                          compile=compile, **node)
         except (ValueError, TypeError) as e:
             raise ValueError(f"method.transform: {e}") from None
     extra = {"learnable": True} if learn_revision and _accepts(method.revision, "learnable") else {}
@@ -135,10 +138,11 @@ def make_belief_transform(
                     raise ParamsError(f"method.params: {path}: {e}") from None
     if learn_knowledge:
         knowledge = Knowledge(knowledge.conditionals(), knowledge.attributes, learnable=True)
-    return BeliefTransform(
-        ffilter, revision, init=method.get("init", "uniform"), dtype=dtype, knowledge=knowledge,
-        compile=bool(cfg.get("compile", False)),
-    )
+    try:
+        update = BeliefUpdate(ffilter, revision, bias=knowledge, init=method.get("init", "uniform"), dtype=dtype)
+    except ValueError as e:
+        raise ValueError(f"method: {e}") from None
+    return BeliefTransform(update, compile=compile)
 
 
 def make_env(

@@ -11,7 +11,6 @@ recording, so all methods see the same seeds, actions and observations.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 
 import torch
@@ -20,10 +19,11 @@ from torchrl.envs import EnvBase
 
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.envs.planning import shortest_path_actions
+from dbelief.rl.transforms import INIT_KEY, OBS_KEYS, belief_key
 
 __all__ = [
     "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
-    "belief_rollout", "nll_per_step", "belief_metrics",
+    "as_rollout", "belief_rollout", "nll_per_step", "belief_metrics",
 ]
 
 KEYS = ("obs", "heading", "holding", "action", "first", "state")
@@ -157,39 +157,29 @@ def split_streams(data: TensorDict, val_fraction: float, min_each: int = 1) -> t
     return data[:n_train], data[n_train:]
 
 
+def as_rollout(data: TensorDict) -> TensorDict:
+    """A recording's steps under the keys of a TorchRL rollout (``obs_x``, ``obs_y``,
+    ``obs_l``, ``heading``, ``holding``, ``action``, ``is_init``), batch ``(B, T)``: what
+    :meth:`~dbelief.rl.transforms.BeliefTransform.scan` reads."""
+    obs = data["obs"]
+    keys = {OBS_KEYS[a]: obs[..., k] for k, a in enumerate(ATTRIBUTES)}
+    keys.update({k: data[k] for k in ("heading", "holding", "action")}, **{INIT_KEY: data["first"]})
+    return TensorDict(keys, batch_size=data.batch_size)
+
+
 def belief_rollout(transform, data: TensorDict, t0: int = 0, t1: int | None = None, state=None):
     """Run ``transform``'s belief recursion over steps ``t0 .. t1 - 1`` of a recording.
 
-    Uses the transform's own :meth:`initial_state` / :meth:`next_state`, so the beliefs are the
-    ones it produces in RL. ``state`` is the belief state after step ``t0 - 1`` (``None`` at
-    ``t0 = 0``). Returns ``({attr: (B, t1 - t0, M)}, state)``; the marginals are differentiable
-    in the transform's parameters.
+    This is the transform's own recursion over a time dim (its ``forward`` /
+    :meth:`~dbelief.rl.transforms.BeliefTransform.scan`), so the beliefs are the ones it
+    produces in RL. ``state`` is what the call for the steps before ``t0`` returned (``None``
+    at ``t0 = 0``). Returns ``({attr: (B, t1 - t0, M)}, state)``; the marginals are
+    differentiable in the transform's parameters.
     """
     T = data.batch_size[1]
     t1 = T if t1 is None else t1
-    obs, act, head, hold, first = (data[k] for k in ("obs", "action", "heading", "holding", "first"))
-    out = {a: [] for a in transform.attributes}
-    scope = getattr(transform, "bias_scope", contextlib.nullcontext)
-    with scope():
-        state = _rollout(transform, obs, act, head, hold, first, t0, t1, state, out)
-    return {a: torch.stack(v, 1) for a, v in out.items()}, state
-
-
-def _rollout(transform, obs, act, head, hold, first, t0, t1, state, out):
-    for t in range(t0, t1):
-        o = obs[:, t]
-        if state is None:
-            state = transform.initial_state(o)
-        else:
-            nxt = transform.next_state(state, o, act[:, t - 1], head[:, t - 1], hold[:, t - 1])
-            f = first[:, t]
-            if bool(f.any()):
-                mask = f.view(-1, *([1] * (nxt.ndim - 1)))
-                nxt = torch.where(mask, transform.initial_state(o), nxt)
-            state = nxt
-        for a, m in transform.marginals(state).items():
-            out[a].append(m)
-    return state
+    td, state = transform.scan(as_rollout(data[:, t0:t1]), state)
+    return {a: td.get(belief_key(a)) for a in transform.attributes}, state
 
 
 def _p_true(marginals: dict, truth: torch.Tensor) -> torch.Tensor:
