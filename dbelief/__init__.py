@@ -30,6 +30,9 @@ _EXPORTS = {
     "BayesFilter": "dbelief.core.factored",
     "FactoredFilter": "dbelief.core.factored",
     "ExactFilter": "dbelief.core.exact",
+    "BeliefFilter": "dbelief.core.filter",
+    "FactoredBeliefFilter": "dbelief.core.filter",
+    "BeliefUpdate": "dbelief.core.update",
     "FetchMap": "dbelief.envs.grid",
     # TorchRL side
     "FetchEnv": "dbelief.envs.fetch",

@@ -1,9 +1,9 @@
 """Reusing dbelief's operators inside your own ``nn.Module``.
 
-A small Q-network that keeps its own belief: every step it runs the factored filter (paper
-Eq. 1) and the proposed revision ``Normalization(JeffreyRevision(b, b*), b*)`` (Section III-D)
-with a learnable β and r, then scores the four actions from the revised belief and the observed
-heading and holding flag. Its own loss, here imitation of the shortest-path action on the true
+A small Q-network that keeps its own belief: a :class:`~dbelief.core.update.BeliefUpdate` runs
+the factored filter (paper Eq. 1) and the proposed revision ``Normalization(JeffreyRevision(b,
+b*), b*)`` (Section III-D) with a learnable β and r over the whole sequence, then a head scores
+the four actions from each step's revised belief and the observed heading and holding flag. Its own loss, here imitation of the shortest-path action on the true
 state, trains the Q-head *and* β, r (and the relaxed Jeffrey step's threshold and temperature)
 end to end, through the whole recursion.
 
@@ -18,9 +18,10 @@ import torch
 from omegaconf import OmegaConf
 from torch import nn
 
-from dbelief import FactoredFilter, JeffreyNormalization, Knowledge
+from dbelief import BeliefUpdate, FactoredFilter, JeffreyNormalization, Knowledge
 from dbelief.envs import FetchEnv
 from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
+from dbelief.runtime.paths import CONF_DIR
 
 
 class RevisingQNet(nn.Module):
@@ -33,40 +34,28 @@ class RevisingQNet(nn.Module):
 
     def __init__(self, fetch_map, hidden: int = 64):
         super().__init__()
-        self.filter = FactoredFilter.from_map(fetch_map)
-        self.revision = JeffreyNormalization(beta=0.3, r=1.0, threshold=0.1, temperature=0.05, learnable=True)
-        bias = self.filter.stack(Knowledge.from_map(fetch_map).biases())
-        self.register_buffer("bias", bias.float())
-        self.register_buffer("init", self.filter.stack(
-            {a: torch.full((M,), 1.0 / M) for a, M in self.filter.sizes().items()}))
-        n_in = bias.numel() + 4 + 1
+        revision = JeffreyNormalization(beta=0.3, r=1.0, threshold=0.1, temperature=0.05, learnable=True)
+        self.update = BeliefUpdate(FactoredFilter.from_map(fetch_map), revision, bias=Knowledge.from_map(fetch_map))
+        n_in = self.update.prior().numel() + 4 + 1
         self.q = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, 4))
 
     def forward(self, obs, action, heading, holding, first):
-        """``obs`` ``(B, T, 3)``; ``action``, ``heading``, ``holding``, ``first`` ``(B, T)``."""
-        q, belief = [], None
-        for t in range(obs.shape[1]):
-            if belief is None:
-                prior = self.filter.reset_stacked(obs[:, t], self.init)
-            else:
-                stepped = self.filter.step_stacked(belief, obs[:, t], action[:, t - 1],
-                                                   heading[:, t - 1], holding[:, t - 1])
-                reset = self.filter.reset_stacked(obs[:, t], self.init)
-                prior = torch.where(first[:, t, None, None], reset, stepped)
-            belief = self.revision(prior, self.bias)
-            features = torch.cat([
-                belief.flatten(1), nn.functional.one_hot(heading[:, t], 4).float(),
-                holding[:, t, None].float(),
-            ], -1)
-            q.append(self.q(features))
-        return torch.stack(q, 1)
+        """``obs`` ``(B, T, 3)``; ``action``, ``heading``, ``holding``, ``first`` ``(B, T)``, the
+        action at ``t`` taken after the observation at ``t``."""
+        # The belief at t is predicted with the action, heading and holding of t - 1.
+        before = lambda x: torch.cat([x[:, :1], x[:, :-1]], 1)  # noqa: E731
+        belief = self.update.scan(obs, before(action), before(heading), before(holding), first)
+        features = torch.cat([
+            belief.flatten(2), nn.functional.one_hot(heading, 4).float(), holding[..., None].float(),
+        ], -1)
+        return self.q(features)
 
 
 def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dict:
     """Record ``envs`` x ``steps`` expert steps, train for ``iters`` updates; return β, r and the
     loss before and after."""
     torch.manual_seed(seed)
-    env_cfg = OmegaConf.to_container(OmegaConf.load("conf/env/fetch.yaml"), resolve=True)
+    env_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / "fetch.yaml"), resolve=True)
     env = FetchEnv(**env_cfg, batch_size=[envs], seed=seed, return_state=True)
     shortest = ShortestPathPolicy(env.map)
     data = collect(env, EpsilonPolicy(shortest, 0.2, 4, torch.Generator().manual_seed(seed)), steps)
@@ -75,7 +64,8 @@ def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dic
     net = RevisingQNet(env.map)
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     inputs = [data[k] for k in ("obs", "action", "heading", "holding", "first")]
-    before = {"beta": net.revision.beta.item(), "r": net.revision.r.item()}
+    revision = net.update.revision
+    before = {"beta": revision.beta.item(), "r": revision.r.item()}
     losses = []
     for _ in range(iters):
         q = net(*inputs)
@@ -84,7 +74,7 @@ def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dic
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    after = {"beta": net.revision.beta.item(), "r": net.revision.r.item()}
+    after = {"beta": revision.beta.item(), "r": revision.r.item()}
     return {"before": before, "after": after, "first_loss": losses[0], "last_loss": losses[-1]}
 
 

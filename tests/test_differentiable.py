@@ -1,6 +1,6 @@
 """Differentiability of every operator (issue 3): gradcheck in float64, r smooth through 0, the
 relaxed Jeffrey step, learnable knowledge through its fixed point, learnable transitions,
-batch dims, dtypes, CUDA, torch.compile and the TensorDictModule wrappers."""
+batch dims, dtypes, CUDA and the TensorDictModule wrappers (torch.compile: test_transform.py)."""
 
 import pytest
 import torch
@@ -187,7 +187,7 @@ def test_batch_dims_and_dtypes(dtype):
     belief = f.stack({k: rand_belief(*shape, M, dtype=dtype) for k, M in zip("xyl", m.sizes)})
     obs = torch.zeros(*shape, 3, dtype=torch.long)
     z = torch.zeros(shape, dtype=torch.long)
-    out = f.step_stacked(belief, obs, z + 2, z, z.bool())
+    out = f.step(belief, z + 2, obs, z, z.bool())
     assert out.shape == belief.shape and out.dtype == dtype
 
 
@@ -201,24 +201,6 @@ def test_cuda_matches_cpu():
         assert gpu.device.type == "cuda" and torch.allclose(gpu.cpu(), cpu, atol=1e-5)
     k = Knowledge.from_map(FetchMap(**SMALL), learnable=True).cuda()
     assert k.bias("x").device.type == "cuda"
-
-
-def test_compiled_equals_eager():
-    # One small compile (inductor on 2 CPU cores takes tens of seconds): the filter step and
-    # the learnable Normalization, the ops a fitted pipeline runs every step.
-    m = FetchMap(**SMALL)
-    f = FactoredFilter.from_map(m)
-    rev = Normalization(0.4, 0.5, learnable=True)
-    bias = f.stack(Knowledge.from_map(m).biases()).float()
-
-    def step(belief, obs, a, d, h):
-        return rev(f.step_stacked(belief, obs, a, d, h), bias)
-
-    belief = f.stack({k: rand_belief(4, M, dtype=torch.float32) for k, M in zip("xyl", m.sizes)})
-    obs = torch.zeros(4, 3, dtype=torch.long)
-    a, d, h = torch.tensor([2, 2, 0, 1]), torch.tensor([0, 3, 1, 2]), torch.zeros(4, dtype=torch.bool)
-    compiled = torch.compile(step)
-    assert torch.allclose(compiled(belief, obs, a, d, h), step(belief, obs, a, d, h), atol=1e-6)
 
 
 def test_tensordict_modules():
@@ -244,18 +226,18 @@ def test_transform_with_learnable_knowledge(fetch_map):
 
     from conftest import make_cfg
 
-    t = make_belief_transform(make_cfg("method=proposed"), fetch_map, learn_revision=True, learn_knowledge=True)
-    assert t.learnable_knowledge
+    u = make_belief_transform(make_cfg("method=proposed"), fetch_map, learn_revision=True,
+                              learn_knowledge=True).update
+    assert u.learnable_knowledge
     obs = torch.tensor([[7, 3, 3], [2, 10, 2]])
     z = torch.zeros(2, dtype=torch.long)
-    state = t.initial_state(obs)
-    out = t.next_state(state, obs, z + 2, z, z.bool())
+    state = u.reset(obs)
+    out = u.step(state, z + 2, obs, z, z.bool())
     (out[..., 0, :] * torch.arange(13.0)).sum().backward()
-    logits = t.knowledge.logit_P_y_given_x
+    logits = u.knowledge.logit_P_y_given_x
     assert logits.grad is not None and logits.grad.abs().sum() > 0  # through the bias (Eq. 6)
-    assert t.revision.beta_logit.grad is not None
+    assert u.revision.beta_logit.grad is not None
     with torch.no_grad():
-        before = t.current_bias_stack().clone()
-        assert t.current_bias_stack() is t.current_bias_stack()  # cached between updates
+        before = u.current_bias().clone()
         logits[6].add_(torch.linspace(-1, 1, 13))  # an in-place update, like an optimizer step
-        assert not torch.allclose(t.current_bias_stack(), before)
+        assert not torch.allclose(u.current_bias(), before)  # read from the parameters, no cache

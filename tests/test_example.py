@@ -8,8 +8,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_revising_qnet_trains_beta_and_r(monkeypatch):
-    monkeypatch.chdir(ROOT)  # the example reads conf/env/fetch.yaml, as when run from the repo
+def test_revising_qnet_trains_beta_and_r(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # the example finds its config wherever it is run from
     spec = importlib.util.spec_from_file_location("revising_qnet", ROOT / "examples" / "revising_qnet.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -2,7 +2,9 @@
 
 Beliefs mix exact zeros, one-hots and entries down to 1e-30; ``r`` is drawn from [-5, 5] with 0
 and values near it, β from (0, 1) (denormals and values that round to 0 or 1 in float32
-included), thresholds from [0, 1]; each property runs on at least 500 examples.
+included), thresholds from [0, 1]; each property runs on at least 500 examples. Operators with
+fixed values run their fast paths; :func:`test_fast_paths_equal_the_general_path` checks those
+against the general (learnable) path on the same draws.
 """
 
 import functools
@@ -14,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
+from dbelief.core.update import BeliefUpdate
 from dbelief.rl.builders import make_belief_transform
 from dbelief.core.revision import (
     JeffreyNormalization,
@@ -107,6 +110,33 @@ def test_every_operator_returns_a_distribution(pair, beta, r, threshold):
         out = make(beta, r, threshold)(b, bias)
         assert out.shape == b.shape and out.dtype == b.dtype, name
         assert_distribution(out, name)
+
+
+# r = 1 and r = 0 have their own fast paths; draw them often.
+FAST_R = st.one_of(st.sampled_from([1.0, 0.0]), R)
+# Learnable copies of the operators take the general path (log-space mean, softmax, where).
+FAST = {
+    "Normalization": lambda beta, r, t, learnable: Normalization(beta, r, learnable=learnable),
+    "JeffreyRevision": lambda beta, r, t, learnable: JeffreyRevision(beta, r, t, learnable=learnable),
+    "JeffreyNormalization": lambda beta, r, t, learnable: JeffreyNormalization(beta, r, t, learnable=learnable),
+}
+FAST_TOL = {torch.float32: 1e-5, torch.float64: 1e-6}
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
+def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
+    """Every fast path (fixed r = 1, r = 0, any other r, the hard Jeffrey step) equals the
+    general path with the same values, within 1e-5 in float32 and 1e-6 in float64, on beliefs
+    and biases with exact zeros and one-hots (SPEC §5's zero rules)."""
+    b, bias = pair
+    for name, make in FAST.items():
+        fast, general = make(beta, r, threshold, False), make(beta, r, threshold, True)
+        assert fast._fixed is not None and general._fixed is None, name
+        with torch.no_grad():
+            out, ref = fast(b, bias), general(b, bias)
+        assert out.dtype == b.dtype, name
+        assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"{name} r={r} beta={beta}")
 
 
 @EXAMPLES
@@ -205,20 +235,21 @@ SAME = {torch.float32: dict(rtol=2e-4, atol=1e-5), torch.float64: dict(rtol=1e-9
 @EXAMPLES
 @given(beliefs=attribute_beliefs(), beta=BETA, r=R, threshold=THRESHOLD)
 def test_every_method_revision_returns_distributions(beliefs, beta, r, threshold):
-    """Each method of conf/method, with the drawn β, r and threshold, through the transform's
-    ``revise`` (stacked, zero-padded beliefs of x, y, l): every attribute's revised belief is a
-    distribution, padding stays 0, and it equals the revision applied attribute by attribute."""
+    """Each method of conf/method, with the drawn β, r and threshold, through
+    ``BeliefUpdate.revise`` (stacked, zero-padded beliefs of x, y, l): every attribute's revised
+    belief is a distribution, padding stays 0, and it equals the revision applied attribute by
+    attribute."""
     dtype = beliefs["x"].dtype
     for method in METHODS:
         cls, drawn, base = _method(method)
         values = {"beta": beta, "r": r, "threshold": threshold}
         revision = cls(**{k: values[k] for k in drawn})
         filt = base.filter
-        transform = type(base)(filt, revision, base.biases(), init=base.init, dtype=dtype)
+        update = BeliefUpdate(filt, revision, bias=base.biases(), init=base.init, dtype=dtype)
         stacked = filt.stack(beliefs).unsqueeze(0)
-        out = transform.revise(stacked)
+        out = update.revise(stacked)
         assert out.shape == stacked.shape and (out[..., 2, 4:] == 0).all(), method
-        biases = transform.biases()
+        biases = update.biases()
         for a, revised in filt.unstack(out[0]).items():
             assert_distribution(revised, f"{method}/{a}")
             alone = revision(beliefs[a], biases[a])

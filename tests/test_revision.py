@@ -178,3 +178,25 @@ def test_learnable_parameters_are_constrained():
     with torch.no_grad():
         n.beta_logit.fill_(100.0)
     assert 0 < n.beta.item() <= 1
+
+
+def test_fast_path_is_chosen_once_and_follows_loaded_values():
+    """A fixed operator reads β, r (and the threshold, the temperature) into its fast path at
+    construction, and again when fitted values are loaded or it is converted; learnable ones
+    keep the general path."""
+    b, bias = t([0.7, 0.2, 0.1]), t([0.2, 0.3, 0.5])
+    n = Normalization(0.5, 1.0)
+    assert n._fixed == (0.5, 1.0) and Normalization(0.5, 1.0, learnable=True)._fixed is None
+    n.load_state_dict(Normalization(0.25, 0.0).state_dict())
+    assert n._fixed == (0.25, 0.0)
+    assert close(n(b, bias), Normalization(0.25, 0.0)(b, bias))
+    assert n.double()._fixed == pytest.approx((0.25, 0.0)) and n(b.double(), bias.double()).dtype == torch.float64
+    j = JeffreyRevision(0.5, 1.0, threshold=0.1)
+    assert not j.relaxed() and j._threshold == pytest.approx(0.1)
+    j.load_state_dict(JeffreyRevision(0.5, 1.0, threshold=0.6, temperature=0.05).state_dict())
+    assert j.relaxed() and j._threshold == pytest.approx(0.6)
+    with torch.no_grad():
+        n.r.fill_(1.0)  # an in-place write is only seen after refresh()
+    assert n._fixed[1] == 0.0
+    n.refresh()
+    assert n._fixed[1] == 1.0

@@ -2,10 +2,12 @@
 
 import pytest
 import torch
+from torch import nn
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from dbelief import make_env
-from dbelief.rl.transforms import belief_key
+from dbelief import BeliefUpdate, make_env
+from dbelief.rl.transforms import BeliefTransform, belief_key
 
 from conftest import make_cfg
 
@@ -128,18 +130,65 @@ def test_knowledge_from_config(fetch_map):
         make_env(cfg, batch_size=1)
 
 
-def test_compiled_step_equals_eager():
-    """compile=true: the torch.compile'd belief step gives the eager beliefs (to rounding)."""
-    eager = make_env(make_cfg("method=proposed"), 16)
-    compiled = make_env(make_cfg("method=proposed", "compile=true"), 16)
+class Squared(nn.Module):
+    """A user's own revision (not padding-safe, so it is applied attribute by attribute), with
+    a learnable weight: ``b² + w b*``, renormalized."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = nn.Parameter(torch.tensor(0.1))
+
+    def forward(self, belief, bias):
+        m = belief * belief + self.w * bias
+        return m / m.sum(-1, keepdim=True)
+
+
+def _envs(method: str, B: int):
+    """An eager and a ``compile=true`` env of ``method``, started facing the west wall so that
+    a Move ends the episode (resets in the rollout)."""
+    cfg = ("env.start=[6,0,3]", "env.max_steps=6")
+    if method != "user":
+        return [make_env(make_cfg(f"method={method}", f"compile={c}", *cfg), B) for c in (False, True)]
+    envs = []
+    for c in (False, True):
+        env = make_env(make_cfg("method=proposed", *cfg), B)
+        u = env.transform.update
+        envs.append(TransformedEnv(env.base_env, BeliefTransform(
+            BeliefUpdate(u.filter, Squared(), bias=u.knowledge), compile=c)))
+    envs[1].transform.update.revision.load_state_dict(envs[0].transform.update.revision.state_dict())
+    return envs
+
+
+def _compare(eager, compiled, B: int, steps: int):
     td_e, td_c = eager.reset(), compiled.reset()
     gen = torch.Generator().manual_seed(0)
-    for _ in range(5):
-        a = torch.randint(4, (16,), generator=gen)
+    resets = 0
+    for _ in range(steps):
+        a = torch.randint(4, (B,), generator=gen)
         td_e["action"], td_c["action"] = a, a.clone()
         s_e, td_e = eager.step_and_maybe_reset(td_e)
         s_c, td_c = compiled.step_and_maybe_reset(td_c)
-        assert compiled.transform._compiled is not None
+        resets += int(s_e["next", "done"].sum())
         for k in ("belief_x", "belief_y", "belief_l"):
             torch.testing.assert_close(s_c["next", k], s_e["next", k], rtol=1e-5, atol=1e-6)
-        td_c = td_e.clone()  # both continue from the same beliefs
+            torch.testing.assert_close(td_c[k], td_e[k], rtol=1e-5, atol=1e-6)
+        td_c = td_e.clone()  # both continue from the same beliefs, so rounding cannot add up
+    assert compiled.transform._compiled is not None and eager.transform._compiled is None
+    assert resets > 0
+
+
+@pytest.mark.parametrize("method", METHODS + ["exact", "user"])
+def test_compiled_step_equals_eager(method, monkeypatch):
+    """compile=true compiles the eager step itself, whole (``fullgraph``: no graph break), for
+    every method, the exact filter and a user's own revision, and gives the eager beliefs over a
+    rollout with resets. Traced with the ``aot_eager`` backend (seconds, the same graph);
+    :func:`test_compiled_step_with_inductor` runs the real backend once."""
+    compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compile(fn, backend="aot_eager", fullgraph=True, **kw))
+    _compare(*_envs(method, 4), B=4, steps=12)
+
+
+def test_compiled_step_with_inductor():
+    """The default backend (Inductor's generated code, tens of seconds to compile here) on the
+    paper's method, to rounding."""
+    _compare(*_envs("proposed", 4), B=4, steps=8)

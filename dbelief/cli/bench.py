@@ -110,20 +110,19 @@ def bench_make_env(cfg, method, B, device):
 def bench_bare(cfg, method, B, device):
     """Filter step + revision on stacked tensors: the operator pipeline with no framework."""
     env = make_env(_method_cfg(method, device), 1)
-    t = env.transform
-    ff = t.filter
+    update = env.transform.update
     dev = env.device
     gen = torch.Generator(device=dev).manual_seed(0)
-    sizes = torch.tensor([ff.sizes()[a] for a in ATTRIBUTES], device=dev)
-    b = t.init_stack.expand(B, *t.init_stack.shape).clone()
-    state = {"b": b}
+    sizes = torch.tensor([update.filter.sizes()[a] for a in ATTRIBUTES], device=dev)
+    prior = update.prior()
+    state = {"b": prior.expand(B, *prior.shape).clone()}
 
     def step():
         obs = (torch.rand(B, len(sizes), generator=gen, device=dev) * sizes).long()
         a = torch.randint(4, (B,), generator=gen, device=dev)
         d = torch.randint(4, (B,), generator=gen, device=dev)
         h = torch.randint(2, (B,), generator=gen, device=dev).bool()
-        state["b"] = t.revise(ff.step_stacked(state["b"], obs, a, d, h))
+        state["b"] = update.step(state["b"], a, obs, d, h)
 
     return timed(step, B, cfg, device)
 

@@ -32,7 +32,9 @@ from dbelief.rl.builders import make_belief_transform, make_env, make_learner
 from dbelief.runtime.checkpoint import atomic_write, load_checkpoint
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.core.knowledge import Knowledge, knowledge_from_counts, row_total_variation
+from dbelief.core.update import BeliefUpdate
 from dbelief.runtime.params import save_params
+from dbelief.rl.transforms import BeliefTransform
 from dbelief.rl.trajectories import (
     EpsilonPolicy, ShortestPathPolicy, belief_rollout, check_recording, collect, nll_per_step,
     split_streams,
@@ -222,9 +224,8 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     if f.knowledge == "counts":
         est = knowledge_from_counts(train_data["state"].reshape(-1, 3), sizes, f.counts_weighting)
         kn = Knowledge(est.conditionals(), learnable=learn["knowledge"])
-        transform = type(transform)(
-            transform.filter, transform.revision, init=transform.init, dtype=transform.dtype, knowledge=kn,
-        )
+        u = transform.update
+        transform = BeliefTransform(BeliefUpdate(u.filter, u.revision, bias=kn, init=u.init, dtype=u.dtype))
         params = [p for p in transform.parameters() if p.requires_grad]
     out = Path(out) if out is not None else run_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)

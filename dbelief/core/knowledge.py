@@ -245,11 +245,6 @@ class Knowledge(nn.Module):
     def biases(self) -> dict[str, torch.Tensor]:
         return {a: self.bias(a) for a in self.attributes}
 
-    def version(self) -> tuple[int, ...]:
-        """Changes whenever a learnable matrix is updated in place (an optimizer step), so
-        callers can cache :meth:`biases` between updates."""
-        return tuple(p._version for p in self.parameters())
-
 
 def knowledge_from_counts(values: torch.Tensor, sizes: Mapping[str, int], weighting: str = "visits") -> Knowledge:
     """Knowledge estimated without gradients from co-occurrence counts of visited states

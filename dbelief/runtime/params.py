@@ -108,6 +108,5 @@ def apply_revision_params(revision: nn.Module, data: dict, path) -> None:
         raise ParamsError(
             f"method.params: {path}: revision entries {sorted(state)} do not fit {sorted(own)}"
         )
-    with torch.no_grad():
-        for k, v in own.items():
-            v.copy_(state[k].to(v))
+    # Through load_state_dict, so that a fixed operator re-reads its values (its fast path).
+    revision.load_state_dict({k: state[k].to(v) for k, v in own.items()})
