@@ -18,6 +18,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from dbelief.core._ops import take_rows
 from dbelief.core.filter import FactoredBeliefFilter
 
 __all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
@@ -33,7 +34,7 @@ def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     """
     post = lik * prior
     ruled_out = (post.sum(-1, keepdim=True) == 0).to(post.dtype)
-    post = post + lik * ruled_out
+    post = torch.addcmul(post, lik, ruled_out)
     return post / post.sum(-1, keepdim=True)
 
 
@@ -169,8 +170,8 @@ class FactoredFilter(FactoredBeliefFilter):
         else:
             self.register_buffer("T_stack", T)
         self.register_buffer("Z_stack", Z)
-        self.register_buffer("attr_index", torch.arange(n))
         self.register_buffer("attr_offset", torch.arange(n) * K)
+        self.register_buffer("obs_offset", torch.arange(n) * Z.shape[1])
         self._n_cond = K
         # Derived from T_stack, refreshed where it changes (set_transitions, load_state_dict).
         self.register_buffer("identity", torch.zeros(K, dtype=torch.bool), persistent=False)
@@ -254,7 +255,7 @@ class FactoredFilter(FactoredBeliefFilter):
 
     def likelihood(self, obs: torch.Tensor, dtype) -> torch.Tensor:
         """``Z_i(o_i | f)`` of every attribute, ``(..., n_attr, M_max)``; ``obs`` ``(..., n_attr)``."""
-        return self.Z_stack.to(dtype)[self.attr_index, obs]
+        return take_rows(self.Z_stack.to(dtype).flatten(0, 1), obs + self.obs_offset)
 
     def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
         """``b^0 ∝ Z(o^0 | f) b_init(f)`` on stacked beliefs; ``prior`` is ``(n_attr, M_max)``
@@ -274,7 +275,7 @@ class FactoredFilter(FactoredBeliefFilter):
         if self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling():
             prior = self._predict_moving(state, cond, T_all)
         else:
-            prior = (state.unsqueeze(-2) @ T_all[cond.unsqueeze(-1) + self.attr_offset]).squeeze(-2)
+            prior = (state.unsqueeze(-2) @ take_rows(T_all, cond.unsqueeze(-1) + self.attr_offset)).squeeze(-2)
         return bayes_update(prior, self.likelihood(obs, state.dtype))
 
     def _predict_moving(self, state, cond, T_all) -> torch.Tensor:
@@ -289,7 +290,7 @@ class FactoredFilter(FactoredBeliefFilter):
         flat = state.reshape(-1, *state.shape[-2:])
         cond = cond.reshape(-1)
         idx = (~self.identity[cond]).nonzero().squeeze(-1)
-        T = T_all[cond[idx].unsqueeze(-1) + self.attr_offset]
+        T = take_rows(T_all, cond[idx].unsqueeze(-1) + self.attr_offset)
         moved = (flat[idx].unsqueeze(-2) @ T).squeeze(-2)
         return flat.index_copy(0, idx, moved).reshape(state.shape)
 

@@ -27,6 +27,8 @@ import math
 import torch
 from torch import nn
 
+from dbelief.core._ops import take_rows
+
 __all__ = [
     "power_mean",
     "normalize",
@@ -251,11 +253,14 @@ def _renormalize(m: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
 def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tensor:
     """:func:`normalize` at fixed β and r (the fast paths of the module docstring)."""
     bias = bias.to(belief)
-    if r == 1.0:
-        # (1 - β) b + β b*: where one side is 0 it drops out by itself (SPEC §5, r > 0).
-        m = torch.add(bias * beta_f, belief, alpha=1.0 - beta_f)
-    else:
-        m = _fixed_mean_unnormalized(belief, bias, beta, beta_f, r)
+    if r != 1.0:
+        return _renormalize(_fixed_mean_unnormalized(belief, bias, beta, beta_f, r), bias)
+    # (1 - β) b + β b*: where one side is 0 it drops out by itself (SPEC §5, r > 0).
+    m = torch.add(bias * beta_f, belief, alpha=1.0 - beta_f)
+    if 0.0 < beta_f < 1.0:
+        # Both weights are > 0, so the sum is 0 only where b and b* are 0 everywhere, and
+        # returning b* there is returning the zeros that m / max(Σ m, tiny) gives.
+        return m / m.sum(-1, keepdim=True).clamp_min(torch.finfo(m.dtype).tiny)
     return _renormalize(m, bias)
 
 
@@ -274,11 +279,9 @@ def _spread_table(bias: torch.Tensor) -> torch.Tensor:
 def _rows_of(table: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
     """``table[..., i, :]`` for an index ``i`` of a (possibly larger) batch shape: one row
     lookup into the flattened table (``take_along_dim`` would broadcast the table first)."""
-    M = table.shape[-1]
     batch = table.shape[:-2]
-    n = math.prod(batch)
-    rows = torch.arange(n, device=i.device).reshape(batch) * table.shape[-2]
-    return table.reshape(-1, M)[rows + i]
+    rows = torch.arange(math.prod(batch), device=i.device).reshape(batch) * table.shape[-2]
+    return take_rows(table.flatten(0, -2), rows + i)
 
 
 def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float) -> torch.Tensor:
@@ -287,8 +290,9 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
     With ``g = [δ > threshold]`` per row: ``b̂ = b · s`` with ``s = g (1 - b̂(i)) / Σ_{j≠i} b(j)
     + 1 - g``, then entry ``i`` set to ``g b̂(i) + (1 - g) b(i)`` (one small scatter), plus
     ``g [b(i) = 1] (1 - b̂(i)) D[i]`` (:func:`_spread_table`). Each factor is exactly 0 or 1
-    where it selects, so every entry is bit for bit what :func:`jeffrey` computes. On the CPU an op between a ``(..., 1)`` row and a ``(..., M)`` tensor takes a
-    slow scalar loop; there are two here.
+    where it selects, so every entry is bit for bit what :func:`jeffrey` computes. (On the CPU
+    an op between a ``(..., 1)`` row and a ``(..., M)`` tensor runs a slow scalar loop; there
+    are one or two here.)
     """
     bias = bias.to(belief)
     delta, i = (bias - belief).abs().max(-1, keepdim=True)  # the first index on ties, as argmax
@@ -302,7 +306,11 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
     # (1 - b̂(i)) / (1 - b(i)); clamped so that a row that does not fire never meets inf * 0.
     scale = ((1 - new_i) / (rest + certain)).clamp_max(torch.finfo(belief.dtype).max)
     out = belief * (fire * scale + (1 - fire))
-    out = out.scatter(-1, i, fire * new_i + (1 - fire) * b_i)
+    out = out.scatter_(-1, i, fire * new_i + (1 - fire) * b_i)
+    if belief.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(certain.any()):
+        # Eager CPU: b(i) = 1 is rare, and where no row has it the spread adds only zeros;
+        # elsewhere (a GPU would synchronize, a traced graph would break) it is always added.
+        return out
     spread = _rows_of(_spread_table(bias), i.squeeze(-1))
     return torch.addcmul(out, spread, fire * certain * (1 - new_i))
 
