@@ -73,7 +73,7 @@ def test_fit_transitions_and_counts(tmp_path):
     data = torch.load(tmp_path / "params.pt", weights_only=True)
     assert data["transitions"].shape == (96, 13, 13) and r["learn"]["transitions"]
     env = make_env(make_cfg("method=learned", f"method.params={tmp_path / 'params.pt'}"), 2)
-    assert torch.allclose(env.transform.filter.T_stack, data["transitions"])
+    assert torch.allclose(env.transform.filter.T_stack.double(), data["transitions"], atol=1e-7)  # in the beliefs' dtype
     # no gradient at all: knowledge from counts only
     r = fit(tiny_fit("fit.learn.revision=false", "fit.learn.knowledge=false", "fit.knowledge=counts"),
             out=tmp_path / "counts")

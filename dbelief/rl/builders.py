@@ -138,6 +138,10 @@ def make_belief_transform(
                     raise ParamsError(f"method.params: {path}: {e}") from None
     if learn_knowledge:
         knowledge = Knowledge(knowledge.conditionals(), knowledge.attributes, learnable=True)
+    if not learn_transitions:
+        # Fixed tables in the beliefs' dtype once (the step would convert them every time, and
+        # a compiled step would convert them inside its loops); the same values either way.
+        ffilter = ffilter.to(dtype)
     try:
         update = BeliefUpdate(ffilter, revision, bias=knowledge, init=method.get("init", "uniform"), dtype=dtype)
     except ValueError as e:
