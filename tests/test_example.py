@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_revising_qnet_trains_beta_and_r(monkeypatch, tmp_path):
-    monkeypatch.chdir(tmp_path)  # it finds its config wherever it is run from
+    monkeypatch.chdir(tmp_path)  # the example finds its config wherever it is run from
     spec = importlib.util.spec_from_file_location("revising_qnet", ROOT / "examples" / "revising_qnet.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
