@@ -108,3 +108,13 @@ def test_qmdp_through_the_loop_without_training(tmp_path):
     assert record["train_updates"] == 0 and record["episodes"] == 20
     assert record == metrics
     assert (tmp_path / "checkpoint.pt").is_file()
+
+
+def test_true_state_rule_is_the_fully_observable_optimum(tmp_path, env_kwargs):
+    # Acting on the true cell with the MDP's Q never crashes and always delivers the object:
+    # the bound every belief-based policy is measured against (the belief is deliberately wrong).
+    metrics = train(tiny("learner=qmdp", "learner.rule=true_state", "method=normal",
+                         "train.episodes=${learner.train_episodes}", tmp_path=tmp_path))
+    assert metrics["success_rate"] == 1.0
+    with pytest.raises(ValueError, match="rule must be one of"):
+        QMDPPlanner(env_kwargs, SIZES, rule="oracle")

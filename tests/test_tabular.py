@@ -25,6 +25,19 @@ def test_quantized_key():
     assert q.digits(td).tolist() == [[0, 1, 9, 4, 6, 10, 0, 3, 1]]
 
 
+def test_other_keys():
+    td = state([[0.1, 0.6, 0.3]], [[0.5, 0.5]], [[0.2, 0.8]], [2], [False])
+    ml = TabularQLearner(SIZES, total_episodes=10, key="ml_cell")
+    assert ml.digits(td).tolist() == [[1, 0, 2, 0]]  # argmax of b_x, of b_y (first on ties), d, h
+    ts = TabularQLearner(SIZES, total_episodes=10, key="true_state")
+    with pytest.raises(ValueError, match="return_state"):
+        ts.digits(td)
+    td["state"] = TensorDict({"x": torch.tensor([2]), "y": torch.tensor([1]), "l": torch.tensor([0])}, [1])
+    assert ts.digits(td).tolist() == [[2, 1, 2, 0]]
+    with pytest.raises(ValueError, match="key must be one of"):
+        TabularQLearner(SIZES, total_episodes=10, key="cell")
+
+
 def test_q_update_hand_computed():
     q = TabularQLearner(SIZES, total_episodes=10, alpha=0.5, gamma=1.0)
     s = state([[1.0, 0.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [0, 0, 1], [False] * 3)

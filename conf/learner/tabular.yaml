@@ -9,4 +9,5 @@ gamma: 1.0               # discount
 epsilon_start: 1.0       # epsilon-greedy: linear from epsilon_start ...
 epsilon_end: 0.05        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
-levels: 10               # key: floor(levels * b + 0.5) per belief entry (0.1 steps)
+levels: 10               # key: floor(levels * b + 0.5) per belief entry (0.1 steps; 5: 0.2, 2: 0.5)
+key: belief              # belief (the paper's) | true_state (x, y, d, h: the fully observable bound) | ml_cell (argmax b_x, argmax b_y, d, h)

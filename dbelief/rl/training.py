@@ -74,9 +74,13 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     # checkpoint. dbelief's own draws use their own generators.
     torch.manual_seed(int(cfg.seed))
     # Everything is built (and validated) before the first step.
-    env = make_env(cfg, budget.num_envs)
+    # A learner keyed by the true state, or a planner or demonstrator acting on it, reads the
+    # true state from the tensordict (only then is it there).
+    lc = cfg.learner
+    state = "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
+    env = make_env(cfg, budget.num_envs, return_state=state)
     eval_env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset),
-                        start="hall")
+                        start="hall", return_state=state)
     learner = make_learner(cfg, env, budget.episodes)
     out = run_dir(cfg)
     metrics: MetricsCSV | None = None

@@ -232,7 +232,8 @@ class DQNLearner(Learner):
             ``EGreedyModule`` over this fraction of the training episodes.
         demo_episodes: the first this many training episodes are played by the QMDP planner
             (needs ``env``); 0 turns demonstrations off.
-        demo_rule: the planner's rule, ``"qmdp"`` or ``"mls"``
+        demo_rule: the planner's rule, ``"qmdp"``, ``"mls"`` or ``"true_state"`` (the fully
+            observable optimal policy, to test whether the belief keeps the information)
             (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`).
         demo_ratio: the least share of each batch drawn from the demonstrations (DQfD keeps
             them, instead of letting the agent's own transitions overwrite them).

@@ -20,7 +20,11 @@ from dbelief.rl.learners.base import Learner, greedy
 from dbelief.envs.planning import value_iteration
 from dbelief.rl.transforms import belief_key
 
-__all__ = ["QMDPPlanner", "QMDPActor"]
+__all__ = ["QMDPPlanner", "QMDPActor", "RULES"]
+
+#: How the planner reads the state: the belief-weighted Q (QMDP), the Q of the belief's most
+#: likely cell (MLS), or the Q of the true cell (the fully observable optimum).
+RULES = ("qmdp", "mls", "true_state")
 
 
 @functools.lru_cache(maxsize=8)
@@ -41,7 +45,9 @@ class QMDPActor(TensorDictModuleBase):
 
     def __init__(self, planner: QMDPPlanner):
         super().__init__()
-        self.in_keys = [belief_key("x"), belief_key("y"), "heading", "holding"]
+        cell = ([("state", "x"), ("state", "y")] if planner.rule == "true_state"
+                else [belief_key("x"), belief_key("y")])
+        self.in_keys = [*cell, "heading", "holding"]
         self.planner = planner
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -65,7 +71,9 @@ class QMDPPlanner(Learner):
 
     Args:
         env: the env config (``conf/env/fetch.yaml``; the learner config passes ``${env}``).
-        rule: ``"qmdp"`` (belief-weighted Q) or ``"mls"`` (Q of the most likely cell).
+        rule: ``"qmdp"`` (belief-weighted Q), ``"mls"`` (Q of the most likely cell) or
+            ``"true_state"`` (Q of the true cell: the fully observable optimal policy, which reads
+            ``("state", "x" | "y")`` and so needs an env made with ``return_state=True``).
         sizes: number of values of each attribute (must match the map's ``x`` and ``y``).
         n_actions: size of the action space (4).
         total_episodes, seed, device: as for every learner (the seed drives tie-breaking).
@@ -91,8 +99,8 @@ class QMDPPlanner(Learner):
         device=None,
         rule: str = "qmdp",
     ):
-        if rule not in ("qmdp", "mls"):
-            raise ValueError(f"rule must be 'qmdp' or 'mls', got {rule!r}")
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         self.rule = rule
         fetch_map = grid.fetch_map(env)
         H, W = fetch_map.shape
@@ -128,6 +136,15 @@ class QMDPPlanner(Learner):
     def q_values(self, td: TensorDictBase) -> torch.Tensor:
         """``Σ_cell b(cell) Q(cell, d, h, ·)`` (QMDP) or ``Q(argmax b, d, h, ·)`` (MLS),
         ``(B, 4)`` float64."""
+        if self.rule == "true_state":
+            state = td.get("state", None)
+            if state is None:
+                raise ValueError("rule=true_state needs the true state in the tensordict (an env "
+                                 "made with return_state=True)")
+            x, y = (state.get(a).long().reshape(-1) for a in ("x", "y"))
+            d = td.get("heading").long().reshape(-1)
+            h = td.get("holding").long().reshape(-1)
+            return self.q[x, y, d, h]
         b = self.cell_belief(td).flatten(-2)
         if self.rule == "mls":
             # One-hot on the most likely cell (the first on ties).

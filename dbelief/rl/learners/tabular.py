@@ -18,6 +18,9 @@ __all__ = ["KeyIndex", "TabularActor", "TabularQLearner"]
 #: Where the actor leaves the quantized key ``(B, n_digits)`` and its table row ``(B,)`` (-1:
 #: unseen), so that :meth:`TabularQLearner.update` need not look the key up again.
 KEY, ROW = "table_key", "table_row"
+#: What the table is keyed by (``learner.key``): the paper's quantized belief, the true cell (the
+#: fully observable upper bound of this learner) or the belief's most likely cell.
+KEYS = ("belief", "true_state", "ml_cell")
 
 
 class KeyIndex(Protocol):
@@ -88,7 +91,7 @@ class TabularQLearner(Learner):
         n_actions: size of the action space.
         total_episodes: training episodes, for the ε schedule.
         alpha, alpha_decay, alpha_decay_every, gamma, epsilon_start, epsilon_end,
-            epsilon_fraction, levels: see ``conf/learner/tabular.yaml``.
+            epsilon_fraction, levels, key: see ``conf/learner/tabular.yaml``.
         seed: seed of the learner's generator (exploration and tie-breaking).
         device: torch device of the table.
     """
@@ -108,6 +111,7 @@ class TabularQLearner(Learner):
         epsilon_end: float = 0.05,
         epsilon_fraction: float = 0.5,
         levels: int = 10,
+        key: str = "belief",
         seed: int = 0,
         device=None,
     ):
@@ -121,6 +125,9 @@ class TabularQLearner(Learner):
             raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
         if not (isinstance(levels, int) and levels >= 1):
             raise ValueError(f"levels must be an integer >= 1, got {levels!r}")
+        if key not in KEYS:
+            raise ValueError(f"key must be one of {KEYS}, got {key!r}")
+        self.key = key
         self.attributes = tuple(sizes)
         self.n_actions = n_actions
         self.alpha0, self.alpha_decay, self.alpha_every = float(alpha), float(alpha_decay), alpha_decay_every
@@ -128,8 +135,11 @@ class TabularQLearner(Learner):
         self.levels = levels
         self.epsilon = EpsilonSchedule(epsilon_start, epsilon_end, epsilon_fraction, total_episodes)
         self.device = torch.device(device or "cpu")
-        n_digits = sum(sizes.values()) + 2  # + heading + holding
-        self.index: KeyIndex = self.make_index(n_digits, base=max(levels + 1, 4))
+        if key == "belief":
+            n_digits, base = sum(sizes.values()) + 2, max(levels + 1, 4)  # + heading + holding
+        else:  # a cell (x, y) with heading and holding
+            n_digits, base = 4, max(sizes["x"], sizes["y"], 4)
+        self.index: KeyIndex = self.make_index(n_digits, base=base)
         self.q = torch.zeros(1024, n_actions, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
@@ -162,12 +172,24 @@ class TabularQLearner(Learner):
 
     # ------------------------------------------------------------------ keys
     def digits(self, td: TensorDictBase) -> torch.Tensor:
-        """The quantized key ``(B, sum(M) + 2)`` int64 (SPEC §7)."""
-        q = [torch.floor(td.get(belief_key(a)) * self.levels + 0.5).long() for a in self.attributes]
-        return torch.cat(
-            [*q, td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)],
-            dim=-1,
-        ).clamp_(0, self.levels)
+        """The state's key, int64: ``(B, sum(M) + 2)`` quantized belief digits with heading and
+        holding for ``key="belief"`` (SPEC §7); ``(B, 4)`` cell, heading and holding for the
+        other keys (``true_state``: the env's ``("state", "x" | "y")``, which needs an env made
+        with ``return_state=True``; ``ml_cell``: the mode of ``b_x`` and of ``b_y``, the first
+        index on ties)."""
+        dh = [td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)]
+        if self.key == "belief":
+            q = [torch.floor(td.get(belief_key(a)) * self.levels + 0.5).long() for a in self.attributes]
+            return torch.cat([*q, *dh], dim=-1).clamp_(0, self.levels)
+        if self.key == "true_state":
+            state = td.get("state", None)
+            if state is None:
+                raise ValueError("learner.key=true_state needs the true state in the tensordict "
+                                 "(an env made with return_state=True)")
+            cell = [state.get(a).long().unsqueeze(-1) for a in ("x", "y")]
+        else:
+            cell = [td.get(belief_key(a)).argmax(-1, keepdim=True) for a in ("x", "y")]
+        return torch.cat([*cell, *dh], dim=-1)
 
     def q_values(self, rows: torch.Tensor) -> torch.Tensor:
         seen = rows >= 0
