@@ -38,6 +38,18 @@ def test_other_keys():
         TabularQLearner(SIZES, total_episodes=10, key="cell")
 
 
+def test_alpha_schedule_stretched_over_the_budget():
+    q = TabularQLearner(SIZES, total_episodes=4000, alpha_decay_count=40)  # 40 decays in 4,000
+    q.set_progress(99)
+    assert q.alpha == pytest.approx(0.1)
+    q.set_progress(100)
+    assert q.alpha == pytest.approx(0.09)
+    q.set_progress(4000)
+    assert q.alpha == pytest.approx(0.1 * 0.9 ** 40)
+    with pytest.raises(ValueError, match="alpha_decay_count"):
+        TabularQLearner(SIZES, total_episodes=10, alpha_decay_count=0)
+
+
 def test_q_update_hand_computed():
     q = TabularQLearner(SIZES, total_episodes=10, alpha=0.5, gamma=1.0)
     s = state([[1.0, 0.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [[1.0, 0.0]] * 3, [0, 0, 1], [False] * 3)

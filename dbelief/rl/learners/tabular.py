@@ -91,7 +91,7 @@ class TabularQLearner(Learner):
         n_actions: size of the action space.
         total_episodes: training episodes, for the ε schedule.
         alpha, alpha_decay, alpha_decay_every, gamma, epsilon_start, epsilon_end,
-            epsilon_fraction, levels, key: see ``conf/learner/tabular.yaml``.
+            epsilon_fraction, levels, key, alpha_decay_count: see ``conf/learner/tabular.yaml``.
         seed: seed of the learner's generator (exploration and tie-breaking).
         device: torch device of the table.
     """
@@ -106,6 +106,7 @@ class TabularQLearner(Learner):
         alpha: float = 0.1,
         alpha_decay: float = 0.9,
         alpha_decay_every: int = 500,
+        alpha_decay_count: int | None = None,
         gamma: float = 1.0,
         epsilon_start: float = 1.0,
         epsilon_end: float = 0.05,
@@ -121,6 +122,11 @@ class TabularQLearner(Learner):
             raise ValueError(f"alpha_decay must be in (0, 1], got {alpha_decay!r}")
         if not (isinstance(alpha_decay_every, int) and alpha_decay_every >= 1):
             raise ValueError(f"alpha_decay_every must be an integer >= 1, got {alpha_decay_every!r}")
+        if alpha_decay_count is not None:
+            if not (isinstance(alpha_decay_count, int) and alpha_decay_count >= 1):
+                raise ValueError(f"alpha_decay_count must be an integer >= 1 or null, got {alpha_decay_count!r}")
+            # The same number of decays spread over whatever budget the run has.
+            alpha_decay_every = max(1, int(total_episodes) // alpha_decay_count)
         if not 0 <= float(gamma) <= 1:
             raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
         if not (isinstance(levels, int) and levels >= 1):

@@ -1,0 +1,7 @@
+# @package _global_
+# The paper's schedule: alpha = 0.1, times 0.9 every 500 episodes (below 1e-4 after 35,000).
+learner:
+  alpha: 0.1
+  alpha_decay: 0.9
+  alpha_decay_every: 500
+  alpha_decay_count: null

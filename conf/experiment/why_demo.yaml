@@ -1,0 +1,16 @@
+# @package _global_
+# Question 5: is the information lost or just not used? DQN on the revised beliefs, demonstrated
+# by the belief's QMDP planner or by the fully observable optimal policy (learner.demo_rule).
+#   python -m dbelief.train -m +experiment=why_demo hydra/launcher=local
+defaults:
+  - override /learner: dqn
+
+hydra:
+  sweep:
+    dir: outputs/multirun/why_demo/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${method.name}_${learner.demo_rule}_seed${seed}
+  sweeper:
+    params:
+      method: bias_combine,jeffrey,proposed
+      learner.demo_rule: qmdp,true_state
+      seed: 0,1,2
