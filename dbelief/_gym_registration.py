@@ -20,7 +20,7 @@ MAX_EPISODE_STEPS = 200  # the default map's max_steps (conf/env/fetch.yaml); th
 def register(gym_module=None) -> None:
     gym = gym_module or sys.modules["gymnasium"]
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point=ENTRY_POINT)
+        gym.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=MAX_EPISODE_STEPS)
 
 
 class _RegisterAfterImport(importlib.abc.MetaPathFinder):

@@ -22,7 +22,7 @@ import torch
 
 from dbelief.envs.grid import ACTIONS, ATTRIBUTES, FetchMap
 
-__all__ = ["Frame", "cell_belief", "draw_frames", "save_strip", "save_gif", "ansi"]
+__all__ = ["Frame", "cell_belief", "joint_on_grid", "draw_frames", "save_strip", "save_gif", "ansi", "map_image"]
 
 # Area tints in index order (room1, corridor, room2, hall), then walls.
 _AREA_RGB = ((0.98, 0.85, 0.90), (0.80, 0.88, 0.98), (0.99, 0.95, 0.75), (0.85, 0.95, 0.85))
@@ -68,6 +68,19 @@ def cell_belief(fetch_map: FetchMap, b_x, b_y) -> np.ndarray:
     joint = np.outer(_np(b_x), _np(b_y)) * free
     total = joint.sum()
     return joint / total if total > 0 else free / free.sum()
+
+
+def joint_on_grid(fetch_map: FetchMap, joint) -> np.ndarray:
+    """A joint belief ``(N,)`` over the map's free cells (in ``fetch_map.free_cells`` order,
+    the exact filter's, SPEC §3c) as ``(rows, cols)``, 0 on walls."""
+    joint = _np(joint).reshape(-1)
+    cells = fetch_map.free_cells
+    if joint.shape[0] != len(cells):
+        raise ValueError(f"joint has {joint.shape[0]} entries; the map has {len(cells)} free cells")
+    grid = np.zeros(fetch_map.shape)
+    for (x, y), p in zip(cells, joint):
+        grid[x, y] = p
+    return grid
 
 
 def _map_rgb(fetch_map: FetchMap) -> np.ndarray:
@@ -188,3 +201,31 @@ def ansi(fetch_map: FetchMap, cell, heading: int, holding: bool) -> str:
             line.append(ch)
         lines.append("".join(line))
     return "\n".join(lines)
+
+
+def map_image(fetch_map: FetchMap, cell, heading: int, holding: bool, scale: int = 16) -> np.ndarray:
+    """The map as an ``(rows * scale, cols * scale, 3)`` uint8 image, drawn with numpy alone
+    (cheap enough for every ``render()`` of an env): area tints, walls dark, the target framed
+    in red, the object as a blue square until held, the robot as a triangle pointing along its
+    heading (black, blue while holding)."""
+    if not (isinstance(scale, int) and scale >= 4):
+        raise ValueError(f"scale must be an integer >= 4, got {scale!r}")
+    img = np.repeat(np.repeat(_map_rgb(fetch_map), scale, 0), scale, 1)
+    s, q = scale, max(1, scale // 8)
+
+    def box(x, y):
+        return img[x * s:(x + 1) * s, y * s:(y + 1) * s]
+
+    tgt = box(*fetch_map.target)
+    for edge in (tgt[:q], tgt[-q:], tgt[:, :q], tgt[:, -q:]):
+        edge[:] = (0.85, 0.1, 0.1)
+    if not holding:
+        box(*fetch_map.object)[s // 4: s - s // 4, s // 4: s - s // 4] = (0.1, 0.2, 0.9)
+    # The robot: pixels (i, j) of its cell inside a triangle whose apex points along the heading;
+    # the North triangle is rotated by ``heading`` quarter turns clockwise.
+    i, j = np.mgrid[0:s, 0:s] + 0.5
+    u, v = i / s, j / s
+    tri = (u > 0.15) & (u < 0.85) & (np.abs(v - 0.5) < (u - 0.15) * 0.5)
+    tri = np.rot90(tri, k=-int(heading))
+    box(*cell)[tri] = (0.1, 0.2, 0.9) if holding else (0.0, 0.0, 0.0)
+    return (img * 255).round().astype(np.uint8)

@@ -12,7 +12,30 @@ from torchrl.envs import EnvBase
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.envs.mdp import REWARD_STEP
 
-__all__ = ["FetchEnv"]
+__all__ = ["FetchEnv", "as_batch_size", "RENDER_MODES"]
+
+#: What :meth:`FetchEnv.render` draws: the map as text, or as an RGB image.
+RENDER_MODES = ("ansi", "rgb_array")
+
+
+def as_batch_size(batch_size, name: str = "batch_size") -> torch.Size:
+    """``B``, ``[B]`` or ``torch.Size([B])`` as ``torch.Size([B])`` (TorchRL's convention is a
+    list or ``torch.Size``; an int is accepted as the one dim), ``B >= 1``.
+
+    Raises:
+        TypeError: for anything that is neither an int nor a sequence of ints.
+        ValueError: for more than one dim, or ``B < 1``.
+    """
+    ints = lambda v: all(isinstance(d, int) and not isinstance(d, bool) for d in v)  # noqa: E731
+    if isinstance(batch_size, int) and not isinstance(batch_size, bool):
+        dims = [batch_size]
+    elif isinstance(batch_size, Sequence) and not isinstance(batch_size, str) and ints(batch_size):
+        dims = list(batch_size)
+    else:
+        raise TypeError(f"{name} must be an int, a list of ints or a torch.Size, got {batch_size!r}")
+    if len(dims) != 1 or dims[0] < 1:
+        raise ValueError(f"{name} must be [B] with B >= 1, got {dims}")
+    return torch.Size(dims)
 
 
 class FetchEnv(EnvBase):
@@ -32,7 +55,9 @@ class FetchEnv(EnvBase):
             object's) or ``[x, y, d]`` (fixed).
         return_state: also write the true ``("state", "x" | "y" | "l")`` (for fitting and
             diagnostics; policies must not read it).
-        batch_size: ``[B]``.
+        batch_size: ``B``, ``[B]`` or ``torch.Size([B])``.
+        render_mode: ``"ansi"`` or ``"rgb_array"``: what :meth:`render` returns by default
+            (``None``: pass the mode to :meth:`render`).
         device: torch device of all tensors.
         seed: seed of the env's own ``torch.Generator``.
 
@@ -60,9 +85,10 @@ class FetchEnv(EnvBase):
         collision_ends_episode: bool = True,
         start="hall",
         return_state: bool = False,
-        batch_size: Sequence[int] = (1,),
+        batch_size: int | Sequence[int] = (1,),
         device=None,
         seed: int | None = None,
+        render_mode: str | None = None,
     ):
         self.map = FetchMap(
             map=list(map), areas=areas, hall=hall, target=list(target), object=list(object),
@@ -71,10 +97,10 @@ class FetchEnv(EnvBase):
         )
         if not (isinstance(max_steps, int) and max_steps >= 1):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] < 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
-        super().__init__(batch_size=batch_size, device=device)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        super().__init__(batch_size=as_batch_size(batch_size), device=device)
+        self.render_mode = render_mode
         self.max_steps = max_steps
         self.collision_ends_episode = self.map.collision_ends_episode
         self.return_state = bool(return_state)
@@ -254,6 +280,34 @@ class FetchEnv(EnvBase):
             "truncated": truncated.unsqueeze(-1),
         }
         return self._observation(goal.unsqueeze(-1), done)
+
+    # ------------------------------------------------------------------ pictures
+    def true_state(self, index: int = 0) -> tuple[tuple[int, int], int, bool]:
+        """Env ``index``'s true ``((x, y), heading, holding)`` (for pictures; policies must not
+        read it)."""
+        B = self.batch_size[0]
+        if not (isinstance(index, int) and -B <= index < B):
+            raise ValueError(f"index must be an env index in [0, {B}), got {index!r}")
+        s = int(self._s[index])
+        x, y = (int(v) for v in self._xyl[:2, s])
+        return (x, y), int(self._heading[s]), bool(self._holding[s])
+
+    def render(self, mode: str | None = None, index: int = 0):
+        """Env ``index`` (default 0) drawn as ``mode`` (default :attr:`render_mode`):
+        ``"ansi"``, the map as text (:func:`dbelief.viz.ansi`: walls ``#``, area letters,
+        target ``T``, object ``O`` until held, the robot as an arrow ``^ > v <``); or
+        ``"rgb_array"``, an ``(H, W, 3)`` uint8 image of the map with the robot
+        (:func:`dbelief.viz.map_image`). The belief is not the env's: ``python -m
+        dbelief.render`` draws it."""
+        from dbelief import viz
+
+        mode = self.render_mode if mode is None else mode
+        if mode not in RENDER_MODES:
+            raise ValueError(f"render mode must be one of {RENDER_MODES}, got {mode!r}")
+        cell, heading, holding = self.true_state(index)
+        if mode == "ansi":
+            return viz.ansi(self.map, cell, heading, holding)
+        return viz.map_image(self.map, cell, heading, holding)
 
     # ------------------------------------------------------------------ state for checkpoints
     def state(self) -> dict[str, torch.Tensor]:
