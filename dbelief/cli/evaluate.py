@@ -1,0 +1,84 @@
+"""Re-evaluate a saved run: ``python -m dbelief.evaluate RUN_DIR [eval.episodes=N ...]``.
+
+Rebuilds the run's evaluation env and learner from its ``config.yaml`` and ``checkpoint.pt``
+(:class:`~dbelief.rl.saved.SavedRun`), restores the global generators as they were when the
+checkpoint was written, and runs the greedy evaluation of ``dbelief.train`` (SPEC §7). With no
+overrides, the record equals the run's own ``eval.json``; with overrides (``eval.episodes``,
+``eval.num_envs``, ``eval.seed_offset``, ``device``, ...) it is a new evaluation of the same
+policy. Writes ``reeval.json`` (or ``--out NAME``) into the run dir, never ``eval.json``, and
+prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from dbelief.rl.builders import make_env
+from dbelief.rl.evaluate import evaluate
+from dbelief.rl.saved import SavedRun
+from dbelief.runtime.budget import Budget, positive_int
+from dbelief.runtime.checkpoint import set_rng_state
+from dbelief.runtime.files import write_json
+
+__all__ = ["reevaluate", "main"]
+
+
+def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
+    """Evaluate the policy saved in ``run_dir``; returns the record (the keys of
+    ``eval.json``, and ``overrides``) and writes it to ``run_dir / out`` unless ``out`` is None.
+
+    Raises:
+        ValueError: ``out`` is ``eval.json`` (the run's own result stays as it is), or a bad
+            override.
+        CheckpointError: no usable run in ``run_dir``.
+    """
+    if out is not None and (out == "eval.json" or "/" in out or not out.endswith(".json")):
+        raise ValueError(f"--out must be a file name ending in .json other than eval.json, got {out!r}")
+    run = SavedRun(run_dir, overrides)
+    cfg, ckpt = run.cfg, run.checkpoint
+    budget = Budget.from_cfg(cfg)
+    if cfg.get("num_threads"):
+        torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
+    env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset), start="hall")
+    learner = run.learner(env)
+    # The training command evaluates right after its last checkpoint, so the global generators
+    # (read by library parts such as a network's dropout or TorchRL's modules) start there.
+    set_rng_state(ckpt["rng"])
+    result = evaluate(env, learner.policy, budget.eval_episodes)
+    record = {
+        "method": cfg.method.name, "learner": cfg.learner.name, "seed": int(cfg.seed), **result,
+        "train_episodes": int(ckpt["episodes"]), "train_env_steps": int(ckpt["env_steps"]),
+        "train_updates": learner.updates,
+        **{f"final_{k}": v for k, v in learner.metrics().items()},
+        "overrides": list(run.overrides),
+    }
+    if out is not None:
+        write_json(run.path / out, record)
+    return record
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dbelief.evaluate",
+        description="Re-evaluate a run of `python -m dbelief.train` from its checkpoint "
+                    "(writes RUN_DIR/reeval.json, prints it).")
+    parser.add_argument("run_dir", help="a run dir written by python -m dbelief.train")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="changes to the run's config, e.g. eval.episodes=5000")
+    parser.add_argument("--out", default="reeval.json", help="file name in the run dir (default reeval.json)")
+    args = parser.parse_args(argv)
+    try:
+        record = reevaluate(args.run_dir, args.overrides, out=args.out)
+    except ValueError as e:  # CheckpointError is one
+        print(f"dbelief.evaluate: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(record, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
