@@ -151,7 +151,7 @@ def make_belief_transform(
 
 def make_env(
     cfg: DictConfig,
-    batch_size: int,
+    batch_size,
     seed: int | None = None,
     start=None,
     return_state: bool = False,
@@ -161,7 +161,7 @@ def make_env(
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
-        batch_size: number of envs ``B``.
+        batch_size: number of envs: ``B``, ``[B]`` or ``torch.Size([B])``.
         seed: seed of the env's generator (default ``cfg.seed``).
         start: override of ``cfg.env.start`` (evaluation passes ``"hall"``).
         return_state: also write the true state under ``"state"``.
@@ -172,7 +172,7 @@ def make_env(
     if start is not None:
         kw["start"] = start
     base = FetchEnv(
-        **kw, batch_size=[int(batch_size)], device=device, return_state=return_state,
+        **kw, batch_size=batch_size, device=device, return_state=return_state,
         seed=cfg.seed if seed is None else seed,
     )
     transform = make_belief_transform(cfg, base.map).to(device)
