@@ -17,6 +17,32 @@ fit:
     policy: shortest_path  # shortest_path (on the true state) | checkpoint (a trained learner)
     checkpoint: null     # checkpoint.pt of `python -m dbelief.train`, for policy=checkpoint
     epsilon: 0.2         # probability of a uniformly random action instead
+  loss: state            # state: NLL of the true x, y, l (needs a simulator) | observation: minus the
+                         # predictive log-likelihood of each observation, log sum_c Z(o_t|c) q'_t(c)
+                         # (SPEC §3d); the recording's state is dropped before fitting
+  filter: factored       # factored (SPEC §3, with the method's revision) | projected (SPEC §3b: learns
+                         # its K(x, y, l), no revision); a composed `filter` group's name wins
+  knowledge_init: map    # map: start from the map's knowledge | uniform: none (every combination
+                         # compatible, no walls known), so the map itself is learned
+  projected:             # fit.filter=projected
+    sweeps: 1            # IPF sweeps of step 1 (SPEC §3b; 1 is the filter's documented default)
+    smoothing: 1.0e-3    # learnable K starts as (1 - s) K0 + s uniform over areas and "wall"
+  observation:           # fit.loss=observation: how the *training* streams are recorded. From any free
+                         # cell (start: any), not just the hall, with crashes not ending the episode:
+                         # shortest-path + 20 % random actions from the hall only visits the hall, the
+                         # corridor and the path rows, and a crash there ends the stream's episode, so
+                         # a wall is seen once; with collision_ends_episode=false the robot stays put
+                         # after a bump and the observations that follow show it did not move, which
+                         # is what tells K a wall is there. The behaviour is fit.behaviour.
+    start: any
+    env:
+      collision_ends_episode: false
+  heldout:               # held-out streams scored with the true state (evaluation only, never fitted):
+    num_envs: 500        # by default belief_eval's (same seed, size, start and env), so the figures
+    steps: 200           # read against docs/belief_eval; num_envs: 0 skips the held-out score
+    seed_offset: 1000003
+    start: hall
+    references: true     # also score the map's knowledge there: factored/normal and projected/map
   knowledge: map         # initial knowledge: map (SPEC §4) | counts (co-occurrence of visited states)
   counts_weighting: visits  # for knowledge=counts: visits (every visit) | distinct (each state once)
   learn:

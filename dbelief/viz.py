@@ -22,7 +22,8 @@ import torch
 
 from dbelief.envs.grid import ACTIONS, ATTRIBUTES, FetchMap
 
-__all__ = ["Frame", "cell_belief", "draw_frames", "save_strip", "save_gif", "ansi"]
+__all__ = ["Frame", "cell_belief", "draw_frames", "save_strip", "save_gif", "ansi", "knowledge_rgb",
+           "save_knowledge_png"]
 
 # Area tints in index order (room1, corridor, room2, hall), then walls.
 _AREA_RGB = ((0.98, 0.85, 0.90), (0.80, 0.88, 0.98), (0.99, 0.95, 0.75), (0.85, 0.95, 0.85))
@@ -159,6 +160,43 @@ def save_gif(images: Sequence[np.ndarray], path, ms_per_frame: int = 300) -> Pat
     frames = [Image.fromarray(im) for im in images]
     path = Path(path)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
+    return path
+
+
+def knowledge_rgb(K) -> np.ndarray:
+    """A knowledge ``K(x, y, l)`` ``(M_x, M_y, M_l)`` (SPEC §3b) as an image ``(M_x, M_y, 3)``:
+    each cell in the tint of its most likely area, faded toward the wall colour by
+    ``P(wall) = 1 - Σ_l K`` (clipped to [0, 1]; the map's ``K`` gives its own picture)."""
+    K = _np(K)
+    wall = np.clip(1.0 - K.sum(-1), 0.0, 1.0)[..., None]
+    area = np.asarray(_AREA_RGB)[K.argmax(-1) % len(_AREA_RGB)]
+    return (1.0 - wall) * area + wall * np.asarray(_WALL_RGB)
+
+
+def save_knowledge_png(path, fetch_map: FetchMap, K, title: str = "learned K") -> Path:
+    """The map's ``K`` and ``K`` side by side (:func:`knowledge_rgb`) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from dbelief.core.projected import map_knowledge
+
+    fig, axes = plt.subplots(1, 2, figsize=(7.2, 4.0))
+    for ax, k, name in zip(axes, (map_knowledge(fetch_map), K), ("the map's K", title)):
+        ax.imshow(knowledge_rgb(k), interpolation="nearest")
+        ax.set_title(name, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    names = [fetch_map.areas[i] if i < len(fetch_map.areas) else str(i) for i in range(fetch_map.sizes[2])]
+    handles = [Patch(color=_AREA_RGB[i % len(_AREA_RGB)], label=f"area {n}") for i, n in enumerate(names)]
+    handles.append(Patch(color=_WALL_RGB, label="wall (P = 1)"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
     return path
 
 

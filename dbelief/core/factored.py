@@ -103,6 +103,14 @@ class BayesFilter(nn.Module):
         lik = self.likelihood(obs).to(prior.dtype)
         return bayes_update(prior, lik)
 
+    def log_normalizer(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """``log Σ_f Z(o | f) prior(f)``, ``(...)``: the log of :meth:`update`'s normalizer, the
+        predictive log-likelihood of ``obs`` under a predicted (or initial) belief ``prior``
+        ``(..., M)`` (SPEC §3d). Where the prior rules ``obs`` out it is the log of the dtype's
+        smallest normal number (as the projected filter's, SPEC §3b)."""
+        z = (self.likelihood(obs).to(prior.dtype) * prior).sum(-1)
+        return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))
+
     def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
         """``b^0 ∝ Z(o^0 | f) b_init(f)``: the first observation, with no prediction step.
 
@@ -271,13 +279,25 @@ class FactoredFilter(FactoredBeliefFilter):
             action, heading, holding: ``(...)``, of the step before ``obs``.
             obs: ``(..., n_attr)`` observed values.
         """
+        return bayes_update(self.predict(state, action, heading, holding), self.likelihood(obs, state.dtype))
+
+    def predict(self, state, action, heading, holding) -> torch.Tensor:
+        """The prediction ``Σ_f T_i(f' | f, a, d, h) b_i(f)`` of every attribute (paper Eq. 1),
+        on stacked beliefs ``(..., n_attr, M_max)``; ``action``, ``heading``, ``holding`` ``(...)``."""
         cond = self.condition(action, heading, holding)
         T_all = self.transitions().to(state.dtype)
         if self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling():
-            prior = self._predict_moving(state, cond, T_all)
-        else:
-            prior = (state.unsqueeze(-2) @ take_rows(T_all, cond.unsqueeze(-1) + self.attr_offset)).squeeze(-2)
-        return bayes_update(prior, self.likelihood(obs, state.dtype))
+            return self._predict_moving(state, cond, T_all)
+        return (state.unsqueeze(-2) @ take_rows(T_all, cond.unsqueeze(-1) + self.attr_offset)).squeeze(-2)
+
+    def log_normalizers(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """``log Σ_f Z_i(o_i | f) prior_i(f)`` of every attribute, ``(..., n_attr)``: the log of
+        each update's normalizer for a predicted (:meth:`predict`) or initial stacked belief
+        ``prior`` ``(..., n_attr, M_max)`` and ``obs`` ``(..., n_attr)``. Their sum is the
+        factored filter's predictive log-likelihood of ``obs`` (SPEC §3d). Where a prior rules
+        its observation out the entry is the log of the dtype's smallest normal number."""
+        z = (self.likelihood(obs, prior.dtype) * prior).sum(-1)
+        return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))
 
     def _predict_moving(self, state, cond, T_all) -> torch.Tensor:
         """The prediction computed only for the envs whose condition moves the belief; the

@@ -1,16 +1,31 @@
 """Fit belief parameters by gradient descent from trajectories (``python -m dbelief.fit``
 runs :func:`fit`; ``dbelief.belief_eval`` uses it and :func:`record`).
 
-Records trajectories with the true state from a behaviour policy (by default the shortest path
-on the true state with 20 % random actions), then maximizes the log-likelihood of the true
-``x, y, l`` under the revised belief along the filter's recursion (paper Eq. 1 and Algorithm 2,
-with the method's revision: Eq. 7 / Algorithm 1), by truncated back-propagation through time
-over windows of ``fit.window`` steps. The parameters are the revision's β, r (and threshold,
-temperature for a relaxed Jeffrey step), the knowledge matrices' logits (so the bias of Eq. 6)
-and optionally the transition tensors. Early stopping on validation streams keeps the best
-epoch. Writes into the run dir: ``config.yaml``, ``trajectories.pt``, ``params.pt`` (load it
-with ``method=learned method.params=PATH``), ``fit.json`` and ``knowledge.json`` (knowledge
-estimated from co-occurrence counts of the visited states, compared with the map's).
+Records trajectories from a behaviour policy (by default the shortest path on the true state
+with 20 % random actions) and fits the filter's parameters by truncated back-propagation
+through time over windows of ``fit.window`` steps, with one of two losses (SPEC §3d):
+
+- ``fit.loss=state`` (the default): the log-likelihood of the true ``x, y, l`` under the
+  revised belief along the filter's recursion (paper Eq. 1 and Algorithm 2, with the method's
+  revision: Eq. 7 / Algorithm 1);
+- ``fit.loss=observation``: the one-step predictive log-likelihood of each observation,
+  ``log Σ_c Z(o_t | c) q'_t(c)`` (the normalizer of the update), from actions and observations
+  alone: the recording's ``state`` is dropped before fitting, so neither the loss nor the early
+  stopping can read it. Its training streams are recorded as ``fit.observation`` says (by
+  default from any cell, crashes not ending an episode, so that the data visit the whole map).
+
+``fit.filter`` picks the filter: ``factored`` (SPEC §3, with the method's revision; the
+parameters are the revision's β, r, threshold, temperature, the knowledge matrices' logits and
+optionally the transition tensors) or ``projected`` (SPEC §3b, the knowledge ``K(x, y, l)`` as a
+softmax per cell over the areas and "wall"; no revision). ``fit.knowledge_init`` starts the
+knowledge from the map's or from none (``uniform``: every combination compatible, no walls).
+Early stopping on validation streams keeps the best epoch; held-out streams (``fit.heldout``,
+by default those of ``belief_eval``) score the result with the true state, evaluation only.
+Writes into the run dir: ``config.yaml``, ``trajectories.pt``, ``fit.json``, ``knowledge.json``
+(knowledge estimated from co-occurrence counts of the visited states, compared with the map's)
+and, for the factored filter, ``params.pt`` (load it with ``method=learned
+method.params=PATH``), for the projected filter ``knowledge.pt`` (the learned ``K``) and
+``knowledge.png`` (it beside the map's).
 """
 
 from __future__ import annotations
@@ -27,25 +42,31 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from dbelief.core.knowledge import Knowledge, knowledge_from_counts, row_total_variation
+from dbelief.core.projected import ProjectedFilter, map_knowledge
 from dbelief.core.update import BeliefUpdate
 from dbelief.envs import grid
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
 from dbelief.rl.builders import make_belief_transform, make_env, make_learner
 from dbelief.rl.transforms import BeliefTransform
 from dbelief.rl.trajectories import (
-    EpsilonPolicy, ShortestPathPolicy, belief_rollout, check_recording, collect, nll_per_step,
-    split_streams,
+    EpsilonPolicy, ShortestPathPolicy, belief_metrics, belief_rollout, check_recording, collect,
+    nll_per_step, split_streams,
 )
 from dbelief.runtime.budget import positive_int
 from dbelief.runtime.checkpoint import load_checkpoint
 from dbelief.runtime.files import atomic_write, write_json
 from dbelief.runtime.params import save_params
+from dbelief.runtime.paths import CONF_DIR
 from dbelief.runtime.rundir import run_dir
 
 log = logging.getLogger("dbelief.fit")
 
 __all__ = ["fit", "record", "behaviour_env_and_policy", "compare_knowledge",
-           "revision_values", "evaluate_nll"]
+           "revision_values", "evaluate_nll", "filter_name", "projected_rollout",
+           "factored_rollout", "evaluate", "save_knowledge"]
+
+LOSSES = ("state", "observation")
+FILTERS = ("factored", "projected")
 
 
 def behaviour_env_and_policy(cfg: DictConfig, num_envs: int, seed: int, start):
@@ -119,6 +140,14 @@ def revision_values(revision) -> dict[str, float]:
     return out
 
 
+def filter_name(cfg: DictConfig) -> str:
+    """The filter to fit: ``cfg.filter.name`` where a ``filter`` config group is composed, else
+    ``cfg.fit.filter`` (``factored`` | ``projected``)."""
+    node = cfg.get("filter")
+    name = node.get("name") if OmegaConf.is_config(node) else None
+    return str(name if name is not None else cfg.fit.get("filter", "factored"))
+
+
 def _validate(cfg: DictConfig) -> dict:
     f = cfg.fit
     checked = {
@@ -134,12 +163,38 @@ def _validate(cfg: DictConfig) -> dict:
         raise ValueError(f"fit.knowledge must be map or counts, got {f.knowledge!r}")
     if f.counts_weighting not in ("visits", "distinct"):
         raise ValueError(f"fit.counts_weighting must be visits or distinct, got {f.counts_weighting!r}")
-    if cfg.method.get("transform") is not None:
+    loss, kinit, filt = f.get("loss", "state"), f.get("knowledge_init", "map"), filter_name(cfg)
+    if loss not in LOSSES:
+        raise ValueError(f"fit.loss must be one of {list(LOSSES)}, got {loss!r}")
+    if kinit not in ("map", "uniform"):
+        raise ValueError(f"fit.knowledge_init must be map or uniform, got {kinit!r}")
+    if filt not in FILTERS:
+        raise ValueError(f"fit.filter must be one of {list(FILTERS)}, got {filt!r}")
+    if kinit == "uniform" and f.knowledge == "counts":
+        raise ValueError("fit.knowledge_init=uniform and fit.knowledge=counts are two initial knowledges; pick one")
+    if filt == "projected":
+        if f.knowledge == "counts":
+            raise ValueError("fit.knowledge=counts is for the factored filter (fit.filter=factored)")
+        if f.learn.get("transitions", False):
+            raise ValueError("fit.learn.transitions is for the factored filter; the projected "
+                             "filter's dynamics are the map's (SPEC §3b)")
+        if not f.learn.get("knowledge", False):
+            raise ValueError("nothing to fit: fit.filter=projected learns its knowledge K only "
+                             "(fit.learn.knowledge=true)")
+    elif cfg.method.get("transform") is not None:
         raise ValueError(f"method {cfg.method.name!r} has no parameters to fit (it is not a factored method)")
+    h = f.get("heldout") or {}
+    n = h.get("num_envs", 0)
+    if not (isinstance(n, int) and n >= 0):
+        raise ValueError(f"fit.heldout.num_envs must be an integer >= 0 (0: no held-out score), got {n!r}")
+    checked["heldout"] = n
+    if n:
+        checked["heldout_steps"] = positive_int("fit.heldout.steps", h.get("steps"))
+    checked.update(loss=loss, knowledge_init=kinit, filter=filt)
     return checked
 
 
-def _load_data(path, sizes):
+def _load_data(path, sizes, require_state: bool = True):
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"fit.data: no trajectories file at {path}")
@@ -148,26 +203,118 @@ def _load_data(path, sizes):
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise ValueError(f"fit.data: {path} is not a readable trajectories file: {e}") from None
-    return check_recording(data, sizes, where=f"fit.data {path}")
+    return check_recording(data, sizes, where=f"fit.data {path}", require_state=require_state)
 
 
-def _epoch(transform, data, window, optimizer, floor):
+# ---------------------------------------------------------------------- the recursions
+def _projected_step(pf, beliefs, obs, action, heading, holding):
+    """The projected filter's step with its predictive log-likelihood, ``(beliefs, (B,))``,
+    under either name of that method (``step_with_likelihood``, or ``step`` before the filter
+    interface took that name)."""
+    step = getattr(pf, "step_with_likelihood", None) or pf.step
+    return step(beliefs, obs, action, heading, holding)
+
+
+def projected_rollout(pf: ProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
+                      dtype=torch.float32):
+    """The projected filter (SPEC §3b) over steps ``t0 .. t1 - 1`` of a recording.
+
+    Step ``t`` is the reset update (``reset_step``, uniform ``b_init``) where ``first[:, t]`` (and
+    at ``t = 0`` without a ``carry``), else the step with the action, heading and holding of
+    ``t - 1``. Reads ``obs``, ``action``, ``heading``, ``holding``, ``first`` only. Returns
+    ``({attr: (B, t1 - t0, M)}, log_lik (B, t1 - t0), carry)``, ``log_lik`` the predictive
+    log-likelihood of each observation; ``carry`` (the beliefs after ``t1 - 1``) continues.
+    """
+    t1 = data.batch_size[1] if t1 is None else t1
+    obs, first = data["obs"], data["first"]
+    action, heading, holding = data["action"], data["heading"], data["holding"]
+    b = carry
+    margs, lls = {a: [] for a in ATTRIBUTES}, []
+    for t in range(t0, t1):
+        o = obs[:, t]
+        if b is None:
+            b, ll = pf.reset_step(o, dtype=dtype)
+        else:
+            b, ll = _projected_step(pf, b, o, action[:, t - 1], heading[:, t - 1], holding[:, t - 1])
+            idx = first[:, t].nonzero().squeeze(-1)
+            # Offline: the reset update only for the streams that start an episode here.
+            if idx.numel():
+                rb, rll = pf.reset_step(o[idx], dtype=dtype)
+                b = {a: b[a].index_copy(0, idx, rb[a]) for a in ATTRIBUTES}
+                ll = ll.index_copy(0, idx, rll)
+        for a in ATTRIBUTES:
+            margs[a].append(b[a])
+        lls.append(ll)
+    return {a: torch.stack(v, 1) for a, v in margs.items()}, torch.stack(lls, 1), b
+
+
+def factored_rollout(transform: BeliefTransform, data, t0: int = 0, t1: int | None = None, carry=None):
+    """The factored filter and the method's revision (:func:`belief_rollout`) over steps
+    ``t0 .. t1 - 1``, with the predictive log-likelihood of each observation: the sum over
+    attributes of :meth:`~dbelief.core.factored.FactoredFilter.log_normalizers` of the
+    prediction from the previous (revised) belief, or of the initial belief where an episode
+    starts. Returns ``(marginals, log_lik (B, t1 - t0), carry)`` as :func:`projected_rollout`."""
+    t1 = data.batch_size[1] if t1 is None else t1
+    marg, new_carry = belief_rollout(transform, data, t0, t1, carry)
+    filt, update = transform.update.filter, transform.update
+    states = filt.stack(marg)                                   # (B, W, n_attr, M_max)
+    first = data["first"][:, t0:t1].clone()
+    if carry is None:
+        prev = torch.cat([states[:, :1], states[:, :-1]], 1)
+        first[:, 0] = True
+    else:
+        prev = torch.cat([carry["state"].unsqueeze(1).to(states.dtype), states[:, :-1]], 1)
+    lo = max(t0 - 1, 0)
+
+    def before(key):
+        x = data[key][:, lo:t1 - 1]
+        return torch.cat([data[key][:, :1], x], 1) if t0 == 0 else x
+
+    prior = filt.predict(prev, before("action"), before("heading"), before("holding"))
+    init = update.prior().to(states.dtype).expand_as(prior)
+    prior = torch.where(first[..., None, None], init, prior)
+    ll = filt.log_normalizers(prior, data["obs"][:, t0:t1]).sum(-1)
+    return marg, ll, new_carry
+
+
+def _rollout_fn(model, dtype):
+    if isinstance(model, ProjectedFilter):
+        return lambda data, t0, t1, carry: projected_rollout(model, data, t0, t1, carry, dtype)
+    return lambda data, t0, t1, carry: factored_rollout(model, data, t0, t1, carry)
+
+
+def _detach(carry):
+    if isinstance(carry, dict):
+        return {k: v.detach() for k, v in carry.items()}
+    return carry.detach()
+
+
+def _loss(kind, marg, ll, data, t0, t1, floor):
+    if kind == "state":
+        return nll_per_step(marg, data["state"][:, t0:t1], floor).mean()
+    return -ll.mean()
+
+
+def _epoch(transform, data, window, optimizer, floor, loss="state", rollout=None):
     """One pass of truncated BPTT over the streams: the belief is carried across windows but
-    its graph is cut at each window boundary."""
+    its graph is cut at each window boundary. ``loss=observation`` reads no ``state``."""
     T = data.batch_size[1]
-    truth = data["state"]
     state, total, n = None, 0.0, 0
     for t0 in range(0, T, window):
         t1 = min(T, t0 + window)
-        marg, state = belief_rollout(transform, data, t0, t1, state)
-        loss = nll_per_step(marg, truth[:, t0:t1], floor).mean()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"the training loss became {loss.item()} at steps {t0}..{t1}")
+        if rollout is None:  # the state loss of the factored filter, as before SPEC §3d
+            marg, state = belief_rollout(transform, data, t0, t1, state)
+            ll = None
+        else:
+            marg, ll, state = rollout(data, t0, t1, state)
+        value = _loss(loss, marg, ll, data, t0, t1, floor)
+        if not torch.isfinite(value):
+            raise FloatingPointError(f"the training loss became {value.item()} at steps {t0}..{t1}")
         optimizer.zero_grad()
-        loss.backward()
+        value.backward()
         optimizer.step()
-        state = state.detach()
-        total += loss.item() * (t1 - t0)
+        state = _detach(state)
+        total += value.item() * (t1 - t0)
         n += t1 - t0
     return total / n
 
@@ -178,9 +325,62 @@ def evaluate_nll(transform, data, floor) -> float:
     return float(nll_per_step(marg, data["state"], floor).mean())
 
 
+@torch.no_grad()
+def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
+    """Observation NLL (nats per step, minus the mean predictive log-likelihood) of ``model``
+    (a :class:`ProjectedFilter` or a factored :class:`BeliefTransform`) on a recording, and,
+    where the recording has the true ``state``, :func:`belief_metrics` (``nll``, ``brier``,
+    ``accuracy``, ``ece``: the measures of ``belief_eval``)."""
+    marg, ll, _ = _rollout_fn(model, dtype)(data, 0, None, None)
+    out = {"obs_nll": float(-ll.double().mean())}
+    if "state" in data.keys():
+        m = belief_metrics(marg, data["state"], floor=floor, bins=bins)
+        out.update({k: m[k] for k in ("nll", "brier", "accuracy", "ece")})
+    return out
+
+
+# ---------------------------------------------------------------------- models and outputs
+def _projected_filter(cfg, fetch_map, knowledge_init: str, learnable: bool) -> ProjectedFilter:
+    p = cfg.fit.get("projected") or {}
+    node = cfg.get("filter")
+    sweeps = node.get("sweeps") if OmegaConf.is_config(node) and node.get("sweeps") is not None else p.get("sweeps", 1)
+    try:
+        return ProjectedFilter.from_map(fetch_map, knowledge=knowledge_init, learnable_knowledge=learnable,
+                                        smoothing=float(p.get("smoothing", 1e-3)), sweeps=sweeps)
+    except ValueError as e:
+        raise ValueError(f"fit.projected: {e}") from None
+
+
+def _uniform_knowledge(fetch_map, learnable: bool) -> Knowledge:
+    """Pairwise knowledge with no information: every row of every ``P(of | given)`` uniform."""
+    sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
+    mats = {(g, o): torch.full((sizes[g], sizes[o]), 1.0 / sizes[o], dtype=torch.float64)
+            for g, o in itertools.permutations(ATTRIBUTES, 2)}
+    return Knowledge(mats, learnable=learnable)
+
+
+def _method_config(cfg: DictConfig, name: str) -> DictConfig:
+    c = cfg.copy()
+    OmegaConf.set_struct(c, False)
+    c.method = OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml")
+    return c
+
+
+def save_knowledge(path: Path, pf: ProjectedFilter, fetch_map: FetchMap, info: dict | None = None) -> None:
+    """``knowledge.pt``: the projected filter's ``K`` ``(M_x, M_y, M_l)`` float64, its
+    ``P(wall)`` per cell ``(M_x, M_y)`` (``1 - Σ_l K``, clipped at 0), the map's ``K`` and
+    ``sizes``; plain tensors and containers (``torch.load(path, weights_only=True)``)."""
+    with torch.no_grad():
+        K = pf.knowledge().detach().double().cpu()
+    data = {"K": K, "wall": (1.0 - K.sum(-1)).clamp_min(0.0), "map_K": map_knowledge(fetch_map),
+            "sizes": dict(zip(ATTRIBUTES, fetch_map.sizes)), "info": dict(info or {})}
+    atomic_write(path, lambda fh: torch.save(data, fh))
+
+
 def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     """Record (or load) trajectories, fit, and write the run's outputs; returns ``fit.json``'s
-    content (its ``val_nll`` is the best validation NLL, nats per step).
+    content (its ``val_nll`` is the best validation loss, nats per step: the true-state NLL
+    for ``fit.loss=state``, the observation NLL for ``fit.loss=observation``).
 
     Everything is validated and the data recorded before the first file is written, so a bad
     input leaves an existing run dir as it was.
@@ -189,13 +389,23 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     if cfg.get("num_threads"):
         torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
     f = cfg.fit
+    loss, filt, kinit = checked["loss"], checked["filter"], checked["knowledge_init"]
     fetch_map = grid.fetch_map(cfg.env)
     sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
+    dtype = torch.float64 if cfg.get("dtype", "float32") == "float64" else torch.float32
     learn = {k: bool(f.learn.get(k, False)) for k in ("revision", "knowledge", "transitions")}
-    transform = make_belief_transform(
-        cfg, fetch_map, learn_revision=learn["revision"], learn_knowledge=learn["knowledge"],
-        learn_transitions=learn["transitions"],
-    )
+    if filt == "projected":
+        learn.update(revision=False, transitions=False)
+        transform = _projected_filter(cfg, fetch_map, kinit, learnable=True)
+    else:
+        transform = make_belief_transform(
+            cfg, fetch_map, learn_revision=learn["revision"], learn_knowledge=learn["knowledge"],
+            learn_transitions=learn["transitions"],
+        )
+        if kinit == "uniform":
+            u = transform.update
+            transform = BeliefTransform(BeliefUpdate(u.filter, u.revision, bias=_uniform_knowledge(
+                fetch_map, learn["knowledge"]), init=u.init, dtype=u.dtype))
     params = [p for p in transform.parameters() if p.requires_grad]
     if not params and f.knowledge != "counts":
         raise ValueError(
@@ -203,15 +413,30 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
             "parameters (fit.knowledge=counts estimates the knowledge without gradients)"
         )
     t0 = time.perf_counter()
+    rec_cfg, start, env_overrides = cfg, f.start, {}
+    if loss == "observation":
+        obs_node = f.get("observation") or {}
+        start = obs_node.get("start", start)
+        if obs_node.get("env"):
+            env_overrides = OmegaConf.to_container(obs_node.env, resolve=True)
+            rec_cfg = OmegaConf.merge(cfg, {"env": env_overrides})
     if f.get("data"):
-        data = _load_data(f.data, sizes)
+        data = _load_data(f.data, sizes, require_state=loss == "state")
     else:
-        data = record(cfg, checked["num_envs"], checked["steps"], int(f.seed), f.start)
-    train_data, val_data = split_streams(data, f.val_fraction)
+        data = record(rec_cfg, checked["num_envs"], checked["steps"], int(f.seed), start)
+    heldout = None
+    if checked["heldout"]:
+        h = f.heldout
+        heldout = record(cfg, checked["heldout"], checked["heldout_steps"], int(f.seed) + int(h.seed_offset),
+                         h.get("start", "hall"))
     record_time = time.perf_counter() - t0
-    # A diagnostic of the recording: every recorded state counts (the fit itself uses only
-    # the training streams, fit.knowledge=counts included).
-    knowledge_report = compare_knowledge(data["state"], fetch_map, int(f.min_row_samples))
+    # A diagnostic of the recording only (written to knowledge.json, never fitted on).
+    knowledge_report = (compare_knowledge(data["state"], fetch_map, int(f.min_row_samples))
+                        if "state" in data.keys() else None)
+    if loss == "observation":
+        # From here on the fit cannot read the true state: it is not in the data.
+        data = data.exclude("state")
+    train_data, val_data = split_streams(data, f.val_fraction)
     if f.knowledge == "counts":
         est = knowledge_from_counts(train_data["state"].reshape(-1, 3), sizes, f.counts_weighting)
         kn = Knowledge(est.conditionals(), learnable=learn["knowledge"])
@@ -224,22 +449,36 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     atomic_write(out / "trajectories.pt", lambda fh: torch.save(data.to_dict(), fh))
 
     floor = float(f.prob_floor)
+    projected = filt == "projected"
+    # The factored filter's state loss keeps its original recursion (the same numbers as ever).
+    rollout = None if (loss == "state" and not projected) else _rollout_fn(transform, dtype)
+
+    def val_loss():
+        if rollout is None:
+            return evaluate_nll(transform, val_data, floor)
+        ev = evaluate(transform, val_data, floor, dtype)
+        return ev["nll"] if loss == "state" else ev["obs_nll"]
+
+    def values():
+        return {} if projected else revision_values(transform.revision)
+
+    label = cfg.method.name if not projected else "projected"
     # With nothing trainable (knowledge from counts only) the loop is skipped: zero epochs.
     optimizer = torch.optim.Adam(params, lr=float(f.lr)) if params else None
-    initial_val = evaluate_nll(transform, val_data, floor)
+    initial_val = val_loss()
     best = {"val_nll": initial_val, "epoch": 0, "state": copy.deepcopy(transform.state_dict())}
-    history = [{"epoch": 0, "train_nll": None, "val_nll": initial_val, **revision_values(transform.revision)}]
-    log.info("fit %s on %d train / %d val streams x %d steps; initial val NLL %.4f",
-             cfg.method.name, train_data.batch_size[0], val_data.batch_size[0], data.batch_size[1], initial_val)
-    bar = tqdm(range(1, (checked["max_epochs"] if params else 0) + 1), desc=f"fit {cfg.method.name}", unit="epoch",
+    history = [{"epoch": 0, "train_nll": None, "val_nll": initial_val, **values()}]
+    log.info("fit %s (%s filter, %s loss, knowledge from %s) on %d train / %d val streams x %d steps; "
+             "initial val NLL %.4f", label, filt, loss, kinit if kinit == "uniform" else f.knowledge,
+             train_data.batch_size[0], val_data.batch_size[0], data.batch_size[1], initial_val)
+    bar = tqdm(range(1, (checked["max_epochs"] if params else 0) + 1), desc=f"fit {label}", unit="epoch",
                disable=not f.get("progress", True))
     t1 = time.perf_counter()
     stale = 0
     for epoch in bar:
-        train_nll = _epoch(transform, train_data, checked["window"], optimizer, floor)
-        val_nll = evaluate_nll(transform, val_data, floor)
-        history.append({"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll,
-                        **revision_values(transform.revision)})
+        train_nll = _epoch(transform, train_data, checked["window"], optimizer, floor, loss, rollout)
+        val_nll = val_loss()
+        history.append({"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll, **values()})
         bar.set_postfix(train=f"{train_nll:.4f}", val=f"{val_nll:.4f}", refresh=False)
         if val_nll < best["val_nll"] - float(f.min_delta):
             best = {"val_nll": val_nll, "epoch": epoch, "state": copy.deepcopy(transform.state_dict())}
@@ -252,30 +491,61 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     fit_time = time.perf_counter() - t1
     transform.load_state_dict(best["state"])
     result = {
-        "method": cfg.method.name,
+        "method": None if projected else cfg.method.name,
+        "filter": filt,
+        "loss": loss,
         "val_nll": best["val_nll"],
         "initial_val_nll": initial_val,
         "best_epoch": best["epoch"],
         "epochs": len(history) - 1,
         "learn": learn,
-        "knowledge_init": f.knowledge,
-        "fitted": revision_values(transform.revision),
+        "knowledge_init": "uniform" if kinit == "uniform" else f.knowledge,
+        "fitted": values(),
         "train_streams": train_data.batch_size[0],
         "val_streams": val_data.batch_size[0],
         "steps_per_stream": data.batch_size[1],
+        "recording": {"start": start, "env_overrides": env_overrides,
+                      "behaviour": OmegaConf.to_container(f.behaviour, resolve=True)},
         "record_time_s": round(record_time, 3),
         "fit_time_s": round(fit_time, 3),
-        "history": history,
     }
-    T = transform.filter.transitions() if learn["transitions"] else None
-    save_params(out / "params.pt", method=cfg.method.name, revision=transform.revision, knowledge=transform.knowledge,
-                sizes=sizes, transitions=T, info={k: v for k, v in result.items() if k != "history"})
+    if heldout is not None:
+        t2 = time.perf_counter()
+        ev = evaluate(transform, heldout, floor, dtype)
+        result.update(heldout_state_nll=ev["nll"], heldout_obs_nll=ev["obs_nll"],
+                      heldout={"streams": heldout.batch_size[0], "steps": heldout.batch_size[1],
+                               "seed": int(f.seed) + int(f.heldout.seed_offset),
+                               "start": f.heldout.get("start", "hall"), **ev})
+        if f.heldout.get("references", True):
+            # The same streams under the map's knowledge: the bars an observation fit is read against.
+            refs = {"factored/normal": make_belief_transform(_method_config(cfg, "normal"), fetch_map),
+                    "projected/map": _projected_filter(cfg, fetch_map, "map", learnable=False)}
+            result["heldout_references"] = {k: evaluate(m, heldout, floor, dtype) for k, m in refs.items()}
+        result["heldout_time_s"] = round(time.perf_counter() - t2, 3)
+    result["history"] = history
+    info = {k: v for k, v in result.items() if k != "history"}
+    if projected:
+        save_knowledge(out / "knowledge.pt", transform, fetch_map, info={k: info[k] for k in (
+            "filter", "loss", "knowledge_init", "val_nll", "best_epoch")})
+        from dbelief.viz import save_knowledge_png
+
+        save_knowledge_png(out / "knowledge.png", fetch_map, transform.knowledge().detach(),
+                           title=f"learned K ({loss} loss, from {kinit})")
+    else:
+        T = transform.filter.transitions() if learn["transitions"] else None
+        save_params(out / "params.pt", method=cfg.method.name, revision=transform.revision,
+                    knowledge=transform.knowledge, sizes=sizes, transitions=T, info=info)
     write_json(out / "fit.json", result)
-    write_json(out / "knowledge.json", knowledge_report)
-    log.info("best val NLL %.4f at epoch %d (from %.4f); fitted %s; params in %s",
-             best["val_nll"], best["epoch"], initial_val, result["fitted"], out / "params.pt")
-    log.info("knowledge from %d visited states vs the map's: max row TV %.4f (visit counts), %.4f "
-             "(distinct states), rows with >= %d samples", knowledge_report["states"],
-             knowledge_report["visits"]["max_tv"], knowledge_report["distinct"]["max_tv"],
-             knowledge_report["min_row_samples"])
+    if knowledge_report is not None:
+        write_json(out / "knowledge.json", knowledge_report)
+    log.info("best val NLL %.4f at epoch %d (from %.4f); fitted %s; outputs in %s",
+             best["val_nll"], best["epoch"], initial_val, result["fitted"], out)
+    if heldout is not None:
+        log.info("held-out: true-state NLL %.4f, observation NLL %.4f per step", result["heldout_state_nll"],
+                 result["heldout_obs_nll"])
+    if knowledge_report is not None:
+        log.info("knowledge from %d visited states vs the map's: max row TV %.4f (visit counts), %.4f "
+                 "(distinct states), rows with >= %d samples", knowledge_report["states"],
+                 knowledge_report["visits"]["max_tv"], knowledge_report["distinct"]["max_tv"],
+                 knowledge_report["min_row_samples"])
     return result

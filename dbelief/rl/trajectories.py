@@ -122,8 +122,11 @@ def collect(env: EnvBase, policy, steps: int) -> TensorDict:
     return TensorDict({k: torch.stack(v, 1).cpu() for k, v in rec.items()}, batch_size=[B, steps])
 
 
-def check_recording(data, sizes: dict[str, int], where: str = "trajectories") -> TensorDict:
+def check_recording(data, sizes: dict[str, int], where: str = "trajectories",
+                    require_state: bool = True) -> TensorDict:
     """Validate a recording (e.g. one loaded from a file) before anything is fitted on it.
+    With ``require_state=False`` the true ``state`` may be absent (a robot's own log of actions
+    and observations, enough for the observation-only fit, SPEC §3d).
 
     Raises:
         ValueError: naming the problem: a missing key, a wrong shape, NaN or a non-integer
@@ -131,7 +134,8 @@ def check_recording(data, sizes: dict[str, int], where: str = "trajectories") ->
     """
     if not isinstance(data, (dict, TensorDict)):
         raise ValueError(f"{where}: expected a recording (a TensorDict or dict), got {type(data).__name__}")
-    missing = [k for k in KEYS if k not in data.keys()]
+    keys = KEYS if require_state or "state" in data.keys() else tuple(k for k in KEYS if k != "state")
+    missing = [k for k in keys if k not in data.keys()]
     if missing:
         raise ValueError(f"{where}: missing entries {missing}")
     obs = torch.as_tensor(data["obs"])
@@ -140,7 +144,7 @@ def check_recording(data, sizes: dict[str, int], where: str = "trajectories") ->
     B, T = obs.shape[:2]
     out = {}
     ranges = {"heading": 4, "holding": 2, "action": 4, "first": 2}
-    for k in KEYS:
+    for k in keys:
         v = torch.as_tensor(data[k])
         if v.is_floating_point():
             if torch.isnan(v).any():
