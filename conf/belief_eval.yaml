@@ -13,6 +13,10 @@ belief_eval:
   params: null           # params.pt for `learned`; null: fit it first into <run dir>/fit
   bins: 10               # confidence bins of the ECE and the reliability diagram
 
+fit:
+  heldout:
+    num_envs: 0          # the fit of `learned` skips its own held-out score: belief_eval scores every method
+
 hydra:
   run:
     dir: outputs/belief_eval/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}

@@ -193,7 +193,7 @@ def save_knowledge_png(path, fetch_map: FetchMap, K, title: str = "learned K") -
     handles = [Patch(color=_AREA_RGB[i % len(_AREA_RGB)], label=f"area {n}") for i, n in enumerate(names)]
     handles.append(Patch(color=_WALL_RGB, label="wall (P = 1)"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.tight_layout(rect=(0, 0.08, 1, 0.95))
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)

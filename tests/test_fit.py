@@ -15,7 +15,8 @@ from dbelief.rl.training import train
 
 from conftest import make_cfg, tiny
 
-TINY = ["fit.num_envs=8", "fit.steps=20", "fit.window=10", "fit.max_epochs=2", "fit.progress=false"]
+TINY = ["fit.num_envs=8", "fit.steps=20", "fit.window=10", "fit.max_epochs=2", "fit.progress=false",
+        "fit.heldout.num_envs=0"]
 
 
 def tiny_fit(*overrides):

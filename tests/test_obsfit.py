@@ -1,0 +1,193 @@
+"""Knowledge learned from observations alone (issue 11 item 3, SPEC §3d): the factored filter's
+log normalizers, `fit.loss=observation` never reading the true state, the projected filter's
+K fitted from uniform knowledge, its outputs, and the bad-input errors."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from dbelief.core.factored import BayesFilter, FactoredFilter, bayes_update
+from dbelief.core.projected import ProjectedFilter, map_knowledge
+from dbelief.envs.grid import FetchMap, fetch_map as make_map
+from dbelief.rl.fitting import _projected_step, fit, projected_rollout, record
+from dbelief.rl.trajectories import check_recording
+from dbelief.viz import knowledge_rgb
+
+from conftest import make_cfg
+
+TINY = ["fit.num_envs=8", "fit.steps=30", "fit.window=10", "fit.max_epochs=3", "fit.progress=false",
+        "fit.heldout.num_envs=4", "fit.heldout.steps=20", "fit.heldout.references=false"]
+OBS = ["fit.loss=observation", "fit.filter=projected", "fit.knowledge_init=uniform"]
+
+
+def tiny_fit(*overrides):
+    return make_cfg(*TINY, *overrides, config="fit")
+
+
+def small_map():
+    return FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+
+
+# ---------------------------------------------------------------- the factored filter's normalizers
+def test_bayes_log_normalizer_by_hand():
+    T = torch.eye(2).expand(1, 1, 2, 2, 2)
+    f = BayesFilter(T, torch.tensor([[0.8, 0.2], [0.0, 1.0]]))
+    prior = torch.tensor([[0.5, 0.5], [1.0, 0.0], [0.0, 1.0]])
+    got = f.log_normalizer(prior, torch.tensor([0, 1, 0]))
+    # 0.5 * 0.8 + 0.5 * 0 ; 1 * 0.2 ; ruled out (floored at the dtype's smallest normal)
+    want = torch.tensor([math.log(0.4), math.log(0.2), math.log(torch.finfo(torch.float32).tiny)])
+    assert torch.allclose(got, want)
+
+
+def test_factored_log_normalizers_sum_to_the_predictive_likelihood():
+    m = small_map()
+    f = FactoredFilter.from_map(m).double()
+    g = torch.Generator().manual_seed(0)
+    sizes = f.sizes()
+    b = f.stack({a: torch.softmax(torch.randn(5, n, generator=g, dtype=torch.float64), -1) for a, n in sizes.items()})
+    action, heading = torch.tensor([2, 2, 0, 1, 2]), torch.tensor([0, 1, 2, 3, 1])
+    holding = torch.tensor([False, True, False, False, True])
+    obs = torch.tensor([[0, 1, 2], [1, 2, 0], [1, 0, 1], [0, 0, 0], [1, 1, 2]])
+    prior = f.predict(b, action, heading, holding)
+    # step is the update of this prediction, and each normalizer is that attribute's
+    assert torch.equal(f.step(b, action, obs, heading, holding), bayes_update(prior, f.likelihood(obs, prior.dtype)))
+    ll = f.log_normalizers(prior, obs)
+    for k, (a, n) in enumerate(sizes.items()):
+        assert torch.allclose(ll[:, k], f.filters[a].log_normalizer(prior[:, k, :n], obs[:, k]))
+    # the product belief's joint: P(o) = sum_c Z_x Z_y Z_l q'_x q'_y q'_l = prod of the sums
+    pri = f.unstack(prior)
+    lik = {a: f.filters[a].likelihood(obs[:, k]).double() for k, a in enumerate(sizes)}
+    joint = torch.einsum("bi,bj,bk->b", pri["x"] * lik["x"], pri["y"] * lik["y"], pri["l"] * lik["l"])
+    assert torch.allclose(ll.sum(-1), joint.log())
+    # the posterior times the normalizer gives back likelihood x prior
+    post = f.unstack(f.step(b, action, obs, heading, holding))
+    for k, a in enumerate(sizes):
+        assert torch.allclose(post[a] * ll[:, k].exp().unsqueeze(-1), pri[a] * lik[a])
+
+
+# ---------------------------------------------------------------- the projected filter's K from uniform
+def test_uniform_knowledge_init_is_all_ones_K():
+    m = make_map(make_cfg().env)
+    fixed = ProjectedFilter.from_map(m, knowledge="uniform")
+    assert torch.equal(fixed.knowledge(), torch.ones(13, 13, 4, dtype=torch.float64))
+    learn = ProjectedFilter.from_map(m, knowledge="uniform", learnable_knowledge=True, smoothing=0.0)
+    K = learn.knowledge()
+    assert torch.allclose(K, torch.full_like(K, 0.25))  # every area alike, P(wall) = 0
+    # ... so it filters as the all-ones K does (K's scale cancels in step 1)
+    data = record(tiny_fit(*OBS), 4, 12, seed=3, start="any")
+    with torch.no_grad():
+        a, lla, _ = projected_rollout(fixed, data, dtype=torch.float64)
+        b, llb, _ = projected_rollout(learn, data, dtype=torch.float64)
+    assert all(torch.allclose(a[k], b[k]) for k in a) and torch.allclose(lla, llb)
+
+
+def test_fit_starts_from_uniform_and_the_loss_decreases(tmp_path):
+    r = fit(tiny_fit(*OBS, "fit.projected.smoothing=0.0", "fit.max_epochs=4", "fit.patience=4",
+                     "fit.min_delta=0.0"), out=tmp_path)
+    # epoch 0 is the all-ones K's observation NLL on the validation streams
+    data = torch.load(tmp_path / "trajectories.pt", weights_only=True)
+    assert "state" not in data
+    from tensordict import TensorDict
+    val = TensorDict(data, batch_size=data["obs"].shape[:2])[6:]
+    with torch.no_grad():
+        _, ll, _ = projected_rollout(ProjectedFilter.from_map(make_map(make_cfg().env), knowledge="uniform"), val)
+    assert abs(r["initial_val_nll"] - float(-ll.double().mean())) < 1e-5
+    train = [h["train_nll"] for h in r["history"][1:]]
+    assert train[-1] < train[0] and r["val_nll"] < r["initial_val_nll"]
+    assert r["loss"] == "observation" and r["filter"] == "projected" and r["knowledge_init"] == "uniform"
+
+
+def test_observation_fit_writes_knowledge_and_heldout(tmp_path):
+    r = fit(tiny_fit(*OBS, "fit.heldout.references=true"), out=tmp_path)
+    saved = json.loads((tmp_path / "fit.json").read_text())
+    for key in ("heldout_state_nll", "heldout_obs_nll"):
+        assert math.isfinite(saved[key]) and saved[key] == r[key]
+    assert set(saved["heldout_references"]) == {"factored/normal", "projected/map"}
+    assert saved["recording"]["start"] == "any"
+    assert saved["recording"]["env_overrides"] == {"collision_ends_episode": False}
+    assert [h["epoch"] for h in saved["history"]] == list(range(saved["epochs"] + 1))
+    kn = torch.load(tmp_path / "knowledge.pt", weights_only=True)
+    assert kn["K"].shape == (13, 13, 4) and kn["wall"].shape == (13, 13)
+    assert torch.allclose(kn["wall"], 1 - kn["K"].sum(-1)) and torch.equal(kn["map_K"], map_knowledge(make_map(make_cfg().env)))
+    assert (tmp_path / "knowledge.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (tmp_path / "params.pt").exists()
+
+
+def test_observation_loss_never_reads_the_state(tmp_path):
+    cfg = tiny_fit(*OBS)
+    data = record(cfg, 8, 30, seed=5, start="any").to_dict()
+    torch.save(data, tmp_path / "a.pt")
+    g = torch.Generator().manual_seed(1)
+    data["state"] = torch.stack([torch.randint(n, data["state"].shape[:2], generator=g) for n in (13, 13, 4)], -1)
+    torch.save(data, tmp_path / "b.pt")
+    del data["state"]
+    torch.save(data, tmp_path / "c.pt")  # a robot's log: no state at all
+    runs = [fit(tiny_fit(*OBS, f"fit.data={tmp_path / n}.pt"), out=tmp_path / n) for n in "abc"]
+    Ks = [torch.load(tmp_path / n / "knowledge.pt", weights_only=True)["K"] for n in "abc"]
+    for r, K in zip(runs[1:], Ks[1:]):
+        assert r["history"] == runs[0]["history"] and torch.equal(K, Ks[0])
+        assert r["heldout_state_nll"] == runs[0]["heldout_state_nll"]
+    # the state loss does need it
+    with pytest.raises(ValueError, match="missing entries"):
+        fit(tiny_fit(f"fit.data={tmp_path / 'c.pt'}"), out=tmp_path / "d")
+
+
+def test_factored_observation_fit(tmp_path):
+    r = fit(tiny_fit("fit.loss=observation", "fit.knowledge_init=uniform"), out=tmp_path)
+    assert r["filter"] == "factored" and math.isfinite(r["val_nll"]) and r["val_nll"] <= r["initial_val_nll"]
+    assert (tmp_path / "params.pt").is_file() and math.isfinite(r["heldout_state_nll"])
+
+
+def test_check_recording_without_state():
+    data = record(tiny_fit(), 2, 5, seed=0).to_dict()
+    del data["state"]
+    sizes = {"x": 13, "y": 13, "l": 4}
+    assert "state" not in check_recording(data, sizes, require_state=False).keys()
+    with pytest.raises(ValueError, match=r"missing entries \['state'\]"):
+        check_recording(data, sizes)
+
+
+def test_projected_step_adapter_takes_either_name():
+    calls = []
+
+    class Renamed:
+        def step_with_likelihood(self, *args):
+            calls.append(args)
+            return "beliefs", "ll"
+
+        def step(self, *args):  # the common filter interface's step, without the likelihood
+            raise AssertionError("the adapter must prefer step_with_likelihood")
+
+    assert _projected_step(Renamed(), 1, 2, 3, 4, 5) == ("beliefs", "ll") and calls == [(1, 2, 3, 4, 5)]
+    f = ProjectedFilter.from_map(small_map())
+    b = f.reset(torch.tensor([[1, 1, 2]]))
+    out, ll = _projected_step(f, b, torch.tensor([[1, 1, 2]]), torch.tensor([2]), torch.tensor([0]),
+                              torch.tensor([False]))
+    assert set(out) == {"x", "y", "l"} and ll.shape == (1,)
+
+
+def test_knowledge_picture_of_the_map():
+    m = small_map()
+    img = knowledge_rgb(map_knowledge(m))
+    from dbelief.viz import _AREA_RGB, _WALL_RGB
+    assert img.shape == (2, 3, 3)
+    assert tuple(img[0, 1]) == _WALL_RGB and tuple(img[0, 0]) == _AREA_RGB[0] and tuple(img[1, 1]) == _AREA_RGB[2]
+    half = knowledge_rgb(0.5 * map_knowledge(m))  # P(wall) = 1/2 on every free cell
+    assert torch.allclose(torch.as_tensor(half[0, 2]), (torch.tensor(_AREA_RGB[1], dtype=torch.float64) + torch.tensor(_WALL_RGB, dtype=torch.float64)) / 2)
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (["fit.loss=likelihood"], "fit.loss"),
+    (["fit.filter=joint"], "fit.filter"),
+    (["fit.knowledge_init=walls"], "fit.knowledge_init"),
+    (["fit.knowledge_init=uniform", "fit.knowledge=counts"], "pick one"),
+    (["fit.filter=projected", "fit.learn.transitions=true"], "fit.learn.transitions"),
+    (["fit.filter=projected", "fit.learn.knowledge=false"], "nothing to fit"),
+    (["fit.heldout.num_envs=-1"], "fit.heldout.num_envs"),
+])
+def test_bad_observation_config(overrides, match, tmp_path):
+    with pytest.raises(ValueError, match=match):
+        fit(tiny_fit(*overrides), out=tmp_path)
+    assert not any(tmp_path.iterdir())
