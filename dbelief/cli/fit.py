@@ -1,11 +1,15 @@
 """Fit belief parameters by gradient descent from trajectories: ``python -m dbelief.fit``.
 
-A thin ``@hydra.main`` around :func:`dbelief.rl.fitting.fit`: it records trajectories with the
-true state from a behaviour policy (or loads ``fit.data``), maximizes the log-likelihood of the
-true ``x, y, l`` under the revised belief by truncated back-propagation through time, and
-writes ``config.yaml``, ``trajectories.pt``, ``params.pt`` (load it with ``method=learned
-method.params=PATH``), ``fit.json`` and ``knowledge.json`` into the run dir. Returns the best
-validation NLL (nats per step), for Hydra sweepers.
+A thin ``@hydra.main`` around :func:`dbelief.rl.fitting.fit`: it records trajectories from a
+behaviour policy (or loads ``fit.data``) and, by truncated back-propagation through time,
+maximizes the log-likelihood of the true ``x, y, l`` under the belief (``fit.loss=state``) or
+the predictive log-likelihood of each observation, with no true state (``fit.loss=observation``,
+SPEC §3d), for the factored or the projected filter (``fit.filter``). Writes ``config.yaml``,
+``trajectories.pt``, ``fit.json``, ``knowledge.json`` and ``params.pt`` (factored: load it with
+``method=learned method.params=PATH``) or ``knowledge.pt`` + ``knowledge.png`` (projected) into
+the run dir. Returns the best validation loss (nats per step), for Hydra sweepers.
+
+    python -m dbelief.fit fit.loss=observation fit.knowledge_init=uniform fit.filter=projected
 """
 
 from __future__ import annotations
