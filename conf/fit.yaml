@@ -27,16 +27,17 @@ fit:
   projected:             # fit.filter=projected
     sweeps: 1            # IPF sweeps of step 1 (SPEC §3b; 1 is the filter's documented default)
     smoothing: 1.0e-3    # learnable K starts as (1 - s) K0 + s uniform over areas and "wall"
-  observation:           # fit.loss=observation: how the *training* streams are recorded. From any free
-                         # cell (start: any), not just the hall, with crashes not ending the episode:
-                         # shortest-path + 20 % random actions from the hall only visits the hall, the
-                         # corridor and the path rows, and a crash there ends the stream's episode, so
-                         # a wall is seen once; with collision_ends_episode=false the robot stays put
-                         # after a bump and the observations that follow show it did not move, which
-                         # is what tells K a wall is there. The behaviour is fit.behaviour.
-    start: any
+  observation:           # fit.loss=observation: how the *training* streams are recorded (the behaviour
+                         # is fit.behaviour). Measured on belief_eval's held-out streams (true-state
+                         # NLL, docs/observation_fit): from the hall with crashes ending the episode
+                         # 0.451 (145 of 149 free cells visited), from any cell with crashes ending it
+                         # 0.506, from any cell with crashes not ending it 0.524 (149 of 149 visited,
+                         # but after a bump the robot sits still behind observations too noisy to tell
+                         # that it did not move, so the walls are learned least). So the default is
+                         # the hall, as for fit.loss=state; the keys stay for other domains.
+    start: hall
     env:
-      collision_ends_episode: false
+      collision_ends_episode: true
   heldout:               # held-out streams scored with the true state (evaluation only, never fitted):
     num_envs: 500        # by default belief_eval's (same seed, size, start and env), so the figures
     steps: 200           # read against docs/belief_eval; num_envs: 0 skips the held-out score

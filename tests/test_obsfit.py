@@ -76,7 +76,7 @@ def test_uniform_knowledge_init_is_all_ones_K():
     K = learn.knowledge()
     assert torch.allclose(K, torch.full_like(K, 0.25))  # every area alike, P(wall) = 0
     # ... so it filters as the all-ones K does (K's scale cancels in step 1)
-    data = record(tiny_fit(*OBS), 4, 12, seed=3, start="any")
+    data = record(tiny_fit(*OBS, "env.collision_ends_episode=false"), 4, 12, seed=3, start="any")
     with torch.no_grad():
         a, lla, _ = projected_rollout(fixed, data, dtype=torch.float64)
         b, llb, _ = projected_rollout(learn, data, dtype=torch.float64)
@@ -100,7 +100,8 @@ def test_fit_starts_from_uniform_and_the_loss_decreases(tmp_path):
 
 
 def test_observation_fit_writes_knowledge_and_heldout(tmp_path):
-    r = fit(tiny_fit(*OBS, "fit.heldout.references=true"), out=tmp_path)
+    r = fit(tiny_fit(*OBS, "fit.heldout.references=true", "fit.observation.start=any",
+                     "fit.observation.env.collision_ends_episode=false"), out=tmp_path)
     saved = json.loads((tmp_path / "fit.json").read_text())
     for key in ("heldout_state_nll", "heldout_obs_nll"):
         assert math.isfinite(saved[key]) and saved[key] == r[key]
