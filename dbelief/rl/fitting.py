@@ -12,7 +12,7 @@ through time over windows of ``fit.window`` steps, with one of two losses (SPEC 
   ``log Σ_c Z(o_t | c) q'_t(c)`` (the normalizer of the update), from actions and observations
   alone: the recording's ``state`` is dropped before fitting, so neither the loss nor the early
   stopping can read it. Its training streams are recorded as ``fit.observation`` says (by
-  default from any cell, crashes not ending an episode, so that the data visit the whole map).
+  default as for the state loss: from the hall, a crash ending the episode).
 
 ``fit.filter`` picks the filter: ``factored`` (SPEC §3, with the method's revision; the
 parameters are the revision's β, r, threshold, temperature, the knowledge matrices' logits and
