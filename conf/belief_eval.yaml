@@ -1,12 +1,13 @@
-# Belief quality of every method on the same held-out trajectories: `python -m dbelief.belief_eval`.
-# Includes fit.yaml: with belief_eval.params=null the `learned` method is fitted first (fit.*),
+# Belief quality of every filter x method on the same held-out trajectories: `python -m dbelief.belief_eval`.
+# Includes fit.yaml: with belief_eval.params=null the `learned` method is fitted first for each filter (fit.*),
 # on recordings seeded by `seed`; the held-out recording is seeded by seed + seed_offset.
 defaults:
   - fit
   - _self_
 
 belief_eval:
-  methods: [normal, bias_init, bias_combine, jeffrey, proposed, learned, exact]
+  filters: [factored, projected, exact]  # SPEC §3, §3b, §3c; exact is run with method normal only
+  methods: [normal, bias_init, bias_combine, jeffrey, proposed, learned]
   num_envs: 500          # held-out streams (same behaviour policy as fit.behaviour)
   steps: 200             # steps per stream: 100,000 scored steps in all
   seed_offset: 1000003   # held-out seed = seed + seed_offset, disjoint from the fit's

@@ -2,6 +2,7 @@
 defaults:
   - env: fetch
   - method: proposed
+  - filter: factored
   - learner: tabular
   - _self_
 
@@ -13,7 +14,10 @@ output_dir: null
 
 bench:
   quick: false
-  methods: [normal, proposed]
+  methods: [normal, proposed]   # the factored filter's rows (make_env, bare) at `sizes`
+  projected_methods: [normal, proposed]  # filter=projected rows (SPEC §3b) at `projected_sizes`
+  projected_sizes: [64, 1024, 4096]
+  quick_projected_sizes: [64]
   sizes: [1, 64, 1024, 4096, 16384]
   cuda_sizes: [65536, 262144, 1048576]
   train_sizes: [64, 1024, 4096]

@@ -1,7 +1,8 @@
-# dbelief: one training run. `python -m dbelief.train method=proposed learner=tabular`
+# dbelief: one training run. `python -m dbelief.train filter=factored method=proposed learner=tabular`
 defaults:
   - env: fetch
   - method: proposed
+  - filter: factored
   - learner: tabular
   - _self_
 
@@ -35,9 +36,9 @@ eval:
 
 hydra:
   run:
-    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${method.name}_${learner.name}_seed${seed}
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${filter.name}_${method.name}_${learner.name}_seed${seed}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${method.name}_${learner.name}_seed${seed}
+    subdir: ${hydra.job.num}_${filter.name}_${method.name}_${learner.name}_seed${seed}
   job:
     chdir: false

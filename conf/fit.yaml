@@ -4,6 +4,7 @@
 defaults:
   - config
   - override method: learned
+  - override filter: factored
   - _self_
 
 fit:

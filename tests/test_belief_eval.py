@@ -14,9 +14,10 @@ TINY = ["fit.num_envs=8", "fit.steps=20", "fit.window=10", "fit.max_epochs=2", "
         "belief_eval.num_envs=10", "belief_eval.steps=30"]
 
 
-def test_every_method_on_the_same_recording(tmp_path):
+def test_every_filter_and_method_on_the_same_recording(tmp_path):
     summary = belief_eval(make_cfg(*TINY, config="belief_eval"), out=tmp_path)
-    methods = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed", "learned", "exact"]
+    revisions = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed", "learned"]
+    methods = [f"{f}/{m}" for f in ("factored", "projected") for m in revisions] + ["exact/normal"]
     assert list(summary) == methods
     saved = json.loads((tmp_path / "belief_eval.json").read_text())
     assert saved == summary
@@ -26,10 +27,12 @@ def test_every_method_on_the_same_recording(tmp_path):
     table = (tmp_path / "belief_eval.md").read_text()
     assert all(f"| {m} |" in table for m in methods)
     assert (tmp_path / "reliability.png").stat().st_size > 1000
-    assert (tmp_path / "fit" / "params.pt").is_file()  # learned was fitted first
+    for f in ("factored", "projected"):   # learned was fitted first, for each filter
+        assert (tmp_path / "fit" / f / "params.pt").is_file()
     details = json.loads((tmp_path / "belief_eval_details.json").read_text())
-    assert sum(b["count"] for b in details["results"]["exact"]["reliability"]) == 3 * 10 * 30
-    assert saved["exact"]["nll"] < saved["normal"]["nll"]
+    assert sum(b["count"] for b in details["results"]["exact/normal"]["reliability"]) == 3 * 10 * 30
+    for f in ("exact", "projected"):   # (on 300 steps the two are within noise of each other)
+        assert saved[f"{f}/normal"]["nll"] < saved["factored/normal"]["nll"] - 0.3
 
 
 def test_bad_params_fail_before_writing(tmp_path):
@@ -40,3 +43,5 @@ def test_bad_params_fail_before_writing(tmp_path):
     assert not out.exists()
     with pytest.raises(ValueError, match="unknown method 'nope'"):
         belief_eval(make_cfg(*TINY, "belief_eval.methods=[normal,nope]", config="belief_eval"), out=out)
+    with pytest.raises(ValueError, match="unknown filter 'joint'"):
+        belief_eval(make_cfg(*TINY, "belief_eval.filters=[factored,joint]", config="belief_eval"), out=out)

@@ -11,7 +11,7 @@ from conftest import CONF
 
 def quick_cfg(tmp_path):
     return compose("bench", overrides=[
-        "bench.quick=true", "bench.quick_sizes=[1,8]", "bench.quick_train_sizes=[8]",
+        "bench.quick=true", "bench.quick_sizes=[1,8]", "bench.quick_train_sizes=[8]", "bench.quick_projected_sizes=[8]",
         "bench.quick_dqn_sizes=[8]", "bench.dqn_overrides=['learner.learning_starts=16','learner.batch_size=8']",
         "bench.warmup=1", "bench.repeats=2", "bench.min_time_s=0.01", f"output_dir={tmp_path}",
     ])
@@ -33,11 +33,13 @@ def test_quick_bench_records(tmp_path):
         for B in (1, 8):
             assert ("make_env", m, B) in whats and ("bare", m, B) in whats
     assert ("tabular_train", "proposed", 8) in whats
+    projected = {(r["what"], r["method"], r["B"]) for r in recs if r["filter"] == "projected"}
+    assert projected == {(w, m, 8) for w in ("make_env", "bare") for m in ("normal", "proposed")}
     dqn = [r for r in recs if r["what"] == "dqn_train"]
     assert dqn and dqn[0]["updates_per_s"] > 0
     for r in recs:
         assert r["steps_per_s"] > 0 and r["peak_rss_mb"] > 0
-        assert set(r) >= {"what", "method", "B", "steps_per_s", "peak_rss_mb"}
+        assert set(r) >= {"what", "filter", "method", "B", "steps_per_s", "peak_rss_mb"}
     table = bench.markdown(recs)
     assert table.count("\n") == len(recs) + 1
     json.dumps(recs)

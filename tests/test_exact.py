@@ -1,6 +1,8 @@
 """The exact joint filter (method=exact): agreement with the factored filter where the state
 factorizes, RL through the same transform keys, and its oracle role on recorded data."""
 
+import json
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -67,18 +69,24 @@ def test_move_success_and_collisions(fetch_map):
 
 
 def test_exact_method_in_rl(tmp_path):
-    env = make_env(make_cfg("method=exact"), batch_size=8)
+    env = make_env(make_cfg("filter=exact", "method=normal"), batch_size=8)
     check_env_specs(env)
     td = env.rollout(10, break_when_any_done=False)
     assert td["next", CELL_KEY].shape == (8, 10, 149)
     assert torch.allclose(td["next", "belief_x"].sum(-1), torch.ones(8, 10), atol=1e-5)
-    train(tiny("method=exact", tmp_path=tmp_path))
-    assert (tmp_path / "eval.json").is_file()
+    train(tiny("filter=exact", "method=normal", tmp_path=tmp_path))
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert record["filter"] == "exact" and record["method"] == "normal"
     # init=start: the env's start distribution (hall cells) as the prior
-    td = make_env(make_cfg("method=exact", "method.init=start"), batch_size=4).reset()
+    td = make_env(make_cfg("filter=exact", "method=normal", "method.init=start"), batch_size=4).reset()
     assert torch.equal(td["belief_l"], torch.tensor([[0.0, 0.0, 0.0, 1.0]]).expand(4, 4))
-    with pytest.raises(ValueError, match="method.transform: init must be"):
-        make_env(make_cfg("method=exact", "method.init=bias"), batch_size=1)
+    with pytest.raises(ValueError, match="filter=exact: init must be"):
+        make_env(make_cfg("filter=exact", "method=normal", "method.init=bias"), batch_size=1)
+    # a revision of the joint's marginals cannot be put back into it; method=exact is gone
+    with pytest.raises(ValueError, match="filter=exact takes only method=normal"):
+        make_env(make_cfg("filter=exact", "method=proposed"), batch_size=1)
+    with pytest.raises(ValueError, match="use filter=exact method=normal"):
+        make_env(make_cfg("method=exact"), batch_size=1)
 
 
 def test_exact_is_an_oracle_on_recorded_data():
@@ -87,7 +95,7 @@ def test_exact_is_an_oracle_on_recorded_data():
     m = fetch_map(cfg.env)
     nll = {}
     for method in ("normal", "exact"):
-        t = make_env(make_cfg(f"method={method}"), 1).transform
+        t = make_env(make_cfg("method=normal", f"filter={'exact' if method == 'exact' else 'factored'}"), 1).transform
         with torch.no_grad():
             marg, _ = belief_rollout(t, data)
         nll[method] = belief_metrics(marg, data["state"])["nll"]

@@ -129,7 +129,9 @@ def _snapshot(path):
     (["fit.num_envs=1"], "too few trajectories"),
     (["fit.val_fraction=0.01"], "too few trajectories"),
     (["method=normal", "fit.learn.knowledge=false"], "nothing to fit"),
-    (["method=exact"], "no parameters to fit"),
+    (["method=exact"], "use filter=exact method=normal"),
+    (["filter=exact", "method=normal"], "nothing to fit"),
+    (["filter=projected", "fit.learn.transitions=true"], "filter=projected has no factored transition"),
     (["fit.lr=-1"], "fit.lr"),
 ])
 def test_bad_config_writes_nothing(overrides, match, tmp_path):

@@ -79,7 +79,7 @@ def test_move_success_and_a_hand_computed_update():
     assert q[0, 1, 0, 2] == 0.75 and q[0, 1, 1, 2] == 0.25 and q.sum() == 1.0
     # o = (1, 0, 2); Eq. 8 with p = 0.3: Z_x(1 | 1) = 0.3 (window {0, 1}); Z_y(0 | 0) = 0.3,
     # Z_y(0 | 1) = 0.7 / 2 (window {0, 1, 2}); Z_l(2 | 2) = 0.3.
-    post, log_lik = f.step(b, t([1, 0, 2]), t([MOVE]), t([WEST]), t([False]))
+    post, log_lik = f.step_with_likelihood(b, t([1, 0, 2]), t([MOVE]), t([WEST]), t([False]))
     w0, w1 = 0.75 * 0.3 * 0.3 * 0.3, 0.25 * 0.3 * 0.35 * 0.3
     assert torch.allclose(post["y"], torch.tensor([[w0, w1, 0.0]], dtype=D) / (w0 + w1))
     assert torch.equal(post["x"], torch.tensor([[0.0, 1.0]], dtype=D))
@@ -156,7 +156,7 @@ def test_step_equals_its_joint(fetch_map, sweeps):
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in m.sizes], -1)
     a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
     with torch.no_grad():
-        post, log_lik = f.step(b, obs, a, d, h.bool())
+        post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
         q = f.joint_prediction(b, a, d, h.bool())
     zx, zy, zl = f.likelihoods(obs)
     joint = q * zx[:, :, None, None] * zy[:, None, :, None] * zl[:, None, None, :]
@@ -174,14 +174,14 @@ def test_invariants_and_fallbacks(fetch_map):
         b = random_beliefs(g, fetch_map.sizes, (B,), dtype)
         obs = torch.stack([torch.randint(M, (B,), generator=g) for M in fetch_map.sizes], -1)
         a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
-        post, log_lik = f.step(b, obs, a, d, h.bool())
+        post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
         for v in post.values():
             assert v.dtype == dtype and (v >= 0).all()
             assert torch.allclose(v.sum(-1), torch.ones(B, dtype=dtype), atol=1e-5)
         assert torch.isfinite(log_lik).all() and (log_lik <= 0).all()
     # An observation the prediction rules out (a hall cell, then o_x = 0): the normalized Z.
     b = point(10, 6, 3, sizes=fetch_map.sizes, batch=(1,))
-    post, log_lik = f.step(b, t([[0, 6, 3]]), t([TURN_LEFT]), t([0]), t([False]))
+    post, log_lik = f.step_with_likelihood(b, t([[0, 6, 3]]), t([TURN_LEFT]), t([0]), t([False]))
     Zx = fetch_map.observation_matrix("x")[:, 0]
     assert torch.allclose(post["x"][0], Zx / Zx.sum())
     assert log_lik.item() == math.log(torch.finfo(D).tiny)
@@ -239,7 +239,7 @@ def test_user_knowledge_support_and_learnable_knowledge(fetch_map):
     assert (Kl > 0).all() and (Kl.sum(-1) < 1).all()
     assert torch.allclose(Kl, map_knowledge(fetch_map), atol=1e-3)
     b = f.reset(t([[7, 3, 3]]), dtype=D)
-    b, log_lik = f.step(b, t([[8, 3, 3]]), t([MOVE]), t([SOUTH]), t([False]))
+    b, log_lik = f.step_with_likelihood(b, t([[8, 3, 3]]), t([MOVE]), t([SOUTH]), t([False]))
     log_lik.sum().backward()
     assert torch.isfinite(f.K_logits.grad).all() and f.K_logits.grad.abs().sum() > 0
     uniform = ProjectedFilter.from_map(fetch_map, knowledge="uniform").knowledge()
@@ -313,16 +313,19 @@ def test_batched_over_two_leading_dims(fetch_map):
     b = random_beliefs(g, fetch_map.sizes, (2, 5))
     obs = torch.stack([torch.randint(M, (2, 5), generator=g) for M in fetch_map.sizes], -1)
     a, d, h = (torch.randint(n, (2, 5), generator=g) for n in (4, 4, 2))
-    post, log_lik = f.step(b, obs, a, d, h.bool())
+    post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
     assert post["y"].shape == (2, 5, 13) and log_lik.shape == (2, 5)
     whole = ProjectedFilter.from_map(fetch_map, chunk=None)
-    flat, flat_ll = whole.step({k: v.reshape(10, -1) for k, v in b.items()}, obs.reshape(10, 3),
+    flat, flat_ll = whole.step_with_likelihood({k: v.reshape(10, -1) for k, v in b.items()}, obs.reshape(10, 3),
                                a.reshape(10), d.reshape(10), h.bool().reshape(10))
     for k in "xyl":
         assert torch.allclose(post[k].reshape(10, -1), flat[k])
     assert torch.allclose(log_lik.reshape(10), flat_ll)
-    stacked = f.step_stacked(f.stack(b), obs, a, d, h.bool())
+    stacked = f.step(f.stack(b), a, obs, d, h.bool())   # the filter interface, stacked state
     assert stacked.shape == (2, 5, 3, 13) and torch.equal(f.unstack(stacked)["l"], post["l"])
+    assert (stacked[..., 0, 13:] == 0).all() and (stacked[..., 2, 4:] == 0).all()   # padding
+    init = f.init(obs, f.uniform_prior(D))
+    assert torch.equal(f.unstack(init)["y"], f.reset(obs, dtype=D)["y"])
 
 
 def test_compiled_equals_eager(fetch_map):
@@ -332,8 +335,8 @@ def test_compiled_equals_eager(fetch_map):
     b = random_beliefs(g, fetch_map.sizes, (B,), torch.float32)
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in fetch_map.sizes], -1)
     a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
-    eager = f.step(b, obs, a, d, h.bool())
-    compiled = torch.compile(f.step, dynamic=False)(b, obs, a, d, h.bool())
+    eager = f.step_with_likelihood(b, obs, a, d, h.bool())
+    compiled = torch.compile(f.step_with_likelihood, dynamic=False)(b, obs, a, d, h.bool())
     for k in "xyl":
         assert torch.allclose(compiled[0][k], eager[0][k], atol=1e-6)
     assert torch.allclose(compiled[1], eager[1], atol=1e-5)
@@ -389,3 +392,52 @@ def test_docstring_examples():
     import dbelief.core.projected as module
 
     assert doctest.testmod(module).failed == 0
+
+
+# ---------------------------------------------------------------- the filter config group
+def test_tables_are_rebuilt_on_load_state_dict(fetch_map):
+    """The step's tables are buffers derived from K (no cache keyed on storage): loading another
+    K rebuilds them, and a learnable K has none (computed with grad in every call)."""
+    f = ProjectedFilter.from_map(fetch_map)
+    other = ProjectedFilter.from_map(fetch_map, knowledge="uniform")
+    assert not torch.equal(f.tables(D)["move"], other.tables(D)["move"])
+    f.load_state_dict(other.state_dict())
+    for k, v in other.tables(D).items():
+        assert torch.equal(f.tables(D)[k], v), k
+    assert "table_move" not in f.state_dict()   # derived, never saved
+    learn = ProjectedFilter.from_map(fetch_map, learnable_knowledge=True)
+    assert learn.tables(D)["move"].requires_grad and not hasattr(learn, "table_move")
+
+
+@pytest.mark.parametrize("source", ["map", "support", "uniform"])
+def test_make_env_with_the_projected_filter(source):
+    from conftest import make_cfg
+    from dbelief import make_env
+
+    cfg = make_cfg("filter=projected", f"filter.knowledge={source}", "method=proposed", "dtype=float64")
+    env = make_env(cfg, batch_size=6)
+    f = env.transform.filter
+    assert isinstance(f, ProjectedFilter) and f.sweeps == 1
+    want = torch.ones(13, 13, 4, dtype=D) if source == "uniform" else map_knowledge(env.base_env.map)
+    assert torch.equal(f.knowledge(), want)   # support of the pairwise knowledge = the map's K
+    td = env.rollout(8, break_when_any_done=False)
+    for a, M in zip("xyl", (13, 13, 4)):
+        b = td["next", f"belief_{a}"]
+        assert b.shape == (6, 8, M) and torch.allclose(b.sum(-1), torch.ones(6, 8, dtype=D))
+    assert set(td["next"].keys()) >= {"belief_x", "belief_y", "belief_l"}
+    assert "belief_cell" not in td["next"].keys()
+    with pytest.raises(ValueError, match="filter.knowledge must be map, support or uniform"):
+        make_env(make_cfg("filter=projected", "filter.knowledge=walls"), batch_size=1)
+    with pytest.raises(ValueError, match="filter.sweeps"):
+        make_env(make_cfg("filter=projected", "filter.sweeps=-1"), batch_size=1)
+
+
+def test_train_records_the_filter(tmp_path):
+    import json
+
+    from conftest import tiny
+    from dbelief.rl.training import train
+
+    train(tiny("learner=qmdp", "method=normal", "filter=projected", tmp_path=tmp_path))
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert record["filter"] == "projected" and record["method"] == "normal"

@@ -148,7 +148,10 @@ def _envs(method: str, B: int):
     a Move ends the episode (resets in the rollout)."""
     cfg = ("env.start=[6,0,3]", "env.max_steps=6")
     if method != "user":
-        return [make_env(make_cfg(f"method={method}", f"compile={c}", *cfg), B) for c in (False, True)]
+        # "<filter>/<method>" or a method on the default (factored) filter
+        over = [f"filter={method.split('/')[0]}", f"method={method.split('/')[1]}"] if "/" in method \
+            else [f"method={method}"]
+        return [make_env(make_cfg(*over, f"compile={c}", *cfg), B) for c in (False, True)]
     envs = []
     for c in (False, True):
         env = make_env(make_cfg("method=proposed", *cfg), B)
@@ -177,10 +180,10 @@ def _compare(eager, compiled, B: int, steps: int):
     assert resets > 0
 
 
-@pytest.mark.parametrize("method", METHODS + ["exact", "user"])
+@pytest.mark.parametrize("method", METHODS + ["exact/normal", "projected/normal", "projected/proposed", "user"])
 def test_compiled_step_equals_eager(method, monkeypatch):
     """compile=true compiles the eager step itself, whole (``fullgraph``: no graph break), for
-    every method, the exact filter and a user's own revision, and gives the eager beliefs over a
+    every method, the exact filter, the projected filter (SPEC §3b) and a user's own revision, and gives the eager beliefs over a
     rollout with resets. Traced with the ``aot_eager`` backend (seconds, the same graph);
     :func:`test_compiled_step_with_inductor` runs the real backend once."""
     compile = torch.compile

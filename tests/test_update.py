@@ -79,11 +79,12 @@ def test_scan_is_the_step_recursion_with_resets():
     assert torch.equal(cont, states[:, 4:])
 
 
-@pytest.mark.parametrize("method", ["proposed", "exact"])
+@pytest.mark.parametrize("method", ["method=proposed", "filter=exact", "filter=projected"])
 def test_transform_forward_over_time_is_the_online_recursion(method):
     """A rollout's beliefs, recomputed offline by the transform's forward over the time dim
     (episode starts marked by is_init), are the ones the env wrote online."""
-    env = make_env(make_cfg(f"method={method}", "env.start=[6,0,3]", "env.max_steps=5"), 4)
+    over = [method] if method.startswith("method") else [method, "method=normal"]
+    env = make_env(make_cfg(*over, "env.start=[6,0,3]", "env.max_steps=5"), 4)
     td = env.rollout(12, break_when_any_done=False)
     done = td["next", "done"].squeeze(-1)
     assert done.any()

@@ -11,5 +11,6 @@ hydra:
     dir: outputs/multirun/dqn_table/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
+      filter: factored       # the filter axis: e.g. filter=factored,projected on the command line
       method: normal,bias_init,bias_combine,jeffrey,proposed
       seed: 0,1,2

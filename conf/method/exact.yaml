@@ -1,6 +1,5 @@
-# The exact joint filter over the robot's cell (x, y; l is the cell's area): an oracle that
-# shows what the factored filter of Eq. 1 costs. Same keys as every method (belief_x/_y/_l).
+# The exact joint filter is a filter now, not a method: `filter=exact method=normal` (SPEC §3c).
+# Kept so that `method=exact` fails with that message instead of "config not found".
 name: exact
-init: uniform            # uniform over free cells (the knowledge the other methods get) | start
-transform:
-  _target_: dbelief.rl.exact_transform.ExactBeliefTransform.from_map
+init: uniform
+removed: "the exact joint filter is the filter group's now: use filter=exact method=normal"

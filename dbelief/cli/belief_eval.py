@@ -1,16 +1,18 @@
-"""Belief quality of every method on the same held-out trajectories:
+"""Belief quality of every filter × method on the same held-out trajectories:
 ``python -m dbelief.belief_eval``.
 
 One recording of the behaviour policy of ``fit.behaviour`` (seeded by ``seed +
-belief_eval.seed_offset``, disjoint from the fit's) is filtered offline by every method in
-``belief_eval.methods`` (SPEC §6, the fitted ``learned`` one and the ``exact`` joint filter), so
-all see the same seeds, actions and observations. For each: the mean NLL of the true ``x, y, l``
-(nats per step, summed over the three attributes), the Brier score, top-1 accuracy and the
-expected calibration error (:func:`~dbelief.rl.trajectories.belief_metrics`). Writes into the run
-dir: ``belief_eval.json`` (``{method: {nll, brier, accuracy, ece}}``), ``belief_eval.md`` (the
-table), ``belief_eval_details.json`` (per attribute, reliability bins), ``reliability.png``,
-``knowledge.json`` (co-occurrence knowledge of the held-out states vs the map's) and, unless
-``belief_eval.params`` is given, the ``fit/`` run of the learned method.
+belief_eval.seed_offset``, disjoint from the fit's) is filtered offline by every filter in
+``belief_eval.filters`` (SPEC §3 factored, §3b projected, §3c exact) with every method in
+``belief_eval.methods`` (SPEC §6, the fitted ``learned`` one included; the exact filter takes
+only ``normal``), so all see the same seeds, actions and observations. For each: the mean NLL of
+the true ``x, y, l`` (nats per step, summed over the three attributes), the Brier score, top-1
+accuracy and the expected calibration error (:func:`~dbelief.rl.trajectories.belief_metrics`).
+Writes into the run dir: ``belief_eval.json`` (``{"<filter>/<method>": {nll, brier, accuracy,
+ece}}``), ``belief_eval.md`` (the table), ``belief_eval_details.json`` (per attribute,
+reliability bins), ``reliability.png``, ``knowledge.json`` (co-occurrence knowledge of the
+held-out states vs the map's) and, unless ``belief_eval.params`` is given, the ``fit/<filter>``
+run of the learned method, fitted for each filter on which it is evaluated.
 """
 
 from __future__ import annotations
@@ -33,25 +35,34 @@ from dbelief.runtime.rundir import run_dir
 
 log = logging.getLogger("dbelief.cli.belief_eval")
 
-__all__ = ["belief_eval", "method_config", "markdown_table"]
+__all__ = ["belief_eval", "method_config", "filter_config", "markdown_table"]
 
 CONF = CONF_DIR
 METRICS = ("nll", "brier", "accuracy", "ece")
 
 
+def _group_config(group: str, key: str, name: str) -> DictConfig:
+    path = CONF / group / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+        raise ValueError(f"belief_eval.{key}: unknown {group} {name!r} (known: {known})")
+    return OmegaConf.load(path)
+
+
 def method_config(name: str) -> DictConfig:
     """The config of ``conf/method/<name>.yaml``."""
-    path = CONF / "method" / f"{name}.yaml"
-    if not path.is_file():
-        known = sorted(p.stem for p in (CONF / "method").glob("*.yaml"))
-        raise ValueError(f"belief_eval.methods: unknown method {name!r} (known: {known})")
-    return OmegaConf.load(path)
+    return _group_config("method", "methods", name)
+
+
+def filter_config(name: str) -> DictConfig:
+    """The config of ``conf/filter/<name>.yaml``."""
+    return _group_config("filter", "filters", name)
 
 
 def markdown_table(results: dict, header: str = "") -> str:
     lines = [header, ""] if header else []
     lines += [
-        "| method | NLL (nats/step) | NLL x | NLL y | NLL l | Brier | top-1 accuracy | ECE |",
+        "| filter/method | NLL (nats/step) | NLL x | NLL y | NLL l | Brier | top-1 accuracy | ECE |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, r in results.items():
@@ -92,32 +103,45 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     be = cfg.belief_eval
-    names = list(be.methods)
-    if not names:
-        raise ValueError("belief_eval.methods is empty")
+    methods, filters = list(be.methods), list(be.filters)
+    if not methods or not filters:
+        raise ValueError("belief_eval.methods and belief_eval.filters must not be empty")
     for key in ("num_envs", "steps", "bins"):
         if not (isinstance(be[key], int) and be[key] >= 1):
             raise ValueError(f"belief_eval.{key} must be an integer >= 1, got {be[key]!r}")
     fetch_map = grid.fetch_map(cfg.env)
     configs = {}
-    for name in names:
-        mcfg = cfg.copy()
-        OmegaConf.set_struct(mcfg, False)
-        mcfg.method = method_config(name)
-        if name == "learned":
-            mcfg.method.params = be.params
-        configs[name] = mcfg
-    params_needed = "learned" in names and not be.get("params")
+    for fname in filters:
+        fnode = filter_config(fname)
+        for name in methods:
+            if fnode.name == "exact" and name != "normal":
+                continue   # the exact filter takes no revision (SPEC §3c)
+            mcfg = cfg.copy()
+            OmegaConf.set_struct(mcfg, False)
+            mcfg.filter = fnode
+            mcfg.method = method_config(name)
+            if name == "learned":
+                mcfg.method.params = be.params
+            configs[f"{fname}/{name}"] = mcfg
+    learned = [k for k in configs if k.endswith("/learned")]
+    params_needed = bool(learned) and not be.get("params")
     if not params_needed:
         # Built now so that a bad params file fails before the recording and any output.
         transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
     out = Path(out) if out is not None else run_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    fit_results = {}
     if params_needed:
-        log.info("fitting the learned method first (belief_eval.params is null)")
-        fit_result = fit(cfg, out=out / "fit")
-        configs["learned"].method.params = str(out / "fit" / "params.pt")
+        # The learned parameters are fitted for the filter they run on (SPEC §3d).
+        for key in learned:
+            fname = key.split("/")[0]
+            log.info("fitting the learned method on filter=%s first (belief_eval.params is null)", fname)
+            fcfg = cfg.copy()
+            OmegaConf.set_struct(fcfg, False)
+            fcfg.filter = configs[key].filter
+            fit_results[fname] = fit(fcfg, out=out / "fit" / fname)
+            configs[key].method.params = str(out / "fit" / fname / "params.pt")
         transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
     seed = int(cfg.seed) + int(be.seed_offset)
     data = record(cfg, int(be.num_envs), int(be.steps), seed, cfg.fit.start)
@@ -129,7 +153,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
             marg, _ = belief_rollout(transform, data)
         results[name] = belief_metrics(marg, data["state"], floor=floor, bins=int(be.bins))
         timings[name] = round(time.perf_counter() - t0, 3)
-        log.info("%-13s NLL %.4f  Brier %.4f  accuracy %.4f  ECE %.4f", name, results[name]["nll"],
+        log.info("%-22s NLL %.4f  Brier %.4f  accuracy %.4f  ECE %.4f", name, results[name]["nll"],
                  results[name]["brier"], results[name]["accuracy"], results[name]["ece"])
     wall = time.perf_counter() - t_start
     summary = {n: {k: r[k] for k in METRICS} for n, r in results.items()}
@@ -144,8 +168,8 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     write_json(out / "belief_eval.json", summary)
     write_json(out / "belief_eval_details.json", {
         "results": results, "seconds_per_method": timings, "wall_time_s": round(wall, 3),
-        "learned_params": configs["learned"].method.params if "learned" in configs else None,
-        "fit": None if not params_needed else {k: v for k, v in fit_result.items() if k != "history"},
+        "learned_params": {k: configs[k].method.params for k in learned},
+        "fit": {f: {k: v for k, v in r.items() if k != "history"} for f, r in fit_results.items()},
     })
     atomic_write(out / "belief_eval.md", lambda fh: fh.write(markdown_table(results, header).encode()))
     reliability_plot(out / "reliability.png", results)

@@ -94,15 +94,15 @@ def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> Dict
                                         f"compile={bool(compile)}", *extra])
 
 
-def bench_make_env(cfg, method, B, device):
-    env = make_env(_method_cfg(method, device, cfg.get("compile", False)), B)
+def bench_make_env(cfg, method, B, device, filter="factored"):
+    env = make_env(_method_cfg(method, device, cfg.get("compile", False), f"filter={filter}"), B)
     rollout = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0)))
     return timed(rollout.step, B, cfg, device)
 
 
-def bench_bare(cfg, method, B, device):
+def bench_bare(cfg, method, B, device, filter="factored"):
     """Filter step + revision on stacked tensors: the operator pipeline with no framework."""
-    env = make_env(_method_cfg(method, device), 1)
+    env = make_env(_method_cfg(method, device, False, f"filter={filter}"), 1)
     update = env.transform.update
     dev = env.device
     gen = torch.Generator(device=dev).manual_seed(0)
@@ -206,11 +206,12 @@ def run(cfg: DictConfig) -> dict:
     methods = list(cfg.bench.methods)
     records = []
 
-    def add(what, method, B, rate, **extra):
-        rec = {"what": what, "method": method, "B": B, "steps_per_s": round(rate, 1),
+    def add(what, method, B, rate, filter="factored", **extra):
+        rec = {"what": what, "filter": filter, "method": method, "B": B, "steps_per_s": round(rate, 1),
                "peak_rss_mb": round(_rss_mb("VmHWM"), 1), "device": str(device), **extra}
         records.append(rec)
-        log.info("%-14s %-9s B=%-8d %12.0f steps/s  peak RSS %.0f MB", what, method, B, rate, rec["peak_rss_mb"])
+        log.info("%-14s %-9s %-12s B=%-8d %12.0f steps/s  peak RSS %.0f MB", what, filter, method, B, rate,
+                 rec["peak_rss_mb"])
 
     worst = check_numpy_matches(cfg, steps=100 if quick else 300)
     log.info("numpy loop vs torch beliefs on the same observations: max |diff| = %.2e", worst)
@@ -225,6 +226,12 @@ def run(cfg: DictConfig) -> dict:
             add("make_env", method, B, bench_make_env(cfg, method, B, device))
             _reset_peak()
             add("bare", method, B, bench_bare(cfg, method, B, device))
+    # The projected filter (SPEC §3b) beside the factored rows, at the sizes that training uses.
+    for method in list(cfg.bench.projected_methods):
+        for B in list(cfg.bench.quick_projected_sizes if quick else cfg.bench.projected_sizes):
+            for what, fn in (("make_env", bench_make_env), ("bare", bench_bare)):
+                _reset_peak()
+                add(what, method, B, fn(cfg, method, B, device, filter="projected"), filter="projected")
     for B in list(cfg.bench.quick_train_sizes if quick else cfg.bench.train_sizes):
         _reset_peak()
         rate, learner = bench_tabular(cfg, B, device)
@@ -240,14 +247,14 @@ def run(cfg: DictConfig) -> dict:
 def markdown(records: list[dict]) -> str:
     base = {r["method"]: r["steps_per_s"] for r in records if r["what"] == "numpy_loop"}
     numpy_rate = next(iter(base.values()), None)
-    bare = {(r["method"], r["B"]): r["steps_per_s"] for r in records if r["what"] == "bare"}
-    lines = ["| what | method | B | steps/s | × numpy loop | ÷ bare pipeline | peak RSS MB |",
-             "|---|---|---|---|---|---|---|"]
+    bare = {(r.get("filter"), r["method"], r["B"]): r["steps_per_s"] for r in records if r["what"] == "bare"}
+    lines = ["| what | filter | method | B | steps/s | × numpy loop | ÷ bare pipeline | peak RSS MB |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in records:
         x_np = f"{r['steps_per_s'] / numpy_rate:.1f}" if numpy_rate else "–"
-        b = bare.get((r["method"], r["B"])) if r["what"] in ("make_env", "tabular_train") else None
+        b = bare.get((r.get("filter"), r["method"], r["B"])) if r["what"] in ("make_env", "tabular_train") else None
         ratio = f"{r['steps_per_s'] / b:.2f}" if b else "–"
-        lines.append(f"| {r['what']} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | {x_np} | {ratio} | {r['peak_rss_mb']:.0f} |")
+        lines.append(f"| {r['what']} | {r.get('filter', 'factored')} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | {x_np} | {ratio} | {r['peak_rss_mb']:.0f} |")
     return "\n".join(lines)
 
 

@@ -1,10 +1,10 @@
 """Results report over sweep dirs: ``python -m dbelief.report PATH [PATH ...]``.
 
 Collects every run's ``eval.json`` and ``metrics.csv`` under the given dirs and writes, into the
-first one: ``report.md`` and ``report.csv`` (method × learner: mean return ± SEM over seeds,
+first one: ``report.md`` and ``report.csv`` (filter × method × learner: mean return ± SEM over seeds,
 success rate ± SEM, episodes to reach half of the final training success rate) and
 ``learning_curves.png`` (success rate and return against training episodes, mean and a ±SEM
-band over seeds, one line per method and learner). Runs that failed or are missing, and runs
+band over seeds, one line per filter, method and learner). Runs that failed or are missing, and runs
 whose settings differ from the rest of their group, are named, never silently averaged in.
 """
 
@@ -36,8 +36,17 @@ class Run:
     problem: str | None = None
 
     @property
-    def key(self) -> tuple[str, str]:
-        return (str(self.config.get("method", {}).get("name", "?")),
+    def filter(self) -> str:
+        """The run's filter (SPEC §3-§3c); runs from before the ``filter`` group used the
+        factored filter, or the exact one under the old ``method=exact``."""
+        name = (self.config.get("filter") or {}).get("name")
+        if name is None:
+            name = "exact" if self.config.get("method", {}).get("name") == "exact" else "factored"
+        return str(name)
+
+    @property
+    def key(self) -> tuple[str, str, str]:
+        return (self.filter, str(self.config.get("method", {}).get("name", "?")),
                 str(self.config.get("learner", {}).get("name", "?")))
 
     @property
@@ -49,7 +58,7 @@ class Run:
         A key set to null counts as absent (configs gain optional keys over versions)."""
         train, ev = self.config.get("train", {}), self.config.get("eval", {})
         return (train.get("episodes"), ev.get("episodes"), _canonical(self.config.get("env", {})),
-                _canonical(self.config.get("method", {})))
+                _canonical(self.config.get("method", {})), _canonical(self.config.get("filter") or {}))
 
 
 def _canonical(node) -> str:
@@ -177,7 +186,7 @@ def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
         odd = [r for r in members if r.setting() != main_setting]
         if odd:
             problems.append(
-                f"{key[0]}/{key[1]}: {len(odd)} run(s) with other settings than the rest "
+                f"{'/'.join(key)}: {len(odd)} run(s) with other settings than the rest "
                 f"(episodes/env/method differ), left out: " + ", ".join(str(r.path) for r in odd)
             )
         members = [r for r in members if r.setting() == main_setting]
@@ -186,7 +195,7 @@ def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
         suc = np.array([r.eval["success_rate"] for r in members], dtype=float)
         half = np.array([_half_final(r.curve) for r in members], dtype=float)
         rows.append({
-            "method": key[0], "learner": key[1], "seeds": len(members),
+            "filter": key[0], "method": key[1], "learner": key[2], "seeds": len(members),
             "seed_list": " ".join(str(r.seed) for r in sorted(members, key=lambda r: str(r.seed))),
             "train_episodes": main_setting[0],
             "mean_return": float(ret.mean()), "return_sem": _sem(ret),
@@ -202,12 +211,12 @@ def _fmt(x: float, nd: int = 2) -> str:
 
 def markdown_table(rows: list[dict]) -> str:
     lines = [
-        "| method | learner | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
-        "|---|---|---|---|---|---|",
+        "| filter | method | learner | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['learner']} | {r['seeds']} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
+            f"| {r['filter']} | {r['method']} | {r['learner']} | {r['seeds']} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
             f"| {_fmt(100 * r['success_rate'], 1)} % ± {_fmt(100 * r['success_sem'], 1)} "
             f"| {_fmt(r['episodes_to_half_final'], 0)} |"
         )
@@ -221,7 +230,7 @@ def plot_curves(sound: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for (method, learner), members in sorted(sound.items()):
+    for key, members in sorted(sound.items()):
         # A planner (train.episodes=0) has no training curve: it has nothing to plot.
         curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
         if not curves:
@@ -232,7 +241,7 @@ def plot_curves(sound: dict, path: Path) -> None:
             ys = np.stack([np.interp(grid, c["episodes"], c[k]) for c in curves])
             mean = ys.mean(0)
             band = ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
-            (line,) = ax.plot(grid, mean, label=f"{method}/{learner} (n={len(ys)})")
+            (line,) = ax.plot(grid, mean, label=f"{'/'.join(key)} (n={len(ys)})")
             ax.fill_between(grid, mean - band, mean + band, color=line.get_color(), alpha=0.2)
     for ax, title in zip(axes, ("success rate (training episodes)", "mean return (training episodes)")):
         ax.set_xlabel("training episodes")

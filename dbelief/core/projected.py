@@ -4,9 +4,10 @@ that the knowledge ``K(x, y, l)`` allows (SPEC §3b).
 Between steps the belief is the same three marginals as the factored filter's (SPEC §3),
 ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)``. One step:
 
-1. ``q(x, y, l) ∝ K(x, y, l) b_x(x) b_y(y) b_l(l)`` (option ``sweeps = n > 0``:
-   ``q = K f_x f_y f_l`` with factors fitted by ``n`` sweeps of iterative proportional fitting
-   so that ``q``'s marginals are the stored ``b``; see :class:`ProjectedFilter`);
+1. ``q = K f_x f_y f_l`` with factors fitted by ``sweeps`` (default 1) sweeps of iterative
+   proportional fitting from ``f = b`` so that ``q``'s marginals are the stored ``b``
+   (``sweeps = 0``: the plain product ``q ∝ K(x, y, l) b_x(x) b_y(y) b_l(l)``; see
+   :class:`ProjectedFilter`);
 2. ``q'(c') = Σ_c T(c' | c, a, d, h) q(c)``: a Move from cell ``(x, y)`` goes to the front cell
    ``(x', y')`` with probability ``move_prob(x, y, d, h) · φ(x', y')`` and stays otherwise, where
    ``move_prob`` is ``move_success`` where SPEC §1 lets the Move happen apart from walls (inside
@@ -54,6 +55,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from dbelief.core.filter import FactoredBeliefFilter
 from dbelief.envs.grid import ATTRIBUTES as ATTRS, MOVE
 
 __all__ = [
@@ -188,7 +190,7 @@ def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
             for anything else, and for a reset).
         tables: :func:`move_tables`, in the beliefs' dtype.
         sweeps: step 1's joint is ``K f_x f_y f_l`` with the factors of :func:`match_marginals`
-            (``0``: ``K b_x b_y b_l``, SPEC §3b literally).
+            (``0``: the plain product ``K b_x b_y b_l``).
 
     Returns ``(bx', by', bl', log_lik)``, ``log_lik`` ``(B,)`` the predictive log-likelihood
     ``log Σ_c Z(o | c) q'(c)`` of the observation (step 3's normalizer).
@@ -234,7 +236,7 @@ def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
     return out[0], out[1], out[2], log_lik.squeeze(-1)
 
 
-class ProjectedFilter(nn.Module):
+class ProjectedFilter(FactoredBeliefFilter):
     """The projected (Boyen–Koller) filter of SPEC §3b (see the module docstring).
 
     Beliefs are ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)`` over any leading
@@ -255,11 +257,11 @@ class ProjectedFilter(nn.Module):
             ``Σ_l K > 1`` scaled to 1, "wall" ``1 - Σ_l K``) mixed with ``smoothing`` of the
             uniform distribution, so that no entry starts at 0.
         smoothing: see ``learnable_knowledge``, in [0, 1).
-        sweeps: how step 1 builds the joint from the stored marginals: ``0`` (the default,
-            SPEC §3b literally) ``q ∝ K b_x b_y b_l``; ``n > 0``: ``q = K f_x f_y f_l`` with the
-            factors of ``n`` sweeps of iterative proportional fitting
-            (:func:`match_marginals`), so that ``q``'s marginals are the stored beliefs (the
-            Boyen–Koller projection proper). ``K b_x b_y b_l`` counts the knowledge twice:
+        sweeps: how step 1 builds the joint from the stored marginals (SPEC §3b step 1):
+            ``n > 0`` (default 1): ``q = K f_x f_y f_l`` with the factors of ``n`` sweeps of
+            iterative proportional fitting (:func:`match_marginals`), so that ``q``'s
+            marginals are the stored beliefs (the Boyen–Koller projection proper); ``0``: the
+            plain product ``q ∝ K b_x b_y b_l``. ``K b_x b_y b_l`` counts the knowledge twice:
             the marginals already carry it (e.g. ``b_l`` is the area of the cells that
             ``b_x, b_y`` favour), so it is over-confident. The reset never sweeps: its
             ``b_init`` is a prior factor, not a marginal.
@@ -275,7 +277,7 @@ class ProjectedFilter(nn.Module):
         >>> from dbelief.envs.grid import FetchMap
         >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
         >>> f = ProjectedFilter.from_map(m)
-        >>> b = f.reset(torch.tensor([[1, 1, 2]]))
+        >>> b = f.reset(torch.tensor([[1, 1, 2]]))  # dicts; init/step act on the stacked state
         >>> {a: tuple(v.shape) for a, v in b.items()}
         {'x': (1, 2), 'y': (1, 3), 'l': (1, 3)}
         >>> at = {"x": torch.tensor([0., 1.]), "y": torch.tensor([0., 1., 0.]),
@@ -295,7 +297,7 @@ class ProjectedFilter(nn.Module):
         move_prob: torch.Tensor,
         learnable_knowledge: bool = False,
         smoothing: float = 1e-3,
-        sweeps: int = 0,
+        sweeps: int = 1,
         chunk: int | None = 1024,
     ):
         super().__init__()
@@ -366,10 +368,16 @@ class ProjectedFilter(nn.Module):
             self.K_logits = nn.Parameter(torch.log(probs))
         else:
             self.register_buffer("K", K)
+        # Fixed knowledge: the step's tables are buffers, built here and after every
+        # load_state_dict (they follow .to() with the other buffers). A learnable K has none:
+        # its tables are computed from K_logits in every call, with their gradient.
+        self._table_names = ()
+        self.refresh()
+        self.register_load_state_dict_post_hook(lambda module, keys: module.refresh())
 
     @classmethod
     def from_map(cls, fetch_map, knowledge="map", learnable_knowledge: bool = False,
-                 smoothing: float = 1e-3, sweeps: int = 0, chunk: int | None = 1024) -> ProjectedFilter:
+                 smoothing: float = 1e-3, sweeps: int = 1, chunk: int | None = 1024) -> ProjectedFilter:
         """The filter of a :class:`~dbelief.envs.grid.FetchMap`: its Eq. 8 observation model and
         Move rule (:func:`move_geometry`, ``move_success``) and the knowledge ``knowledge``:
 
@@ -409,36 +417,43 @@ class ProjectedFilter(nn.Module):
     def sizes(self) -> dict[str, int]:
         return dict(self.sizes_)
 
-    @property
-    def max_size(self) -> int:
-        return max(self.sizes_.values())
-
     def knowledge(self) -> torch.Tensor:
         """``K(x, y, l)``, ``(M_x, M_y, M_l)`` (differentiable in ``K_logits`` if learnable)."""
         if self.learnable_knowledge:
             return torch.softmax(self.K_logits, -1)[..., :-1]
         return self.K
 
+    def refresh(self) -> None:
+        """Rebuild the fixed knowledge's :func:`move_tables` buffers from ``K`` and
+        ``move_prob`` (called on construction and after ``load_state_dict``; call it after
+        changing ``K`` or ``move_prob`` in place). A learnable ``K`` keeps no tables."""
+        if self.learnable_knowledge:
+            return
+        with torch.no_grad():
+            built = move_tables(self.K, self.move_prob, self.front, self.front_ok, self.pred)
+        names = []
+        for k, v in built.items():
+            if k == "pred":
+                continue
+            name = f"table_{k}"
+            if name in self._buffers:
+                self._buffers[name] = v.contiguous()
+            else:
+                self.register_buffer(name, v.contiguous(), persistent=False)
+            names.append(k)
+        self._table_names = tuple(names)
+
     def tables(self, dtype=None) -> dict[str, torch.Tensor]:
-        """:func:`move_tables` for the current knowledge and ``move_prob``, in ``dtype``.
-
-        Cached while nothing they depend on needs a gradient and no in-place update (an
-        optimizer step, ``load_state_dict``, ``.to``) has changed them."""
+        """:func:`move_tables` for the current knowledge and ``move_prob``, in ``dtype``: the
+        buffers of :meth:`refresh` for a fixed ``K`` (no copy where the module already has that
+        dtype, as after ``.to(dtype)``), computed from ``K_logits`` with grad if learnable."""
         dtype = dtype or torch.get_default_dtype()
-        src = [self.K_logits if self.learnable_knowledge else self.K, self.move_prob]
-        if torch.is_grad_enabled() and any(t.requires_grad for t in src):
-            return self._build_tables(dtype)
-        key = (dtype,) + tuple((t.data_ptr(), t._version, t.device) for t in src)
-        cached = getattr(self, "_tables_cache", None)
-        if cached is None or cached[0] != key:
-            with torch.no_grad():
-                cached = (key, self._build_tables(dtype))
-            self._tables_cache = cached
-        return cached[1]
-
-    def _build_tables(self, dtype):
-        return move_tables(self.knowledge().to(dtype), self.move_prob.to(dtype), self.front,
-                           self.front_ok, self.pred)
+        if self.learnable_knowledge:
+            return move_tables(self.knowledge().to(dtype), self.move_prob.to(dtype), self.front,
+                               self.front_ok, self.pred)
+        out = {k: getattr(self, f"table_{k}").to(dtype) for k in self._table_names}
+        out["pred"] = self.pred
+        return out
 
     def likelihoods(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``Z_i(o_i | ·)`` for ``x, y, l``: ``(..., M_i)`` each; ``obs`` is ``(..., 3)``."""
@@ -471,14 +486,25 @@ class ProjectedFilter(nn.Module):
         """The move-table row of each env: ``d * 2 + h`` for a Move, :data:`STAY` otherwise."""
         return torch.where(action == MOVE, heading * 2 + holding.long(), torch.full_like(heading, STAY))
 
-    def step(self, beliefs, obs, action, heading, holding):
-        """One filter step (SPEC §3b 1-4): ``({a: (..., M_a)}, log_lik (...))``, with
+    def step_with_likelihood(self, beliefs, obs, action, heading, holding):
+        """One filter step (SPEC §3b 1-4) on dicts: ``({a: (..., M_a)}, log_lik (...))``, with
         ``log_lik = log Σ_c Z(o | c) q'(c)`` the predictive log-likelihood of ``obs``."""
         return self._run(beliefs, obs, self.condition(action, heading, holding), self.sweeps)
 
     def forward(self, beliefs, obs, action, heading, holding) -> dict[str, torch.Tensor]:
-        """One filter step; the new beliefs ``{a: (..., M_a)}``."""
-        return self.step(beliefs, obs, action, heading, holding)[0]
+        """One filter step on dicts; the new beliefs ``{a: (..., M_a)}``."""
+        return self.step_with_likelihood(beliefs, obs, action, heading, holding)[0]
+
+    def step(self, state, action, obs, heading, holding) -> torch.Tensor:
+        """The filter interface's step (:mod:`dbelief.core.filter`) on the stacked state
+        ``(..., 3, M_max)``; ``action``, ``heading``, ``holding`` ``(...)`` of the step before
+        ``obs`` ``(..., 3)``. Returns the new stacked state."""
+        return self.stack(self.forward(self.unstack(state), obs, action, heading, holding))
+
+    def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """The filter interface's reset (SPEC §3b, at reset: ``q ∝ K b_init Z(o^0 | ·)``, no
+        sweeps) on the stacked ``prior`` ``(3, M_max)`` (or batched like ``obs`` ``(..., 3)``)."""
+        return self.stack(self.reset(obs, self.unstack(prior), dtype=prior.dtype))
 
     def reset_step(self, obs, init: Mapping[str, torch.Tensor | None] | None = None, dtype=None):
         """``q ∝ K b_init Z(o^0 | ·)``, its marginals and the log-likelihood of ``o^0`` under
@@ -522,21 +548,3 @@ class ProjectedFilter(nn.Module):
         mass = torch.zeros_like(moving).scatter_add(-2, front, moving)
         q2 = mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
         return q2.reshape(*q2.shape[:-2], H, W, L)
-
-    # ------------------------------------------------------------------ stacked layout
-    def stack(self, beliefs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``{a: (..., M_a)}`` -> zero-padded ``(..., 3, M_max)`` (the layout of
-        :meth:`~dbelief.core.factored.FactoredFilter.stack`)."""
-        M = self.max_size
-        return torch.stack([nn.functional.pad(beliefs[a], (0, M - self.sizes_[a])) for a in ATTRS], -2)
-
-    def unstack(self, stacked: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {a: stacked[..., k, : self.sizes_[a]] for k, a in enumerate(ATTRS)}
-
-    def step_stacked(self, belief, obs, action, heading, holding) -> torch.Tensor:
-        """:meth:`forward` on stacked ``(..., 3, M_max)`` beliefs, ``obs`` ``(..., 3)``."""
-        return self.stack(self.forward(self.unstack(belief), obs, action, heading, holding))
-
-    def reset_stacked(self, obs: torch.Tensor, init: torch.Tensor) -> torch.Tensor:
-        """:meth:`reset` with a stacked ``(3, M_max)`` initial belief."""
-        return self.stack(self.reset(obs, self.unstack(init)))

@@ -12,11 +12,14 @@ from dbelief.envs.fetch import FetchEnv
 from dbelief.envs.grid import FetchMap
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
+from dbelief.core.projected import ProjectedFilter, knowledge_support
 from dbelief.core.update import BeliefUpdate
 from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
+from dbelief.rl.exact_transform import ExactBeliefTransform
 from dbelief.rl.transforms import BeliefTransform
 
-__all__ = ["make_env", "make_belief_transform", "make_learner", "resolve_device"]
+__all__ = ["make_env", "make_belief_transform", "make_filter", "make_learner", "resolve_device",
+           "filter_name", "FILTERS"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -82,6 +85,63 @@ def _accepts(node, name: str) -> bool:
     return name in sig.parameters
 
 
+#: The filters of the ``filter`` config group (conf/filter/<name>.yaml; SPEC §3, §3b, §3c).
+FILTERS = ("factored", "projected", "exact")
+
+
+def filter_name(cfg: DictConfig) -> str:
+    """``cfg.filter.name`` (``factored`` where a config has no ``filter`` group), checked."""
+    node = cfg.get("filter")
+    name = "factored" if node is None else node.get("name")
+    if name not in FILTERS:
+        raise ValueError(f"filter.name must be one of {', '.join(FILTERS)}, got {name!r}")
+    return name
+
+
+def make_filter(cfg: DictConfig, fetch_map: FetchMap, learn_transitions: bool = False):
+    """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``).
+
+    The projected filter's ``K`` (``filter.knowledge``) is ``map`` (the map's cells and
+    areas), ``support`` (the support of the pairwise ``knowledge:`` matrices, SPEC §4: a
+    combination is compatible where every pair allows it; on the default map this is the map's
+    ``K``) or ``uniform`` (all ones: every combination compatible, no walls known)."""
+    name = filter_name(cfg)
+    if name == "factored":
+        return FactoredFilter.from_map(fetch_map, learnable_transitions=learn_transitions)
+    if name != "projected":
+        raise ValueError(f"filter={name} has no factored state")
+    if learn_transitions:
+        raise ValueError("fit.learn.transitions: filter=projected has no factored transition "
+                         "tensors to learn (its dynamics are the map's cell moves); use filter=factored")
+    node = cfg.filter
+    source = node.get("knowledge", "map")
+    if source == "support":
+        K = knowledge_support(make_knowledge(cfg.get("knowledge"), fetch_map))
+    elif source in ("map", "uniform"):
+        K = source
+    else:
+        raise ValueError(f"filter.knowledge must be map, support or uniform, got {source!r}")
+    sweeps = node.get("sweeps", 1)
+    if isinstance(sweeps, bool) or not isinstance(sweeps, int) or sweeps < 0:
+        raise ValueError(f"filter.sweeps must be an integer >= 0, got {sweeps!r}")
+    return ProjectedFilter.from_map(fetch_map, knowledge=K, sweeps=sweeps)
+
+
+def _exact_transform(cfg: DictConfig, fetch_map: FetchMap, dtype, compile: bool):
+    method = cfg.method
+    if method.name != "normal":
+        raise ValueError(
+            f"filter=exact takes only method=normal (got method={method.name}): a revision of its "
+            "marginals cannot be put back into the joint over cells"
+        )
+    start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall")
+    try:
+        return ExactBeliefTransform.from_map(fetch_map, init=method.get("init", "uniform"), dtype=dtype,
+                                             start=start, compile=compile)
+    except ValueError as e:
+        raise ValueError(f"filter=exact: {e}") from None
+
+
 def make_belief_transform(
     cfg: DictConfig,
     fetch_map: FetchMap,
@@ -89,10 +149,11 @@ def make_belief_transform(
     learn_knowledge: bool = False,
     learn_transitions: bool = False,
 ):
-    """The filter, knowledge and the method's revision for ``cfg.method`` (SPEC §3-6).
+    """The filter of ``cfg.filter``, the knowledge and the method's revision for ``cfg.method``
+    (SPEC §3-6): the revision acts on the marginals after the filter's step.
 
-    A method with a ``transform`` node (``method=exact``) is built from it instead. A method
-    with ``params: PATH`` takes its revision values, knowledge and (if fitted) transitions
+    ``filter=exact`` (SPEC §3c) takes only ``method=normal``. A method with ``params: PATH``
+    takes its revision values, knowledge and (if fitted, factored filter only) transitions
     from that file (written by ``python -m dbelief.fit``). The ``learn_*`` flags make those
     parts trainable (``dbelief.fit`` uses them).
     """
@@ -101,24 +162,20 @@ def make_belief_transform(
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
     compile = bool(cfg.get("compile", False))
-    if method.get("transform") is not None:
-        start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall")
-        node = OmegaConf.to_container(method.transform, resolve=True)
-        target = get_object(node.pop("_target_"))
-        # Called directly, not through instantiate: Hydra would turn the FetchMap into a dict.
-        try:
-            return target(fetch_map, init=method.get("init", "uniform"), dtype=dtype, start=start,
-                          compile=compile, **node)
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"method.transform: {e}") from None
+    if method.get("removed"):
+        raise ValueError(f"method={method.name} is gone: {method.removed}")
+    if filter_name(cfg) == "exact":
+        return _exact_transform(cfg, fetch_map, dtype, compile)
     extra = {"learnable": True} if learn_revision and _accepts(method.revision, "learnable") else {}
     revision = build(method.revision, "method.revision", **extra)
-    ffilter = FactoredFilter.from_map(fetch_map, learnable_transitions=learn_transitions)
+    ffilter = make_filter(cfg, fetch_map, learn_transitions=learn_transitions)
     knowledge = make_knowledge(cfg.get("knowledge"), fetch_map)
     path = method.get("params")
     if path:
         sizes = dict(zip(("x", "y", "l"), fetch_map.sizes))
-        shape = tuple((ffilter.T_support if learn_transitions else ffilter.T_stack).shape)
+        shape = None
+        if isinstance(ffilter, FactoredFilter):
+            shape = tuple((ffilter.T_support if learn_transitions else ffilter.T_stack).shape)
         data = load_params(path, sizes, shape)
         apply_revision_params(revision, data, path)
         try:
@@ -126,6 +183,9 @@ def make_belief_transform(
         except ValueError as e:
             raise ParamsError(f"method.params: {path}: {e}") from None
         T = data.get("transitions")
+        if T is not None and not isinstance(ffilter, FactoredFilter):
+            raise ParamsError(f"method.params: {path} holds fitted factored transitions, which "
+                              f"filter={filter_name(cfg)} cannot use; use filter=factored")
         if T is not None:
             if learn_transitions:
                 with torch.no_grad():

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from dbelief.rl.builders import make_env, make_learner
+from dbelief.rl.builders import filter_name, make_env, make_learner
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.loop import TrainingLoop, metric_fields
 from dbelief.runtime.budget import Budget, positive_int
@@ -91,11 +91,11 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     loop = TrainingLoop(env, learner, budget, out / CHECKPOINT,
                         OmegaConf.to_container(cfg, resolve=True), on_row=on_row,
                         progress=cfg.train.get("progress", True),
-                        desc=f"{cfg.method.name}/{cfg.learner.name}")
+                        desc=f"{filter_name(cfg)}/{cfg.method.name}/{cfg.learner.name}")
     st, metrics = _open_run(cfg, loop, out)
     logger = make_logger(cfg, out)
-    log.info("run dir %s: method=%s learner=%s seed=%s, %d episodes on %d envs",
-             out, cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
+    log.info("run dir %s: filter=%s method=%s learner=%s seed=%s, %d episodes on %d envs",
+             out, filter_name(cfg), cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
     with StopOnSignal() as stop:
         finished = loop.run(st, stop)
     # A signal that came after the last step still stops the run (before the evaluation).
@@ -111,7 +111,8 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     result = evaluate(eval_env, learner.policy, budget.eval_episodes)
     eval_time = time.perf_counter() - t1
     record = {
-        "method": cfg.method.name, "learner": cfg.learner.name, "seed": int(cfg.seed), **result,
+        "filter": filter_name(cfg), "method": cfg.method.name, "learner": cfg.learner.name,
+        "seed": int(cfg.seed), **result,
         "train_episodes": st.episodes, "train_env_steps": st.steps,
         "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
