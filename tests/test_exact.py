@@ -1,4 +1,4 @@
-"""The exact joint filter (method=exact): agreement with the factored filter where the state
+"""The exact joint filter (filter=exact): agreement with the factored filter where the state
 factorizes, RL through the same transform keys, and its oracle role on recorded data."""
 
 import json
