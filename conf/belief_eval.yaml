@@ -11,7 +11,8 @@ belief_eval:
   num_envs: 500          # held-out streams (same behaviour policy as fit.behaviour)
   steps: 200             # steps per stream: 100,000 scored steps in all
   seed_offset: 1000003   # held-out seed = seed + seed_offset, disjoint from the fit's
-  params: null           # params.pt for `learned`; null: fit it first into <run dir>/fit
+  params: null           # params.pt for `learned`; null: fit it first into <run dir>/fit (projected: its K)
+  observation_fit: true  # also a row for the projected filter with K fitted from observations alone, from uniform K
   bins: 10               # confidence bins of the ECE and the reliability diagram
 
 fit:

@@ -21,12 +21,9 @@ fit:
   loss: state            # state: NLL of the true x, y, l (needs a simulator) | observation: minus the
                          # predictive log-likelihood of each observation, log sum_c Z(o_t|c) q'_t(c)
                          # (SPEC §3d); the recording's state is dropped before fitting
-  filter: factored       # factored (SPEC §3, with the method's revision) | projected (SPEC §3b: learns
-                         # its K(x, y, l), no revision); a composed `filter` group's name wins
   knowledge_init: map    # map: start from the map's knowledge | uniform: none (every combination
                          # compatible, no walls known), so the map itself is learned
-  projected:             # fit.filter=projected
-    sweeps: 1            # IPF sweeps of step 1 (SPEC §3b; 1 is the filter's documented default)
+  projected:             # filter=projected (which learns its K(x, y, l), no revision); sweeps: filter.sweeps
     smoothing: 1.0e-3    # learnable K starts as (1 - s) K0 + s uniform over areas and "wall"
   observation:           # fit.loss=observation: how the *training* streams are recorded (the behaviour
                          # is fit.behaviour). Measured on belief_eval's held-out streams (true-state

@@ -18,6 +18,7 @@ def test_every_filter_and_method_on_the_same_recording(tmp_path):
     summary = belief_eval(make_cfg(*TINY, config="belief_eval"), out=tmp_path)
     revisions = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed", "learned"]
     methods = [f"{f}/{m}" for f in ("factored", "projected") for m in revisions] + ["exact/normal"]
+    methods.append("projected/observation_fit")   # K fitted from observations alone
     assert list(summary) == methods
     saved = json.loads((tmp_path / "belief_eval.json").read_text())
     assert saved == summary
@@ -27,8 +28,11 @@ def test_every_filter_and_method_on_the_same_recording(tmp_path):
     table = (tmp_path / "belief_eval.md").read_text()
     assert all(f"| {m} |" in table for m in methods)
     assert (tmp_path / "reliability.png").stat().st_size > 1000
-    for f in ("factored", "projected"):   # learned was fitted first, for each filter
-        assert (tmp_path / "fit" / f / "params.pt").is_file()
+    # learned was fitted first, for each filter: the factored filter's revision and knowledge,
+    # the projected filter's K; and K once more from observations alone
+    assert (tmp_path / "fit" / "factored" / "params.pt").is_file()
+    assert (tmp_path / "fit" / "projected" / "knowledge.pt").is_file()
+    assert json.loads((tmp_path / "fit" / "projected_observation" / "fit.json").read_text())["loss"] == "observation"
     details = json.loads((tmp_path / "belief_eval_details.json").read_text())
     assert sum(b["count"] for b in details["results"]["exact/normal"]["reliability"]) == 3 * 10 * 30
     for f in ("exact", "projected"):   # (on 300 steps the two are within noise of each other)

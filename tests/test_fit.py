@@ -132,7 +132,7 @@ def _snapshot(path):
     (["method=normal", "fit.learn.knowledge=false"], "nothing to fit"),
     (["method=exact"], "use filter=exact method=normal"),
     (["filter=exact", "method=normal"], "nothing to fit"),
-    (["filter=projected", "fit.learn.transitions=true"], "filter=projected has no factored transition"),
+    (["filter=projected", "fit.learn.transitions=true"], "fit.learn.transitions is for the factored filter"),
     (["fit.lr=-1"], "fit.lr"),
 ])
 def test_bad_config_writes_nothing(overrides, match, tmp_path):

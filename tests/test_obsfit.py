@@ -19,7 +19,7 @@ from conftest import make_cfg
 
 TINY = ["fit.num_envs=8", "fit.steps=30", "fit.window=10", "fit.max_epochs=3", "fit.progress=false",
         "fit.heldout.num_envs=4", "fit.heldout.steps=20", "fit.heldout.references=false"]
-OBS = ["fit.loss=observation", "fit.filter=projected", "fit.knowledge_init=uniform"]
+OBS = ["fit.loss=observation", "filter=projected", "fit.knowledge_init=uniform"]
 
 
 def tiny_fit(*overrides):
@@ -181,11 +181,11 @@ def test_knowledge_picture_of_the_map():
 
 @pytest.mark.parametrize("overrides, match", [
     (["fit.loss=likelihood"], "fit.loss"),
-    (["fit.filter=joint"], "fit.filter"),
+    (["filter=exact"], "nothing to fit"),
     (["fit.knowledge_init=walls"], "fit.knowledge_init"),
     (["fit.knowledge_init=uniform", "fit.knowledge=counts"], "pick one"),
-    (["fit.filter=projected", "fit.learn.transitions=true"], "fit.learn.transitions"),
-    (["fit.filter=projected", "fit.learn.knowledge=false"], "nothing to fit"),
+    (["filter=projected", "fit.learn.transitions=true"], "fit.learn.transitions"),
+    (["filter=projected", "fit.learn.knowledge=false"], "nothing to fit"),
     (["fit.heldout.num_envs=-1"], "fit.heldout.num_envs"),
 ])
 def test_bad_observation_config(overrides, match, tmp_path):

@@ -141,7 +141,27 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
             OmegaConf.set_struct(fcfg, False)
             fcfg.filter = configs[key].filter
             fit_results[fname] = fit(fcfg, out=out / "fit" / fname)
-            configs[key].method.params = str(out / "fit" / fname / "params.pt")
+            if fname == "projected":
+                # The projected filter's fit learns its K (SPEC §3d), not a revision.
+                configs[key].filter.knowledge = str(out / "fit" / fname / "knowledge.pt")
+                configs[key].method = method_config("normal")
+            else:
+                configs[key].method.params = str(out / "fit" / fname / "params.pt")
+    if be.get("observation_fit") and "projected" in filters:
+        # K learned from actions and observations alone, from no knowledge (SPEC §3d).
+        log.info("fitting K from observations alone (fit.loss=observation fit.knowledge_init=uniform)")
+        fcfg = cfg.copy()
+        OmegaConf.set_struct(fcfg, False)
+        fcfg.filter = filter_config("projected")
+        fcfg.fit.loss, fcfg.fit.knowledge_init = "observation", "uniform"
+        fit_results["projected_observation"] = fit(fcfg, out=out / "fit" / "projected_observation")
+        ocfg = cfg.copy()
+        OmegaConf.set_struct(ocfg, False)
+        ocfg.filter = filter_config("projected")
+        ocfg.filter.knowledge = str(out / "fit" / "projected_observation" / "knowledge.pt")
+        ocfg.method = method_config("normal")
+        configs["projected/observation_fit"] = ocfg
+    if params_needed or be.get("observation_fit"):
         transforms = {n: make_belief_transform(c, fetch_map) for n, c in configs.items()}
     seed = int(cfg.seed) + int(be.seed_offset)
     data = record(cfg, int(be.num_envs), int(be.steps), seed, cfg.fit.start)

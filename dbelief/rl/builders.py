@@ -98,13 +98,34 @@ def filter_name(cfg: DictConfig) -> str:
     return name
 
 
+def load_knowledge_K(path, fetch_map: FetchMap) -> torch.Tensor:
+    """The learned ``K (M_x, M_y, M_l)`` of a ``knowledge.pt`` written by ``python -m dbelief.fit
+    filter=projected``; a clear error for a missing, corrupt or foreign file."""
+    from pathlib import Path
+
+    path = Path(str(path)).expanduser()
+    if not path.is_file():
+        raise ValueError(f"filter.knowledge: no knowledge file at {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file: say which, not torch's internals
+        raise ValueError(f"filter.knowledge: {path} is not a readable knowledge.pt ({type(e).__name__})") from None
+    K = data.get("K") if isinstance(data, dict) else None
+    if not isinstance(K, torch.Tensor) or tuple(K.shape) != tuple(fetch_map.sizes):
+        raise ValueError(f"filter.knowledge: {path} holds no K of shape {tuple(fetch_map.sizes)} for this map")
+    if not bool(torch.isfinite(K).all()) or bool((K < 0).any()):
+        raise ValueError(f"filter.knowledge: {path} has negative or non-finite entries")
+    return K.double()
+
+
 def make_filter(cfg: DictConfig, fetch_map: FetchMap, learn_transitions: bool = False):
     """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``).
 
     The projected filter's ``K`` (``filter.knowledge``) is ``map`` (the map's cells and
     areas), ``support`` (the support of the pairwise ``knowledge:`` matrices, SPEC §4: a
     combination is compatible where every pair allows it; on the default map this is the map's
-    ``K``) or ``uniform`` (all ones: every combination compatible, no walls known)."""
+    ``K``), ``uniform`` (all ones: every combination compatible, no walls known) or the path
+    of a ``knowledge.pt`` that ``python -m dbelief.fit filter=projected`` learned."""
     name = filter_name(cfg)
     if name == "factored":
         return FactoredFilter.from_map(fetch_map, learnable_transitions=learn_transitions)
@@ -119,8 +140,10 @@ def make_filter(cfg: DictConfig, fetch_map: FetchMap, learn_transitions: bool = 
         K = knowledge_support(make_knowledge(cfg.get("knowledge"), fetch_map))
     elif source in ("map", "uniform"):
         K = source
+    elif isinstance(source, str) and source.endswith(".pt"):
+        K = load_knowledge_K(source, fetch_map)
     else:
-        raise ValueError(f"filter.knowledge must be map, support or uniform, got {source!r}")
+        raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
     sweeps = node.get("sweeps", 1)
     if isinstance(sweeps, bool) or not isinstance(sweeps, int) or sweeps < 0:
         raise ValueError(f"filter.sweeps must be an integer >= 0, got {sweeps!r}")

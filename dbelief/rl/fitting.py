@@ -14,7 +14,7 @@ through time over windows of ``fit.window`` steps, with one of two losses (SPEC 
   stopping can read it. Its training streams are recorded as ``fit.observation`` says (by
   default as for the state loss: from the hall, a crash ending the episode).
 
-``fit.filter`` picks the filter: ``factored`` (SPEC §3, with the method's revision; the
+The ``filter`` config group picks the filter: ``factored`` (SPEC §3, with the method's revision; the
 parameters are the revision's β, r, threshold, temperature, the knowledge matrices' logits and
 optionally the transition tensors) or ``projected`` (SPEC §3b, the knowledge ``K(x, y, l)`` as a
 softmax per cell over the areas and "wall"; no revision). ``fit.knowledge_init`` starts the
@@ -46,7 +46,7 @@ from dbelief.core.projected import ProjectedFilter, map_knowledge
 from dbelief.core.update import BeliefUpdate
 from dbelief.envs import grid
 from dbelief.envs.grid import ATTRIBUTES, FetchMap
-from dbelief.rl.builders import make_belief_transform, make_env, make_learner
+from dbelief.rl.builders import filter_name, make_belief_transform, make_env, make_learner
 from dbelief.rl.transforms import BeliefTransform
 from dbelief.rl.trajectories import (
     EpsilonPolicy, ShortestPathPolicy, belief_metrics, belief_rollout, check_recording, collect,
@@ -66,7 +66,7 @@ __all__ = ["fit", "record", "behaviour_env_and_policy", "compare_knowledge",
            "factored_rollout", "evaluate", "save_knowledge"]
 
 LOSSES = ("state", "observation")
-FILTERS = ("factored", "projected")
+FITTABLE = ("factored", "projected")
 
 
 def behaviour_env_and_policy(cfg: DictConfig, num_envs: int, seed: int, start):
@@ -140,14 +140,6 @@ def revision_values(revision) -> dict[str, float]:
     return out
 
 
-def filter_name(cfg: DictConfig) -> str:
-    """The filter to fit: ``cfg.filter.name`` where a ``filter`` config group is composed, else
-    ``cfg.fit.filter`` (``factored`` | ``projected``)."""
-    node = cfg.get("filter")
-    name = node.get("name") if OmegaConf.is_config(node) else None
-    return str(name if name is not None else cfg.fit.get("filter", "factored"))
-
-
 def _validate(cfg: DictConfig) -> dict:
     f = cfg.fit
     checked = {
@@ -168,18 +160,18 @@ def _validate(cfg: DictConfig) -> dict:
         raise ValueError(f"fit.loss must be one of {list(LOSSES)}, got {loss!r}")
     if kinit not in ("map", "uniform"):
         raise ValueError(f"fit.knowledge_init must be map or uniform, got {kinit!r}")
-    if filt not in FILTERS:
-        raise ValueError(f"fit.filter must be one of {list(FILTERS)}, got {filt!r}")
+    if filt not in FITTABLE:
+        raise ValueError(f"filter={filt} has nothing to fit; fit takes filter=factored or filter=projected")
     if kinit == "uniform" and f.knowledge == "counts":
         raise ValueError("fit.knowledge_init=uniform and fit.knowledge=counts are two initial knowledges; pick one")
     if filt == "projected":
         if f.knowledge == "counts":
-            raise ValueError("fit.knowledge=counts is for the factored filter (fit.filter=factored)")
+            raise ValueError("fit.knowledge=counts is for the factored filter (filter=factored)")
         if f.learn.get("transitions", False):
             raise ValueError("fit.learn.transitions is for the factored filter; the projected "
                              "filter's dynamics are the map's (SPEC §3b)")
         if not f.learn.get("knowledge", False):
-            raise ValueError("nothing to fit: fit.filter=projected learns its knowledge K only "
+            raise ValueError("nothing to fit: filter=projected learns its knowledge K only "
                              "(fit.learn.knowledge=true)")
     elif cfg.method.get("transform") is not None:
         raise ValueError(f"method {cfg.method.name!r} has no parameters to fit (it is not a factored method)")
@@ -342,8 +334,7 @@ def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
 # ---------------------------------------------------------------------- models and outputs
 def _projected_filter(cfg, fetch_map, knowledge_init: str, learnable: bool) -> ProjectedFilter:
     p = cfg.fit.get("projected") or {}
-    node = cfg.get("filter")
-    sweeps = node.get("sweeps") if OmegaConf.is_config(node) and node.get("sweeps") is not None else p.get("sweeps", 1)
+    sweeps = cfg.filter.get("sweeps", 1)
     try:
         return ProjectedFilter.from_map(fetch_map, knowledge=knowledge_init, learnable_knowledge=learnable,
                                         smoothing=float(p.get("smoothing", 1e-3)), sweeps=sweeps)
@@ -359,10 +350,12 @@ def _uniform_knowledge(fetch_map, learnable: bool) -> Knowledge:
     return Knowledge(mats, learnable=learnable)
 
 
-def _method_config(cfg: DictConfig, name: str) -> DictConfig:
+def _method_config(cfg: DictConfig, name: str, filter: str = "factored") -> DictConfig:
+    """``cfg`` with ``method=<name>`` and ``filter=<filter>`` (conf/method, conf/filter)."""
     c = cfg.copy()
     OmegaConf.set_struct(c, False)
     c.method = OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml")
+    c.filter = OmegaConf.load(CONF_DIR / "filter" / f"{filter}.yaml")
     return c
 
 
