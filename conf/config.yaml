@@ -3,6 +3,7 @@ defaults:
   - env: fetch
   - method: proposed
   - learner: tabular
+  - override hydra/help: dbelief
   - _self_
 
 seed: 0                  # seeds the training envs and the learner; evaluation uses disjoint seeds

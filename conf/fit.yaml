@@ -4,6 +4,7 @@
 defaults:
   - config
   - override method: learned
+  - override hydra/help: default   # config.yaml's help describes dbelief.train
   - _self_
 
 fit:

@@ -28,11 +28,11 @@ from omegaconf import DictConfig, OmegaConf
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.loop import TrainingLoop, metric_fields
-from dbelief.runtime.budget import Budget, positive_int
+from dbelief.runtime.budget import Budget, integer, positive_int
 from dbelief.runtime.files import write_json
 from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
 from dbelief.runtime.metrics import MetricsCSV
-from dbelief.runtime.rundir import CHECKPOINT, resume_command, run_dir
+from dbelief.runtime.rundir import CHECKPOINT, log_into, resume_command, run_dir
 from dbelief.runtime.signals import Interrupted, StopOnSignal
 
 __all__ = ["train", "RESUMABLE_KEYS", "OUTPUTS"]
@@ -66,19 +66,21 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
     """
     budget = Budget.from_cfg(cfg)
+    seed = integer("seed", cfg.seed)
     logger_backend(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
     # Seeded once here for library parts that draw from the global generator (TorchRL's
     # EGreedyModule, a network's initial weights); a resume restores its state from the
     # checkpoint. dbelief's own draws use their own generators.
-    torch.manual_seed(int(cfg.seed))
+    torch.manual_seed(seed)
     # Everything is built (and validated) before the first step.
     env = make_env(cfg, budget.num_envs)
-    eval_env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset),
-                        start="hall")
+    eval_seed = seed + integer("eval.seed_offset", cfg.eval.seed_offset)
+    eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall")
     learner = make_learner(cfg, env, budget.episodes)
     out = run_dir(cfg)
+    log_into(out)
     metrics: MetricsCSV | None = None
     logger = None
 
@@ -111,7 +113,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     result = evaluate(eval_env, learner.policy, budget.eval_episodes)
     eval_time = time.perf_counter() - t1
     record = {
-        "method": cfg.method.name, "learner": cfg.learner.name, "seed": int(cfg.seed), **result,
+        "method": cfg.method.name, "learner": cfg.learner.name, "seed": seed, **result,
         "train_episodes": st.episodes, "train_env_steps": st.steps,
         "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},

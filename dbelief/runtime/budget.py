@@ -6,13 +6,21 @@ from dataclasses import dataclass
 
 from omegaconf import DictConfig
 
-__all__ = ["Budget", "positive_int", "optional_positive_int"]
+__all__ = ["Budget", "positive_int", "optional_positive_int", "integer"]
 
 
 def positive_int(name: str, value, minimum: int = 1) -> int:
     """``value`` if it is an integer ``>= minimum``, else a ``ValueError`` naming ``name``."""
     if not (isinstance(value, int) and value >= minimum):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def integer(name: str, value) -> int:
+    """``value`` if it is an integer (a bool is not), else a ``ValueError`` naming ``name``;
+    e.g. ``seed=abc`` on the command line arrives here as the string ``'abc'``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
     return value
 
 

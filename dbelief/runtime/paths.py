@@ -43,3 +43,12 @@ def find_conf_dir() -> Path:
 
 #: The Hydra config folder, an absolute path (as Hydra's ``config_path`` wants it).
 CONF_DIR = find_conf_dir()
+
+
+def _register_help() -> None:
+    from dbelief.runtime.confhelp import register
+
+    register(CONF_DIR)
+
+
+_register_help()  # for the --help template of conf/hydra/help/dbelief.yaml

@@ -1,15 +1,23 @@
-"""Where a run writes (its run dir), and the command line that continues it."""
+"""Where a run writes (its run dir), its log file, and the command line that continues it.
+
+``@hydra.main`` creates a run dir (``.hydra/`` and an empty ``train.log``) before the run's
+code starts. Where the run writes elsewhere (``train.resume``, ``output_dir``) its log follows
+it (:func:`log_into`), and a Hydra dir that holds nothing of a run is removed when the command
+ends (:func:`remove_if_stray`), so a config refused by validation leaves no run dir behind.
+"""
 
 from __future__ import annotations
 
+import logging
 import shlex
+import shutil
 from pathlib import Path
 
 from omegaconf import DictConfig
 
 from dbelief.runtime.checkpoint import CheckpointError
 
-__all__ = ["CHECKPOINT", "run_dir", "resume_command"]
+__all__ = ["CHECKPOINT", "run_dir", "resume_command", "hydra_dir", "log_into", "remove_if_stray"]
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -52,3 +60,49 @@ def resume_command(out: Path, command: str = "python -m dbelief.train") -> str:
     overrides = [o for o in HydraConfig.get().overrides.task
                  if not o.lstrip("+~").startswith("train.resume=")]
     return " ".join([command, *map(shlex.quote, overrides), shlex.quote(f"train.resume={out}")])
+
+
+def hydra_dir() -> Path | None:
+    """The run dir that ``@hydra.main`` created for this job (``None`` outside it)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return Path(HydraConfig.get().runtime.output_dir)
+
+
+def log_into(out: Path) -> None:
+    """Send the log file that Hydra opened in its own run dir to ``out`` instead (appending to
+    the ``train.log`` that a resumed run already has); Hydra's ``.hydra/`` moves along when
+    ``out`` has none. No-op outside ``@hydra.main`` or when ``out`` is Hydra's dir."""
+    hdir = hydra_dir()
+    if hdir is None or hdir.resolve() == Path(out).resolve():
+        return
+    root = logging.getLogger()
+    for old in list(root.handlers):
+        if isinstance(old, logging.FileHandler) and Path(old.baseFilename).parent == hdir.resolve():
+            new = logging.FileHandler(Path(out) / Path(old.baseFilename).name, mode="a")
+            new.setLevel(old.level)
+            new.setFormatter(old.formatter)
+            for f in old.filters:
+                new.addFilter(f)
+            root.removeHandler(old)
+            old.close()
+            root.addHandler(new)
+    if (hdir / ".hydra").is_dir() and not (Path(out) / ".hydra").exists():
+        shutil.move(str(hdir / ".hydra"), str(Path(out) / ".hydra"))
+
+
+def remove_if_stray(path: Path | None) -> bool:
+    """Remove ``path`` if it holds only what ``@hydra.main`` writes when a job starts (``.hydra/``
+    and empty ``*.log`` files) or nothing at all: a run that was refused before it wrote
+    anything, or one that wrote into another dir. Returns whether it was removed."""
+    if path is None or not path.is_dir():
+        return False
+    for p in path.iterdir():
+        stray = (p.name == ".hydra" and p.is_dir()) or (
+            p.suffix == ".log" and p.is_file() and p.stat().st_size == 0)
+        if not stray:
+            return False
+    shutil.rmtree(path)
+    return True
