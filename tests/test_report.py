@@ -60,11 +60,71 @@ def test_half_written_and_mixed_runs_are_named(tmp_path):
     out = write_report([tmp_path])
     text = "\n".join(out["problems"])
     assert "broken" in text and "half-written" in text
-    assert "other" in text and "other settings" in text
     assert "crashed" in text and "no eval.json" in text
+    # The run with another config is an experiment of its own, neither averaged in nor set aside.
+    rows = [(r["method"], r["config"], r["seeds"], r["seed_list"], r["train_episodes"]) for r in out["rows"]]
+    assert rows == [("normal", "train.episodes=100", 2, "0 1", 100),
+                    ("normal", "train.episodes=999", 1, "3", 999)]
+    md = (tmp_path / "report.md").read_text()
+    assert "Problems" in md and "`train.episodes=999`" in md
+
+
+def test_each_config_is_its_own_row(tmp_path):
+    fake_run(tmp_path / "a0", method="normal", seed=0)
+    fake_run(tmp_path / "a1", method="normal", seed=1, ret=-70.0)
+    fake_run(tmp_path / "b0", method="normal", seed=0, episodes=20000, ret=10.0)
+    fake_run(tmp_path / "p0", method="proposed", seed=0, episodes=20000)
+    # settings that do not enter the result keep runs together
+    cfg = yaml.safe_load((tmp_path / "a1" / "config.yaml").read_text())
+    cfg["train"].update(log_interval=7, progress=False)
+    cfg["output_dir"] = "/somewhere/else"
+    (tmp_path / "a1" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    out = write_report([tmp_path])
+    got = [(r["method"], r["config"], r["seeds"], r["mean_return"]) for r in out["rows"]]
+    assert got == [("normal", "train.episodes=100", 2, -60.0),
+                   ("normal", "train.episodes=20000", 1, 10.0),
+                   ("proposed", "", 1, -50.0)]  # one config only: nothing to tell apart
+    assert not out["problems"]
+
+
+@pytest.mark.parametrize("other_return, same", [(-50.0, "the same"), (-20.0, "a DIFFERENT")])
+def test_duplicate_seeds_count_once_and_are_named(tmp_path, other_return, same):
+    fake_run(tmp_path / "a", seed=0, ret=-50.0)
+    fake_run(tmp_path / "b", seed=0, ret=other_return)
+    fake_run(tmp_path / "c", seed=1, ret=-70.0)
+    out = write_report([tmp_path])
     (row,) = out["rows"]
-    assert row["seeds"] == 2  # only the sound runs are averaged
-    assert "Problems" in (tmp_path / "report.md").read_text()
+    assert (row["seeds"], row["duplicates"], row["seed_list"]) == (2, 1, "0 1")
+    assert row["mean_return"] == pytest.approx(-60.0)  # a (kept) and c; b is left out
+    (problem,) = out["problems"]
+    assert problem.startswith("DUPLICATE SEED: normal/tabular: seed 0") and same in problem
+    assert str(tmp_path / "b") in problem
+    assert "2 (+1 DUPLICATE)" in (tmp_path / "report.md").read_text()
+
+
+def test_all_zero_success_axis_spans_zero_to_one(tmp_path):
+    fake_run(tmp_path / "a", seed=0, success=0.0)
+    fake_run(tmp_path / "b", seed=1, success=0.0)
+    out = write_report([tmp_path])
+    lo, hi = out["limits"]["success_rate"]
+    assert lo <= 0 < 1 <= hi < 1.1
+
+
+def test_demonstration_episodes_are_not_the_learners(tmp_path):
+    """metrics.csv of a learner with demonstrations: the curve and "episodes to half final
+    success" count its own episodes (episodes - demo_episodes) and its own success only."""
+    fake_run(tmp_path / "a", seed=0)
+    (tmp_path / "a" / "metrics.csv").write_text(
+        "episodes,env_steps,mean_return,success_rate,demo_episodes,demo_mean_return,demo_success_rate\n"
+        "50,500,nan,nan,50,40.0,0.9\n"          # demonstrations only: no point of the learner's
+        "100,1000,-60.0,0.1,50,nan,nan\n"       # its own 50 episodes
+        "150,1500,-20.0,0.4,50,nan,nan\n"       # 100: half of its final 0.4 first reached here
+    )
+    (run,), _ = collect_runs([tmp_path])
+    assert run.curve["episodes"].tolist() == [50.0, 100.0]
+    assert run.curve["success_rate"].tolist() == [0.1, 0.4]
+    (row,) = write_report([tmp_path])["rows"]
+    assert row["episodes_to_half_final"] == 100.0
 
 
 def sweep(tmp_path: Path, launcher: str) -> Path:

@@ -4,8 +4,11 @@ Collects every run's ``eval.json`` and ``metrics.csv`` under the given dirs and 
 first one: ``report.md`` and ``report.csv`` (method × learner: mean return ± SEM over seeds,
 success rate ± SEM, episodes to reach half of the final training success rate) and
 ``learning_curves.png`` (success rate and return against training episodes, mean and a ±SEM
-band over seeds, one line per method and learner). Runs that failed or are missing, and runs
-whose settings differ from the rest of their group, are named, never silently averaged in.
+band over seeds, one line per row). Each distinct config is a row of its own, labelled with the
+keys where it differs from the others of its method and learner; a seed run twice with one
+config counts once and is named; runs that failed or are missing are named, never silently
+averaged in. The training curves and "episodes to half final success" count the learner's own
+episodes only: a learner's demonstration episodes (DQN's ``demo_*`` columns) are left out.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import csv
 import json
 import math
 import sys
-from collections import Counter, defaultdict
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,12 +47,42 @@ class Run:
     def seed(self):
         return self.config.get("seed")
 
-    def setting(self) -> tuple:
-        """What must agree across the seeds of one group for their mean to mean something.
-        A key set to null counts as absent (configs gain optional keys over versions)."""
-        train, ev = self.config.get("train", {}), self.config.get("eval", {})
-        return (train.get("episodes"), ev.get("episodes"), _canonical(self.config.get("env", {})),
-                _canonical(self.config.get("method", {})))
+    def setting(self) -> str:
+        """The run's config without what may differ between the seeds of one experiment
+        (:data:`PER_RUN_KEYS`), canonical: runs with equal settings and different seeds are
+        averaged together. A key set to null counts as absent (configs gain optional keys over
+        versions)."""
+        return _canonical(_drop(self.config, PER_RUN_KEYS))
+
+
+#: Dotted config keys that do not enter a run's result (where it writes, how often it logs and
+#: checkpoints, how it is split into sessions) or that tell the runs of one experiment apart
+#: (the seed); runs that differ elsewhere are different experiments, reported apart.
+PER_RUN_KEYS = (
+    "seed", "output_dir", "num_threads", "logger", "train.resume", "train.episodes_per_session",
+    "train.progress", "train.log_interval", "train.checkpoint_interval",
+)
+
+
+def _drop(node, keys, prefix: str = ""):
+    if not isinstance(node, dict):
+        return node
+    out = {}
+    for k, v in node.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if key not in keys:
+            out[k] = _drop(v, keys, key)
+    return out
+
+
+def _flat(node, prefix: str = "") -> dict[str, str]:
+    """``{dotted key: JSON value}`` of the leaves of a (canonical) config."""
+    if isinstance(node, dict) and node:
+        out = {}
+        for k, v in node.items():
+            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: json.dumps(node, sort_keys=True)}
 
 
 def _canonical(node) -> str:
@@ -62,6 +95,9 @@ def _canonical(node) -> str:
 
 
 def _read_curve(path: Path) -> dict[str, np.ndarray]:
+    """The training curve of ``metrics.csv``: ``episodes`` (the learner's own: a learner that
+    plays demonstrations logs ``demo_episodes``, which are not counted), ``mean_return`` and
+    ``success_rate`` of its own episodes; rows without any of its own episodes are left out."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     out = {}
@@ -70,7 +106,12 @@ def _read_curve(path: Path) -> dict[str, np.ndarray]:
             out[k] = np.array([float(r[k]) for r in rows])
         except (KeyError, ValueError):
             return {}
-    return out
+    try:
+        out["episodes"] = out["episodes"] - np.array([float(r.get("demo_episodes") or 0) for r in rows])
+    except ValueError:
+        return {}
+    keep = np.isfinite(out["success_rate"]) & np.isfinite(out["mean_return"])
+    return {k: v[keep] for k, v in out.items()}
 
 
 def _run_dirs(root: Path) -> list[Path]:
@@ -163,36 +204,65 @@ def _half_final(curve: dict[str, np.ndarray]) -> float:
     return float(e[np.argmax(s >= final / 2)])
 
 
+def _labels(members: list[Run]) -> dict[str, str]:
+    """For the settings among ``members`` (runs of one method and learner), the keys and values
+    that tell each apart from the others: ``{setting: "train.episodes=20000 ..."}``, empty
+    where there is only one setting."""
+    flats = {r.setting(): _flat(json.loads(r.setting())) for r in members}
+    if len(flats) < 2:
+        return dict.fromkeys(flats, "")
+    keys = sorted(set().union(*flats.values()))
+    differ = [k for k in keys if len({f.get(k) for f in flats.values()}) > 1]
+    return {s: " ".join(f"{k}={f.get(k, 'absent')}" for k in differ) for s, f in flats.items()}
+
+
 def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
-    """Rows of the table, the sound runs of each group, and problems with mixed settings."""
-    groups: dict[tuple, list[Run]] = defaultdict(list)
+    """Rows of the table (one per method, learner and setting: runs with another config are
+    another experiment, never left out nor averaged in), the runs of each row, and problems.
+
+    A seed that occurs twice in one group (the same config run twice) is counted once, and
+    named in the problems: two copies of one run are not two samples.
+    """
+    by_learner: dict[tuple, list[Run]] = defaultdict(list)
     for r in runs:
         if r.eval is not None:
-            groups[r.key].append(r)
+            by_learner[r.key].append(r)
     rows, sound, problems = [], {}, []
-    for key in sorted(groups):
-        members = groups[key]
-        settings = Counter(r.setting() for r in members)
-        main_setting, _ = settings.most_common(1)[0]
-        odd = [r for r in members if r.setting() != main_setting]
-        if odd:
-            problems.append(
-                f"{key[0]}/{key[1]}: {len(odd)} run(s) with other settings than the rest "
-                f"(episodes/env/method differ), left out: " + ", ".join(str(r.path) for r in odd)
-            )
-        members = [r for r in members if r.setting() == main_setting]
-        sound[key] = members
-        ret = np.array([r.eval["mean_return"] for r in members], dtype=float)
-        suc = np.array([r.eval["success_rate"] for r in members], dtype=float)
-        half = np.array([_half_final(r.curve) for r in members], dtype=float)
-        rows.append({
-            "method": key[0], "learner": key[1], "seeds": len(members),
-            "seed_list": " ".join(str(r.seed) for r in sorted(members, key=lambda r: str(r.seed))),
-            "train_episodes": main_setting[0],
-            "mean_return": float(ret.mean()), "return_sem": _sem(ret),
-            "success_rate": float(suc.mean()), "success_sem": _sem(suc),
-            "episodes_to_half_final": float(np.nanmean(half)) if np.isfinite(half).any() else float("nan"),
-        })
+    for key in sorted(by_learner):
+        labels = _labels(by_learner[key])
+        groups: dict[str, list[Run]] = defaultdict(list)
+        for r in sorted(by_learner[key], key=lambda r: str(r.path)):
+            groups[r.setting()].append(r)
+        for setting in sorted(groups, key=lambda s: labels[s]):
+            label = labels[setting]
+            name = f"{key[0]}/{key[1]}" + (f" [{label}]" if label else "")
+            members, seen, duplicates = [], {}, []
+            for r in groups[setting]:
+                if r.seed in seen:
+                    duplicates.append(r)
+                else:
+                    seen[r.seed] = r
+                    members.append(r)
+            for r in duplicates:
+                same = "the same" if r.eval == seen[r.seed].eval else "a DIFFERENT"
+                problems.append(
+                    f"DUPLICATE SEED: {name}: seed {r.seed} ran twice with the same config, "
+                    f"{same} eval.json; counted once ({seen[r.seed].path}), not {r.path}"
+                )
+            sound[(*key, label)] = members
+            ret = np.array([r.eval["mean_return"] for r in members], dtype=float)
+            suc = np.array([r.eval["success_rate"] for r in members], dtype=float)
+            half = np.array([_half_final(r.curve) for r in members], dtype=float)
+            config = json.loads(setting)
+            rows.append({
+                "method": key[0], "learner": key[1], "config": label, "seeds": len(members),
+                "duplicates": len(duplicates),
+                "seed_list": " ".join(str(r.seed) for r in sorted(members, key=lambda r: str(r.seed))),
+                "train_episodes": config.get("train", {}).get("episodes"),
+                "mean_return": float(ret.mean()), "return_sem": _sem(ret),
+                "success_rate": float(suc.mean()), "success_sem": _sem(suc),
+                "episodes_to_half_final": float(np.nanmean(half)) if np.isfinite(half).any() else float("nan"),
+            })
     return rows, sound, problems
 
 
@@ -202,26 +272,30 @@ def _fmt(x: float, nd: int = 2) -> str:
 
 def markdown_table(rows: list[dict]) -> str:
     lines = [
-        "| method | learner | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
-        "|---|---|---|---|---|---|",
+        "| method | learner | config | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        seeds = f"{r['seeds']}" + (f" (+{r['duplicates']} DUPLICATE)" if r["duplicates"] else "")
+        config = f"`{r['config']}`" if r["config"] else ""
         lines.append(
-            f"| {r['method']} | {r['learner']} | {r['seeds']} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
+            f"| {r['method']} | {r['learner']} | {config} | {seeds} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
             f"| {_fmt(100 * r['success_rate'], 1)} % ± {_fmt(100 * r['success_sem'], 1)} "
             f"| {_fmt(r['episodes_to_half_final'], 0)} |"
         )
     return "\n".join(lines)
 
 
-def plot_curves(sound: dict, path: Path) -> None:
+def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
+    """Draw the learning curves of each row's runs into ``path``; returns the y limits of the
+    two panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for (method, learner), members in sorted(sound.items()):
+    for (method, learner, label), members in sorted(sound.items()):
         # A planner (train.episodes=0) has no training curve: it has nothing to plot.
         curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
         if not curves:
@@ -232,16 +306,22 @@ def plot_curves(sound: dict, path: Path) -> None:
             ys = np.stack([np.interp(grid, c["episodes"], c[k]) for c in curves])
             mean = ys.mean(0)
             band = ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
-            (line,) = ax.plot(grid, mean, label=f"{method}/{learner} (n={len(ys)})")
+            name = f"{method}/{learner}" + (f" [{label}]" if label else "")
+            (line,) = ax.plot(grid, mean, label=f"{name} (n={len(ys)})")
             ax.fill_between(grid, mean - band, mean + band, color=line.get_color(), alpha=0.2)
-    for ax, title in zip(axes, ("success rate (training episodes)", "mean return (training episodes)")):
-        ax.set_xlabel("training episodes")
+    for ax, title in zip(axes, ("success rate", "mean return")):
+        ax.set_xlabel("training episodes (the learner's own; demonstrations not counted)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    # A rate: the whole range, so that an all-zero curve reads as 0 %, not as noise around it.
+    axes[0].set_ylim(-0.02, 1.02)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    limits = {"success_rate": axes[0].get_ylim(), "mean_return": axes[1].get_ylim()}
     plt.close(fig)
+    return limits
 
 
 def write_report(paths, out_dir=None) -> dict:
@@ -268,8 +348,8 @@ def write_report(paths, out_dir=None) -> dict:
         md += ["## Problems", ""] + [f"- {p}" for p in problems] + [""]
     md += ["![learning curves](learning_curves.png)", ""]
     (out / "report.md").write_text("\n".join(md))
-    plot_curves(sound, out / "learning_curves.png")
-    return {"dir": out, "rows": rows, "problems": problems}
+    limits = plot_curves(sound, out / "learning_curves.png")
+    return {"dir": out, "rows": rows, "problems": problems, "limits": limits}
 
 
 def main(argv=None) -> int:

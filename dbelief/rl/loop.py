@@ -33,14 +33,18 @@ from dbelief.runtime.checkpoint import (
 )
 from dbelief.runtime.signals import StopOnSignal
 
-__all__ = ["METRIC_FIELDS", "StatefulEnv", "LoopState", "TrainingLoop", "metric_fields"]
+__all__ = ["METRIC_FIELDS", "DEMO_FIELDS", "StatefulEnv", "LoopState", "TrainingLoop", "metric_fields"]
 
 #: The loop's own columns of metrics.csv; each learner's ``metrics()`` keys follow them.
 METRIC_FIELDS = [
     "episodes", "env_steps", "mean_return", "success_rate", "updates",
     "env_steps_per_s", "updates_per_s", "wall_time_s",
 ]
-RECENT = 500  # episodes behind the progress bar's success rate
+#: Columns added for a learner that plays demonstrations (``Learner.demonstrates``): the
+#: demonstration episodes completed so far, and the return and success of the interval's
+#: demonstrations; ``mean_return`` and ``success_rate`` are then the learner's own episodes'.
+DEMO_FIELDS = ["demo_episodes", "demo_mean_return", "demo_success_rate"]
+RECENT = 500  # the learner's own episodes behind the progress bar's success rate
 
 
 @runtime_checkable
@@ -59,7 +63,8 @@ class StatefulEnv(Protocol):
 
 def metric_fields(learner: Learner) -> list[str]:
     """The columns of metrics.csv: :data:`METRIC_FIELDS`, then the learner's metrics."""
-    return METRIC_FIELDS + [k for k in learner.metrics() if k not in METRIC_FIELDS]
+    own = METRIC_FIELDS + (DEMO_FIELDS if learner.demonstrates else [])
+    return own + [k for k in learner.metrics() if k not in own]
 
 
 @dataclass
@@ -79,11 +84,16 @@ class LoopState:
     sessions: int = 1
     window_returns: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
     window_success: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    window_demo: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
     recent: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    demo_episodes: int = 0  # of ``episodes``, those a demonstrator played
 
-    _TENSORS = ("ep_return", "window_returns", "window_success", "recent")
+    _TENSORS = ("ep_return", "window_returns", "window_success", "window_demo", "recent")
     _NUMBERS = ("episodes", "steps", "next_log", "next_ckpt", "log_steps", "log_updates",
-                "train_time_s", "sessions")
+                "train_time_s", "sessions", "demo_episodes")
+    # Fields that checkpoints from before they existed lack (read as no demonstrations).
+    _OPTIONAL = {"window_demo": lambda d: torch.zeros(len(d["window_returns"]), dtype=torch.bool),
+                 "demo_episodes": lambda d: 0}
 
     def to_dict(self) -> dict:
         return {"td": self.td.to_dict(), **{k: getattr(self, k) for k in self._TENSORS + self._NUMBERS}}
@@ -91,6 +101,7 @@ class LoopState:
     @classmethod
     def from_dict(cls, d: dict, batch_size: int, device) -> LoopState:
         td = TensorDict(d["td"], batch_size=[batch_size], device=device)
+        d = {**{k: f(d) for k, f in cls._OPTIONAL.items() if k not in d}, **d}
         st = cls(td=td, **{k: d[k] for k in cls._NUMBERS if k != "sessions"},
                  **{k: d[k] for k in cls._TENSORS})
         st.ep_return = st.ep_return.to(device)
@@ -176,16 +187,26 @@ class TrainingLoop:
         take = min(int(done.sum()), self.budget.episodes - st.episodes)
         rets = returns[done][:take].cpu()
         succ = success[done][:take].cpu()
+        demo = transition.get("demo", None)
+        demo = (torch.zeros(take, dtype=torch.bool) if demo is None
+                else demo.reshape(done.shape)[done][:take].cpu())
         st.window_returns = torch.cat([st.window_returns, rets])
         st.window_success = torch.cat([st.window_success, succ])
-        st.recent = torch.cat([st.recent, succ.float()])[-RECENT:]
+        st.window_demo = torch.cat([st.window_demo, demo])
+        st.recent = torch.cat([st.recent, succ[~demo].float()])[-RECENT:]
         st.episodes += take
+        st.demo_episodes += int(demo.sum())
         self.learner.set_progress(st.episodes)
         return take
 
     def _row(self, st: LoopState, elapsed: float, interval_s: float) -> dict:
         learner = self.learner
-        row = summarize(st.window_returns, st.window_success)
+        own, demo = ~st.window_demo, st.window_demo
+        row = summarize(st.window_returns[own], st.window_success[own])
+        if learner.demonstrates:
+            shown = summarize(st.window_returns[demo], st.window_success[demo])
+            row.update(demo_episodes=st.demo_episodes, demo_mean_return=shown["mean_return"],
+                       demo_success_rate=shown["success_rate"])
         row.update(learner.metrics())
         dt = max(interval_s, 1e-9)
         row.update(episodes=st.episodes, env_steps=st.steps, wall_time_s=round(elapsed, 3),
@@ -193,6 +214,13 @@ class TrainingLoop:
                    env_steps_per_s=round((st.steps - st.log_steps) / dt, 1),
                    updates_per_s=round((learner.updates - st.log_updates) / dt, 1))
         return row
+
+    def _postfix(self, st: LoopState) -> dict[str, str]:
+        """The progress bar's figures: the success rate of the learner's own recent episodes
+        (``n/a`` while only demonstrations have ended), and the demonstrations so far."""
+        success = f"{st.recent.mean().item():.3f}" if len(st.recent) else "n/a"
+        return {"success": success, **({"demos": str(st.demo_episodes)}
+                                        if self.learner.demonstrates else {})}
 
     def run(self, st: LoopState, stop: StopOnSignal) -> bool:
         """Step until the budget is spent (True) or a stop is asked for (False): a signal, or
@@ -218,7 +246,7 @@ class TrainingLoop:
                 took = self._count(st, running, transition)
                 if took:
                     bar.update(took)
-                    bar.set_postfix(success=f"{st.recent.mean().item():.3f}", refresh=False)
+                    bar.set_postfix(refresh=False, **self._postfix(st))
                 spent = budget.spent(st.episodes, st.steps)
                 if took and (st.episodes >= st.next_log or spent):
                     now = time.perf_counter()
@@ -226,6 +254,7 @@ class TrainingLoop:
                     if self.on_row is not None:
                         self.on_row(row)
                     st.window_returns, st.window_success = st.window_returns[:0], st.window_success[:0]
+                    st.window_demo = st.window_demo[:0]
                     last_t, st.log_steps, st.log_updates = now, st.steps, learner.updates
                     st.next_log = (st.episodes // budget.log_every + 1) * budget.log_every
                 due = took and st.episodes >= st.next_ckpt

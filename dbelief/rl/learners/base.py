@@ -90,6 +90,12 @@ class Learner(abc.ABC):
     """
 
     name: str = "learner"
+    #: Whether some training episodes are played by a demonstrator rather than the learner's
+    #: own policy. Such a learner marks each transition in :meth:`update` with
+    #: ``transition["demo"]`` ``(B,)`` bool (the envs whose episode is a demonstration), and
+    #: the training loop reports those episodes apart from the learner's own (metrics.csv's
+    #: ``demo_*`` columns; ``mean_return`` and ``success_rate`` are then the learner's own).
+    demonstrates: bool = False
     #: Learning updates done so far (gradient steps, or batched table updates); the loop
     #: reports their rate next to the env steps' (issue 4, throughput).
     updates: int = 0

@@ -360,6 +360,7 @@ class DQNLearner(Learner):
                         if demo_episodes else None)
         self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
                       if demo_episodes else None)
+        self.demonstrates = self.mixer is not None  # the loop counts demonstrations apart
         self.margin_loss = (DemonstrationMarginLoss(self.actor[0], margin=float(demo_margin),
                                                     weight=float(demo_loss_weight))
                             if float(demo_margin) > 0 else None)
