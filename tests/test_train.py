@@ -107,3 +107,23 @@ def test_entry_points_do_not_import_one_another():
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("dbelief.cli")]
     assert offenders == []
+
+
+def test_tensorboard_logger_event_files_read_back(tmp_path):
+    """logger.backend=tensorboard: the event files hold every metrics.csv row's success rate
+    at its episode count, and the evaluation's."""
+    pytest.importorskip("tensorboard", reason="the test extra installs tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    record = train(tiny("method=normal", "logger.backend=tensorboard", tmp_path=tmp_path))
+    (run,) = (tmp_path / "logs").iterdir()
+    events = EventAccumulator(str(run))
+    events.Reload()
+    scalars = events.Tags()["scalars"]
+    assert {"train/success_rate", "train/mean_return", "train/env_steps", "eval/success_rate"} <= set(scalars)
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    got = [(e.step, e.value) for e in events.Scalars("train/success_rate")]
+    assert got == [(int(r["episodes"]), pytest.approx(float(r["success_rate"]))) for r in rows]
+    (final,) = events.Scalars("eval/success_rate")
+    assert final.step == 60 and final.value == pytest.approx(record["success_rate"])
+    assert record == json.loads((tmp_path / "eval.json").read_text())

@@ -44,9 +44,13 @@ def make_logger(cfg: DictConfig, out: Path):
 
 def log_scalars(logger, prefix: str, row: dict, step: int) -> None:
     """Every number of ``row`` as the scalar ``<prefix>/<key>`` at ``step`` (no-op without a
-    logger)."""
+    logger), flushed to disk: TensorBoard's writer otherwise holds events for up to two
+    minutes, and a short run (or one killed) would leave its event file empty."""
     if logger is None:
         return
     for k, v in row.items():
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             logger.log_scalar(f"{prefix}/{k}", float(v), step=step)
+    flush = getattr(getattr(logger, "experiment", None), "flush", None)
+    if callable(flush):
+        flush()
