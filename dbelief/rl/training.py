@@ -29,7 +29,7 @@ from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.loop import TrainingLoop, metric_fields
 from dbelief.runtime.budget import Budget, integer, positive_int
-from dbelief.runtime.files import write_json
+from dbelief.runtime.files import atomic_write, remove_temporaries, write_json
 from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
 from dbelief.runtime.metrics import MetricsCSV
 from dbelief.runtime.rundir import CHECKPOINT, log_into, resume_command, run_dir
@@ -136,11 +136,19 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
 
 def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
     """The loop state and metrics file of a fresh or a resumed run; nothing is written before
-    the checkpoint (if any) has been loaded and checked."""
+    the checkpoint (if any) has been loaded and checked.
+
+    A fresh run writes its checkpoint first, then ``config.yaml``: a run killed in between
+    (SIGKILL, power loss) resumes from that checkpoint and writes the missing ``config.yaml``
+    then, so a run dir is never left holding outputs that it refuses to resume."""
     fields = metric_fields(loop.learner)
+    config = OmegaConf.to_yaml(cfg, resolve=True)
     if loop.checkpoint.exists():
         st = loop.resume(ignore=RESUMABLE_KEYS)
         log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
+        remove_temporaries(out)
+        if not (out / "config.yaml").exists():
+            _write_text(out / "config.yaml", config)
         return st, MetricsCSV(out / "metrics.csv", fields, resumed_at=st.episodes)
     present = [name for name in OUTPUTS if (out / name).exists()]
     if present:
@@ -148,7 +156,12 @@ def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
             f"{out} already holds outputs of another run ({', '.join(present)}) but no "
             f"{CHECKPOINT} to resume from; choose another output_dir or remove them"
         )
+    remove_temporaries(out)
     st = loop.start_state()
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     loop.save(st)
+    _write_text(out / "config.yaml", config)
     return st, MetricsCSV(out / "metrics.csv", fields)
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))

@@ -10,7 +10,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write", "write_json", "file_mode"]
+__all__ = ["atomic_write", "write_json", "file_mode", "remove_temporaries"]
 
 
 def file_mode() -> int:
@@ -25,11 +25,26 @@ def file_mode() -> int:
     return 0o666 & ~umask
 
 
+def _temporary(path: Path) -> tuple[str, str]:
+    """The prefix and suffix of :func:`atomic_write`'s temporary files for ``path``."""
+    return f".{path.name}.", ".tmp"
+
+
+def remove_temporaries(folder: Path) -> list[Path]:
+    """Remove the temporary files that :func:`atomic_write` left in ``folder`` when its process
+    was killed mid-write (never read; only one run writes into a run dir). Returns them."""
+    stale = [p for p in Path(folder).glob(".*.tmp") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
 def atomic_write(path: Path, write) -> None:
     """Call ``write(file)`` on a temporary file in ``path``'s folder, then rename it to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    prefix, suffix = _temporary(path)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=path.parent)
     try:
         os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as f:
