@@ -4,6 +4,7 @@ defaults:
   - method: proposed
   - filter: factored
   - learner: tabular
+  - override hydra/help: dbelief
   - _self_
 
 seed: 0                  # seeds the training envs and the learner; evaluation uses disjoint seeds

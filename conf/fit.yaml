@@ -5,6 +5,7 @@ defaults:
   - config
   - override method: learned
   - override filter: factored
+  - override hydra/help: default   # config.yaml's help describes dbelief.train
   - _self_
 
 fit:

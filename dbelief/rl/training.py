@@ -28,11 +28,11 @@ from omegaconf import DictConfig, OmegaConf
 from dbelief.rl.builders import filter_name, make_env, make_learner
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.loop import TrainingLoop, metric_fields
-from dbelief.runtime.budget import Budget, positive_int
-from dbelief.runtime.files import write_json
+from dbelief.runtime.budget import Budget, integer, positive_int
+from dbelief.runtime.files import atomic_write, remove_temporaries, write_json
 from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
 from dbelief.runtime.metrics import MetricsCSV
-from dbelief.runtime.rundir import CHECKPOINT, resume_command, run_dir
+from dbelief.runtime.rundir import CHECKPOINT, log_into, resume_command, run_dir
 from dbelief.runtime.signals import Interrupted, StopOnSignal
 
 __all__ = ["train", "RESUMABLE_KEYS", "OUTPUTS"]
@@ -66,23 +66,25 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
     """
     budget = Budget.from_cfg(cfg)
+    seed = integer("seed", cfg.seed)
     logger_backend(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
     # Seeded once here for library parts that draw from the global generator (TorchRL's
     # EGreedyModule, a network's initial weights); a resume restores its state from the
     # checkpoint. dbelief's own draws use their own generators.
-    torch.manual_seed(int(cfg.seed))
+    torch.manual_seed(seed)
     # Everything is built (and validated) before the first step.
     # A learner keyed by the true state, or a planner or demonstrator acting on it, reads the
     # true state from the tensordict (only then is it there).
     lc = cfg.learner
     state = "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
     env = make_env(cfg, budget.num_envs, return_state=state)
-    eval_env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset),
-                        start="hall", return_state=state)
+    eval_seed = seed + integer("eval.seed_offset", cfg.eval.seed_offset)
+    eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall", return_state=state)
     learner = make_learner(cfg, env, budget.episodes)
     out = run_dir(cfg)
+    log_into(out)
     metrics: MetricsCSV | None = None
     logger = None
 
@@ -116,7 +118,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     eval_time = time.perf_counter() - t1
     record = {
         "filter": filter_name(cfg), "method": cfg.method.name, "learner": cfg.learner.name,
-        "seed": int(cfg.seed), **result,
+        "seed": seed, **result,
         "train_episodes": st.episodes, "train_env_steps": st.steps,
         "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
@@ -139,11 +141,19 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
 
 def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
     """The loop state and metrics file of a fresh or a resumed run; nothing is written before
-    the checkpoint (if any) has been loaded and checked."""
+    the checkpoint (if any) has been loaded and checked.
+
+    A fresh run writes its checkpoint first, then ``config.yaml``: a run killed in between
+    (SIGKILL, power loss) resumes from that checkpoint and writes the missing ``config.yaml``
+    then, so a run dir is never left holding outputs that it refuses to resume."""
     fields = metric_fields(loop.learner)
+    config = OmegaConf.to_yaml(cfg, resolve=True)
     if loop.checkpoint.exists():
         st = loop.resume(ignore=RESUMABLE_KEYS)
         log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
+        remove_temporaries(out)
+        if not (out / "config.yaml").exists():
+            _write_text(out / "config.yaml", config)
         return st, MetricsCSV(out / "metrics.csv", fields, resumed_at=st.episodes)
     present = [name for name in OUTPUTS if (out / name).exists()]
     if present:
@@ -151,7 +161,12 @@ def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
             f"{out} already holds outputs of another run ({', '.join(present)}) but no "
             f"{CHECKPOINT} to resume from; choose another output_dir or remove them"
         )
+    remove_temporaries(out)
     st = loop.start_state()
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     loop.save(st)
+    _write_text(out / "config.yaml", config)
     return st, MetricsCSV(out / "metrics.csv", fields)
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))
