@@ -426,7 +426,7 @@ def test_make_env_with_the_projected_filter(source):
         assert b.shape == (6, 8, M) and torch.allclose(b.sum(-1), torch.ones(6, 8, dtype=D))
     assert set(td["next"].keys()) >= {"belief_x", "belief_y", "belief_l"}
     assert "belief_cell" not in td["next"].keys()
-    with pytest.raises(ValueError, match="filter.knowledge must be map, support or uniform"):
+    with pytest.raises(ValueError, match="filter.knowledge must be map, support, uniform or a knowledge.pt"):
         make_env(make_cfg("filter=projected", "filter.knowledge=walls"), batch_size=1)
     with pytest.raises(ValueError, match="filter.sweeps"):
         make_env(make_cfg("filter=projected", "filter.sweeps=-1"), batch_size=1)

@@ -17,7 +17,7 @@ import sys
 
 import torch
 
-from dbelief.rl.builders import make_env
+from dbelief.rl.builders import filter_name, make_env
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.saved import SavedRun
 from dbelief.runtime.budget import Budget, positive_int
@@ -50,7 +50,8 @@ def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
     set_rng_state(ckpt["rng"])
     result = evaluate(env, learner.policy, budget.eval_episodes)
     record = {
-        "method": cfg.method.name, "learner": cfg.learner.name, "seed": int(cfg.seed), **result,
+        "filter": filter_name(cfg), "method": cfg.method.name, "learner": cfg.learner.name,
+        "seed": int(cfg.seed), **result,
         "train_episodes": int(ckpt["episodes"]), "train_env_steps": int(ckpt["env_steps"]),
         "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},

@@ -3,9 +3,8 @@
 
 ``python -m dbelief.render render.methods=[normal,proposed]`` and the gymnasium env's
 ``belief=...`` option name the belief this way. A method is a file ``conf/method/<name>.yaml``;
-a filter is a file ``conf/filter/<name>.yaml`` where the config has a ``filter`` group. Without
-one, the factored filter is the only filter of a factored method and ``exact`` names the exact
-filter's method (``method=exact``).
+a filter is a file ``conf/filter/<name>.yaml``. ``"exact"`` alone names the exact joint filter
+(``filter=exact method=normal``; it takes no revision).
 """
 
 from __future__ import annotations
@@ -48,15 +47,13 @@ class Variant:
         self.label, self.where = spec, where
         if self.method not in known("method"):
             raise ValueError(f"{where}: unknown method {self.method!r} in {spec!r} (known: {known('method')})")
-        filters = known("filter")
-        if self.filter is not None and self.filter not in filters:
-            if not filters and self.filter == "exact" and self.method == "exact":
-                self.filter = None
-            elif not filters and self.filter == "factored" and self.method != "exact":
-                self.filter = None  # the one filter of a factored method here
-            else:
-                have = filters or ["factored", "exact (as exact/exact)"]
-                raise ValueError(f"{where}: unknown filter {self.filter!r} in {spec!r} (known: {have})")
+        if self.method == "exact":
+            # The exact joint filter takes no revision: "exact" alone names filter=exact, method=normal.
+            if self.filter not in (None, "exact"):
+                raise ValueError(f"{where}: {spec!r}: the exact filter is filter=exact with method=normal")
+            self.filter, self.method = "exact", "normal"
+        if self.filter is not None and self.filter not in known("filter"):
+            raise ValueError(f"{where}: unknown filter {self.filter!r} in {spec!r} (known: {known('filter')})")
 
 
 def variant_config(cfg: DictConfig, spec: str, where: str = "method") -> DictConfig:
