@@ -6,7 +6,7 @@ defaults:
   - _self_
 
 belief_eval:
-  filters: [factored, projected, exact]  # SPEC §3, §3b, §3c; exact is run with method normal only
+  filters: [factored, projected, exact]  # model §3, §3b, §3c; exact is run with method normal only
   methods: [normal, bias_init, bias_combine, jeffrey, proposed, learned]
   num_envs: 500          # held-out streams (same behaviour policy as fit.behaviour)
   steps: 200             # steps per stream: 100,000 scored steps in all

@@ -15,7 +15,7 @@ output_dir: null
 bench:
   quick: false
   methods: [normal, proposed]   # the factored filter's rows (make_env, bare) at `sizes`
-  projected_methods: [normal, proposed]  # filter=projected rows (SPEC §3b) at `projected_sizes`
+  projected_methods: [normal, proposed]  # filter=projected rows (model §3b) at `projected_sizes`
   projected_sizes: [64, 1024, 4096]
   quick_projected_sizes: [64]
   sizes: [1, 64, 1024, 4096, 16384]

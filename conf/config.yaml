@@ -12,7 +12,7 @@ device: cpu              # cpu | cuda
 dtype: float32           # dtype of the beliefs
 compile: false           # torch.compile the belief step (filter + revision); equal to eager up to rounding
 output_dir: null         # null: Hydra's run dir (outputs/...); set it to run without Hydra
-knowledge: map           # 'map': P(x|y) etc. from the map (SPEC §4); or {P_y_given_x: [[...]], ...}
+knowledge: map           # 'map': P(x|y) etc. from the map (model §4); or {P_y_given_x: [[...]], ...}
 num_threads: 1           # torch intra-op threads; the step is many small ops, where 1 is fastest
 
 train:

@@ -21,7 +21,7 @@ fit:
     epsilon: 0.2         # probability of a uniformly random action instead
   loss: state            # state: NLL of the true x, y, l (needs a simulator) | observation: minus the
                          # predictive log-likelihood of each observation, log sum_c Z(o_t|c) q'_t(c)
-                         # (SPEC §3d); the recording's state is dropped before fitting
+                         # (model §3d); the recording's state is dropped before fitting
   knowledge_init: map    # map: start from the map's knowledge | uniform: none (every combination
                          # compatible, no walls known), so the map itself is learned
   projected:             # filter=projected (which learns its K(x, y, l), no revision); sweeps: filter.sweeps
@@ -43,12 +43,12 @@ fit:
     seed_offset: 1000003
     start: hall
     references: true     # also score the map's knowledge there: factored/normal and projected/map
-  knowledge: map         # initial knowledge: map (SPEC §4) | counts (co-occurrence of visited states)
+  knowledge: map         # initial knowledge: map (model §4) | counts (co-occurrence of visited states)
   counts_weighting: visits  # for knowledge=counts: visits (every visit) | distinct (each state once)
   learn:
     revision: true       # beta, r (and threshold, temperature for a relaxed Jeffrey step)
     knowledge: true      # the knowledge matrices' row-softmax logits (hence the bias, Eq. 6)
-    transitions: false   # the factored transition tensors' logits (SPEC §3)
+    transitions: false   # the factored transition tensors' logits (model §3)
   window: 25             # truncated back-propagation through time: steps per optimizer update
   lr: 0.1                # Adam learning rate
   max_epochs: 30

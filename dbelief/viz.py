@@ -73,7 +73,7 @@ def cell_belief(fetch_map: FetchMap, b_x, b_y) -> np.ndarray:
 
 def joint_on_grid(fetch_map: FetchMap, joint) -> np.ndarray:
     """A joint belief ``(N,)`` over the map's free cells (in ``fetch_map.free_cells`` order,
-    the exact filter's, SPEC §3c) as ``(rows, cols)``, 0 on walls."""
+    the exact filter's, model §3c) as ``(rows, cols)``, 0 on walls."""
     joint = _np(joint).reshape(-1)
     cells = fetch_map.free_cells
     if joint.shape[0] != len(cells):
@@ -177,7 +177,7 @@ def save_gif(images: Sequence[np.ndarray], path, ms_per_frame: int = 300) -> Pat
 
 
 def knowledge_rgb(K) -> np.ndarray:
-    """A knowledge ``K(x, y, l)`` ``(M_x, M_y, M_l)`` (SPEC §3b) as an image ``(M_x, M_y, 3)``:
+    """A knowledge ``K(x, y, l)`` ``(M_x, M_y, M_l)`` (model §3b) as an image ``(M_x, M_y, 3)``:
     each cell in the tint of its most likely area, faded toward the wall colour by
     ``P(wall) = 1 - Σ_l K`` (clipped to [0, 1]; the map's ``K`` gives its own picture)."""
     K = _np(K)

@@ -10,7 +10,7 @@ whole override for the shell (``#`` starts a comment there, ``[`` is a glob)::
         env.target=[0,0] env.object=[0,4] eval.episodes=200
 
 A planner (``learner=qmdp``) needs no training, so this runs in seconds (success about 0.99). Every part derived from
-the map -- the knowledge P(x|y) etc. (SPEC §4), the transitions, the observation model -- is
+the map -- the knowledge P(x|y) etc. (model §4), the transitions, the observation model -- is
 derived again; nothing else changes. :func:`main` does the same from Python.
 """
 

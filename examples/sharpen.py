@@ -1,7 +1,7 @@
 """A revision method of your own: a small ``nn.Module`` used through ``method.revision._target_``.
 
 A revision takes the filtered belief ``b`` and the bias belief ``b*`` (paper Eq. 6), both
-``(..., M)``, and returns the revised belief ``(..., M)`` (SPEC §5-6). :class:`Sharpen` blends the
+``(..., M)``, and returns the revised belief ``(..., M)`` (model §5-6). :class:`Sharpen` blends the
 two in log space and sharpens the result, ``b' ∝ (b^(1-w) · b*^w)^k``: ``w = 0, k = 1`` is no
 revision at all, ``w = 0.5`` a geometric mean like the power mean at ``r -> 0``.
 

@@ -1,4 +1,4 @@
-"""dbelief.cli.belief_eval (issue 3): every method on one held-out recording, its outputs, and
+"""dbelief.cli.belief_eval: every method on one held-out recording, its outputs, and
 that a bad params file fails before anything is written."""
 
 import json

@@ -1,4 +1,4 @@
-"""Crash safety under SIGKILL (issue 13): a training run killed at random moments -- writes of
+"""Crash safety under SIGKILL: a training run killed at random moments -- writes of
 its checkpoint included -- always leaves a readable run dir, the same command resumes it from
 its last checkpoint, and the finished run's eval.json is the uninterrupted run's."""
 

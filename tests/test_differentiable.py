@@ -1,4 +1,4 @@
-"""Differentiability of every operator (issue 3): gradcheck in float64, r smooth through 0, the
+"""Differentiability of every operator: gradcheck in float64, r smooth through 0, the
 relaxed Jeffrey step, learnable knowledge through its fixed point, learnable transitions,
 batch dims, dtypes, CUDA and the TensorDictModule wrappers (torch.compile: test_transform.py)."""
 

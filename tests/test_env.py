@@ -1,4 +1,4 @@
-"""FetchEnv: dynamics (SPEC §1), observations (Eq. 8, SPEC §2), specs, seeding, gymnasium."""
+"""FetchEnv: dynamics (model §1), observations (Eq. 8, model §2), specs, seeding, gymnasium."""
 
 import pytest
 import torch
@@ -40,7 +40,7 @@ def test_shortest_path_planner_agrees(fetch_map):
 
 
 def test_action_indices(env_kwargs):
-    """0 turns left, 1 right, 2 moves ahead, 3 grabs (SPEC §1), from (1, 12) facing North."""
+    """0 turns left, 1 right, 2 moves ahead, 3 grabs (model §1), from (1, 12) facing North."""
     outcomes = {}
     for a in (L, R, M, G):
         for holding in (False, True):
@@ -103,7 +103,7 @@ def test_move_success(env_kwargs):
 
 
 def test_transition_tensors_match_env_step(fetch_map, env_kwargs):
-    """T (SPEC §3) equals the average over free cells of one real env step, from every free
+    """T (model §3) equals the average over free cells of one real env step, from every free
     cell, heading, holding flag and action."""
     cells = fetch_map.free_cells
     combos = [(x, y, d, h, a) for (x, y) in cells for d in range(4) for h in (0, 1) for a in range(4)]

@@ -1,4 +1,4 @@
-"""Files as users expect (issue 13): outputs follow the umask, a refused config leaves no run
+"""Files as users expect: outputs follow the umask, a refused config leaves no run
 dir behind and names its key, a resumed run logs into its own train.log, and ``--help`` lists
 the config groups."""
 
@@ -143,8 +143,8 @@ def test_help_lists_every_config_group_and_option(tmp_path):
 
 def test_describe_reads_the_first_sentence(tmp_path):
     p = tmp_path / "x.yaml"
-    p.write_text("# @package _global_\n# Normalization after each step, Eq. 7 (SPEC §6; after\n"
+    p.write_text("# @package _global_\n# Normalization after each step, Eq. 7 (model §6; after\n"
                  "# Zhang et al. 2012). More text.\nname: x\n# not this\n")
-    assert describe(p) == "Normalization after each step, Eq. 7 (SPEC §6; after Zhang et al. 2012)."
+    assert describe(p) == "Normalization after each step, Eq. 7 (model §6; after Zhang et al. 2012)."
     p.write_text("name: x\n")
     assert describe(p) == ""

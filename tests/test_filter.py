@@ -1,4 +1,4 @@
-"""The factored Bayes filter (Eq. 1 corrected, SPEC §3)."""
+"""The factored Bayes filter (Eq. 1 corrected, model §3)."""
 
 import torch
 

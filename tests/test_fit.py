@@ -1,4 +1,4 @@
-"""dbelief.fit (issue 3): a tiny fit end to end, loading its params into methods, the
+"""dbelief.fit: a tiny fit end to end, loading its params into methods, the
 behaviour policies, knowledge from co-occurrence counts, and the bad-input errors."""
 
 import json

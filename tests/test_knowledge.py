@@ -1,4 +1,4 @@
-"""Knowledge matrices and the bias belief (Eqs. 5-6, SPEC §4)."""
+"""Knowledge matrices and the bias belief (Eqs. 5-6, model §4)."""
 
 import pytest
 import torch

@@ -1,5 +1,5 @@
-"""The fetch MDP table (SPEC §1) and its consumers: the env step, the exact filter, the factored
-transition tensors (SPEC §3) and the planner all follow the one table."""
+"""The fetch MDP table (model §1) and its consumers: the env step, the exact filter, the factored
+transition tensors (model §3) and the planner all follow the one table."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""Training metrics of a learner that plays demonstrations (issue 13): metrics.csv, the
+"""Training metrics of a learner that plays demonstrations: metrics.csv, the
 progress bar and the loop state keep the demonstrator's episodes apart from the learner's."""
 
 import csv

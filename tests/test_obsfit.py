@@ -1,4 +1,4 @@
-"""Knowledge learned from observations alone (issue 11 item 3, SPEC §3d): the factored filter's
+"""Knowledge learned from observations alone (model §3d): the factored filter's
 log normalizers, `fit.loss=observation` never reading the true state, the projected filter's
 K fitted from uniform knowledge, its outputs, and the bad-input errors."""
 

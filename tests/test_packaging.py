@@ -1,4 +1,4 @@
-"""Packaging (issue 10): the torch-only import boundary, the lazy gym registration, and a
+"""Packaging: the torch-only import boundary, the lazy gym registration, and a
 wheel that runs ``python -m dbelief.train`` from another directory with its own config.
 
 Each check runs in a fresh interpreter: this test process has imported everything already.
@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torchrl", "tensordict", "hydra", "omegaconf", "gymnasium")
-# The names issue 10 promises at a torch-only cost; the test below covers every name of the
+# The names the README promises at a torch-only cost; the test below covers every name of the
 # table that maps into dbelief.core, these included.
 PROMISED = ("Normalization", "JeffreyRevision", "JeffreyNormalization", "bias_belief", "Knowledge",
             "FactoredFilter", "BayesFilter")

@@ -1,5 +1,5 @@
-"""The projected (Boyen–Koller) filter of SPEC §3b: hand-computed steps, the cell dynamics of
-SPEC §1, the factorized step against the joint it stands for, invariants, gradients, batching,
+"""The projected (Boyen–Koller) filter of model §3b: hand-computed steps, the cell dynamics of
+model §1, the factorized step against the joint it stands for, invariants, gradients, batching,
 compile, the exact filter where the projection is exact, and belief quality on a rollout."""
 
 import math

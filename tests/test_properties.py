@@ -1,4 +1,4 @@
-"""Property-based tests of every revision operator and method (issue 7; SPEC §5-6).
+"""Property-based tests of every revision operator and method (model §5-6).
 
 Beliefs mix exact zeros, one-hots and entries down to 1e-30; ``r`` is drawn from [-5, 5] with 0
 and values near it, β from (0, 1) (denormals and values that round to 0 or 1 in float32
@@ -128,7 +128,7 @@ FAST_TOL = {torch.float32: 1e-5, torch.float64: 1e-6}
 def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
     """Every fast path (fixed r = 1, r = 0, any other r, the hard Jeffrey step) equals the
     general path with the same values, within 1e-5 in float32 and 1e-6 in float64, on beliefs
-    and biases with exact zeros and one-hots (SPEC §5's zero rules)."""
+    and biases with exact zeros and one-hots (model §5's zero rules)."""
     b, bias = pair
     for name, make in FAST.items():
         fast, general = make(beta, r, threshold, False), make(beta, r, threshold, True)
@@ -171,7 +171,7 @@ R_LIMIT = R.filter(lambda r: r <= 0 or r >= 1e-20)
 
 
 def _limit(operand, other, r):
-    """``lim Normalization`` as the weight of ``other`` goes to 0 (SPEC §5): ``operand``, but
+    """``lim Normalization`` as the weight of ``other`` goes to 0 (model §5): ``operand``, but
     for r <= 0 an entry where ``other`` is 0 is 0 for every β (and an empty result is the bias)."""
     if r > 0:
         return operand

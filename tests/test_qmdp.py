@@ -1,4 +1,4 @@
-"""Value iteration on the fetch MDP and the QMDP planner (issue 4)."""
+"""Value iteration on the fetch MDP and the QMDP planner."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""The exact vectorized key table of the tabular learner (SPEC §7, issue 12): ids against a
+"""The exact vectorized key table of the tabular learner (model §7): ids against a
 Python dict, collisions, duplicates within a batch, growth, checkpoints, digit packing."""
 
 import io

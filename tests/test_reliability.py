@@ -1,4 +1,4 @@
-"""Checkpoints, exact resume, signals, damaged checkpoints and determinism (issue 7)."""
+"""Checkpoints, exact resume, signals, damaged checkpoints and determinism."""
 
 import csv
 import filecmp

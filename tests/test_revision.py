@@ -1,4 +1,4 @@
-"""Normalization (Eq. 7), JeffreyRevision (Alg. 1) and the proposed composition (SPEC §5-6)
+"""Normalization (Eq. 7), JeffreyRevision (Alg. 1) and the proposed composition (model §5-6)
 against hand-computed values."""
 
 import math
@@ -45,7 +45,7 @@ class TestNormalization:
             assert close(Normalization(0.3, r)(b, bs), g, tol=5e-3)
 
     def test_negative_r_zero_entry_is_zero(self):
-        # r = -1: harmonic mean; an entry where b or b* is 0 gives 0 (SPEC §5).
+        # r = -1: harmonic mean; an entry where b or b* is 0 gives 0 (model §5).
         out = Normalization(0.5, -1.0)(t([0.5, 0.5, 0.0]), t([0.0, 0.5, 0.5]))
         assert close(out, [0.0, 1.0, 0.0])
 
@@ -99,7 +99,7 @@ class TestJeffrey:
         assert close(out[2] / out[0], b[2] / b[0])
 
     def test_paper_example_corrected(self):
-        # SPEC §8: P(A) = 0.5, P(B) = 0.2, P(C) = 0.3; evidence P*(A) = 0.4 -> 0.24, 0.36.
+        # model §8: P(A) = 0.5, P(B) = 0.2, P(C) = 0.3; evidence P*(A) = 0.4 -> 0.24, 0.36.
         # With r = 1 and β = 0.5, b̂(A) = 0.4 needs b*(A) = 0.3.
         out = JeffreyRevision(0.5, 1.0, 0.1)(t([0.5, 0.2, 0.3]), t([0.3, 0.3, 0.4]))
         assert close(out, [0.4, 0.24, 0.36])

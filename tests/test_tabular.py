@@ -1,4 +1,4 @@
-"""Tabular Q-learning on quantized beliefs (SPEC §7)."""
+"""Tabular Q-learning on quantized beliefs (model §7)."""
 
 import pytest
 import torch

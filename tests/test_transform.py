@@ -1,4 +1,4 @@
-"""BeliefTransform and make_env (SPEC §3, §6)."""
+"""BeliefTransform and make_env (model §3, §6)."""
 
 import pytest
 import torch
@@ -183,7 +183,7 @@ def _compare(eager, compiled, B: int, steps: int):
 @pytest.mark.parametrize("method", METHODS + ["exact/normal", "projected/normal", "projected/proposed", "user"])
 def test_compiled_step_equals_eager(method, monkeypatch):
     """compile=true compiles the eager step itself, whole (``fullgraph``: no graph break), for
-    every method, the exact filter, the projected filter (SPEC §3b) and a user's own revision, and gives the eager beliefs over a
+    every method, the exact filter, the projected filter (model §3b) and a user's own revision, and gives the eager beliefs over a
     rollout with resets. Traced with the ``aot_eager`` backend (seconds, the same graph);
     :func:`test_compiled_step_with_inductor` runs the real backend once."""
     compile = torch.compile

@@ -32,7 +32,7 @@ def test_reset_and_step_by_hand():
     b1 = u.step(b0, a, obs, d, h)
     assert torch.equal(b1, rev(f.step(b0, a, obs, d, h), bias))
     assert torch.equal(u(b0, a, obs, d, h), b1)  # forward is step
-    # init="bias": the first observation updates b* (SPEC §6)
+    # init="bias": the first observation updates b* (model §6)
     ub = BeliefUpdate(f, bias=kn, init="bias")
     expect = bias * f.likelihood(obs, torch.float32)
     assert torch.allclose(ub.reset(obs), expect / expect.sum(-1, keepdim=True))

@@ -1,4 +1,4 @@
-# The fetch domain (SPEC §1-2). Every key is a keyword argument of dbelief.envs.FetchEnv.
+# The fetch domain (model §1-2). Every key is a keyword argument of dbelief.envs.FetchEnv.
 # '#' is a wall; every other character is the cell's area, in the order of `areas`.
 map:
   - "11111#c#22222"

@@ -1,5 +1,5 @@
 # @package _global_
-# DQN on the continuous belief for the five methods x 3 seeds (issue 4's table):
+# DQN on the continuous belief for the five methods x 3 seeds:
 #   python -m dbelief.train -m +experiment=dqn_table hydra/launcher=local
 #   python -m dbelief.report outputs/multirun/dqn_table
 # Uses learner=dqn's defaults (6,000 episodes, QMDP demonstrations).

@@ -1,6 +1,6 @@
 # @package _global_
 # The paper's Table I comparison: the five methods x 5 seeds, tabular Q-learning at the paper's
-# settings (SPEC §7). Run as a multirun:
+# settings (model §7). Run as a multirun:
 #   python -m dbelief.train -m +experiment=paper_table hydra/launcher=joblib
 #   python -m dbelief.report outputs/multirun/paper_table
 defaults:

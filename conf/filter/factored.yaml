@@ -1,2 +1,2 @@
-# The factored filter (SPEC §3, paper Eq. 1 corrected): one Bayes filter per attribute.
+# The factored filter (model §3, paper Eq. 1 corrected): one Bayes filter per attribute.
 name: factored

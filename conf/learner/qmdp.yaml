@@ -1,4 +1,4 @@
-# The QMDP planner (issue 4): value iteration on the fully observable MDP of the env's map,
+# The QMDP planner: value iteration on the fully observable MDP of the env's map,
 # then argmax_a sum_cell b(cell) Q(cell, d, h, a). No training: it goes straight to evaluation.
 _target_: dbelief.rl.learners.QMDPPlanner
 name: qmdp

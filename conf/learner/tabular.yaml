@@ -1,4 +1,4 @@
-# Tabular Q-learning on quantized beliefs (SPEC §7).
+# Tabular Q-learning on quantized beliefs (model §7).
 _target_: dbelief.rl.learners.TabularQLearner
 name: tabular
 train_episodes: 20000    # default of train.episodes for this learner

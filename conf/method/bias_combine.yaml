@@ -1,4 +1,4 @@
-# Normalization with the bias after every filter step, Eq. 7 (SPEC §6; after Zhang et al. 2012).
+# Normalization with the bias after every filter step, Eq. 7 (model §6; after Zhang et al. 2012).
 name: bias_combine
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)

@@ -1,4 +1,4 @@
-# The exact joint filter is a filter now, not a method: `filter=exact method=normal` (SPEC §3c).
+# The exact joint filter is a filter now, not a method: `filter=exact method=normal` (model §3c).
 # Kept so that `method=exact` fails with that message instead of "config not found".
 name: exact
 init: uniform

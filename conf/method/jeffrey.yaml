@@ -1,4 +1,4 @@
-# Jeffrey's rule after every filter step, Algorithm 1 (SPEC §6; after Chitnis et al. 2018).
+# Jeffrey's rule after every filter step, Algorithm 1 (model §6; after Chitnis et al. 2018).
 name: jeffrey
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)

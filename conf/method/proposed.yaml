@@ -1,4 +1,4 @@
-# The paper's method: Normalization(JeffreyRevision(b, b*), b*), one beta and r (SPEC §6).
+# The paper's method: Normalization(JeffreyRevision(b, b*), b*), one beta and r (model §6).
 name: proposed
 init: uniform
 params: null           # a params.pt from `python -m dbelief.fit` (fitted values replace the ones below)

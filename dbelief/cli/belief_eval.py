@@ -3,8 +3,8 @@
 
 One recording of the behaviour policy of ``fit.behaviour`` (seeded by ``seed +
 belief_eval.seed_offset``, disjoint from the fit's) is filtered offline by every filter in
-``belief_eval.filters`` (SPEC §3 factored, §3b projected, §3c exact) with every method in
-``belief_eval.methods`` (SPEC §6, the fitted ``learned`` one included; the exact filter takes
+``belief_eval.filters`` (model §3 factored, §3b projected, §3c exact) with every method in
+``belief_eval.methods`` (model §6, the fitted ``learned`` one included; the exact filter takes
 only ``normal``), so all see the same seeds, actions and observations. For each: the mean NLL of
 the true ``x, y, l`` (nats per step, summed over the three attributes), the Brier score, top-1
 accuracy and the expected calibration error (:func:`~dbelief.rl.trajectories.belief_metrics`).
@@ -115,7 +115,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
         fnode = filter_config(fname)
         for name in methods:
             if fnode.name == "exact" and name != "normal":
-                continue   # the exact filter takes no revision (SPEC §3c)
+                continue   # the exact filter takes no revision (model §3c)
             mcfg = cfg.copy()
             OmegaConf.set_struct(mcfg, False)
             mcfg.filter = fnode
@@ -133,7 +133,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     t_start = time.perf_counter()
     fit_results = {}
     if params_needed:
-        # The learned parameters are fitted for the filter they run on (SPEC §3d).
+        # The learned parameters are fitted for the filter they run on (model §3d).
         for key in learned:
             fname = key.split("/")[0]
             log.info("fitting the learned method on filter=%s first (belief_eval.params is null)", fname)
@@ -142,13 +142,13 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
             fcfg.filter = configs[key].filter
             fit_results[fname] = fit(fcfg, out=out / "fit" / fname)
             if fname == "projected":
-                # The projected filter's fit learns its K (SPEC §3d), not a revision.
+                # The projected filter's fit learns its K (model §3d), not a revision.
                 configs[key].filter.knowledge = str(out / "fit" / fname / "knowledge.pt")
                 configs[key].method = method_config("normal")
             else:
                 configs[key].method.params = str(out / "fit" / fname / "params.pt")
     if be.get("observation_fit") and "projected" in filters:
-        # K learned from actions and observations alone, from no knowledge (SPEC §3d).
+        # K learned from actions and observations alone, from no knowledge (model §3d).
         log.info("fitting K from observations alone (fit.loss=observation fit.knowledge_init=uniform)")
         fcfg = cfg.copy()
         OmegaConf.set_struct(fcfg, False)

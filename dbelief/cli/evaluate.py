@@ -2,7 +2,7 @@
 
 Rebuilds the run's evaluation env and learner from its ``config.yaml`` and ``checkpoint.pt``
 (:class:`~dbelief.rl.saved.SavedRun`), restores the global generators as they were when the
-checkpoint was written, and runs the greedy evaluation of ``dbelief.train`` (SPEC §7). With no
+checkpoint was written, and runs the greedy evaluation of ``dbelief.train`` (model §7). With no
 overrides, the record equals the run's own ``eval.json``; with overrides (``eval.episodes``,
 ``eval.num_envs``, ``eval.seed_offset``, ``device``, ...) it is a new evaluation of the same
 policy. Writes ``reeval.json`` (or ``--out NAME``) into the run dir, never ``eval.json``, and

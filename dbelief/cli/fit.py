@@ -4,7 +4,7 @@ A thin ``@hydra.main`` around :func:`dbelief.rl.fitting.fit`: it records traject
 behaviour policy (or loads ``fit.data``) and, by truncated back-propagation through time,
 maximizes the log-likelihood of the true ``x, y, l`` under the belief (``fit.loss=state``) or
 the predictive log-likelihood of each observation, with no true state (``fit.loss=observation``,
-SPEC §3d), for the factored or the projected filter (the ``filter`` config group). Writes ``config.yaml``,
+model §3d), for the factored or the projected filter (the ``filter`` config group). Writes ``config.yaml``,
 ``trajectories.pt``, ``fit.json``, ``knowledge.json`` and ``params.pt`` (factored: load it with
 ``method=learned method.params=PATH``) or ``knowledge.pt`` + ``knowledge.png`` (projected) into
 the run dir. Returns the best validation loss (nats per step), for Hydra sweepers.

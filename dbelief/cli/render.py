@@ -13,7 +13,7 @@ Rolls out one episode per belief variant (``render.methods``: ``"method"`` or
 
 Each step is drawn by :func:`dbelief.viz.draw_frames` (the map with the true cell and heading,
 the belief over cells -- ``b_x ⊗ b_y`` on free cells for factored beliefs, the joint for the
-exact filter (SPEC §3c) --, the three marginals with the true value in orange, the action and the
+exact filter (model §3c) --, the three marginals with the true value in orange, the action and the
 reward), the variants side by side. Writes ``render.png`` (the first ``render.strip_frames``
 steps), ``render.gif`` (all of them) and ``render.json`` (per variant: actions, rewards, return,
 success) into the run dir, and logs their paths.

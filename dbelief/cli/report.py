@@ -40,7 +40,7 @@ class Run:
 
     @property
     def filter(self) -> str:
-        """The run's filter (SPEC §3-§3c); runs from before the ``filter`` group used the
+        """The run's filter (model §3-§3c); runs from before the ``filter`` group used the
         factored filter, or the exact one under the old ``method=exact``."""
         name = (self.config.get("filter") or {}).get("name")
         if name is None:

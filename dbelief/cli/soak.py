@@ -1,4 +1,4 @@
-"""Soak run: ``python -m dbelief.soak [overrides ...]`` (issue 7).
+"""Soak run: ``python -m dbelief.soak [overrides ...]``.
 
 Trains through the real loop (``dbelief.rl.training.train``: checkpoints, metrics, evaluation) for
 ``train.max_env_steps`` env steps (default 2,000,000) on ``train.num_envs`` envs (default

@@ -1,7 +1,7 @@
 """The exact joint Bayes filter over the robot's cell, an oracle for the factored filter.
 
 ``x`` and ``y`` are tracked jointly over the map's free cells and ``l`` is a function of the
-cell, so with ``d`` and ``h`` observed this is the exact POMDP belief of the fetch task (SPEC
+cell, so with ``d`` and ``h`` observed this is the exact POMDP belief of the fetch task (model
 §1-3) under the env's own dynamics; the factored filter of paper Eq. 1 approximates it by a
 product of marginals. Comparing the two shows what the factorization costs.
 """
@@ -18,7 +18,7 @@ __all__ = ["ExactFilter"]
 
 
 class ExactFilter(BeliefFilter):
-    """Predict/update on the joint belief over the ``N`` free cells (SPEC §3 without the
+    """Predict/update on the joint belief over the ``N`` free cells (model §3 without the
     factorization).
 
     The dynamics are the env's, read off :meth:`FetchMap.mdp`: a Move that is not blocked goes
@@ -91,7 +91,7 @@ class ExactFilter(BeliefFilter):
         return moved + (1 - p) * belief
 
     def update(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (SPEC §3)."""
+        """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (model §3)."""
         return bayes_update(prior, self.likelihood(obs).to(prior.dtype))
 
     def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""The factored Bayes filter (paper Eq. 1, corrected as in SPEC §3).
+"""The factored Bayes filter (paper Eq. 1, corrected as in model §3).
 
 For each partially observable attribute ``i``::
 
@@ -26,7 +26,7 @@ __all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
 
 def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     """``prior · lik``, normalized over the last dim; where that is 0 everywhere (the
-    observation is ruled out by the prediction) the normalized likelihood (SPEC §3).
+    observation is ruled out by the prediction) the normalized likelihood (model §3).
 
     The fallback is added as ``lik · [Σ = 0]`` rather than chosen by ``torch.where``: where the
     sum is not 0 that adds exact zeros (the result is bit for bit ``post / Σ post``), and a
@@ -43,7 +43,7 @@ def _after_load(module, incompatible_keys) -> None:
 
 
 class BayesFilter(nn.Module):
-    """Predict/update for one attribute (SPEC §3).
+    """Predict/update for one attribute (model §3).
 
     Args:
         transition: ``T[a, d, h, f, f'] = P(f' | f, a, d, h)``, shape ``(A, D, 2, M, M)``.
@@ -106,8 +106,8 @@ class BayesFilter(nn.Module):
     def log_normalizer(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """``log Σ_f Z(o | f) prior(f)``, ``(...)``: the log of :meth:`update`'s normalizer, the
         predictive log-likelihood of ``obs`` under a predicted (or initial) belief ``prior``
-        ``(..., M)`` (SPEC §3d). Where the prior rules ``obs`` out it is the log of the dtype's
-        smallest normal number (as the projected filter's, SPEC §3b)."""
+        ``(..., M)`` (model §3d). Where the prior rules ``obs`` out it is the log of the dtype's
+        smallest normal number (as the projected filter's, model §3b)."""
         z = (self.likelihood(obs).to(prior.dtype) * prior).sum(-1)
         return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))
 
@@ -127,7 +127,7 @@ class BayesFilter(nn.Module):
 
 
 class FactoredFilter(FactoredBeliefFilter):
-    """One :class:`BayesFilter` per partially observable attribute (SPEC §3), stepped together.
+    """One :class:`BayesFilter` per partially observable attribute (model §3), stepped together.
 
     Args:
         filters: maps attribute name (``"x"``, ``"y"``, ``"l"``) to its filter.
@@ -294,7 +294,7 @@ class FactoredFilter(FactoredBeliefFilter):
         """``log Σ_f Z_i(o_i | f) prior_i(f)`` of every attribute, ``(..., n_attr)``: the log of
         each update's normalizer for a predicted (:meth:`predict`) or initial stacked belief
         ``prior`` ``(..., n_attr, M_max)`` and ``obs`` ``(..., n_attr)``. Their sum is the
-        factored filter's predictive log-likelihood of ``obs`` (SPEC §3d). Where a prior rules
+        factored filter's predictive log-likelihood of ``obs`` (model §3d). Where a prior rules
         its observation out the entry is the log of the dtype's smallest normal number."""
         z = (self.likelihood(obs, prior.dtype) * prior).sum(-1)
         return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))

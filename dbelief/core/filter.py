@@ -1,6 +1,6 @@
-"""The interface every belief filter offers :class:`~dbelief.core.update.BeliefUpdate` (SPEC §3).
+"""The interface every belief filter offers :class:`~dbelief.core.update.BeliefUpdate` (model §3).
 
-A filter owns a belief *state*: the factored filter's and the projected filter's (SPEC §3b) is
+A filter owns a belief *state*: the factored filter's and the projected filter's (model §3b) is
 the factored belief itself, the exact filter's the joint over free cells. ``BeliefUpdate``
 drives any filter through five hooks, all on plain tensors with any leading batch dims ``(...)``:
 
@@ -15,7 +15,7 @@ drives any filter through five hooks, all on plain tensors with any leading batc
 
 A filter whose state is the factored belief (:class:`FactoredBeliefFilter`) also has
 ``stack`` / ``unstack`` between ``{attribute: (..., M_attr)}`` and the zero-padded state
-``(..., n_attr, M_max)``; only such a state can be revised with a bias belief (SPEC §5-6).
+``(..., n_attr, M_max)``; only such a state can be revised with a bias belief (model §5-6).
 Every hook must be differentiable in the state (and the filter's parameters) and free of
 data-dependent Python branches, so that ``torch.compile`` can trace a step whole.
 """
@@ -51,7 +51,7 @@ class BeliefFilter(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """``b^0 ∝ Z(o^0 | ·) · prior`` (SPEC §3, at reset); ``obs`` ``(..., n_attr)``."""
+        """``b^0 ∝ Z(o^0 | ·) · prior`` (model §3, at reset); ``obs`` ``(..., n_attr)``."""
 
     @abc.abstractmethod
     def step(self, state, action, obs, heading, holding) -> torch.Tensor:

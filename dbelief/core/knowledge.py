@@ -1,4 +1,4 @@
-"""Domain knowledge as conditional matrices, and the bias belief (paper Eqs. 5-6, SPEC §4).
+"""Domain knowledge as conditional matrices, and the bias belief (paper Eqs. 5-6, model §4).
 
 A knowledge matrix follows Eq. 5: ``P_yx[i, j] = P(y = j | x = i)``, shape ``(M_x, M_y)``, rows
 summing to 1.
@@ -44,10 +44,10 @@ def check_conditional(P, name: str = "knowledge matrix") -> torch.Tensor:
 
 
 def _fixed_point(C: torch.Tensor, tol: float = 1e-12, max_doublings: int = 64) -> torch.Tensor:
-    """Limit of power iteration ``b <- b C`` from the uniform vector (SPEC §4).
+    """Limit of power iteration ``b <- b C`` from the uniform vector (model §4).
 
     Iterates on ``b C^(2^k)`` by repeated squaring, so slowly mixing chains cost O(log) matrix
-    products; stops when ``||b - b C||_inf < tol``. The default tolerance is far below SPEC's
+    products; stops when ``||b - b C||_inf < tol``. The default tolerance is far below model §4's
     1e-6 because squaring converges doubly exponentially (one or two more products) and the
     implicit gradient of :class:`_Stationary` assumes an exact fixed point.
     """
@@ -95,7 +95,7 @@ class _Stationary(torch.autograd.Function):
 
 
 def bias_belief(p_y_given_x, p_x_given_y) -> torch.Tensor:
-    """The bias belief of ``x`` (paper Eq. 6, SPEC §4).
+    """The bias belief of ``x`` (paper Eq. 6, model §4).
 
     For one pair the chain of ``x`` is ``C = P_yx @ P_xy`` and the bias is its fixed point
     ``b* = b* C``. With several pairs the chains are averaged first, then the fixed point of the
@@ -212,7 +212,7 @@ class Knowledge(nn.Module):
 
     @classmethod
     def from_map(cls, fetch_map, learnable: bool = False) -> Knowledge:
-        """The map's knowledge: a uniform draw over its free cells (SPEC §4)."""
+        """The map's knowledge: a uniform draw over its free cells (model §4)."""
         from dbelief.envs.grid import ATTRIBUTES
 
         return cls(
@@ -248,7 +248,7 @@ class Knowledge(nn.Module):
 
 def knowledge_from_counts(values: torch.Tensor, sizes: Mapping[str, int], weighting: str = "visits") -> Knowledge:
     """Knowledge estimated without gradients from co-occurrence counts of visited states
-    (SPEC §4's estimator applied to data instead of the map's free cells).
+    (model §4's estimator applied to data instead of the map's free cells).
 
     ``P(of = j | given = i) = N(given = i, of = j) / N(given = i)``; a row with no sample is
     uniform, as on the map.

@@ -1,7 +1,7 @@
 """The projected (Boyen–Koller) filter: a factored belief, predicted and updated on the joint
-that the knowledge ``K(x, y, l)`` allows (SPEC §3b).
+that the knowledge ``K(x, y, l)`` allows (model §3b).
 
-Between steps the belief is the same three marginals as the factored filter's (SPEC §3),
+Between steps the belief is the same three marginals as the factored filter's (model §3),
 ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)``. One step:
 
 1. ``q = K f_x f_y f_l`` with factors fitted by ``sweeps`` (default 1) sweeps of iterative
@@ -10,7 +10,7 @@ Between steps the belief is the same three marginals as the factored filter's (S
    :class:`ProjectedFilter`);
 2. ``q'(c') = Σ_c T(c' | c, a, d, h) q(c)``: a Move from cell ``(x, y)`` goes to the front cell
    ``(x', y')`` with probability ``move_prob(x, y, d, h) · φ(x', y')`` and stays otherwise, where
-   ``move_prob`` is ``move_success`` where SPEC §1 lets the Move happen apart from walls (inside
+   ``move_prob`` is ``move_success`` where model §1 lets the Move happen apart from walls (inside
    the grid, and not into the object's cell while not holding it; 0 elsewhere) and
    ``φ(x', y') = min(1, Σ_l K(x', y', l))`` is the probability that ``K`` gives the front cell
    (1 on a free cell and 0 on a wall for the map's ``K``). The area of the cell arrived at is
@@ -34,7 +34,7 @@ Fallbacks (the normalizers that can be 0, never with the map's ``K`` on the env'
   is 0, e.g. after a revision zeroed the true values), ``q ∝ K``: the belief is dropped, not the
   knowledge, as at a reset with a uniform initial belief;
 - where the prediction rules the observation out (step 3's normalizer is 0), each marginal
-  becomes its normalized likelihood ``Z_i(o_i | ·)``, as the factored filter does (SPEC §3), and
+  becomes its normalized likelihood ``Z_i(o_i | ·)``, as the factored filter does (model §3), and
   the predictive log-likelihood is ``log`` of the dtype's smallest normal number.
 
 Knowledge ``K``, shape ``(M_x, M_y, M_l)``, non-negative: from the map (:func:`map_knowledge`);
@@ -70,10 +70,10 @@ STAY = 8
 
 def move_geometry(fetch_map) -> tuple[torch.Tensor, torch.Tensor]:
     """Front cell and Move rule per (heading, holding, cell), ``(4, 2, H W)`` each, from the
-    map's MDP table (SPEC §1).
+    map's MDP table (model §1).
 
     Returns ``front`` (int64: the flat index ``x' W + y'`` of the front cell, -1 off the grid)
-    and ``allowed`` (bool: SPEC §1 lets a Move from this cell happen, apart from walls: inside
+    and ``allowed`` (bool: model §1 lets a Move from this cell happen, apart from walls: inside
     the grid and not into the object's cell while not holding it), on every cell, walls
     included (a learned ``K`` may put the robot there). A wall in front is left to the
     knowledge (``φ`` of the module docstring).
@@ -125,7 +125,7 @@ def _safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
 
 def move_tables(K: torch.Tensor, move_prob: torch.Tensor, front: torch.Tensor,
                 front_ok: torch.Tensor, pred: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The step's per-condition tables for knowledge ``K`` (SPEC §3b step 2).
+    """The step's per-condition tables for knowledge ``K`` (model §3b step 2).
 
     Args:
         K: ``(M_x, M_y, M_l)`` knowledge, non-negative.
@@ -181,7 +181,7 @@ def _normalized(f: torch.Tensor) -> torch.Tensor:
 
 
 def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
-    """One projected step (SPEC §3b steps 1-4) on flat batches.
+    """One projected step (model §3b steps 1-4) on flat batches.
 
     Args:
         bx, by, bl: ``(B, M_x)``, ``(B, M_y)``, ``(B, M_l)`` beliefs.
@@ -237,7 +237,7 @@ def projected_step(bx, by, bl, zx, zy, zl, cond, tables, sweeps: int = 0):
 
 
 class ProjectedFilter(FactoredBeliefFilter):
-    """The projected (Boyen–Koller) filter of SPEC §3b (see the module docstring).
+    """The projected (Boyen–Koller) filter of model §3b (see the module docstring).
 
     Beliefs are ``b_x (..., M_x)``, ``b_y (..., M_y)``, ``b_l (..., M_l)`` over any leading
     dims, in any floating dtype and on any device (the module's tables follow the beliefs'
@@ -257,7 +257,7 @@ class ProjectedFilter(FactoredBeliefFilter):
             ``Σ_l K > 1`` scaled to 1, "wall" ``1 - Σ_l K``) mixed with ``smoothing`` of the
             uniform distribution, so that no entry starts at 0.
         smoothing: see ``learnable_knowledge``, in [0, 1).
-        sweeps: how step 1 builds the joint from the stored marginals (SPEC §3b step 1):
+        sweeps: how step 1 builds the joint from the stored marginals (model §3b step 1):
             ``n > 0`` (default 1): ``q = K f_x f_y f_l`` with the factors of ``n`` sweeps of
             iterative proportional fitting (:func:`match_marginals`), so that ``q``'s
             marginals are the stored beliefs (the Boyen–Koller projection proper); ``0``: the
@@ -487,7 +487,7 @@ class ProjectedFilter(FactoredBeliefFilter):
         return torch.where(action == MOVE, heading * 2 + holding.long(), torch.full_like(heading, STAY))
 
     def step_with_likelihood(self, beliefs, obs, action, heading, holding):
-        """One filter step (SPEC §3b 1-4) on dicts: ``({a: (..., M_a)}, log_lik (...))``, with
+        """One filter step (model §3b 1-4) on dicts: ``({a: (..., M_a)}, log_lik (...))``, with
         ``log_lik = log Σ_c Z(o | c) q'(c)`` the predictive log-likelihood of ``obs``."""
         return self._run(beliefs, obs, self.condition(action, heading, holding), self.sweeps)
 
@@ -502,7 +502,7 @@ class ProjectedFilter(FactoredBeliefFilter):
         return self.stack(self.forward(self.unstack(state), obs, action, heading, holding))
 
     def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """The filter interface's reset (SPEC §3b, at reset: ``q ∝ K b_init Z(o^0 | ·)``, no
+        """The filter interface's reset (model §3b, at reset: ``q ∝ K b_init Z(o^0 | ·)``, no
         sweeps) on the stacked ``prior`` ``(3, M_max)`` (or batched like ``obs`` ``(..., 3)``)."""
         return self.stack(self.reset(obs, self.unstack(prior), dtype=prior.dtype))
 
@@ -523,7 +523,7 @@ class ProjectedFilter(FactoredBeliefFilter):
         return self._run(b, obs, torch.full(batch, STAY, dtype=torch.long, device=obs.device), 0)
 
     def reset(self, obs, init=None, dtype=None) -> dict[str, torch.Tensor]:
-        """The reset update (SPEC §3b); the beliefs ``{a: (..., M_a)}``."""
+        """The reset update (model §3b); the beliefs ``{a: (..., M_a)}``."""
         return self.reset_step(obs, init, dtype)[0]
 
     def joint_prediction(self, beliefs, action, heading, holding) -> torch.Tensor:

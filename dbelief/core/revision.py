@@ -1,5 +1,5 @@
 """Belief revision operators: Normalization (Eq. 7), Jeffrey's rule (Algorithm 1) and their
-composition, the paper's proposed method (Section III-D, Algorithm 2). SPEC §5-6.
+composition, the paper's proposed method (Section III-D, Algorithm 2). model §5-6.
 
 All operators take ``(belief, bias)`` tensors of shape ``(..., M)`` (any leading batch dims)
 and return a revised belief of the same shape, dtype and device. The power mean is computed in
@@ -13,7 +13,7 @@ form (:func:`jeffrey_relaxed`, ``JeffreyRevision(temperature=τ > 0)``) that is 
 Fast paths. An operator whose β, r (and threshold) are fixed picks its arithmetic once, when it
 is built or a value is loaded (:meth:`~_PowerMeanRevision.refresh`), never per step: at r = 1 Eq.
 7 is a weighted arithmetic mean and one division, at r = 0 a weighted geometric mean, at any other
-r the log-space mean of the general path; none of them calls ``softmax``, and SPEC §5's zero rules
+r the log-space mean of the general path; none of them calls ``softmax``, and model §5's zero rules
 are applied by multiplying with 0/1 masks (``sign`` of a non-negative tensor) instead of
 ``torch.where`` over the whole belief, which on the CPU costs ~40 multiplies. Hard Jeffrey
 (Algorithm 1) with fixed values is written the same way. They are differentiable in the belief
@@ -82,7 +82,7 @@ def _taylor(lu, lv, pu, pv, beta, r, log1mb, logb):
 def _log_power_mean(u, v, beta, r):
     """``log(((1 - beta) u^r + beta v^r)^(1/r))``, with the geometric limit at r = 0.
 
-    For r < 0 an entry where u or v is 0 gives -inf (the mean is 0), as SPEC §5 asks. The value
+    For r < 0 an entry where u or v is 0 gives -inf (the mean is 0), as model §5 asks. The value
     and its gradients (in ``u``, ``v``, ``beta`` and ``r``) are finite wherever the result is.
     """
     lu, pu = _safe_log(u)
@@ -113,7 +113,7 @@ def power_mean(u: torch.Tensor, v: torch.Tensor, beta, r) -> torch.Tensor:
 
 
 def normalize(belief: torch.Tensor, bias: torch.Tensor, beta, r) -> torch.Tensor:
-    """Eq. 7 (SPEC §5): the power mean of ``belief`` and ``bias``, renormalized over the last
+    """Eq. 7 (model §5): the power mean of ``belief`` and ``bias``, renormalized over the last
     dim. Where every entry of the mean is 0 the bias is returned."""
     bias = bias.to(belief).expand_as(belief)
     log_m = _log_power_mean(belief, bias, beta, r)
@@ -123,7 +123,7 @@ def normalize(belief: torch.Tensor, bias: torch.Tensor, beta, r) -> torch.Tensor
 
 
 def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> torch.Tensor:
-    """Algorithm 1 (SPEC §5): revise the entry farthest from the bias, rescale the rest.
+    """Algorithm 1 (model §5): revise the entry farthest from the bias, rescale the rest.
 
     ``i = argmax |b* - b|`` (first index on ties). If ``max |b* - b| > threshold`` the entry
     ``i`` becomes the power mean of ``b(i)`` and ``b*(i)`` and every other entry is rescaled by
@@ -152,7 +152,7 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
 
 def _spread(belief, bias, i):
     """Where ``b(i) = 1``: the mass off ``i`` in proportion to ``b*`` over ``j != i``, or
-    uniform where that is 0 too (SPEC §5). ``i`` is ``(..., 1)``; rows sum to 1 off ``i``."""
+    uniform where that is 0 too (model §5). ``i`` is ``(..., 1)``; rows sum to 1 off ``i``."""
     others = torch.ones_like(belief).scatter(-1, i, 0.0)
     prior = bias * others
     prior_mass = prior.sum(-1, keepdim=True)
@@ -202,7 +202,7 @@ def _positive(t: torch.Tensor) -> torch.Tensor:
 
 def _fixed_mean_unnormalized(belief, bias, beta, beta_f: float, r: float):
     """For r != 1: Eq. 7's power mean of ``belief`` and ``bias`` up to a positive factor per row (the
-    renormalization removes it), at fixed β and r, with SPEC §5's zero rules; ``bias`` is
+    renormalization removes it), at fixed β and r, with model §5's zero rules; ``bias`` is
     already in ``belief``'s dtype and broadcastable.
 
     Work on ``bias`` alone (its logs, masks and weights) is done on its own, usually unbatched,
@@ -243,7 +243,7 @@ def _fixed_mean_unnormalized(belief, bias, beta, beta_f: float, r: float):
 
 
 def _renormalize(m: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """``m / Σ m`` over the last dim; ``bias`` where ``Σ m = 0`` (SPEC §5). The fallback is
+    """``m / Σ m`` over the last dim; ``bias`` where ``Σ m = 0`` (model §5). The fallback is
     added with a 0/1 row factor, which leaves every other row bit for bit ``m / Σ m``."""
     total = m.sum(-1, keepdim=True)
     empty = (total == 0).to(m.dtype)
@@ -255,7 +255,7 @@ def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tenso
     bias = bias.to(belief)
     if r != 1.0:
         return _renormalize(_fixed_mean_unnormalized(belief, bias, beta, beta_f, r), bias)
-    # (1 - β) b + β b*: where one side is 0 it drops out by itself (SPEC §5, r > 0).
+    # (1 - β) b + β b*: where one side is 0 it drops out by itself (model §5, r > 0).
     m = torch.add(bias * beta_f, belief, alpha=1.0 - beta_f)
     if 0.0 < beta_f < 1.0:
         # Both weights are > 0, so the sum is 0 only where b and b* are 0 everywhere, and
@@ -266,7 +266,7 @@ def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tenso
 
 def _spread_table(bias: torch.Tensor) -> torch.Tensor:
     """``D[..., i, j]``: where ``b(i) = 1``, the share of the remaining mass that ``j`` gets
-    (SPEC §5): ``b*(j) / Σ_{k≠i} b*(k)`` off ``i``, or ``1 / (M - 1)`` where that sum is 0;
+    (model §5): ``b*(j) / Σ_{k≠i} b*(k)`` off ``i``, or ``1 / (M - 1)`` where that sum is 0;
     ``D[..., i, i] = 0``. ``(..., M, M)`` from ``bias`` ``(..., M)``: computed on the bias's own
     (usually unbatched) shape, like :func:`_spread` for every ``i`` at once."""
     M = bias.shape[-1]
@@ -407,7 +407,7 @@ class _PowerMeanRevision(nn.Module):
 
 
 class Normalization(_PowerMeanRevision):
-    """Belief normalization with the bias belief, paper Eq. 7 (SPEC §5).
+    """Belief normalization with the bias belief, paper Eq. 7 (model §5).
 
     ``b̂ = ((1 - β) b^r + β (b*)^r)^(1/r)``, renormalized; ``r = 0`` is ``b^(1-β) (b*)^β``.
     Differentiable in ``b``, ``b*``, β and r (through r = 0, by a second-order expansion for
@@ -433,7 +433,7 @@ class Normalization(_PowerMeanRevision):
 
 
 class JeffreyRevision(_PowerMeanRevision):
-    """Belief revision with Jeffrey's rule, paper Algorithm 1 (SPEC §5).
+    """Belief revision with Jeffrey's rule, paper Algorithm 1 (model §5).
 
     Args:
         beta, r: the power mean of Algorithm 1 line 4, as in :class:`Normalization`.
@@ -499,7 +499,7 @@ class JeffreyRevision(_PowerMeanRevision):
 
 
 class JeffreyNormalization(JeffreyRevision):
-    """The paper's proposed revision (Section III-D, Algorithm 2 lines 6-7; SPEC §6).
+    """The paper's proposed revision (Section III-D, Algorithm 2 lines 6-7; model §6).
 
     ``Normalization(JeffreyRevision(b, b*), b*)`` with one β and one r shared by both steps; the
     normalization applies whether or not the Jeffrey step fired. Takes the arguments of

@@ -1,10 +1,10 @@
-"""The belief update of paper Algorithm 2, lines 5-8, as one module on plain tensors (SPEC §3, §6).
+"""The belief update of paper Algorithm 2, lines 5-8, as one module on plain tensors (model §3, §6).
 
     b^0 = revise(init(o^0, b_init), b*)
     b^t = revise(step(b^{t-1}, a^{t-1}, o^t, d^{t-1}, h^{t-1}), b*)
 
 ``init`` / ``step`` are the filter's (:mod:`dbelief.core.filter`: factored, projected or exact),
-``revise`` the method's revision (SPEC §5-6) with the bias belief ``b*`` (Eq. 6), and ``b_init``
+``revise`` the method's revision (model §5-6) with the bias belief ``b*`` (Eq. 6), and ``b_init``
 the method's initial belief. The TorchRL :class:`~dbelief.rl.transforms.BeliefTransform`, the
 offline recursion over recorded trajectories and a user's own model all call this one module.
 """
@@ -41,7 +41,7 @@ class BeliefUpdate(nn.Module):
             Fixed knowledge is reduced to a buffer once; learnable knowledge is asked in every
             call (differentiably) unless a call passes ``bias=`` (see :meth:`current_bias`).
             Needed by a revision and by ``init="bias"``.
-        init: the initial belief ``b_init`` (SPEC §6): ``"uniform"``, ``"bias"`` (``b*``), or a
+        init: the initial belief ``b_init`` (model §6): ``"uniform"``, ``"bias"`` (``b*``), or a
             state without batch dims (e.g. the start distribution over the exact filter's cells).
         dtype: dtype of the beliefs.
 
@@ -131,13 +131,13 @@ class BeliefUpdate(nn.Module):
         return self.filter.unstack(self.current_bias())
 
     def prior(self, bias: torch.Tensor | None = None) -> torch.Tensor:
-        """The initial belief ``b_init`` (SPEC §6), a state without batch dims."""
+        """The initial belief ``b_init`` (model §6), a state without batch dims."""
         if self.prior_state is not None:
             return self.prior_state
         return self.current_bias() if bias is None else bias
 
     def revise(self, state: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-        """The method's revision of a factored state with the bias belief (SPEC §5-6)."""
+        """The method's revision of a factored state with the bias belief (model §5-6)."""
         if not self.revises:
             return state
         bias = self.current_bias() if bias is None else bias
@@ -154,7 +154,7 @@ class BeliefUpdate(nn.Module):
 
     # ------------------------------------------------------------------ the recursion
     def reset(self, obs: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-        """``b^0 = revise(b_init · Z(o^0 | ·) / Σ, b*)`` (SPEC §3, §6): the first observation
+        """``b^0 = revise(b_init · Z(o^0 | ·) / Σ, b*)`` (model §3, §6): the first observation
         with no prediction. ``obs`` ``(..., n_attr)``, integer, in ``filter.attributes`` order."""
         if self.learnable_knowledge and bias is None and (self.revises or self.init == "bias"):
             bias = self.current_bias()
@@ -168,7 +168,7 @@ class BeliefUpdate(nn.Module):
             action: the action taken after it, ``(...)``.
             obs: the observation that followed, ``(..., n_attr)``.
             heading, holding: the fully observable attributes *before* the action, ``(...)``
-                (``T`` is conditioned on them, SPEC §3).
+                (``T`` is conditioned on them, model §3).
             bias: the stacked bias belief, if already computed (see :meth:`current_bias`).
         """
         return self.revise(self.filter.step(belief, action, obs, heading, holding), bias)

@@ -1,4 +1,4 @@
-"""Environments: the fetch map and its MDP (SPEC §1-4), the batched TorchRL fetch env, the
+"""Environments: the fetch map and its MDP (model §1-4), the batched TorchRL fetch env, the
 gymnasium wrapper and planning on the map. Lazy, so that ``dbelief.envs.grid`` costs torch
 alone."""
 

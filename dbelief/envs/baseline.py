@@ -1,7 +1,7 @@
 """The per-env numpy loop a paper's author would write: the benchmark's baseline.
 
-One env at a time: the fetch dynamics (SPEC §1), an Eq. 8 observation, the factored filter
-(SPEC §3), the proposed revision (SPEC §5-6) and the quantized Q-learning key (SPEC §7), all on
+One env at a time: the fetch dynamics (model §1), an Eq. 8 observation, the factored filter
+(model §3), the proposed revision (model §5-6) and the quantized Q-learning key (model §7), all on
 numpy arrays read off the same :class:`~dbelief.envs.grid.FetchMap` as the torch code (the
 dynamics from its :meth:`~dbelief.envs.grid.FetchMap.mdp` table, one lookup per step).
 """
@@ -105,7 +105,7 @@ class NumpyFetchBelief:
         """One env step, observation, filter step, revision and key; returns (key, reward, done)."""
         x, y, d, h, t = self.s
         nx, ny, nd, nh, reward, done, p = (v[x][y][d][int(h)][action] for v in self.table)
-        if p < 1 and self.rng.random() >= p:  # a Move that fails (SPEC §1): stay, -1
+        if p < 1 and self.rng.random() >= p:  # a Move that fails (model §1): stay, -1
             nx, ny, nd, nh, reward, done = x, y, d, h, REWARD_STEP, False
         t += 1
         obs = self._observe((nx, ny, self.area[nx, ny]))

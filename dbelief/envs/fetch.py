@@ -1,4 +1,4 @@
-"""The object fetching task as a batched TorchRL environment (paper Section IV, SPEC §1-2)."""
+"""The object fetching task as a batched TorchRL environment (paper Section IV, model §1-2)."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class FetchEnv(EnvBase):
 
     The robot's true state is ``(x, y, l, d, h)``; it observes ``obs_x, obs_y, obs_l`` through
     Eq. 8 and ``heading``, ``holding`` exactly. Rewards, collisions and termination follow
-    SPEC §1: a step is a gather from the map's :class:`~dbelief.envs.mdp.FetchMDP` table, an
+    model §1: a step is a gather from the map's :class:`~dbelief.envs.mdp.FetchMDP` table, an
     observation an inverse-CDF lookup, with no host synchronisation. Episodes that finish are
     reset through TorchRL's ``"_reset"`` mask.
 

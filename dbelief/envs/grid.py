@@ -1,8 +1,8 @@
-"""The fetch domain's map and every tensor derived from it (SPEC §1-4).
+"""The fetch domain's map and every tensor derived from it (model §1-4).
 
 One :class:`FetchMap` is built from the config's ASCII map (:func:`fetch_map` reads it from the
-env config); the MDP's tables (:meth:`FetchMap.mdp`, SPEC §1), the observation model (Eq. 8),
-the factored transition tensors (SPEC §3) and the map's domain knowledge (SPEC §4) are all read
+env config); the MDP's tables (:meth:`FetchMap.mdp`, model §1), the observation model (Eq. 8),
+the factored transition tensors (model §3) and the map's domain knowledge (model §4) are all read
 off it, so nothing about the map or the rules is written twice.
 """
 
@@ -39,7 +39,7 @@ class FetchMap:
 
     Args:
         map: the grid as a list of equal-length row strings. ``#`` is a wall; every other
-            character must be one of ``areas`` and names the cell's area (SPEC §1).
+            character must be one of ``areas`` and names the cell's area (model §1).
         areas: the area characters in index order (default ``"1c2h"``: room1, corridor, room2,
             hall, so ``l`` = 0..3).
         hall: the area character of the cells that the default ``start='hall'`` draws from.
@@ -47,8 +47,8 @@ class FetchMap:
         object: the object's cell ``[x, y]`` (blue in the paper).
         p: probability of observing the true value (Eq. 8), in (0, 1].
         obs_radius: half-width of the observation window (Eq. 8 uses 2).
-        move_success: probability that a Move which would succeed does move (SPEC §1).
-        collision_ends_episode: whether a collision terminates the episode (SPEC §1).
+        move_success: probability that a Move which would succeed does move (model §1).
+        collision_ends_episode: whether a collision terminates the episode (model §1).
 
     Raises:
         ValueError: on a malformed map (unknown character, rows of unequal length, no free hall
@@ -157,7 +157,7 @@ class FetchMap:
         return self.areas.index(self.map[x][y])
 
     def blocked(self, x: int, y: int, d: int, holding: bool) -> bool:
-        """Whether a Move from the free cell ``(x, y)`` facing ``d`` collides (SPEC §1), read
+        """Whether a Move from the free cell ``(x, y)`` facing ``d`` collides (model §1), read
         off :meth:`mdp` (``~open``)."""
         return not bool(self.mdp().open[x, y, d, int(holding)])
 
@@ -188,7 +188,7 @@ class FetchMap:
 
     def mdp(self) -> FetchMDP:
         """The fetch MDP's tables over ``(x, y, d, h, a)`` for this map, its ``move_success``
-        and ``collision_ends_episode`` (SPEC §1; see :class:`~dbelief.envs.mdp.FetchMDP`).
+        and ``collision_ends_episode`` (model §1; see :class:`~dbelief.envs.mdp.FetchMDP`).
         Built once per map and shared: do not modify the tensors."""
 
         def build():
@@ -223,7 +223,7 @@ class FetchMap:
         return self._cached("tensors", build)
 
     def observation_matrix(self, attribute: str) -> torch.Tensor:
-        """``Z[f, o] = P(o | f)`` for one attribute, Eq. 8 (SPEC §2), float64 ``(M, M)``.
+        """``Z[f, o] = P(o | f)`` for one attribute, Eq. 8 (model §2), float64 ``(M, M)``.
 
         The window is ``[f - R, f + R]`` clipped to the attribute's range, with ``K`` its size:
         ``P(o = f) = p`` and ``(1 - p) / (K - 1)`` for the other values in the window. Where
@@ -250,7 +250,7 @@ class FetchMap:
         return x, y, self.area_of(x, y)
 
     def transition_tensor(self, attribute: str) -> torch.Tensor:
-        """Factored transition ``T[a, d, h, f, f'] = P(f' | f, a, d, h)`` (SPEC §3), float64.
+        """Factored transition ``T[a, d, h, f, f'] = P(f' | f, a, d, h)`` (model §3), float64.
 
         Each free cell's two outcomes in :meth:`mdp` (its successor with ``p_success``, staying
         with ``1 - p_success``) are averaged over the free cells with value ``f``, the other
@@ -295,7 +295,7 @@ class FetchMap:
         return N
 
     def conditional(self, given: str, of: str) -> torch.Tensor:
-        """The map's knowledge ``P[i, j] = P(of = j | given = i)`` (SPEC §4), float64.
+        """The map's knowledge ``P[i, j] = P(of = j | given = i)`` (model §4), float64.
 
         From a uniform draw over the free cells; a row whose conditioning value never occurs
         is uniform.

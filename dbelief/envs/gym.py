@@ -3,7 +3,7 @@
 A thin adapter over :class:`~dbelief.envs.fetch.FetchEnv` with ``batch_size=[1]``, so the
 dynamics are the same code. Its default map is the one in ``conf/env/fetch.yaml``. With
 ``belief="proposed"`` (any ``"[filter/]method"``, :mod:`dbelief.rl.variants`) the observation also
-holds that method's belief ``belief_x``, ``belief_y``, ``belief_l`` (SPEC §3, §6), computed by
+holds that method's belief ``belief_x``, ``belief_y``, ``belief_l`` (model §3, §6), computed by
 the same :class:`~dbelief.rl.transforms.BeliefTransform` as in training, so other libraries can
 train on the belief. ``render_mode`` is ``"ansi"`` or ``"rgb_array"``
 (:meth:`~dbelief.envs.fetch.FetchEnv.render`).

@@ -1,8 +1,8 @@
-"""The fetch MDP as one table over ``(x, y, d, h, a)`` (SPEC §1): the rules, written once.
+"""The fetch MDP as one table over ``(x, y, d, h, a)`` (model §1): the rules, written once.
 
 Every consumer reads :class:`FetchMDP` instead of re-stating the rules: the batched env's step
-(a gather), the exact filter, the factored transition tensors of SPEC §3, the projected filter
-of SPEC §3b, value iteration and shortest paths, and the numpy baseline. Build it with
+(a gather), the exact filter, the factored transition tensors of model §3, the projected filter
+of model §3b, value iteration and shortest paths, and the numpy baseline. Build it with
 :meth:`dbelief.envs.grid.FetchMap.mdp`; this module imports torch alone.
 """
 
@@ -17,7 +17,7 @@ __all__ = [
     "REWARD_STEP", "REWARD_COLLISION", "REWARD_GRAB", "REWARD_GOAL",
 ]
 
-#: Action indices (SPEC §1).
+#: Action indices (model §1).
 ACTIONS = ("turn_left", "turn_right", "move", "grab")
 TURN_LEFT, TURN_RIGHT, MOVE, GRAB = range(4)
 #: Headings: 0 North, 1 East, 2 South, 3 West; North is x - 1, East y + 1.
@@ -25,7 +25,7 @@ HEADINGS = ("north", "east", "south", "west")
 DX = (-1, 0, 1, 0)
 DY = (0, 1, 0, -1)
 
-#: The rewards of SPEC §1; a step gets exactly one of them.
+#: The rewards of model §1; a step gets exactly one of them.
 REWARD_STEP = -1.0
 REWARD_COLLISION = -10.0
 REWARD_GRAB = 20.0
@@ -34,7 +34,7 @@ REWARD_GOAL = 100.0
 
 @dataclass(frozen=True, eq=False)
 class FetchMDP:
-    """The fully observable fetch MDP over the grid's cells (SPEC §1), as lookup tables.
+    """The fully observable fetch MDP over the grid's cells (model §1), as lookup tables.
 
     Every ``(x, y, d, h, a)`` table has shape ``(H, W, 4, 2, 4)`` and is indexed
     ``[x, y, d, h, a]`` (``h`` as 0/1; a bool tensor must be ``.long()``-ed first). An action
@@ -61,16 +61,16 @@ class FetchMDP:
         front_cell: ``(H, W, 4)`` int64, the front cell's flat index ``fx * W + fy``, or the cell's
             own index where the front is off the grid (so it can always be gathered).
         object_blocks: ``(H, W, 4, 2)`` bool, the front cell is the object's and ``h`` is false.
-        open: ``(H, W, 4, 2)`` bool, a Move is allowed by SPEC §1: the front cell is on the grid,
+        open: ``(H, W, 4, 2)`` bool, a Move is allowed by model §1: the front cell is on the grid,
             free, and not ``object_blocks``; False on walls.
-        move_success, collision_ends_episode: the two options of SPEC §1 the tables were built
+        move_success, collision_ends_episode: the two options of model §1 the tables were built
             with.
 
     Flat indices: a cell is ``c = x * W + y`` and a state ``((c * 4 + d) * 2 + h)``
     (:meth:`state_index`), so ``table.reshape(-1)[state * 4 + a]`` gathers any table above
     for a batch of states and actions.
 
-    For filters on a joint over cells (the exact filter; the projected filter of SPEC §3b,
+    For filters on a joint over cells (the exact filter; the projected filter of model §3b,
     step 2), :meth:`cell_dynamics` gives, for every ``(d, h, a)`` and cell, where a cell's mass
     goes and with what probability: ``dest, p = mdp.cell_dynamics()``, both
     ``(4, 2, 4, H * W)`` indexed ``[d, h, a, c]``; for a batch with ``q`` ``(B, H * W)`` and
@@ -81,7 +81,7 @@ class FetchMDP:
     The front cell and the Move rule on their own: ``front_cell[x, y, d]`` (``(H, W, 4)``,
     flat), ``open[x, y, d, h]`` (``(H, W, 4, 2)``: a Move there is allowed), the float
     ``move_success``; ``dest`` is ``front_cell`` exactly where ``a`` is a Move and ``open``,
-    and ``c`` otherwise. With a learned knowledge ``K`` instead of the map (SPEC §3b), a Move
+    and ``c`` otherwise. With a learned knowledge ``K`` instead of the map (model §3b), a Move
     from ``c`` goes to ``front_cell`` with probability ``move_success * K_free(front)`` where
     ``on_grid & ~object_blocks`` (``(H, W, 4)`` and ``(H, W, 4, 2)``), and stays otherwise.
 
@@ -122,7 +122,7 @@ class FetchMDP:
         move_success: float = 1.0,
         collision_ends_episode: bool = True,
     ) -> FetchMDP:
-        """The tables of SPEC §1 for a grid whose free cells are ``free`` (``(H, W)`` bool),
+        """The tables of model §1 for a grid whose free cells are ``free`` (``(H, W)`` bool),
         with the target and object cells ``(x, y)``."""
         H, W = free.shape
         x = torch.arange(H).view(H, 1, 1, 1, 1)
@@ -188,7 +188,7 @@ class FetchMDP:
     def cell_dynamics(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(dest, p)``, int64 and float64, both ``(4, 2, 4, H * W)`` indexed ``[d, h, a, c]``:
         with probability ``p`` the mass on flat cell ``c`` moves to ``dest``, else it stays on
-        ``c`` (SPEC §1; see the class docstring for a batched step)."""
+        ``c`` (model §1; see the class docstring for a batched step)."""
         H, W = self.shape
         flat = lambda t: t.permute(2, 3, 4, 0, 1).reshape(4, 2, 4, H * W)  # noqa: E731
         return flat(self.next_cell), flat(self.p_success)

@@ -1,4 +1,4 @@
-"""Planning on the fully observable fetch MDP over ``(x, y, d, h)`` (SPEC §1).
+"""Planning on the fully observable fetch MDP over ``(x, y, d, h)`` (model §1).
 
 Used as the shortest-path behaviour policy on the true state and as the value function of the
 QMDP planner. Everything is derived from a :class:`~dbelief.envs.grid.FetchMap`.
@@ -60,9 +60,9 @@ def shortest_path_actions(fetch_map: FetchMap, dist: torch.Tensor | None = None)
 def value_iteration(
     fetch_map: FetchMap, horizon: int, collision_ends_episode: bool | None = None
 ) -> torch.Tensor:
-    """Finite-horizon, undiscounted ``Q(x, y, d, h, a)`` of the fully observable MDP (SPEC §1),
+    """Finite-horizon, undiscounted ``Q(x, y, d, h, a)`` of the fully observable MDP (model §1),
     ``(H, W, 4, 2, 4)`` float64: the expected return of ``a`` followed by optimal play with
-    ``horizon`` steps in all, as used by the QMDP planner (issue 4).
+    ``horizon`` steps in all, as used by the QMDP planner.
 
     ``Q_k(s, a) = Σ_s' P(s' | s, a) (r(s, a, s') + [s' not terminal] · V_{k-1}(s'))`` with
     ``V_0 = 0`` and ``V_k(s) = max_a Q_k(s, a)``, over the two outcomes of

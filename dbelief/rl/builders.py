@@ -51,7 +51,7 @@ def _env_kwargs(cfg: DictConfig) -> dict:
 
 
 def make_knowledge(spec, fetch_map: FetchMap) -> Knowledge:
-    """The domain knowledge (SPEC §4): ``None`` or ``"map"`` derives it from the map; a mapping
+    """The domain knowledge (model §4): ``None`` or ``"map"`` derives it from the map; a mapping
     ``{"P_<of>_given_<given>": matrix, ...}`` supplies matrices (every ordered pair of x, y, l)."""
     if spec is None or spec == "map":
         return Knowledge.from_map(fetch_map)
@@ -85,7 +85,7 @@ def _accepts(node, name: str) -> bool:
     return name in sig.parameters
 
 
-#: The filters of the ``filter`` config group (conf/filter/<name>.yaml; SPEC §3, §3b, §3c).
+#: The filters of the ``filter`` config group (conf/filter/<name>.yaml; model §3, §3b, §3c).
 FILTERS = ("factored", "projected", "exact")
 
 
@@ -122,7 +122,7 @@ def make_filter(cfg: DictConfig, fetch_map: FetchMap, learn_transitions: bool = 
     """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``).
 
     The projected filter's ``K`` (``filter.knowledge``) is ``map`` (the map's cells and
-    areas), ``support`` (the support of the pairwise ``knowledge:`` matrices, SPEC §4: a
+    areas), ``support`` (the support of the pairwise ``knowledge:`` matrices, model §4: a
     combination is compatible where every pair allows it; on the default map this is the map's
     ``K``), ``uniform`` (all ones: every combination compatible, no walls known) or the path
     of a ``knowledge.pt`` that ``python -m dbelief.fit filter=projected`` learned."""
@@ -173,9 +173,9 @@ def make_belief_transform(
     learn_transitions: bool = False,
 ):
     """The filter of ``cfg.filter``, the knowledge and the method's revision for ``cfg.method``
-    (SPEC §3-6): the revision acts on the marginals after the filter's step.
+    (model §3-6): the revision acts on the marginals after the filter's step.
 
-    ``filter=exact`` (SPEC §3c) takes only ``method=normal``. A method with ``params: PATH``
+    ``filter=exact`` (model §3c) takes only ``method=normal``. A method with ``params: PATH``
     takes its revision values, knowledge and (if fitted, factored filter only) transitions
     from that file (written by ``python -m dbelief.fit``). The ``learn_*`` flags make those
     parts trainable (``dbelief.fit`` uses them).

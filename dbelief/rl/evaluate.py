@@ -1,4 +1,4 @@
-"""Greedy evaluation over a fixed number of episodes, each counted once (SPEC §7)."""
+"""Greedy evaluation over a fixed number of episodes, each counted once (model §7)."""
 
 from __future__ import annotations
 

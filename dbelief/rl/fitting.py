@@ -3,7 +3,7 @@ runs :func:`fit`; ``dbelief.belief_eval`` uses it and :func:`record`).
 
 Records trajectories from a behaviour policy (by default the shortest path on the true state
 with 20 % random actions) and fits the filter's parameters by truncated back-propagation
-through time over windows of ``fit.window`` steps, with one of two losses (SPEC §3d):
+through time over windows of ``fit.window`` steps, with one of two losses (model §3d):
 
 - ``fit.loss=state`` (the default): the log-likelihood of the true ``x, y, l`` under the
   revised belief along the filter's recursion (paper Eq. 1 and Algorithm 2, with the method's
@@ -14,9 +14,9 @@ through time over windows of ``fit.window`` steps, with one of two losses (SPEC 
   stopping can read it. Its training streams are recorded as ``fit.observation`` says (by
   default as for the state loss: from the hall, a crash ending the episode).
 
-The ``filter`` config group picks the filter: ``factored`` (SPEC §3, with the method's revision; the
+The ``filter`` config group picks the filter: ``factored`` (model §3, with the method's revision; the
 parameters are the revision's β, r, threshold, temperature, the knowledge matrices' logits and
-optionally the transition tensors) or ``projected`` (SPEC §3b, the knowledge ``K(x, y, l)`` as a
+optionally the transition tensors) or ``projected`` (model §3b, the knowledge ``K(x, y, l)`` as a
 softmax per cell over the areas and "wall"; no revision). ``fit.knowledge_init`` starts the
 knowledge from the map's or from none (``uniform``: every combination compatible, no walls).
 Early stopping on validation streams keeps the best epoch; held-out streams (``fit.heldout``,
@@ -105,7 +105,7 @@ def record(cfg: DictConfig, num_envs: int, steps: int, seed: int, start="hall"):
 
 
 def compare_knowledge(states: torch.Tensor, fetch_map: FetchMap, min_samples: int = 100) -> dict:
-    """Knowledge from co-occurrence counts of visited states vs the map's (SPEC §4).
+    """Knowledge from co-occurrence counts of visited states vs the map's (model §4).
 
     For each weighting (see :func:`~dbelief.core.knowledge.knowledge_from_counts`) and each
     conditional ``P(of | given)``: the largest total variation over the rows whose conditioning
@@ -169,7 +169,7 @@ def _validate(cfg: DictConfig) -> dict:
             raise ValueError("fit.knowledge=counts is for the factored filter (filter=factored)")
         if f.learn.get("transitions", False):
             raise ValueError("fit.learn.transitions is for the factored filter; the projected "
-                             "filter's dynamics are the map's (SPEC §3b)")
+                             "filter's dynamics are the map's (model §3b)")
         if not f.learn.get("knowledge", False):
             raise ValueError("nothing to fit: filter=projected learns its knowledge K only "
                              "(fit.learn.knowledge=true)")
@@ -209,7 +209,7 @@ def _projected_step(pf, beliefs, obs, action, heading, holding):
 
 def projected_rollout(pf: ProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
                       dtype=torch.float32):
-    """The projected filter (SPEC §3b) over steps ``t0 .. t1 - 1`` of a recording.
+    """The projected filter (model §3b) over steps ``t0 .. t1 - 1`` of a recording.
 
     Step ``t`` is the reset update (``reset_step``, uniform ``b_init``) where ``first[:, t]`` (and
     at ``t = 0`` without a ``carry``), else the step with the action, heading and holding of
@@ -294,7 +294,7 @@ def _epoch(transform, data, window, optimizer, floor, loss="state", rollout=None
     state, total, n = None, 0.0, 0
     for t0 in range(0, T, window):
         t1 = min(T, t0 + window)
-        if rollout is None:  # the state loss of the factored filter, as before SPEC §3d
+        if rollout is None:  # the state loss of the factored filter, as before model §3d
             marg, state = belief_rollout(transform, data, t0, t1, state)
             ll = None
         else:

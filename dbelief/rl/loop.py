@@ -1,4 +1,4 @@
-"""The training loop (SPEC §7): the learner's policy acts on the transformed env, every
+"""The training loop (model §7): the learner's policy acts on the transformed env, every
 transition goes to the learner, completed episodes are counted, and metrics rows and
 checkpoints are written on schedule; a signal stops it after the step.
 
@@ -9,7 +9,7 @@ the generator); the beliefs are in the tensordict, which the checkpoint holds.
 
 A checkpoint holds everything the loop carries (learner, env state, the current tensordict
 with its beliefs, running returns, counters, RNG states), so a resumed run takes exactly the
-step that the stopped run would have taken next (issue 7).
+step that the stopped run would have taken next.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``TensorDictModule`` wrappers that give the operators keys (STYLE §2): a plain operator on
+"""``TensorDictModule`` wrappers that give the operators keys : a plain operator on
 tensors becomes pluggable into a tensordict pipeline, and the wrapped ``.module`` still takes
 plain tensors.
 
@@ -23,7 +23,7 @@ __all__ = ["RevisionModule", "FilterModule"]
 
 
 class RevisionModule(TensorDictModule):
-    """A revision (``revision(belief, bias)``, SPEC §5) reading and writing tensordict keys.
+    """A revision (``revision(belief, bias)``, model §5) reading and writing tensordict keys.
 
     Args:
         revision: e.g. :class:`~dbelief.core.revision.JeffreyNormalization`.
@@ -39,7 +39,7 @@ class RevisionModule(TensorDictModule):
 
 
 class FilterModule(TensorDictModule):
-    """One filter step (paper Eq. 1, SPEC §3) of a :class:`~dbelief.core.factored.BayesFilter` (or
+    """One filter step (paper Eq. 1, model §3) of a :class:`~dbelief.core.factored.BayesFilter` (or
     :class:`~dbelief.core.exact.ExactFilter`) reading and writing tensordict keys.
 
     Args:

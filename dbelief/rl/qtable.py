@@ -1,5 +1,5 @@
 """An exact, vectorized hash table from fixed-width integer keys to dense row ids: the key
-index of the tabular learner's Q-table (SPEC §7, issue 12).
+index of the tabular learner's Q-table (model §7).
 
 A key is ``n_words`` int64 words (any bit pattern). The table is open addressing with linear
 probing in plain torch tensors: ``slot_keys (capacity, n_words)`` holds the keys where they
@@ -276,7 +276,7 @@ class DigitKeyTable(KeyTable):
     """A :class:`KeyTable` keyed by rows of ``n_digits`` base-``base`` digits, packed exactly
     into int64 words (:func:`pack_digits`; 32 digits of base 11 fill two words).
 
-    The tabular learner's quantized belief key (SPEC §7: 30 digits ``floor(10 b + 0.5)`` of
+    The tabular learner's quantized belief key (model §7: 30 digits ``floor(10 b + 0.5)`` of
     ``x, y, l`` with heading and holding) is such a row; :meth:`lookup` and :meth:`add` take
     it as ``(B, n_digits)`` int64 with every digit in ``[0, base)``.
     """

@@ -7,7 +7,7 @@ then evaluates greedily on seeds disjoint from training. Writes into the run dir
 ``config.yaml`` (resolved), ``metrics.csv``, ``checkpoint.pt``, ``eval.json`` (results only, so
 that the same config and seed give the same file) and ``timing.json`` (wall times).
 
-Reliability (issue 7): a checkpoint is written at the start, every
+Reliability: a checkpoint is written at the start, every
 ``train.checkpoint_interval`` episodes and at the end, so ``train.resume=RUN_DIR`` -- or
 rerunning into a run dir that holds a checkpoint -- continues as if the run had never stopped.
 SIGINT or SIGTERM finish the current step, write a checkpoint, log the command that resumes,

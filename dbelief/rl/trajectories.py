@@ -126,7 +126,7 @@ def check_recording(data, sizes: dict[str, int], where: str = "trajectories",
                     require_state: bool = True) -> TensorDict:
     """Validate a recording (e.g. one loaded from a file) before anything is fitted on it.
     With ``require_state=False`` the true ``state`` may be absent (a robot's own log of actions
-    and observations, enough for the observation-only fit, SPEC §3d).
+    and observations, enough for the observation-only fit, model §3d).
 
     Raises:
         ValueError: naming the problem: a missing key, a wrong shape, NaN or a non-integer

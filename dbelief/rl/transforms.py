@@ -1,4 +1,4 @@
-"""The belief update as a TorchRL transform (SPEC §3, §6; paper Algorithm 2).
+"""The belief update as a TorchRL transform (model §3, §6; paper Algorithm 2).
 
 :class:`BeliefTransform` is the only bridge between :class:`~dbelief.core.update.BeliefUpdate`
 (plain tensors, torch only) and the tensordict: it reads the observation keys, carries the
@@ -37,7 +37,7 @@ class BeliefTransform(Transform):
     A factored state is the beliefs ``belief_x``, ``belief_y``, ``belief_l`` themselves; any
     other state (the exact filter's joint) is carried under ``state_key``, with its marginals
     under the same three keys, so learners see the same keys for every filter. At a reset the
-    first observation updates the initial belief with no prediction (SPEC §3); TorchRL's
+    first observation updates the initial belief with no prediction (model §3); TorchRL's
     ``"_reset"`` mask keeps the other envs' beliefs.
 
     Called on a tensordict with a time dim (``forward``, e.g. a recording or a rollout of batch
@@ -145,7 +145,7 @@ class BeliefTransform(Transform):
         return self.write_state(tensordict_reset, state)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # T is conditioned on the fully observable attributes before the action (SPEC §3).
+        # T is conditioned on the fully observable attributes before the action (model §3).
         state = self._step_fn()(
             self.read_state(tensordict), tensordict.get("action").long(), self.observations(next_tensordict),
             tensordict.get("heading"), tensordict.get("holding"),
@@ -181,7 +181,7 @@ class BeliefTransform(Transform):
         first = torch.zeros_like(heading, dtype=torch.bool) if first is None else first.reshape(heading.shape)
         state = None if carry is None else carry.get("state")
 
-        # Step t is conditioned on the action, heading and holding of t - 1 (SPEC §3).
+        # Step t is conditioned on the action, heading and holding of t - 1 (model §3).
         def before(x, key):
             prev = x[..., :1] if carry is None else carry.get(key).unsqueeze(-1)
             return torch.cat([prev.to(x.dtype), x[..., :-1]], -1)

@@ -1,5 +1,5 @@
 """Belief variants named on a command line: ``"proposed"`` or ``"filter/method"`` such as
-``"factored/normal"`` (SPEC §3, §6), applied to a composed config.
+``"factored/normal"`` (model §3, §6), applied to a composed config.
 
 ``python -m dbelief.render render.methods=[normal,proposed]`` and the gymnasium env's
 ``belief=...`` option name the belief this way. A method is a file ``conf/method/<name>.yaml``;

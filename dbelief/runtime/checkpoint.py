@@ -1,5 +1,5 @@
 """Atomic checkpoint files: written to a temporary file beside the target, then renamed, so a
-crash mid-write never leaves a half-written checkpoint in place (issue 7).
+crash mid-write never leaves a half-written checkpoint in place.
 
 A checkpoint is a dict of tensors, numbers, strings, lists and dicts, loaded with
 ``torch.load(weights_only=True)``: a learner's ``state_dict()`` must be made of those (a replay

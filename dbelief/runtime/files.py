@@ -1,5 +1,5 @@
 """Output files written atomically: to a temporary file beside the target, then renamed, so a
-crash mid-write never leaves a half-written file in place (issue 7). They get the permissions
+crash mid-write never leaves a half-written file in place. They get the permissions
 that ``open()`` would give them (``0o666`` less the umask), so colleagues can read a run dir on
 a shared disk just as they read its ``metrics.csv``."""
 

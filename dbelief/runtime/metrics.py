@@ -1,4 +1,4 @@
-"""``metrics.csv``: one row per logging interval (STYLE §8: the ``train/...`` metrics of the
+"""``metrics.csv``: one row per logging interval (the ``train/...`` metrics of the
 interval's episodes)."""
 
 from __future__ import annotations

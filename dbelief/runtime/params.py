@@ -2,8 +2,8 @@
 ``method.params=PATH`` (e.g. ``method=learned``) loads.
 
 A params file holds the revision's ``state_dict`` (β as its logit, r, and for Jeffrey the
-threshold and log-temperature), the knowledge matrices (SPEC §4) and, if they were fitted, the
-stacked transition tensors (SPEC §3), tagged with :data:`FORMAT` and the map's attribute sizes.
+threshold and log-temperature), the knowledge matrices (model §4) and, if they were fitted, the
+stacked transition tensors (model §3), tagged with :data:`FORMAT` and the map's attribute sizes.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Stopping a run cleanly on SIGINT / SIGTERM (issue 7)."""
+"""Stopping a run cleanly on SIGINT / SIGTERM."""
 
 from __future__ import annotations
 

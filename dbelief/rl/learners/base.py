@@ -30,7 +30,7 @@ def greedy(q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
 
 class EpsilonSchedule:
     """Linear ε from ``start`` to ``end`` over the first ``fraction`` of the training episodes,
-    then constant (SPEC §7: the paper gives none)."""
+    then constant (model §7: the paper gives none)."""
 
     def __init__(self, start: float, end: float, fraction: float, total_episodes: int):
         for name, v in (("epsilon_start", start), ("epsilon_end", end)):
@@ -97,7 +97,7 @@ class Learner(abc.ABC):
     #: ``demo_*`` columns; ``mean_return`` and ``success_rate`` are then the learner's own).
     demonstrates: bool = False
     #: Learning updates done so far (gradient steps, or batched table updates); the loop
-    #: reports their rate next to the env steps' (issue 4, throughput).
+    #: reports their rate next to the env steps'.
     updates: int = 0
 
     @property
@@ -122,7 +122,7 @@ class Learner(abc.ABC):
         """Everything needed to continue training exactly: whatever changes while training
         (a Q-table and its key index; or networks, target network, optimizer state and replay
         buffer), the learner's generators and counters. The training loop stores it in the
-        run's checkpoint (issue 7), which is read with ``torch.load(weights_only=True)``: use
+        run's checkpoint, which is read with ``torch.load(weights_only=True)``: use
         tensors, numbers, strings, ``None`` and lists/tuples/dicts of them only (for example
         ``TensorDict.to_dict()`` rather than a TensorDict)."""
 

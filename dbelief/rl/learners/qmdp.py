@@ -1,8 +1,8 @@
-"""The QMDP planner: the fully observable MDP's Q-values weighted by the belief (issue 4).
+"""The QMDP planner: the fully observable MDP's Q-values weighted by the belief.
 
 QMDP (Littman, Cassandra & Kaelbling 1995) assumes that all uncertainty disappears after one
 step, so it values an action under a belief as the belief-average of the MDP's Q-values. It
-needs no training: it shows what each method's beliefs (SPEC §6) are worth to a policy that
+needs no training: it shows what each method's beliefs (model §6) are worth to a policy that
 knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learners.dqn``).
 """
 
@@ -61,7 +61,7 @@ class QMDPPlanner(Learner):
     ``Q`` is :func:`~dbelief.envs.planning.value_iteration` on the map of ``env`` (undiscounted,
     horizon ``env.max_steps``, with its ``move_success`` and ``collision_ends_episode``);
     ``b(cell) = b_x(x) · b_y(y)`` renormalized over the free cells (uniform over them where
-    the product puts no mass on any); ``d`` and ``h`` are observed exactly (SPEC §2). The
+    the product puts no mass on any); ``d`` and ``h`` are observed exactly (model §2). The
     belief over ``l`` is not used: a cell fixes its area. Ties are broken uniformly at random.
 
     ``rule="mls"`` is the most-likely-state heuristic instead (Cassandra et al. 1996): the MDP's

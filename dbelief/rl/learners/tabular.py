@@ -1,4 +1,4 @@
-"""Tabular Q-learning on quantized beliefs, the paper's learner (Section IV, SPEC §7),
+"""Tabular Q-learning on quantized beliefs, the paper's learner (Section IV, model §7),
 vectorized over the batch of envs."""
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class KeyIndex(Protocol):
 
 
 class TabularActor(TensorDictModuleBase):
-    """The greedy half of the tabular policy: the quantized key of each env's belief (SPEC §7),
+    """The greedy half of the tabular policy: the quantized key of each env's belief (model §7),
     its Q-values, and their argmax with ties broken at random (the learner's generator).
 
     Reads the belief keys, ``heading`` and ``holding``; writes ``"action"``,
@@ -71,7 +71,7 @@ class TabularActor(TensorDictModuleBase):
 
 
 class TabularQLearner(Learner):
-    """Q-learning over the quantized belief key (SPEC §7).
+    """Q-learning over the quantized belief key (model §7).
 
     The key is each belief probability of ``x, y, l`` quantized as ``floor(levels · b + 0.5)``,
     with the heading and the holding flag. Unseen keys have Q = 0. The table grows as keys
@@ -179,7 +179,7 @@ class TabularQLearner(Learner):
     # ------------------------------------------------------------------ keys
     def digits(self, td: TensorDictBase) -> torch.Tensor:
         """The state's key, int64: ``(B, sum(M) + 2)`` quantized belief digits with heading and
-        holding for ``key="belief"`` (SPEC §7); ``(B, 4)`` cell, heading and holding for the
+        holding for ``key="belief"`` (model §7); ``(B, 4)`` cell, heading and holding for the
         other keys (``true_state``: the env's ``("state", "x" | "y")``, which needs an env made
         with ``return_state=True``; ``ml_cell``: the mode of ``b_x`` and of ``b_y``, the first
         index on ties)."""
