@@ -19,6 +19,7 @@ transitions makes the greedy action match the demonstrator's where ``demo_margin
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -185,11 +186,17 @@ class DemonstrationMarginLoss(LossModule):
         if not bool(demo.any()):
             return TensorDict({"loss_margin": torch.zeros((), device=demo.device)})
         shown = tensordict.select(*self.q_network.in_keys, keys.action)[demo]
-        a_e = shown.get(keys.action).long().unsqueeze(-1)
         q = self.q_network(shown).get(keys.action_value)
-        margin = torch.full_like(q, self.margin).scatter_(-1, a_e, 0.0)
-        j_e = (q + margin).max(-1).values - q.gather(-1, a_e).squeeze(-1)
+        j_e = large_margin(q, shown.get(keys.action), self.margin)
         return TensorDict({"loss_margin": self.weight * (j_e.sum() / demo.numel())})
+
+
+def large_margin(q: torch.Tensor, a_e: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)`` (Hester et al. 2018, Eq. 2) per
+    transition: ``q`` ``(N, A)``, ``a_e`` ``(N,)`` int → ``(N,)``."""
+    a_e = a_e.long().unsqueeze(-1)
+    bonus = torch.full_like(q, margin).scatter_(-1, a_e, 0.0)
+    return (q + bonus).max(-1).values - q.gather(-1, a_e).squeeze(-1)
 
 
 def _check_positive(name: str, value, integer: bool = False) -> None:
@@ -339,7 +346,10 @@ class DQNLearner(Learner):
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
         self.target = (SoftUpdate(self.loss, tau=float(tau)) if target_update == "soft"
                        else HardUpdate(self.loss, value_network_update_interval=hard_update_interval))
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=float(lr))
+        self.double_dqn, self.loss_function = bool(double_dqn), loss_function
+        self._params = list(self.loss.parameters())  # the online network's, i.e. self.net's
+        self._bind_target()
+        self.optim = torch.optim.Adam(self._params, lr=float(lr))
         self.grad_clip = grad_clip
         self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
         self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
@@ -352,6 +362,7 @@ class DQNLearner(Learner):
         self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.in_keys, "action", "demo",
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
+        self._leaves: dict[str, tuple] = {}  # buffer role -> (buffer, storage, its leaf tensors)
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.transitions_per_update = int(transitions_per_update)
         self._owed = 0  # transitions stored since the last gradient step
@@ -403,7 +414,7 @@ class DQNLearner(Learner):
         self._owed += B
         n, self._owed = divmod(self._owed, self.transitions_per_update)
         for _ in range(n):
-            self._gradient_step(self._sample())
+            self._gradient_step(self._draw())
 
     @property
     def stored(self) -> int:
@@ -411,30 +422,102 @@ class DQNLearner(Learner):
         return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
 
     def _sample(self) -> TensorDictBase:
-        """A batch: from the demonstrations in proportion to their share of what is stored,
-        but at least ``demo_ratio`` of it while there are any."""
+        """A batch as a TensorDict (the keys of :attr:`stored_keys`): :meth:`_draw`'s."""
+        td = TensorDict({}, batch_size=[self.batch_size], device=self.device)
+        for key, value in zip(self.stored_keys, self._draw()):
+            td.set(key, value)
+        return td
+
+    def _draw(self) -> list[torch.Tensor]:
+        """A batch, one ``(N, ...)`` tensor per key of :attr:`stored_keys`: from the
+        demonstrations in proportion to their share of what is stored, but at least
+        ``demo_ratio`` of it while there are any.
+
+        The indices are the draws of TorchRL's ``RandomSampler`` (``torch.randint`` from the
+        global generator, demonstrations first); the rows are gathered from the storage's
+        tensors directly, without building and indexing a TensorDict per call."""
         n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
         if n_demo == 0:
-            return self.buffer.sample(batch_size=self.batch_size)
+            return self._rows("agent", self.batch_size)
         if len(self.buffer) == 0:
-            return self.demo_buffer.sample(batch_size=self.batch_size)
+            return self._rows("demo", self.batch_size)
         share = max(self.demo_ratio, n_demo / self.stored)
         k = min(self.batch_size, max(1, round(share * self.batch_size)))
-        parts = [self.demo_buffer.sample(batch_size=k)]
-        if k < self.batch_size:
-            parts.append(self.buffer.sample(batch_size=self.batch_size - k))
-        return torch.cat(parts)
+        if k == self.batch_size:
+            return self._rows("demo", k)
+        demo, agent = self._rows("demo", k), self._rows("agent", self.batch_size - k)
+        return [torch.cat(pair) for pair in zip(demo, agent)]
 
-    def _gradient_step(self, batch: TensorDictBase) -> None:
-        loss = self.loss(batch)["loss"]
-        if self.margin_loss is not None:
-            loss = loss + self.margin_loss(batch)["loss_margin"]
+    def _rows(self, role: str, n: int) -> list[torch.Tensor]:
+        """``n`` rows drawn uniformly with replacement from the ``role`` buffer."""
+        buffer = self.buffer if role == "agent" else self.demo_buffer
+        index = torch.randint(0, len(buffer), (n,), device=self.device)
+        return [leaf.index_select(0, index) for leaf in self._storage_leaves(role, buffer)]
+
+    def _storage_leaves(self, role: str, buffer: TensorDictReplayBuffer) -> list[torch.Tensor]:
+        """The storage's preallocated ``(capacity, ...)`` tensors of :attr:`stored_keys`.
+        ``extend`` writes into them in place, so they are looked up once per storage."""
+        storage = buffer.storage._storage
+        cached = self._leaves.get(role)
+        if cached is None or cached[0] is not buffer or cached[1] is not storage:
+            cached = (buffer, storage, [storage.get(k) for k in self.stored_keys])
+            self._leaves[role] = cached
+        return cached[2]
+
+    def _bind_target(self) -> None:
+        """A copy of the network that computes with the loss module's target parameters
+        (the tensors that ``SoftUpdate``/``HardUpdate`` write in place), so the target's
+        forward pass is a plain module call."""
+        self._target_params = list(self.loss.target_value_network_params.values(True, True))
+        self._target_net = copy.deepcopy(self.net).requires_grad_(False)
+        names = [name for name, _ in self.net.named_parameters()]
+        for name, tensor in zip(names, self._target_params, strict=True):
+            owner, _, leaf = name.rpartition(".")
+            module = self._target_net.get_submodule(owner)
+            del module._parameters[leaf]
+            module.register_buffer(leaf, tensor, persistent=False)
+
+    def td_loss(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The loss of one update on a :meth:`_draw` batch: ``DQNLoss``'s (double) DQN TD(0)
+        loss plus, where ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`, the same
+        operations on the same tensors (so the same values and gradients, bit for bit) without
+        the tensordicts, functional-parameter swaps and spec checks of each call.
+
+        ``y = r + γ (1 − terminated) Q_target(s', argmax_a Q(s', a))`` (online argmax with
+        ``double_dqn``, else ``max_a Q_target(s', a)``); loss ``mean(ℓ(Q(s, a), y))``."""
+        n = len(self.in_keys)
+        obs, action, demo = batch[:n], batch[n], batch[n + 1]
+        nxt, reward, terminated = batch[n + 2: 2 * n + 2], batch[2 * n + 2], batch[2 * n + 4]
+        q = self.net(*obs)
+        pred = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            q_target = self._target_net(*nxt)
+            if self.double_dqn:
+                a_next = self.net(*nxt).argmax(-1)
+                v_next = q_target.gather(-1, a_next.unsqueeze(-1))
+            else:
+                v_next = q_target.max(-1, keepdim=True).values
+            gamma = self.loss.value_estimator.gamma
+            y = (reward + gamma * (~terminated).int() * v_next).squeeze(-1)
+        loss = _DISTANCES[self.loss_function](pred, y, reduction="none").mean()
+        if self.margin_loss is not None and bool(demo.any()):
+            j_e = large_margin(self.net(*[t[demo] for t in obs]), action[demo],
+                               self.margin_loss.margin)
+            loss = loss + self.margin_loss.weight * (j_e.sum() / demo.numel())
+        return loss
+
+    def _gradient_step(self, batch: Sequence[torch.Tensor]) -> None:
+        loss = self.td_loss(batch)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         if self.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self.loss.parameters(), self.grad_clip)
+            nn.utils.clip_grad_norm_(self._params, self.grad_clip, foreach=True)
         self.optim.step()
-        self.target.step()
+        if isinstance(self.target, SoftUpdate):  # TorchRL's lerp_, on the lists it holds
+            with torch.no_grad():
+                torch._foreach_lerp_(self._target_params, self._params, 1 - self.target.eps)
+        else:
+            self.target.step()
         self.updates += 1
         self.last_loss = loss.detach()  # read in metrics(): no device sync per update
 
@@ -499,6 +582,7 @@ class DQNLearner(Learner):
                              f"this learner's (hidden={self.hidden}, outer_input="
                              f"{self.net.outer}) {_net_shapes(own)}")
         self.loss.load_state_dict(state["loss_module"])
+        self._bind_target()
         self.optim.load_state_dict(state["optim"])
         self.egreedy.load_state_dict(state["egreedy"])
         if hasattr(self.target, "counter"):
@@ -543,6 +627,10 @@ class DQNLearner(Learner):
         if len(rb) != n:
             raise ValueError(f"checkpoint replay buffer is inconsistent (length {len(rb)} of {n})")
         return rb
+
+
+_DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,
+              "smooth_l1": nn.functional.smooth_l1_loss}  # TorchRL's distance_loss
 
 
 def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:
