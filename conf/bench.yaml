@@ -22,6 +22,9 @@ bench:
   dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s)
   quick_dqn_sizes: [8]
   dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
+  dqn_update_envs: 256   # envs that fill the replay buffer of the dqn_update / dqn_plain rows (train.num_envs)
+  job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
+  job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]
   warmup: 5
   repeats: 5
   min_time_s: 0.3

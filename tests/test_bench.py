@@ -2,18 +2,20 @@
 
 import json
 
+import torch
 from hydra import compose, initialize_config_dir
 
 from dbelief.cli import bench
 
-from conftest import CONF
+from conftest import CONF, TINY
 
 
 def quick_cfg(tmp_path):
     return compose("bench", overrides=[
         "bench.quick=true", "bench.quick_sizes=[1,8]", "bench.quick_train_sizes=[8]",
         "bench.quick_dqn_sizes=[8]", "bench.dqn_overrides=['learner.learning_starts=16','learner.batch_size=8']",
-        "bench.warmup=1", "bench.repeats=2", "bench.min_time_s=0.01", f"output_dir={tmp_path}",
+        "bench.warmup=1", "bench.repeats=2", "bench.min_time_s=0.01", "bench.dqn_update_envs=8",
+        f"output_dir={tmp_path}",
     ])
 
 
@@ -35,9 +37,34 @@ def test_quick_bench_records(tmp_path):
     assert ("tabular_train", "proposed", 8) in whats
     dqn = [r for r in recs if r["what"] == "dqn_train"]
     assert dqn and dqn[0]["updates_per_s"] > 0
+    (update,) = [r for r in recs if r["what"] == "dqn_update"]
+    assert [r["what"] for r in recs].count("dqn_plain") == 1
+    shares = [update[f"share_{k}"] for k in ("sample", "loss", "backward_step", "target")]
+    assert min(shares) >= 0 and abs(sum(shares) - 1) < 0.01
+    assert bench.dqn_markdown(recs).count("\n") == 2
     for r in recs:
         assert r["steps_per_s"] > 0 and r["peak_rss_mb"] > 0
         assert set(r) >= {"what", "method", "B", "steps_per_s", "peak_rss_mb"}
     table = bench.markdown(recs)
     assert table.count("\n") == len(recs) + 1
     json.dumps(recs)
+
+
+def test_plain_dqn_reference_computes_the_learners_td_loss(tmp_path):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        learner = bench._dqn_learner(quick_cfg(tmp_path), "cpu")
+    with torch.no_grad():
+        learner._target_params[0].mul_(0.5)  # a target that differs from the online network
+    plain = bench.PlainDoubleDQN(learner)
+    plain.net.load_state_dict(learner.net.mlp.state_dict())  # the same layers, indices 0, 2, 4
+    plain.target_net.load_state_dict(dict(zip(plain.target_net.state_dict(), learner._target_params)))
+    rows = learner._draw()
+    torch.testing.assert_close(plain.loss(rows), learner.td_loss(rows))
+
+
+def test_train_job_row_runs_the_training_command(tmp_path):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("bench", overrides=[f"bench.job_overrides={TINY!r}".replace("'", '"')])
+    job = bench.bench_train_job(cfg)
+    assert job["env_steps"] > 0 and job["wall_s"] > 0 and job["steps_per_s"] > 0
+    assert job["command"].startswith("python -m dbelief.train train.progress=false")

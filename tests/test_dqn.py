@@ -161,3 +161,77 @@ def test_outer_product_input():
     td = belief_td(3, torch.Generator().manual_seed(5))
     q = net(*(td[k] for k in ("belief_x", "belief_y", "belief_l", "heading", "holding")))
     assert q.shape == (3, 4)
+
+
+def filled_learner(**kwargs):
+    """A learner whose agent and demonstration buffers hold random transitions."""
+    learner = DQNLearner(SIZES, hidden=[16, 8], batch_size=32, learning_starts=10**6, seed=1,
+                         **kwargs)
+    g = torch.Generator().manual_seed(7)
+    for demo in (True, False) if learner.demo_buffer is not None else (False,):
+        tr = belief_td(40, g)
+        tr["action"] = torch.randint(4, (40,), generator=g)
+        tr["demo"] = torch.full((40,), demo)
+        nxt = belief_td(40, g)
+        nxt["reward"] = torch.randn(40, 1, generator=g)
+        nxt["terminated"] = torch.rand(40, 1, generator=g) < 0.3
+        nxt["done"] = nxt["terminated"].clone()
+        tr["next"] = nxt
+        (learner.demo_buffer if demo else learner.buffer).extend(tr.select(*learner.stored_keys))
+    return learner
+
+
+def grads_of(learner, loss):
+    learner.optim.zero_grad(set_to_none=True)
+    loss.backward()
+    return [p.grad.clone() for p in learner._params]
+
+
+@pytest.mark.parametrize("double_dqn", [True, False])
+@pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
+def test_td_loss_is_torchrls_dqn_loss_bit_for_bit(double_dqn, loss_function):
+    learner = filled_learner(double_dqn=double_dqn, loss_function=loss_function)
+    for p in learner._target_params:  # a target that differs from the online network
+        p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    batch = learner._sample()
+    ours = learner.td_loss([batch.get(k) for k in learner.stored_keys])
+    theirs = learner.loss(batch.clone())["loss"]
+    assert torch.equal(ours, theirs)
+    assert all(torch.equal(a, b) for a, b in zip(grads_of(learner, ours), grads_of(learner, theirs)))
+
+
+def test_td_loss_with_margin_matches_the_margin_loss_module(env_kwargs):
+    learner = filled_learner(demo_episodes=1, demo_margin=0.8, demo_loss_weight=0.5, env=env_kwargs)
+    batch = learner._sample()
+    assert 0 < int(batch["demo"].sum()) < 32  # both buffers in the batch
+    ours = learner.td_loss([batch.get(k) for k in learner.stored_keys])
+    theirs = learner.loss(batch.clone())["loss"] + learner.margin_loss(batch)["loss_margin"]
+    torch.testing.assert_close(ours, theirs, rtol=1e-6, atol=1e-7)
+    for a, b in zip(grads_of(learner, ours), grads_of(learner, theirs)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_draws_are_the_replay_buffers_own():
+    learner = filled_learner()
+    torch.manual_seed(11)
+    theirs = learner.buffer.sample(batch_size=32)
+    torch.manual_seed(11)
+    ours = learner._rows("agent", 32)
+    for key, value in zip(learner.stored_keys, ours):
+        assert torch.equal(value, theirs.get(key)), key
+
+
+def test_soft_target_update_is_torchrls():
+    learner = filled_learner(tau=0.1)
+    other = filled_learner(tau=0.1)
+    for a, b in zip(learner._params, other._params):  # online != target, the same in both
+        with torch.no_grad():
+            a.mul_(2.0), b.mul_(2.0)
+    learner._update_target()
+    other.target.step()
+    assert all(torch.equal(a, b) for a, b in zip(learner._target_params, other._target_params))
+    assert not torch.equal(learner._target_params[0], learner._params[0])
+    x = [belief_td(3, torch.Generator().manual_seed(0))[k] for k in learner.in_keys]
+    with learner.loss.target_value_network_params.to_module(learner.actor):
+        q = learner.net(*x)
+    assert torch.equal(learner._target_net(*x), q)  # the target module reads those tensors

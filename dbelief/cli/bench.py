@@ -17,10 +17,14 @@ steps_per_s, peak_rss_mb, ...) into its run dir, and prints that path.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -195,6 +199,118 @@ def bench_dqn(cfg, B, device) -> tuple[float, float]:
     return rate, (learner.updates - u0) / (time.perf_counter() - t0)
 
 
+def _dqn_learner(cfg, device):
+    """The bench's DQN learner (demonstrations off) on a fresh env, its replay buffer filled
+    up to ``learning_starts`` by the training step, and that step."""
+    mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",
+                       "learner.demo_episodes=0", *cfg.bench.get("dqn_overrides", []))
+    step, learner = _training_step(mcfg, int(cfg.bench.dqn_update_envs))
+    while learner.updates == 0:
+        step()
+    return learner
+
+
+def bench_dqn_update(cfg, learner, device) -> tuple[float, dict[str, float]]:
+    """The learner's gradient update alone (sample both buffers, loss, backward + clipping +
+    optimizer step, target update): updates/s and each part's share of the sum of the parts,
+    each part timed on its own."""
+    rate = timed(lambda: learner._gradient_step(learner._draw()), 1, cfg, device)
+    batch = learner._draw()
+
+    def backward_step():
+        loss = learner.td_loss(batch)
+        learner.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if learner.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(learner._params, learner.grad_clip, foreach=True)
+        learner.optim.step()
+
+    seconds = {part: 1 / timed(f, 1, cfg, device) for part, f in (
+        ("sample", learner._draw), ("loss", lambda: learner.td_loss(batch)),
+        ("loss_backward_step", backward_step), ("target", learner._update_target))}
+    seconds["backward_step"] = max(0.0, seconds.pop("loss_backward_step") - seconds["loss"])
+    total = sum(seconds.values())
+    return rate, {f"share_{k}": round(v / total, 3) for k, v in seconds.items()}
+
+
+class PlainDoubleDQN:
+    """The reference for the DQN rows: a double-DQN update in plain torch (no TorchRL, no
+    tensordict) of the same network (``BeliefQNet``'s input, layer widths and ReLUs as an
+    ``nn.Sequential``), batch, Adam, gradient-norm clipping and soft target update, on
+    transitions held as plain ``(N, ...)`` tensors: ``y = r + γ (1 − terminated)
+    Q_target(s', argmax_a Q(s', a))``, ``smooth_l1(Q(s, a), y)``.
+
+    Args:
+        learner: a :class:`~dbelief.rl.learners.dqn.DQNLearner` whose sizes, hyperparameters
+            and stored transitions (its agent buffer) are used.
+    """
+
+    def __init__(self, learner):
+        n = len(learner.buffer)
+        self.leaves = [leaf[:n].clone() for leaf in learner._storage_leaves("agent", learner.buffer)]
+        self.n, self.n_in, self.batch = n, len(learner.in_keys), learner.batch_size
+        widths = [learner.net.n_in, *learner.hidden]
+        layers = []
+        for a, b in zip(widths, widths[1:]):
+            layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
+        self.net = torch.nn.Sequential(*layers, torch.nn.Linear(widths[-1], learner.n_actions))
+        self.net.to(learner.device)
+        self.target_net = copy.deepcopy(self.net).requires_grad_(False)
+        self.target = list(self.target_net.parameters())
+        self.params = list(self.net.parameters())
+        opt = learner.optim.defaults
+        self.optim = torch.optim.Adam(self.params, lr=opt["lr"], foreach=opt["foreach"],
+                                      fused=opt["fused"])
+        self.gamma, self.tau = float(learner.loss.value_estimator.gamma), 1 - learner.target.eps
+        self.clip, self.device = learner.grad_clip, learner.device
+
+    @staticmethod
+    def features(bx, by, bl, heading, holding):
+        onehot = torch.nn.functional.one_hot(heading.long(), 4).to(bx.dtype)
+        return torch.cat([bx, by, bl, onehot, holding.to(bx.dtype).unsqueeze(-1)], -1)
+
+    def loss(self, rows: list[torch.Tensor]) -> torch.Tensor:
+        """The TD loss on ``rows`` (one tensor per key of the learner's ``stored_keys``)."""
+        k = self.n_in
+        s, a, s2 = self.features(*rows[:k]), rows[k], self.features(*rows[k + 2: 2 * k + 2])
+        reward, terminated = rows[2 * k + 2].squeeze(-1), rows[2 * k + 4].squeeze(-1)
+        q = self.net(s).gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            a2 = self.net(s2).argmax(-1, keepdim=True)
+            v2 = self.target_net(s2).gather(-1, a2).squeeze(-1)
+            y = reward + self.gamma * (~terminated) * v2
+        return torch.nn.functional.smooth_l1_loss(q, y)
+
+    def update(self) -> None:
+        index = torch.randint(0, self.n, (self.batch,), device=self.device)
+        loss = self.loss([leaf.index_select(0, index) for leaf in self.leaves])
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.params, self.clip, foreach=True)
+        self.optim.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self.target, self.params, self.tau)
+
+
+def bench_train_job(cfg) -> dict:
+    """The default training job end to end (``python -m dbelief.train``, with
+    ``bench.job_overrides``) in a subprocess: its wall time (interpreter start, build,
+    training, evaluation, writing the run dir) and its env steps/s over that wall time."""
+    with tempfile.TemporaryDirectory() as out:
+        args = ["train.progress=false", f"device={cfg.device}", *cfg.bench.get("job_overrides", [])]
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "dbelief.train", *args, f"output_dir={out}"],
+                       check=True, capture_output=True)
+        wall = time.perf_counter() - t
+        record = json.loads((Path(out) / "eval.json").read_text())
+        timing = json.loads((Path(out) / "timing.json").read_text())
+    return {"wall_s": round(wall, 1), "env_steps": record["train_env_steps"],
+            "steps_per_s": record["train_env_steps"] / wall,
+            "train_env_steps_per_s": timing["train_env_steps_per_s"],
+            "command": " ".join(["python -m dbelief.train", *args])}
+
+
 def run(cfg: DictConfig) -> dict:
     device = resolve_device(cfg.device)
     if cfg.bench.get("num_threads"):
@@ -234,20 +350,55 @@ def run(cfg: DictConfig) -> dict:
         _reset_peak()
         rate, updates = bench_dqn(cfg, B, device)
         add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
+    add_dqn_update_rows(cfg, device, add)
+    if cfg.bench.job and not quick:
+        _reset_peak()
+        job = bench_train_job(cfg)
+        add("train_job", "default", int(compose("config").train.num_envs), job.pop("steps_per_s"), **job)
     return {"records": records, "numpy_max_abs_diff": worst}
+
+
+def add_dqn_update_rows(cfg, device, add) -> None:
+    """``dqn_plain`` (:class:`PlainDoubleDQN`) beside ``dqn_update`` (the learner's update,
+    with the share of each part), on the same transitions; their steps/s are updates/s times
+    ``transitions_per_update``: the env steps/s that the updates alone would keep up with."""
+    _reset_peak()
+    learner = _dqn_learner(cfg, device)
+    B, per = int(cfg.bench.dqn_update_envs), learner.transitions_per_update
+    plain = timed(PlainDoubleDQN(learner).update, 1, cfg, device)
+    add("dqn_plain", "normal", B, plain * per, updates_per_s=round(plain, 1))
+    rate, shares = bench_dqn_update(cfg, learner, device)
+    add("dqn_update", "normal", B, rate * per, updates_per_s=round(rate, 1), **shares)
 
 
 def markdown(records: list[dict]) -> str:
     base = {r["method"]: r["steps_per_s"] for r in records if r["what"] == "numpy_loop"}
     numpy_rate = next(iter(base.values()), None)
     bare = {(r["method"], r["B"]): r["steps_per_s"] for r in records if r["what"] == "bare"}
-    lines = ["| what | method | B | steps/s | × numpy loop | ÷ bare pipeline | peak RSS MB |",
-             "|---|---|---|---|---|---|---|"]
+    plain = next((r["updates_per_s"] for r in records if r["what"] == "dqn_plain"), None)
+    lines = ["| what | method | B | steps/s | × numpy loop | ÷ bare pipeline | updates/s | "
+             "÷ plain update | peak RSS MB |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         x_np = f"{r['steps_per_s'] / numpy_rate:.1f}" if numpy_rate else "–"
         b = bare.get((r["method"], r["B"])) if r["what"] in ("make_env", "tabular_train") else None
         ratio = f"{r['steps_per_s'] / b:.2f}" if b else "–"
-        lines.append(f"| {r['what']} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | {x_np} | {ratio} | {r['peak_rss_mb']:.0f} |")
+        u = r.get("updates_per_s")
+        ups = f"{u:,.0f}" if u else "–"
+        x_plain = f"{u / plain:.2f}" if u and plain else "–"
+        lines.append(f"| {r['what']} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
+                     f"{x_np} | {ratio} | {ups} | {x_plain} | {r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
+def dqn_markdown(records: list[dict]) -> str:
+    """The share of each part of the DQN update (the ``dqn_update`` rows)."""
+    lines = ["| B | updates/s | sample | loss | backward + step | target update |",
+             "|---|---|---|---|---|---|"]
+    for r in records:
+        if r["what"] == "dqn_update":
+            lines.append(f"| {r['B']:,} | {r['updates_per_s']:,.0f} | " + " | ".join(
+                f"{r[f'share_{k}']:.0%}" for k in ("sample", "loss", "backward_step", "target")) + " |")
     return "\n".join(lines)
 
 
@@ -270,6 +421,8 @@ def main(cfg: DictConfig) -> None:
     }
     (out / "bench.json").write_text(json.dumps({"meta": meta, "records": result["records"]}, indent=2) + "\n")
     print(markdown(result["records"]))
+    if any(r["what"] == "dqn_update" for r in result["records"]):
+        print(dqn_markdown(result["records"]))
     print(f"bench.json written to {out / 'bench.json'}")
 
 

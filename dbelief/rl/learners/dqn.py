@@ -349,7 +349,10 @@ class DQNLearner(Learner):
         self.double_dqn, self.loss_function = bool(double_dqn), loss_function
         self._params = list(self.loss.parameters())  # the online network's, i.e. self.net's
         self._bind_target()
-        self.optim = torch.optim.Adam(self._params, lr=float(lr))
+        # The fused kernel (CPU and CUDA): one pass over each parameter instead of a dozen
+        # per-tensor ops; it rounds differently from the for-loop Adam in the last bit.
+        fused = self.device.type in ("cpu", "cuda")
+        self.optim = torch.optim.Adam(self._params, lr=float(lr), fused=fused, foreach=not fused)
         self.grad_clip = grad_clip
         self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
         self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
@@ -479,9 +482,11 @@ class DQNLearner(Learner):
 
     def td_loss(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
         """The loss of one update on a :meth:`_draw` batch: ``DQNLoss``'s (double) DQN TD(0)
-        loss plus, where ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`, the same
-        operations on the same tensors (so the same values and gradients, bit for bit) without
-        the tensordicts, functional-parameter swaps and spec checks of each call.
+        loss, by the same operations on the same tensors (the same value and gradients, bit
+        for bit) without the tensordicts, functional-parameter swaps and spec checks of each
+        call; plus, where ``demo_margin > 0``, the :class:`DemonstrationMarginLoss` on the
+        demonstrated rows of the same ``Q(s, ·)`` (equal up to float rounding: that module runs
+        the network again on those rows).
 
         ``y = r + γ (1 − terminated) Q_target(s', argmax_a Q(s', a))`` (online argmax with
         ``double_dqn``, else ``max_a Q_target(s', a)``); loss ``mean(ℓ(Q(s, a), y))``."""
@@ -500,9 +505,10 @@ class DQNLearner(Learner):
             gamma = self.loss.value_estimator.gamma
             y = (reward + gamma * (~terminated).int() * v_next).squeeze(-1)
         loss = _DISTANCES[self.loss_function](pred, y, reduction="none").mean()
-        if self.margin_loss is not None and bool(demo.any()):
-            j_e = large_margin(self.net(*[t[demo] for t in obs]), action[demo],
-                               self.margin_loss.margin)
+        if self.margin_loss is not None:
+            # Q(s, ·) of the demonstrated rows is already in q: no second forward pass, and
+            # no host read of whether the batch holds any
+            j_e = torch.where(demo, large_margin(q, action, self.margin_loss.margin), 0.0)
             loss = loss + self.margin_loss.weight * (j_e.sum() / demo.numel())
         return loss
 
@@ -513,13 +519,16 @@ class DQNLearner(Learner):
         if self.grad_clip is not None:
             nn.utils.clip_grad_norm_(self._params, self.grad_clip, foreach=True)
         self.optim.step()
-        if isinstance(self.target, SoftUpdate):  # TorchRL's lerp_, on the lists it holds
+        self._update_target()
+        self.updates += 1
+        self.last_loss = loss.detach()  # read in metrics(): no device sync per update
+
+    def _update_target(self) -> None:
+        if isinstance(self.target, SoftUpdate):  # SoftUpdate's lerp_, on the tensor lists
             with torch.no_grad():
                 torch._foreach_lerp_(self._target_params, self._params, 1 - self.target.eps)
         else:
             self.target.step()
-        self.updates += 1
-        self.last_loss = loss.detach()  # read in metrics(): no device sync per update
 
     def set_progress(self, episodes: int) -> None:
         # EGreedyModule anneals per call of step(); one call per completed training episode.
