@@ -23,6 +23,7 @@ bench:
   quick_dqn_sizes: [8]
   dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
   dqn_update_envs: 256   # envs that fill the replay buffer of the dqn_update / dqn_plain rows (train.num_envs)
+  compile_sizes: [4096]  # make_env_compiled rows (compile=true beside eager, every method; not in quick mode)
   job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
   job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]
   warmup: 5

@@ -9,7 +9,12 @@ repeats):
 - ``numpy_loop``: the per-env numpy loop of :mod:`dbelief.envs.baseline` (env, observation, filter,
   proposed revision, quantized key), checked first to produce the same beliefs as the torch
   code on the same observations;
-- ``tabular_train``: the training loop's step (policy, env step, Q-update) and the table's memory.
+- ``tabular_train``: the training loop's step (policy, env step, Q-update) and the table's memory;
+- ``dqn_train``: DQN's training step (env steps/s and gradient updates/s);
+- ``dqn_plain`` / ``dqn_update``: a plain-torch double-DQN update (:class:`PlainDoubleDQN`)
+  beside the learner's own update, with the share of each of its parts;
+- ``make_env_compiled``: ``make_env`` with ``compile=true``, beside the eager row;
+- ``train_job``: ``python -m dbelief.train`` end to end in a subprocess (wall time, env steps/s).
 
 Prints a markdown table and writes ``bench.json`` (one record per row: what, method, B,
 steps_per_s, peak_rss_mb, ...) into its run dir, and prints that path.
@@ -98,8 +103,9 @@ def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> Dict
                                         f"compile={bool(compile)}", *extra])
 
 
-def bench_make_env(cfg, method, B, device):
-    env = make_env(_method_cfg(method, device, cfg.get("compile", False)), B)
+def bench_make_env(cfg, method, B, device, compile: bool | None = None):
+    compile = cfg.get("compile", False) if compile is None else compile
+    env = make_env(_method_cfg(method, device, compile), B)
     rollout = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0)))
     return timed(rollout.step, B, cfg, device)
 
@@ -351,6 +357,7 @@ def run(cfg: DictConfig) -> dict:
         rate, updates = bench_dqn(cfg, B, device)
         add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
     add_dqn_update_rows(cfg, device, add)
+    add_compile_rows(cfg, device, add, records, quick)
     if cfg.bench.job and not quick:
         _reset_peak()
         job = bench_train_job(cfg)
@@ -371,6 +378,22 @@ def add_dqn_update_rows(cfg, device, add) -> None:
     add("dqn_update", "normal", B, rate * per, updates_per_s=round(rate, 1), **shares)
 
 
+def add_compile_rows(cfg, device, add, records, quick) -> None:
+    """``make_env_compiled``: ``make_env`` with ``compile=true`` at ``bench.compile_sizes``,
+    for every method, with ``vs_eager``, its ratio to the eager ``make_env`` row of the same
+    run (the goal: >= 1 for every method). Compilation happens in the warm-up, untimed."""
+    if quick or cfg.get("compile", False):
+        return
+    eager = {(r["method"], r["B"]): r["steps_per_s"] for r in records if r["what"] == "make_env"}
+    for method in cfg.bench.methods:
+        for B in cfg.bench.compile_sizes:
+            _reset_peak()
+            rate = bench_make_env(cfg, method, B, device, compile=True)
+            base = eager.get((method, B))
+            add("make_env_compiled", method, B, rate,
+                **({"vs_eager": round(rate / base, 2)} if base else {}))
+
+
 def markdown(records: list[dict]) -> str:
     base = {r["method"]: r["steps_per_s"] for r in records if r["what"] == "numpy_loop"}
     numpy_rate = next(iter(base.values()), None)
@@ -388,6 +411,16 @@ def markdown(records: list[dict]) -> str:
         x_plain = f"{u / plain:.2f}" if u and plain else "–"
         lines.append(f"| {r['what']} | {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
                      f"{x_np} | {ratio} | {ups} | {x_plain} | {r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
+def compile_markdown(records: list[dict]) -> str:
+    """``compile=true`` beside eager (the ``make_env_compiled`` rows)."""
+    lines = ["| method | B | compiled steps/s | ÷ eager |", "|---|---|---|---|"]
+    for r in records:
+        if r["what"] == "make_env_compiled":
+            lines.append(f"| {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
+                         f"{r.get('vs_eager', float('nan')):.2f} |")
     return "\n".join(lines)
 
 
@@ -423,6 +456,8 @@ def main(cfg: DictConfig) -> None:
     print(markdown(result["records"]))
     if any(r["what"] == "dqn_update" for r in result["records"]):
         print(dqn_markdown(result["records"]))
+    if any(r["what"] == "make_env_compiled" for r in result["records"]):
+        print(compile_markdown(result["records"]))
     print(f"bench.json written to {out / 'bench.json'}")
 
 
