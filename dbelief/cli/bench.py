@@ -98,6 +98,34 @@ def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
     return statistics.median(rates)
 
 
+def timed_alternating(steps: dict, cfg: DictConfig, device="cpu") -> dict[str, float]:
+    """Median calls/s of each of ``steps`` (name → callable), their repeats interleaved, so
+    that the load of a shared machine weighs on all of them alike."""
+    calls = {}
+    for name, step in steps.items():
+        for _ in range(cfg.bench.warmup):
+            step()
+        n = 1
+        while True:
+            t = time.perf_counter()
+            for _ in range(n):
+                step()
+            _sync(device)
+            if time.perf_counter() - t >= cfg.bench.min_time_s or n >= 1 << 16:
+                break
+            n *= 2
+        calls[name] = n
+    rates = {name: [] for name in steps}
+    for _ in range(cfg.bench.repeats):
+        for name, step in steps.items():
+            t = time.perf_counter()
+            for _ in range(calls[name]):
+                step()
+            _sync(device)
+            rates[name].append(calls[name] / (time.perf_counter() - t))
+    return {name: statistics.median(r) for name, r in rates.items()}
+
+
 def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> DictConfig:
     return compose("config", overrides=[f"method={method}", f"device={device}",
                                         f"compile={bool(compile)}", *extra])
@@ -216,11 +244,10 @@ def _dqn_learner(cfg, device):
     return learner
 
 
-def bench_dqn_update(cfg, learner, device) -> tuple[float, dict[str, float]]:
-    """The learner's gradient update alone (sample both buffers, loss, backward + clipping +
-    optimizer step, target update): updates/s and each part's share of the sum of the parts,
-    each part timed on its own."""
-    rate = timed(lambda: learner._gradient_step(learner._draw()), 1, cfg, device)
+def dqn_update_shares(cfg, learner, device) -> dict[str, float]:
+    """The share of each part of the learner's gradient update (sample both buffers, loss,
+    backward + clipping + optimizer step, target update) in the sum of the parts, each part
+    timed on its own."""
     batch = learner._draw()
 
     def backward_step():
@@ -236,7 +263,7 @@ def bench_dqn_update(cfg, learner, device) -> tuple[float, dict[str, float]]:
         ("loss_backward_step", backward_step), ("target", learner._update_target))}
     seconds["backward_step"] = max(0.0, seconds.pop("loss_backward_step") - seconds["loss"])
     total = sum(seconds.values())
-    return rate, {f"share_{k}": round(v / total, 3) for k, v in seconds.items()}
+    return {f"share_{k}": round(v / total, 3) for k, v in seconds.items()}
 
 
 class PlainDoubleDQN:
@@ -372,10 +399,12 @@ def add_dqn_update_rows(cfg, device, add) -> None:
     _reset_peak()
     learner = _dqn_learner(cfg, device)
     B, per = int(cfg.bench.dqn_update_envs), learner.transitions_per_update
-    plain = timed(PlainDoubleDQN(learner).update, 1, cfg, device)
-    add("dqn_plain", "normal", B, plain * per, updates_per_s=round(plain, 1))
-    rate, shares = bench_dqn_update(cfg, learner, device)
-    add("dqn_update", "normal", B, rate * per, updates_per_s=round(rate, 1), **shares)
+    rates = timed_alternating({
+        "plain": PlainDoubleDQN(learner).update,
+        "update": lambda: learner._gradient_step(learner._draw())}, cfg, device)
+    add("dqn_plain", "normal", B, rates["plain"] * per, updates_per_s=round(rates["plain"], 1))
+    add("dqn_update", "normal", B, rates["update"] * per, updates_per_s=round(rates["update"], 1),
+        **dqn_update_shares(cfg, learner, device))
 
 
 def add_compile_rows(cfg, device, add, records, quick) -> None:

@@ -71,6 +71,10 @@ class BeliefQNet(nn.Module):
                        activation_class=nn.ReLU)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.features(*inputs))
+
+    def features(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The MLP's input ``(B, n_in)`` from the beliefs, heading and holding."""
         *beliefs, heading, holding = inputs
         dtype = beliefs[0].dtype
         if self.outer:
@@ -78,7 +82,7 @@ class BeliefQNet(nn.Module):
             beliefs = [(bx.unsqueeze(-1) * by.unsqueeze(-2)).flatten(-2), *rest]
         feats = [*beliefs, nn.functional.one_hot(heading.long(), N_HEADINGS).to(dtype),
                  holding.to(dtype).unsqueeze(-1)]
-        return self.mlp(torch.cat(feats, dim=-1))
+        return torch.cat(feats, dim=-1)
 
 
 class DemonstrationMixer(TensorDictModuleBase):
@@ -496,18 +500,19 @@ class DQNLearner(Learner):
         q = self.net(*obs)
         pred = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            q_target = self._target_net(*nxt)
+            x_next = self.net.features(*nxt)  # the same input for both networks
+            q_target = self._target_net.mlp(x_next)
             if self.double_dqn:
-                a_next = self.net(*nxt).argmax(-1)
+                a_next = self.net.mlp(x_next).argmax(-1)
                 v_next = q_target.gather(-1, a_next.unsqueeze(-1))
             else:
                 v_next = q_target.max(-1, keepdim=True).values
             gamma = self.loss.value_estimator.gamma
             y = (reward + gamma * (~terminated).int() * v_next).squeeze(-1)
         loss = _DISTANCES[self.loss_function](pred, y, reduction="none").mean()
-        if self.margin_loss is not None:
+        if self.margin_loss is not None and self.demo_buffer is not None:
             # Q(s, ·) of the demonstrated rows is already in q: no second forward pass, and
-            # no host read of whether the batch holds any
+            # no host read of whether the batch holds any (without demonstrations it is 0)
             j_e = torch.where(demo, large_margin(q, action, self.margin_loss.margin), 0.0)
             loss = loss + self.margin_loss.weight * (j_e.sum() / demo.numel())
         return loss
