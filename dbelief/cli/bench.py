@@ -73,48 +73,32 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
-    """Median steps/s of ``step()`` over repeats of at least ``bench.min_time_s`` each."""
+def _calls_per_repeat(step, cfg: DictConfig, device) -> int:
+    """Warm ``step`` up, then the number of calls that takes at least ``bench.min_time_s``."""
     for _ in range(cfg.bench.warmup):
         step()
     _sync(device)
     n = 1
-    while True:  # calibrate the number of calls per repeat
+    while True:
         t = time.perf_counter()
         for _ in range(n):
             step()
         _sync(device)
-        dt = time.perf_counter() - t
-        if dt >= cfg.bench.min_time_s or n >= 1 << 16:
-            break
+        if time.perf_counter() - t >= cfg.bench.min_time_s or n >= 1 << 16:
+            return n
         n *= 2
-    rates = [n * steps_per_call / dt]
-    for _ in range(cfg.bench.repeats - 1):
-        t = time.perf_counter()
-        for _ in range(n):
-            step()
-        _sync(device)
-        rates.append(n * steps_per_call / (time.perf_counter() - t))
-    return statistics.median(rates)
+
+
+def timed(step, steps_per_call: int, cfg: DictConfig, device="cpu") -> float:
+    """Median steps/s of ``step()`` over repeats of at least ``bench.min_time_s`` each."""
+    return timed_alternating({"step": step}, cfg, device)["step"] * steps_per_call
 
 
 def timed_alternating(steps: dict, cfg: DictConfig, device="cpu") -> dict[str, float]:
-    """Median calls/s of each of ``steps`` (name → callable), their repeats interleaved, so
-    that the load of a shared machine weighs on all of them alike."""
-    calls = {}
-    for name, step in steps.items():
-        for _ in range(cfg.bench.warmup):
-            step()
-        n = 1
-        while True:
-            t = time.perf_counter()
-            for _ in range(n):
-                step()
-            _sync(device)
-            if time.perf_counter() - t >= cfg.bench.min_time_s or n >= 1 << 16:
-                break
-            n *= 2
-        calls[name] = n
+    """Median calls/s of each of ``steps`` (name → callable) over ``bench.repeats`` repeats
+    of at least ``bench.min_time_s`` each, the repeats of the steps interleaved, so that the
+    load of a shared machine weighs on all of them alike."""
+    calls = {name: _calls_per_repeat(step, cfg, device) for name, step in steps.items()}
     rates = {name: [] for name in steps}
     for _ in range(cfg.bench.repeats):
         for name, step in steps.items():
