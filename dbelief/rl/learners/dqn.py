@@ -217,6 +217,11 @@ class DQNLearner(Learner):
     :class:`DemonstrationMixer` where ``demo_episodes > 0``; the loss is ``DQNLoss`` plus, where
     ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`.
 
+    The update (issue 12) computes what ``DQNLoss``, the margin loss, ``SoftUpdate`` and the
+    replay buffer's ``sample`` compute, on plain tensors (:meth:`td_loss`, :meth:`_draw`):
+    those modules hold the parameters, the target parameters and the transitions, and define
+    the computation, which tests compare with them.
+
     Each loop step stores the ``B`` transitions in the replay buffer and, once it holds
     ``learning_starts`` of them, takes one gradient step per ``transitions_per_update`` new
     transitions, on batches of ``batch_size`` sampled uniformly. A terminated transition does not bootstrap, a truncated
