@@ -148,7 +148,7 @@ def draw_frames(fetch_map: FetchMap, columns: Sequence[Sequence[Frame]], dpi: in
             fr = col[min(t, len(col) - 1)]
             inner = GridSpecFromSubplotSpec(4, 1, subplot_spec=outer[k], height_ratios=[4, 1, 1, 1], hspace=0.25)
             _draw_one(fig, inner, fetch_map, fr)
-        fig.suptitle(f"step {t}", fontsize=8)
+        fig.text(0.01, 0.01, f"step {t}", fontsize=8)
         fig.canvas.draw()
         images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
         plt.close(fig)
