@@ -47,3 +47,15 @@ def tiny(*overrides: str, tmp_path=None):
     if tmp_path is not None:
         base.append(f"output_dir={tmp_path}")
     return make_cfg(*base, *overrides)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``cuda`` run where a GPU is present and are skipped, saying why, elsewhere."""
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="marked cuda: no CUDA GPU here")
+    for item in items:
+        if "cuda" in item.keywords:
+            item.add_marker(skip)

@@ -191,7 +191,7 @@ def test_batch_dims_and_dtypes(dtype):
     assert out.shape == belief.shape and out.dtype == dtype
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU")
+@pytest.mark.cuda
 def test_cuda_matches_cpu():
     b, bs = rand_belief(8, 6, dtype=torch.float32), rand_belief(6, seed=1, dtype=torch.float32)
     for make in REVISIONS:

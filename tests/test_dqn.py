@@ -139,7 +139,7 @@ def test_state_dict_round_trip_and_epsilon_annealing():
     assert other.epsilon == pytest.approx(0.1) and other.episodes == 80
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.cuda
 def test_cuda_run_puts_env_belief_and_network_on_the_gpu(tmp_path):
     from dbelief.rl.builders import make_env, make_learner
 

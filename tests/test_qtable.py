@@ -186,7 +186,7 @@ def test_digit_key_is_exact():
     assert torch.equal(table.lookup(d), rows)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU")
+@pytest.mark.cuda
 def test_cuda_matches_cpu():
     g = torch.Generator().manual_seed(4)
     keys = torch.randint(-50, 50, (20_000, 2), generator=g)
