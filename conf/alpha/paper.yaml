@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's schedule: alpha = 0.1, times 0.9 every 500 episodes (below 1e-4 after 35,000).
+# The paper's schedule, 0.1 times 0.9 every 500 episodes (used as +alpha=NAME, like every alpha option).
 learner:
   alpha: 0.1
   alpha_decay: 0.9

@@ -1,5 +1,5 @@
 # @package _global_
-# Question 4: the revision's strength. QMDP (no training) on the three revision methods over
+# Table I study, QMDP over beta and r for the three revision methods (the revision's strength). QMDP (no training) on the three revision methods over
 # beta and r; the seed only changes the evaluation episodes.
 #   python -m dbelief.train -m +experiment=why_beta hydra/launcher=local
 defaults:

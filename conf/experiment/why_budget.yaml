@@ -1,5 +1,5 @@
 # @package _global_
-# Question 2: the budget or the learning-rate schedule? The paper's key and the true-state key at
+# Table I study, budgets and alpha schedules (is it the budget or the schedule?). The paper's key and the true-state key at
 # 20,000 / 100,000 / 200,000 episodes with three alpha schedules (docs/why_table1/report.md):
 #   python -m dbelief.train -m +experiment=why_budget hydra/launcher=local
 # (the 200,000-episode cells alone take hours on 2 cores: run them with seed=0 if time is short)

@@ -1,5 +1,5 @@
 # @package _global_
-# Question 5: is the information lost or just not used? DQN on the revised beliefs, demonstrated
+# Table I study, DQN on revised beliefs with QMDP or true-state demonstrations (lost or unused?). DQN on the revised beliefs, demonstrated
 # by the belief's QMDP planner or by the fully observable optimal policy (learner.demo_rule).
 #   python -m dbelief.train -m +experiment=why_demo hydra/launcher=local
 defaults:

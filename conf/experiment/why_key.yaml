@@ -1,6 +1,6 @@
 # @package _global_
-# Why Table I does not reproduce, question 1: is it the key? Tabular Q-learning at the paper's
-# settings with other keys (docs/why_table1/report.md):
+# Table I study, tabular Q-learning at the paper's settings with other keys (is it the key?).
+# Tabular Q-learning at the paper's settings with other keys (docs/why_table1/report.md):
 #   python -m dbelief.train -m +experiment=why_key hydra/launcher=local
 defaults:
   - override /learner: tabular

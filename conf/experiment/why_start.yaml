@@ -1,5 +1,5 @@
 # @package _global_
-# Question 3: is it the start? Training from any free cell (evaluation still starts in the hall).
+# Table I study, training from any free cell (is it the start?). Training from any free cell (evaluation still starts in the hall).
 #   python -m dbelief.train -m +experiment=why_start hydra/launcher=local
 defaults:
   - override /learner: tabular

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's key (model §7): belief digits quantized to 0.1, heading, holding.
+# The paper's key, belief digits of 0.1 with heading and holding (used as +tabkey=NAME; model §7).
 learner:
   key: belief
   levels: 10
