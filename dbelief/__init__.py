@@ -12,7 +12,7 @@ module on first use, so ``dbelief.JeffreyNormalization`` costs a torch import an
 
 from __future__ import annotations
 
-import importlib
+from dbelief._lazy import lazy_exports
 
 _EXPORTS = {
     # torch-only core
@@ -50,17 +50,7 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'dbelief' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
-
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 
 from dbelief import _gym_registration
 

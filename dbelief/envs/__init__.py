@@ -4,7 +4,7 @@ alone."""
 
 from __future__ import annotations
 
-import importlib
+from dbelief._lazy import lazy_exports
 
 _EXPORTS = {
     "FetchEnv": "dbelief.envs.fetch",
@@ -18,11 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'dbelief.envs' has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
