@@ -14,6 +14,9 @@ belief_eval:
   params: null           # params.pt for `learned`; null: fit it first into <run dir>/fit (projected: its K)
   observation_fit: true  # also a row for the projected filter with K fitted from observations alone, from uniform K
   bins: 10               # confidence bins of the ECE and the reliability diagram
+  revision:              # set: replaces this value in every method whose revision has it (the
+    beta: null           # bias's weight, Eq. 7; e.g. a sweep `-m belief_eval.revision.beta=0.01,0.1,0.5`)
+    r: null              # the power mean's exponent, Eq. 7; null: each method's own value
 
 fit:
   heldout:
@@ -22,3 +25,6 @@ fit:
 hydra:
   run:
     dir: outputs/belief_eval/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
+  sweep:                 # `-m`: one run dir per job, the swept values in .hydra/config.yaml
+    dir: outputs/multirun/belief_eval/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_seed${seed}

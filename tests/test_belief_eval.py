@@ -49,3 +49,20 @@ def test_bad_params_fail_before_writing(tmp_path):
         belief_eval(make_cfg(*TINY, "belief_eval.methods=[normal,nope]", config="belief_eval"), out=out)
     with pytest.raises(ValueError, match="unknown filter 'joint'"):
         belief_eval(make_cfg(*TINY, "belief_eval.filters=[factored,joint]", config="belief_eval"), out=out)
+
+
+def test_revision_override_sets_beta_and_r(tmp_path):
+    """belief_eval.revision.beta/r replace the revision's values: with beta = 1e-6 and r = 1
+    (Eq. 7: (1 - beta) b + beta b*, renormalized) bias_combine is the plain filter to within
+    1e-5 nats; at the default beta = 0.5 it is not."""
+    common = [*TINY, "belief_eval.filters=[factored]", "belief_eval.methods=[normal,bias_combine]",
+              "belief_eval.observation_fit=false"]
+    weak = belief_eval(make_cfg(*common, "belief_eval.revision.beta=1e-6", "belief_eval.revision.r=1.0",
+                                config="belief_eval"), out=tmp_path / "weak")
+    assert weak["factored/bias_combine"]["nll"] == pytest.approx(weak["factored/normal"]["nll"], abs=1e-5)
+    strong = belief_eval(make_cfg(*common, config="belief_eval"), out=tmp_path / "strong")
+    assert strong["factored/normal"] == weak["factored/normal"]
+    assert strong["factored/bias_combine"]["nll"] > strong["factored/normal"]["nll"] + 0.1
+    with pytest.raises(ValueError, match="beta"):
+        belief_eval(make_cfg(*common, "belief_eval.revision.beta=1.5", config="belief_eval"), out=tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dbelief.cli.report import collect_runs, write_report
+from dbelief.cli.report import collect_runs, main, write_against, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -127,6 +127,61 @@ def test_demonstration_episodes_are_not_the_learners(tmp_path):
     assert row["episodes_to_half_final"] == 100.0
 
 
+def revision_run(d: Path, method: str, beta: float, r: float, seed: int, ret: float, success: float):
+    fake_run(d, method=method, seed=seed, ret=ret, success=success)
+    cfg = yaml.safe_load((d / "config.yaml").read_text())
+    cfg["method"]["revision"] = {"beta": beta, "r": r, "threshold": 0.1 if method == "jeffrey" else None}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+
+
+def test_against_a_config_key(tmp_path):
+    """--against method.revision.beta: one line per method and r (r varies within a method),
+    one point per beta, mean and SEM over seeds; the threshold, which only tells the methods
+    apart, does not split the lines."""
+    for m, rets in (("jeffrey", {0.1: (-10.0, -20.0), 0.5: (-100.0, -100.0)}),
+                    ("bias_combine", {0.1: (5.0, 15.0), 0.5: (-50.0, -70.0)})):
+        for beta, pair in rets.items():
+            for seed, ret in enumerate(pair):
+                revision_run(tmp_path / f"{m}_{beta}_{seed}", m, beta, 1.0, seed, ret, 0.5 * seed)
+    revision_run(tmp_path / "jeffrey_r0", "jeffrey", 0.1, 0.0, 0, -1.0, 1.0)
+    out = write_against([tmp_path], "method.revision.beta")
+    ret = {(p["line"], p["method.revision.beta"]): (p["mean"], p["seeds"]) for p in out["panels"]["mean return"]}
+    assert ret == {
+        ("factored/bias_combine/tabular [method.revision.r=1.0]", 0.1): (10.0, 2),
+        ("factored/bias_combine/tabular [method.revision.r=1.0]", 0.5): (-60.0, 2),
+        ("factored/jeffrey/tabular [method.revision.r=0.0]", 0.1): (-1.0, 1),
+        ("factored/jeffrey/tabular [method.revision.r=1.0]", 0.1): (-15.0, 2),
+        ("factored/jeffrey/tabular [method.revision.r=1.0]", 0.5): (-100.0, 2),
+    }
+    sem = {(p["line"], p["method.revision.beta"]): p["sem"] for p in out["panels"]["mean return"]}
+    assert sem[("factored/bias_combine/tabular [method.revision.r=1.0]", 0.5)] == pytest.approx(10.0)
+    succ = {p["line"]: p["mean"] for p in out["panels"]["success rate"] if p["method.revision.beta"] == 0.5}
+    assert set(succ.values()) == {0.25}
+    rows = (tmp_path / "against_method.revision.beta.csv").read_text().splitlines()
+    assert rows[0] == "measure,line,method.revision.beta,seeds,mean,sem" and len(rows) == 1 + 2 * 5
+    assert (tmp_path / "against_method.revision.beta.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="config key 'method.revision.betta'"):
+        write_against([tmp_path], "method.revision.betta")
+
+
+def test_against_belief_eval_sweep(tmp_path, capsys):
+    """A belief_eval sweep (dirs with belief_eval.json, config in .hydra/): the NLL of each
+    filter/method against the swept key; no training report is written."""
+    for i, (beta, nll) in enumerate(((0.01, 1.5), (0.5, 3.0))):
+        d = tmp_path / str(i)
+        (d / ".hydra").mkdir(parents=True)
+        (d / ".hydra" / "config.yaml").write_text(yaml.safe_dump(
+            {"seed": 0, "belief_eval": {"revision": {"beta": beta, "r": None}}}))
+        (d / "belief_eval.json").write_text(json.dumps(
+            {"factored/normal": {"nll": 1.39}, "factored/proposed": {"nll": nll}}))
+    assert main([str(tmp_path), "--against", "belief_eval.revision.beta"]) == 0
+    assert not (tmp_path / "report.md").exists()
+    got = {(p["line"], p["belief_eval.revision.beta"]): p["mean"]
+           for p in write_against([tmp_path], "belief_eval.revision.beta")["panels"]["belief NLL (nats/step)"]}
+    assert got == {("factored/normal", 0.01): 1.39, ("factored/normal", 0.5): 1.39,
+                   ("factored/proposed", 0.01): 1.5, ("factored/proposed", 0.5): 3.0}
+
+
 def sweep(tmp_path: Path, launcher: str) -> Path:
     out = tmp_path / launcher
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -157,3 +212,11 @@ def test_experiment_presets_compose(preset, learner):
 
     cfg = make_cfg(f"+experiment={preset}")
     assert cfg.learner.name == learner
+
+
+def test_belief_eval_preset_composes():
+    from conftest import make_cfg
+
+    cfg = make_cfg("+experiment=why_beta_nll", config="belief_eval")
+    assert list(cfg.belief_eval.methods) == ["normal", "bias_combine", "jeffrey", "proposed"]
+    assert cfg.belief_eval.revision.beta is None   # the sweeper sets it per job

@@ -59,6 +59,16 @@ def filter_config(name: str) -> DictConfig:
     return _group_config("filter", "filters", name)
 
 
+def _override_revision(method: DictConfig, overrides: dict) -> None:
+    """Replace the revision's ``beta``/``r`` (Eq. 7, model §6) by ``belief_eval.revision``'s
+    values where the method's revision takes them (``normal`` and ``bias_init`` have none). A
+    fitted ``learned`` method keeps its own: its values come from its params file."""
+    rev = method.get("revision")
+    for key, value in overrides.items():
+        if rev is not None and key in rev:
+            rev[key] = float(value)
+
+
 def markdown_table(results: dict, header: str = "") -> str:
     lines = [header, ""] if header else []
     lines += [
@@ -109,6 +119,7 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     for key in ("num_envs", "steps", "bins"):
         if not (isinstance(be[key], int) and be[key] >= 1):
             raise ValueError(f"belief_eval.{key} must be an integer >= 1, got {be[key]!r}")
+    overrides = {k: v for k, v in (be.get("revision") or {}).items() if v is not None}
     fetch_map = grid.fetch_map(cfg.env)
     configs = {}
     for fname in filters:
@@ -122,6 +133,8 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
             mcfg.method = method_config(name)
             if name == "learned":
                 mcfg.method.params = be.params
+            else:
+                _override_revision(mcfg.method, overrides)
             configs[f"{fname}/{name}"] = mcfg
     learned = [k for k in configs if k.endswith("/learned")]
     params_needed = bool(learned) and not be.get("params")

@@ -4,7 +4,11 @@ Collects every run's ``eval.json`` and ``metrics.csv`` under the given dirs and 
 first one: ``report.md`` and ``report.csv`` (filter × method × learner: mean return ± SEM over seeds,
 success rate ± SEM, episodes to reach half of the final training success rate) and
 ``learning_curves.png`` (success rate and return against training episodes, mean and a ±SEM
-band over seeds, one line per row). Each distinct config is a row of its own, labelled with the
+band over seeds, one line per row). With ``--against KEY`` (a dotted config key such as
+``method.revision.beta``) it also writes ``against_<KEY>.csv`` and ``.png``: the final success
+rate and return (training runs) or the belief NLL of each ``belief_eval.json`` entry
+(``python -m dbelief.belief_eval`` sweeps) against the key's value, one line per setting of the
+other keys, mean ± SEM over seeds. Each distinct config is a row of its own, labelled with the
 keys where it differs from the others of its method and learner; a seed run twice with one
 config counts once and is named; runs that failed or are missing are named, never silently
 averaged in. The training curves and "episodes to half final success" count the learner's own
@@ -25,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["Run", "collect_runs", "summarize_groups", "write_report", "main"]
+__all__ = ["Run", "collect_runs", "summarize_groups", "write_report", "write_against", "main"]
 
 
 @dataclass
@@ -361,11 +365,133 @@ def write_report(paths, out_dir=None) -> dict:
     return {"dir": out, "rows": rows, "problems": problems, "limits": limits}
 
 
+def _value(flat: dict[str, str], key: str):
+    raw = flat.get(key)
+    return None if raw is None else json.loads(raw)
+
+
+def _against_points(runs: list[Run], key: str, measures) -> list[dict]:
+    """One point per (line, value of ``key``): ``measures(run)`` gives ``{name: value}`` per run;
+    the runs of one point share every setting but the seed. A line is the filter, method,
+    learner and the other keys whose values differ between the runs."""
+    flats = {id(r): _flat(json.loads(r.setting())) for r in runs}
+    keys = sorted(set().union(*flats.values())) if flats else []
+    differ = [k for k in keys if k != key and len({f.get(k) for f in flats.values()}) > 1
+              and not k.startswith(("method.", "filter.", "learner."))]
+    # A method's/filter's/learner's own keys differ with its name, which the line names already;
+    # of those only the ones that vary within one name are kept.
+    for k in keys:
+        if k != key and k.startswith(("method.", "filter.", "learner.")) and k not in differ:
+            group = k.split(".")[0]
+            by_name: dict[str, set] = defaultdict(set)
+            for f in flats.values():
+                by_name[f.get(f"{group}.name")].add(f.get(k))
+            if any(len(v) > 1 for v in by_name.values()):
+                differ.append(k)
+    cells: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    seeds: dict[tuple, set] = defaultdict(set)
+    for r in runs:
+        f = flats[id(r)]
+        x = _value(f, key)
+        if x is None:
+            continue
+        rest = " ".join(f"{k}={f.get(k, 'absent')}" for k in sorted(differ))
+        for name, v in measures(r).items():
+            cell = (name, rest, x)
+            if r.seed in seeds[cell]:
+                continue   # a seed run twice counts once (write_report names it)
+            seeds[cell].add(r.seed)
+            cells[cell]["v"].append(v)
+    points = []
+    for (name, rest, x), d in sorted(cells.items(), key=lambda t: (t[0][0], t[0][1], t[0][2])):
+        v = np.array(d["v"], dtype=float)
+        points.append({"line": name + (f" [{rest}]" if rest else ""), key: x, "seeds": len(v),
+                       "mean": float(v.mean()), "sem": _sem(v)})
+    return points
+
+
+def write_against(paths, key: str, out_dir=None) -> dict:
+    """Write ``against_<key>.csv`` and ``.png``: each measure against the config value ``key``
+    (see the module docstring). Training runs give ``success_rate`` and ``mean_return``, belief
+    evaluations (dirs with ``belief_eval.json``) the NLL of each ``filter/method``."""
+    paths = [Path(p) for p in paths]
+    runs, problems = collect_runs(paths)
+    train = [r for r in runs if r.eval is not None]
+    beliefs = []
+    for root in paths:
+        for p in sorted(root.rglob("belief_eval.json")):
+            cfg = _load_config(p.parent)
+            if cfg is None:
+                problems.append(f"{p.parent}: unreadable config")
+                continue
+            try:
+                run = Run(p.parent, cfg, eval=json.loads(p.read_text()))
+                {k: float(v["nll"]) for k, v in run.eval.items()}
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
+                problems.append(f"{p}: half-written or malformed ({type(e).__name__})")
+                continue
+            beliefs.append(run)
+    panels = {}
+    if train:
+        prefix = lambda r: "/".join(r.key)
+        panels["success rate"] = _against_points(train, key, lambda r: {prefix(r): r.eval["success_rate"]})
+        panels["mean return"] = _against_points(train, key, lambda r: {prefix(r): r.eval["mean_return"]})
+    if beliefs:
+        panels["belief NLL (nats/step)"] = _against_points(
+            beliefs, key, lambda r: {k: float(v["nll"]) for k, v in r.eval.items()})
+    panels = {k: v for k, v in panels.items() if v}
+    if not panels:
+        raise SystemExit(f"dbelief.cli.report: no complete run under {', '.join(map(str, paths))} "
+                         f"has the config key {key!r}")
+    out = Path(out_dir) if out_dir else paths[0]
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "against_" + key.replace("/", "_")
+    with open(out / f"{stem}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["measure", "line", key, "seeds", "mean", "sem"])
+        w.writeheader()
+        for measure, points in panels.items():
+            w.writerows({"measure": measure, **p} for p in points)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.8), squeeze=False)
+    for ax, (measure, points) in zip(axes[0], panels.items()):
+        lines: dict[str, list[dict]] = defaultdict(list)
+        for p in points:
+            lines[p["line"]].append(p)
+        for name, pts in lines.items():
+            xs = [p[key] for p in pts]
+            numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs)
+            pos = xs if numeric else [str(x) for x in xs]
+            ax.errorbar(pos, [p["mean"] for p in pts], yerr=[0 if math.isnan(p["sem"]) else p["sem"] for p in pts],
+                        marker="o", ms=4, capsize=3, label=name)
+        ax.set_xlabel(key)
+        ax.set_title(measure)
+        ax.grid(alpha=0.3)
+        if measure == "success rate":
+            ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / f"{stem}.png", dpi=110)
+    plt.close(fig)
+    return {"dir": out, "csv": out / f"{stem}.csv", "png": out / f"{stem}.png", "panels": panels,
+            "problems": problems}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dbelief.report", description=__doc__.splitlines()[0])
     parser.add_argument("paths", nargs="+", help="sweep or run dirs (searched recursively)")
     parser.add_argument("--out", default=None, help="where to write the report (default: the first path)")
+    parser.add_argument("--against", default=None, metavar="KEY",
+                        help="also plot the results against this dotted config key (e.g. method.revision.beta)")
     args = parser.parse_args(argv)
+    if args.against:
+        against = write_against(args.paths, args.against, args.out)
+        print(f"{args.against}: wrote {against['csv']} and {against['png']}")
+        if not any(_run_dirs(Path(p)) and list(Path(p).rglob("eval.json")) for p in args.paths):
+            return 0   # a belief_eval sweep: no training report to write
     result = write_report(args.paths, args.out)
     print(markdown_table(result["rows"]))
     for p in result["problems"]:
