@@ -56,6 +56,9 @@ def test_evaluation_counts_each_episode_once():
     assert out["episodes"] == 10
     assert out["mean_return"] == pytest.approx((5 * -10 + 5 * -5) / 10)
     assert out["success_rate"] == 0.0
+    # how they ended: 5 crashes of one step, 5 time-outs of max_steps = 5 steps
+    assert out["crash_rate"] == 0.5 and out["timeout_rate"] == 0.5
+    assert out["mean_length"] == pytest.approx((5 * 1 + 5 * 5) / 10)
 
 
 def test_unknown_method_lists_options():

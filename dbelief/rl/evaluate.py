@@ -36,6 +36,10 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     ``ceil((episodes - j) / B)`` episodes and later ones are not counted. Which episodes count is
     fixed before any is run, so short episodes (crashes) are not favoured the way they would be
     by counting whichever finish first.
+
+    Besides :func:`summarize`'s figures, how the counted episodes ended (model §1): ``crash_rate``
+    (terminated without success: a collision, with ``collision_ends_episode``), ``timeout_rate``
+    (truncated at the step limit) and ``mean_length`` (steps per episode).
     """
     if episodes < 1:
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
@@ -44,13 +48,26 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     quota = (episodes - torch.arange(B, device=device) + B - 1).clamp_min(0) // B
     count = torch.zeros(B, dtype=torch.long, device=device)
     running = EpisodeReturns(batch_size=B, device=device)
-    returns, successes = [], []
+    length = torch.zeros(B, dtype=torch.long, device=device)
+    returns, successes, crashes, lengths = [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = Rollout(env, policy)
         while bool((count < quota).any()):
-            done, ret, success = running.add(rollout.step())
+            transition = rollout.step()
+            done, ret, success = running.add(transition)
+            length += 1
             record = done & (count < quota)
             returns.append(ret[record])
             successes.append(success[record])
+            terminated = transition.get(("next", "terminated")).reshape(B)
+            crashes.append((terminated & ~success)[record])
+            lengths.append(length[record])
+            length = length.masked_fill(done, 0)
             count += done.long()
-    return summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())
+    out = summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())
+    n = out["episodes"]
+    crash = float(torch.cat(crashes).double().mean())
+    out["crash_rate"] = crash
+    out["timeout_rate"] = 1.0 - crash - out["success_rate"]
+    out["mean_length"] = float(torch.cat(lengths).double().mean()) if n else float("nan")
+    return out
