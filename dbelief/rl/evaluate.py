@@ -49,7 +49,7 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     count = torch.zeros(B, dtype=torch.long, device=device)
     running = EpisodeReturns(batch_size=B, device=device)
     length = torch.zeros(B, dtype=torch.long, device=device)
-    returns, successes, crashes, lengths = [], [], [], []
+    returns, successes, crashes, timeouts, lengths = [], [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = Rollout(env, policy)
         while bool((count < quota).any()):
@@ -61,13 +61,13 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
             successes.append(success[record])
             terminated = transition.get(("next", "terminated")).reshape(B)
             crashes.append((terminated & ~success)[record])
+            timeouts.append(~terminated[record])   # done and not terminated: truncated
             lengths.append(length[record])
             length = length.masked_fill(done, 0)
             count += done.long()
     out = summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())
     n = out["episodes"]
-    crash = float(torch.cat(crashes).double().mean())
-    out["crash_rate"] = crash
-    out["timeout_rate"] = 1.0 - crash - out["success_rate"]
+    out["crash_rate"] = float(torch.cat(crashes).double().mean()) if n else float("nan")
+    out["timeout_rate"] = float(torch.cat(timeouts).double().mean()) if n else float("nan")
     out["mean_length"] = float(torch.cat(lengths).double().mean()) if n else float("nan")
     return out
