@@ -1,6 +1,7 @@
 """dbelief.cli.report and the sweep launchers (issue: experiments at scale)."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -43,6 +44,25 @@ def test_table_values_and_half_final(tmp_path):
     # success 0.05 at 50 episodes is below half of final (0.1 / 0.2): first reached at 100
     assert row["episodes_to_half_final"] == pytest.approx(100.0)
     assert (tmp_path / "report.md").is_file() and (tmp_path / "learning_curves.png").stat().st_size > 0
+
+
+def test_episode_ends_and_reevaluations(tmp_path):
+    """The crash / time-out rates and mean length are averaged over seeds (n/a for evaluations
+    without them); --eval-file reports each run's reeval.json instead."""
+    for seed, (crash, length) in enumerate(((0.7, 10.0), (0.5, 30.0))):
+        fake_run(tmp_path / f"r{seed}", seed=seed)
+        record = json.loads((tmp_path / f"r{seed}" / "eval.json").read_text())
+        record.update(mean_return=-20.0 - seed, crash_rate=crash, timeout_rate=1 - crash - 0.25, mean_length=length)
+        (tmp_path / f"r{seed}" / "reeval.json").write_text(json.dumps(record))
+    (row,) = write_report([tmp_path])["rows"]
+    assert math.isnan(row["crash_rate"]) and row["mean_return"] == -50.0
+    assert "| n/a % / n/a % | n/a |" in (tmp_path / "report.md").read_text()
+    (row,) = write_report([tmp_path], eval_file="reeval.json")["rows"]
+    assert row["crash_rate"] == pytest.approx(0.6) and row["timeout_rate"] == pytest.approx(0.15)
+    assert row["mean_length"] == 20.0 and row["mean_return"] == -20.5
+    assert "| 60.0 % / 15.0 % | 20.0 |" in (tmp_path / "report.md").read_text()
+    with pytest.raises(SystemExit):
+        main([str(tmp_path), "--eval-file", "../eval.json"])
 
 
 def test_no_runs_is_a_clear_message(tmp_path):

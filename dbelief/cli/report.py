@@ -145,8 +145,10 @@ def _load_config(d: Path) -> dict | None:
     return None
 
 
-def collect_runs(paths) -> tuple[list[Run], list[str]]:
-    """All runs under ``paths`` and a list of problems (failed, missing, unreadable runs)."""
+def collect_runs(paths, eval_file: str = "eval.json") -> tuple[list[Run], list[str]]:
+    """All runs under ``paths`` and a list of problems (failed, missing, unreadable runs).
+    ``eval_file``: the evaluation each run is reported by (``reeval.json``: the one
+    ``python -m dbelief.evaluate`` wrote)."""
     runs, problems = [], []
     for root in map(Path, paths):
         if not root.is_dir():
@@ -160,15 +162,15 @@ def collect_runs(paths) -> tuple[list[Run], list[str]]:
                 continue
             found += 1
             run = Run(d, cfg)
-            ev = d / "eval.json"
+            ev = d / eval_file
             if not ev.is_file():
-                run.problem = "no eval.json (failed or still running)"
+                run.problem = f"no {eval_file} (failed or still running)"
             else:
                 try:
                     run.eval = json.loads(ev.read_text())
                     float(run.eval["mean_return"]), float(run.eval["success_rate"])
                 except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-                    run.problem = f"eval.json is half-written or malformed ({type(e).__name__})"
+                    run.problem = f"{eval_file} is half-written or malformed ({type(e).__name__})"
                     run.eval = None
             if (d / "metrics.csv").is_file():
                 run.curve = _read_curve(d / "metrics.csv")
@@ -266,6 +268,9 @@ def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
             ret = np.array([r.eval["mean_return"] for r in members], dtype=float)
             suc = np.array([r.eval["success_rate"] for r in members], dtype=float)
             half = np.array([_half_final(r.curve) for r in members], dtype=float)
+            # How the greedy episodes ended (evaluations from before these keys: n/a).
+            ends = {k: np.array([r.eval.get(k, math.nan) for r in members], dtype=float)
+                    for k in ("crash_rate", "timeout_rate", "mean_length")}
             config = json.loads(setting)
             rows.append({
                 "filter": key[0], "method": key[1], "learner": key[2], "config": label, "seeds": len(members),
@@ -274,6 +279,7 @@ def summarize_groups(runs: list[Run]) -> tuple[list[dict], dict, list[str]]:
                 "train_episodes": config.get("train", {}).get("episodes"),
                 "mean_return": float(ret.mean()), "return_sem": _sem(ret),
                 "success_rate": float(suc.mean()), "success_sem": _sem(suc),
+                **{k: float(v.mean()) for k, v in ends.items()},
                 "episodes_to_half_final": float(np.nanmean(half)) if np.isfinite(half).any() else float("nan"),
             })
     return rows, sound, problems
@@ -285,8 +291,8 @@ def _fmt(x: float, nd: int = 2) -> str:
 
 def markdown_table(rows: list[dict]) -> str:
     lines = [
-        "| filter | method | learner | config | seeds | mean return ± SEM | success rate ± SEM | episodes to half final success |",
-        "|---|---|---|---|---|---|---|---|",
+        "| filter | method | learner | config | seeds | mean return ± SEM | success rate ± SEM | crash / time-out | mean length | episodes to half final success |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         seeds = f"{r['seeds']}" + (f" (+{r['duplicates']} DUPLICATE)" if r["duplicates"] else "")
@@ -294,6 +300,7 @@ def markdown_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['filter']} | {r['method']} | {r['learner']} | {config} | {seeds} | {_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])} "
             f"| {_fmt(100 * r['success_rate'], 1)} % ± {_fmt(100 * r['success_sem'], 1)} "
+            f"| {_fmt(100 * r['crash_rate'], 1)} % / {_fmt(100 * r['timeout_rate'], 1)} % | {_fmt(r['mean_length'], 1)} "
             f"| {_fmt(r['episodes_to_half_final'], 0)} |"
         )
     return "\n".join(lines)
@@ -337,10 +344,10 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
     return limits
 
 
-def write_report(paths, out_dir=None) -> dict:
+def write_report(paths, out_dir=None, eval_file: str = "eval.json") -> dict:
     """Write report.md, report.csv and learning_curves.png; return paths, rows and problems."""
     paths = [Path(p) for p in paths]
-    runs, problems = collect_runs(paths)
+    runs, problems = collect_runs(paths, eval_file)
     rows, sound, mixed = summarize_groups(runs)
     problems += mixed
     if not rows:
@@ -410,12 +417,12 @@ def _against_points(runs: list[Run], key: str, measures) -> list[dict]:
     return points
 
 
-def write_against(paths, key: str, out_dir=None) -> dict:
+def write_against(paths, key: str, out_dir=None, eval_file: str = "eval.json") -> dict:
     """Write ``against_<key>.csv`` and ``.png``: each measure against the config value ``key``
     (see the module docstring). Training runs give ``success_rate`` and ``mean_return``, belief
     evaluations (dirs with ``belief_eval.json``) the NLL of each ``filter/method``."""
     paths = [Path(p) for p in paths]
-    runs, problems = collect_runs(paths)
+    runs, problems = collect_runs(paths, eval_file)
     train = [r for r in runs if r.eval is not None]
     beliefs = []
     for root in paths:
@@ -486,13 +493,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="where to write the report (default: the first path)")
     parser.add_argument("--against", default=None, metavar="KEY",
                         help="also plot the results against this dotted config key (e.g. method.revision.beta)")
+    parser.add_argument("--eval-file", default="eval.json", metavar="NAME",
+                        help="the evaluation file of each run (reeval.json: from python -m dbelief.evaluate)")
     args = parser.parse_args(argv)
+    if "/" in args.eval_file or not args.eval_file.endswith(".json"):
+        parser.error(f"--eval-file must be a .json file name in each run dir, got {args.eval_file!r}")
     if args.against:
-        against = write_against(args.paths, args.against, args.out)
+        against = write_against(args.paths, args.against, args.out, args.eval_file)
         print(f"{args.against}: wrote {against['csv']} and {against['png']}")
-        if not any(_run_dirs(Path(p)) and list(Path(p).rglob("eval.json")) for p in args.paths):
+        if not any(_run_dirs(Path(p)) and list(Path(p).rglob(args.eval_file)) for p in args.paths):
             return 0   # a belief_eval sweep: no training report to write
-    result = write_report(args.paths, args.out)
+    result = write_report(args.paths, args.out, args.eval_file)
     print(markdown_table(result["rows"]))
     for p in result["problems"]:
         print(f"warning: {p}", file=sys.stderr)
