@@ -16,3 +16,4 @@ hydra:
     params:
       belief_eval.revision.beta: 0.01,0.05,0.1,0.25,0.5
       belief_eval.revision.r: 1.0,0.0
+      seed: 0,1,2
