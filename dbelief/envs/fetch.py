@@ -224,10 +224,12 @@ class FetchEnv(EnvBase):
         below = self._thresholds.index_select(1, s) < u.t().unsqueeze(-1)
         return (below.view(torch.uint8) * self._weights.index_select(1, s)).sum(-1)  # int64
 
-    def _observation(self, success: torch.Tensor, done: dict[str, torch.Tensor]) -> TensorDict:
-        B, s = self.batch_size, self._s
-        # A copy, so that writing into the returned tensordict never alters the env.
-        obs_x, obs_y, obs_l = self._obs.clone().unbind(0)
+    def _observation(self, s: torch.Tensor, obs: torch.Tensor, success: torch.Tensor,
+                     done: dict[str, torch.Tensor]) -> TensorDict:
+        """The tensordict of ``n`` envs in states ``s`` ``(n,)`` with observations ``obs``
+        ``(3, n)``: the observation keys, ``success`` and the ``done`` entries, all ``(n, ...)``."""
+        n = s.shape[0]
+        obs_x, obs_y, obs_l = obs.unbind(0)
         data = {
             "obs_x": obs_x, "obs_y": obs_y, "obs_l": obs_l,
             "heading": self._heading.index_select(0, s), "holding": self._holding.index_select(0, s),
@@ -235,16 +237,18 @@ class FetchEnv(EnvBase):
         }
         if self.return_state:
             x, y, l = self._xyl.index_select(1, s).unbind(0)
-            data["state"] = TensorDict({"x": x, "y": y, "l": l}, batch_size=B)
-        return TensorDict(data, batch_size=B, device=self.device)
+            data["state"] = TensorDict({"x": x, "y": y, "l": l}, batch_size=[n])
+        return TensorDict(data, batch_size=[n], device=self.device)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def reset_envs(self, idx: torch.Tensor | None = None) -> TensorDict:
+        """Start a new episode in the envs ``idx`` (``(n,)`` int64 indices, increasing; ``None``:
+        all ``B``) and return their first observations: a tensordict of batch ``(n,)`` with the
+        keys of :meth:`reset`, ``done`` / ``terminated`` / ``truncated`` / ``success`` False.
+
+        The start draws are made for all ``B`` envs whichever are reset, and the reset ones
+        take theirs, so the generator's stream does not depend on which envs reset (the
+        same draws as a full reset). Only the reset envs' observations are computed."""
         B = self.batch_size[0]
-        mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(B)
-        if mask is None:
-            mask = torch.ones(B, dtype=torch.bool, device=self.device)
         n = self._start_states.shape[0]
         pick = torch.randint(n, (B,), generator=self.rng, device=self.device)
         d = (
@@ -252,14 +256,37 @@ class FetchEnv(EnvBase):
             if isinstance(self.start, tuple)
             else torch.randint(4, (B,), generator=self.rng, device=self.device)
         )
-        started = torch.add(self._start_states.index_select(0, pick), d, alpha=2)
-        self._s = torch.where(mask, started, self._s)
-        self._t = torch.where(mask, torch.zeros_like(self._t), self._t)
         u = torch.rand(B, 3, generator=self.rng, device=self.device)
-        self._obs = torch.where(mask, self._sample_obs(self._s, u), self._obs)
+        if idx is None:
+            s = torch.add(self._start_states.index_select(0, pick), d, alpha=2)
+            obs = self._sample_obs(s, u)
+            self._s, self._t, self._obs = s, torch.zeros_like(self._t), obs
+            # a copy, so that writing into the returned tensordict never alters the env
+            obs = obs.clone()
+        else:
+            s = torch.add(self._start_states.index_select(0, pick.index_select(0, idx)),
+                          d.index_select(0, idx), alpha=2)
+            obs = self._sample_obs(s, u.index_select(0, idx))
+            # out of place: a tensor that state() returned stays as it was
+            self._s = self._s.index_copy(0, idx, s)
+            self._t = self._t.index_fill(0, idx, 0)
+            self._obs = self._obs.index_copy(1, idx, obs)
+        falses = torch.zeros(s.shape[0], 1, dtype=torch.bool, device=self.device)
+        done = {"done": falses, "terminated": falses.clone(), "truncated": falses.clone()}
+        return self._observation(s, obs, falses.clone(), done)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.batch_size[0]
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(B)
+        if mask is None or bool(mask.all()):
+            return self.reset_envs()
+        self.reset_envs(mask.nonzero().squeeze(-1))
+        # TorchRL reads only the reset envs' rows; the others get their current observation.
         falses = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
         done = {"done": falses, "terminated": falses.clone(), "truncated": falses.clone()}
-        return self._observation(falses.clone(), done)
+        return self._observation(self._s, self._obs.clone(), falses.clone(), done)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B = self.batch_size[0]
@@ -279,7 +306,9 @@ class FetchEnv(EnvBase):
             "terminated": terminated.unsqueeze(-1),
             "truncated": truncated.unsqueeze(-1),
         }
-        return self._observation(goal.unsqueeze(-1), done)
+        # A copy of the observations, so that writing into the returned tensordict never
+        # alters the env.
+        return self._observation(self._s, self._obs.clone(), goal.unsqueeze(-1), done)
 
     # ------------------------------------------------------------------ pictures
     def true_state(self, index: int = 0) -> tuple[tuple[int, int], int, bool]:

@@ -15,6 +15,7 @@ from dbelief.core.knowledge import Knowledge
 from dbelief.core.projected import ProjectedFilter, knowledge_support
 from dbelief.core.update import BeliefUpdate
 from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
+from dbelief.rl.env import BeliefEnv
 from dbelief.rl.exact_transform import ExactBeliefTransform
 from dbelief.rl.transforms import BeliefTransform
 
@@ -239,8 +240,10 @@ def make_env(
     start=None,
     return_state: bool = False,
     device=None,
-) -> TransformedEnv:
-    """The transformed fetch env: ``FetchEnv`` + ``BeliefTransform`` from a composed config.
+) -> BeliefEnv:
+    """The transformed fetch env: ``FetchEnv`` + ``BeliefTransform`` from a composed config, as
+    a :class:`~dbelief.rl.env.BeliefEnv` (a ``TransformedEnv`` whose auto-reset touches only
+    the done envs' rows).
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
@@ -259,7 +262,7 @@ def make_env(
         seed=cfg.seed if seed is None else seed,
     )
     transform = make_belief_transform(cfg, base.map).to(device)
-    return TransformedEnv(base, transform)
+    return BeliefEnv(base, transform)
 
 
 def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):

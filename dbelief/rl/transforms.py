@@ -130,18 +130,24 @@ class BeliefTransform(Transform):
         return self._compiled
 
     # ------------------------------------------------------------------ TorchRL hooks
+    def reset_rows(self, rows: TensorDictBase) -> TensorDictBase:
+        """Write the reset belief ``b^0`` (model §3, §6) of envs whose first observations are
+        ``rows`` (batch ``(n,)``) into ``rows`` and return it: the rows that a partial reset
+        puts into the running tensordict (:class:`~dbelief.rl.env.BeliefEnv`)."""
+        return self.write_state(rows, self.update.reset(self.observations(rows)))
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        obs = self.observations(tensordict_reset)
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         if mask is None or bool(mask.all()):
-            return self.write_state(tensordict_reset, self.update.reset(obs))
+            return self.reset_rows(tensordict_reset)
         # Only the envs being reset get a new belief; TorchRL takes the others' beliefs from
-        # the input tensordict, so their rows here are never read. Computing just the reset
-        # rows keeps a partial reset at large B far cheaper than a full belief step.
+        # the input tensordict, so their rows here are never read (zeros). Computing just the
+        # reset rows keeps a partial reset at large B far cheaper than a full belief step.
         idx = mask.reshape(-1).nonzero().squeeze(-1)
-        sub = self.update.reset(obs[idx])
-        state = sub.new_zeros(obs.shape[0], *sub.shape[1:])
-        state[idx] = sub
+        obs = torch.stack([tensordict_reset.get(OBS_KEYS[a]).index_select(0, idx)
+                           for a in self.attributes], dim=-1)
+        sub = self.update.reset(obs)
+        state = sub.new_zeros(tensordict_reset.shape[0], *sub.shape[1:]).index_copy_(0, idx, sub)
         return self.write_state(tensordict_reset, state)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:

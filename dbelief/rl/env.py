@@ -1,0 +1,92 @@
+"""The transformed fetch env that :func:`~dbelief.rl.builders.make_env` returns: ``FetchEnv``
+under a ``BeliefTransform``, with TorchRL's auto-reset done on the reset envs' rows only.
+
+TorchRL's ``step_and_maybe_reset`` resets the envs that are done through the generic path:
+``maybe_reset`` → ``reset`` builds a reset tensordict of the whole batch and merges it into the
+running one with ``torch.where`` over every entry. At ``B = 4096`` with a few dozen envs done
+per step that is a memory pass over every ``(B, ...)`` entry and a dozen Python-level
+tensordict calls for a handful of rows. :class:`BeliefEnv` resets only the done envs
+(:meth:`FetchEnv.reset_envs <dbelief.envs.fetch.FetchEnv.reset_envs>`, then the reset belief
+of model §3 by :meth:`BeliefTransform.reset_rows
+<dbelief.rl.transforms.BeliefTransform.reset_rows>`) and copies those rows in; the result is
+TorchRL's, entry for entry and bit for bit (a test compares the two).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import Compose, TransformedEnv
+
+from dbelief.envs.fetch import FetchEnv
+from dbelief.rl.transforms import BeliefTransform
+
+__all__ = ["BeliefEnv", "put_rows"]
+
+
+def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase) -> TensorDictBase:
+    """Write ``rows`` (batch ``(n,)``) into rows ``idx`` ``(n,)`` of ``tensordict`` (batch
+    ``(B,)``) and return it, as TorchRL's partial reset merges a reset tensordict: an entry
+    that ``rows`` lacks (e.g. the last action) becomes 0 in those rows, an entry that only
+    ``rows`` has is added, 0 in the other rows.
+
+    Every entry written is a new tensor (``index_copy``/``index_fill`` out of place): the
+    running tensordict shares its entries with the last transition's ``"next"``, which must
+    keep the observations that ended the episodes."""
+    for key in list(tensordict.keys(include_nested=True, leaves_only=True)):
+        value, new = tensordict.get(key), rows.get(key, None)
+        if new is None:
+            value = value.index_fill(0, idx, 0)
+        elif new.dtype == value.dtype:
+            value = value.index_copy(0, idx, new)
+        else:  # TorchRL's torch.where promotes the two dtypes; so does this
+            mask = torch.zeros(value.shape[0], dtype=torch.bool, device=value.device).index_fill_(0, idx, True)
+            full = new.new_zeros(value.shape[0], *new.shape[1:]).index_copy_(0, idx, new)
+            value = torch.where(mask.reshape(-1, *[1] * (value.dim() - 1)), full, value)
+        tensordict.set(key, value)
+    for key in rows.keys(include_nested=True, leaves_only=True):
+        if key not in tensordict.keys(include_nested=True, leaves_only=True):
+            new = rows.get(key)
+            tensordict.set(key, new.new_zeros(tensordict.shape[0], *new.shape[1:]).index_copy_(0, idx, new))
+    return tensordict
+
+
+class BeliefEnv(TransformedEnv):
+    """``TransformedEnv(FetchEnv, BeliefTransform)`` whose auto-reset touches only the done
+    envs' rows (module docstring). Everything else is TorchRL's ``TransformedEnv``: ``step``,
+    ``reset``, ``rollout``, the specs, appending transforms, collectors.
+
+    :meth:`maybe_reset` (what ``step_and_maybe_reset`` calls after ``step_mdp``) takes the
+    row path while the env is exactly a :class:`~dbelief.envs.fetch.FetchEnv` under one
+    :class:`~dbelief.rl.transforms.BeliefTransform` and the tensordict is a plain
+    ``TensorDict`` of the env's batch size with the root ``"done"`` entry; in any other case
+    (another transform appended, a ``"_reset"`` entry already set, ...) it is TorchRL's own.
+
+    Args:
+        env: the base :class:`~dbelief.envs.fetch.FetchEnv`.
+        transform: its belief transform.
+    """
+
+    def _belief_transform(self) -> BeliefTransform | None:
+        """The one belief transform of the row path, or ``None`` where the generic path must run."""
+        t = self.transform
+        if isinstance(t, Compose):
+            if len(t) != 1:
+                return None
+            t = t[0]
+        if not isinstance(t, BeliefTransform) or not isinstance(self.base_env, FetchEnv):
+            return None
+        return t
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Reset the envs whose ``"done"`` is set (the output of ``step_mdp``) and return
+        the tensordict with their first observations and reset beliefs in their rows."""
+        transform = self._belief_transform()
+        done = tensordict.get("done", None) if isinstance(tensordict, TensorDict) else None
+        if (transform is None or done is None or not self._simple_done
+                or tensordict.batch_size != self.batch_size or "_reset" in tensordict.keys()):
+            return super().maybe_reset(tensordict)
+        idx = done.reshape(-1).nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            return tensordict
+        return put_rows(tensordict, idx, transform.reset_rows(self.base_env.reset_envs(idx)))
