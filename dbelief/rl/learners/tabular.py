@@ -67,6 +67,7 @@ class TabularActor(TensorDictModuleBase):
         q = learner.q_values(rows)
         tensordict.update({"action": greedy(q, learner.rng), "action_value": q,
                            KEY: digits, ROW: rows})
+        learner._keyed = (digits, learner.key_sources(tensordict))
         return tensordict
 
 
@@ -151,6 +152,8 @@ class TabularQLearner(Learner):
         self.rng.manual_seed(int(seed))
         self.episodes = 0
         self._next_cache = None
+        # The actor's last key and the entries it was computed from (see key_sources).
+        self._keyed = None
         # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
         # actions and the coins), in that order.
         self._policy = TensorDictSequential(
@@ -183,10 +186,18 @@ class TabularQLearner(Learner):
         other keys (``true_state``: the env's ``("state", "x" | "y")``, which needs an env made
         with ``return_state=True``; ``ml_cell``: the mode of ``b_x`` and of ``b_y``, the first
         index on ties)."""
-        dh = [td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)]
         if self.key == "belief":
-            q = [torch.floor(td.get(belief_key(a)) * self.levels + 0.5).long() for a in self.attributes]
-            return torch.cat([*q, *dh], dim=-1).clamp_(0, self.levels)
+            beliefs = [td.get(belief_key(a)) for a in self.attributes]
+            # One quantization over the concatenated beliefs, written with heading and holding
+            # into one int64 row (the float -> int64 copy truncates, as .long() does).
+            b = torch.cat(beliefs, dim=-1)
+            n = b.shape[-1]
+            out = torch.empty(*b.shape[:-1], n + 2, dtype=torch.long, device=b.device)
+            out[..., :n] = torch.floor(b * self.levels + 0.5)
+            out[..., n] = td.get("heading")
+            out[..., n + 1] = td.get("holding")
+            return out.clamp_(0, self.levels)
+        dh = [td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)]
         if self.key == "true_state":
             state = td.get("state", None)
             if state is None:
@@ -197,9 +208,23 @@ class TabularQLearner(Learner):
             cell = [td.get(belief_key(a)).argmax(-1, keepdim=True) for a in ("x", "y")]
         return torch.cat([*cell, *dh], dim=-1)
 
+    def key_sources(self, td: TensorDictBase) -> tuple:
+        """The entries of ``td`` that :meth:`digits` reads, each with its in-place version
+        counter: where a later tensordict holds the very same tensors, unmodified, its key is
+        the one already computed."""
+        keys = [belief_key(a) for a in self.attributes] if self.key != "true_state" else []
+        if self.key == "true_state":
+            state = td.get("state", None)
+            sources = [] if state is None else [state.get(a, None) for a in ("x", "y")]
+        else:
+            sources = [td.get(k, None) for k in keys]
+        sources += [td.get("heading", None), td.get("holding", None)]
+        return tuple((t, None if t is None else t._version) for t in sources)
+
     def q_values(self, rows: torch.Tensor) -> torch.Tensor:
         seen = rows >= 0
-        return torch.where(seen.unsqueeze(-1), self.q[rows.clamp_min(0)], torch.zeros((), device=self.device))
+        q = self.q.index_select(0, rows.clamp_min(0).reshape(-1)).view(*rows.shape, self.n_actions)
+        return torch.where(seen.unsqueeze(-1), q, torch.zeros((), device=self.device))
 
     # ------------------------------------------------------------------ Learner
     def rows(self, digits: torch.Tensor) -> torch.Tensor:
@@ -224,16 +249,28 @@ class TabularQLearner(Learner):
         in the transition are reused where its key is the transition's own; the others are
         passed to ``index.add``, which gives the same ids as adding them all would (a key
         that was found has every part already in the index)."""
-        digits = self.digits(transition)
         key, rows = transition.get(KEY, None), transition.get(ROW, None)
-        if key is None or rows is None or key.shape != digits.shape:
-            return self.index.add(digits)
-        rows = torch.where((key == digits).all(-1), rows, torch.full_like(rows, -1))
+        keyed, self._keyed = self._keyed, None
+        if (key is not None and rows is not None and keyed is not None and key is keyed[0]
+                and self._same_sources(keyed[1], self.key_sources(transition))):
+            # The actor computed this key from these very entries: it is the transition's.
+            rows = rows.clone()
+        else:
+            digits = self.digits(transition)
+            if key is None or rows is None or key.shape != digits.shape:
+                return self.index.add(digits)
+            rows = torch.where((key == digits).all(-1), rows, torch.full_like(rows, -1))
+            key = digits
         miss = rows < 0
         if bool(miss.any()):
             idx = miss.nonzero().squeeze(-1)
-            rows[idx] = self.index.add(digits[idx])
+            rows[idx] = self.index.add(key.index_select(0, idx))
         return rows
+
+    @staticmethod
+    def _same_sources(a: tuple, b: tuple) -> bool:
+        return len(a) == len(b) and all(
+            t is u and t is not None and v == w for (t, v), (u, w) in zip(a, b))
 
     def update(self, transition: TensorDictBase) -> None:
         nxt = transition.get("next")
@@ -252,9 +289,10 @@ class TabularQLearner(Learner):
         q_flat = self.q.view(-1)
         cells, inverse = torch.unique(flat, return_inverse=True)
         err = torch.zeros(cells.numel(), dtype=self.q.dtype, device=self.device)
-        err.index_add_(0, inverse, target - q_flat[flat])
+        err.index_add_(0, inverse, target - q_flat.index_select(0, flat))
         count = torch.bincount(inverse, minlength=cells.numel()).to(self.q.dtype)
-        q_flat[cells] += self.alpha * err / count
+        # the cells are distinct, so this adds to each entry once: q + α err / count
+        q_flat.index_add_(0, cells, self.alpha * err / count)
         self.updates += 1
 
     def _grow(self, n: int) -> None:
@@ -290,7 +328,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
-        self._next_cache = None
+        self._next_cache = self._keyed = None
         q = state["q"].to(self.device)
         self.q = torch.zeros(max(1024, q.shape[0]), self.n_actions, dtype=q.dtype, device=self.device)
         self.q[: q.shape[0]] = q
