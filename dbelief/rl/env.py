@@ -19,12 +19,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, TransformedEnv
 
 from dbelief.envs.fetch import FetchEnv
-from dbelief.rl.transforms import BeliefTransform
+from dbelief.rl.transforms import BeliefTransform, belief_key
 
 __all__ = ["BeliefEnv", "put_rows"]
 
 
-def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase) -> TensorDictBase:
+def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase,
+             skip: tuple = ()) -> TensorDictBase:
     """Write ``rows`` (batch ``(n,)``) into rows ``idx`` ``(n,)`` of ``tensordict`` (batch
     ``(B,)``) and return it, as TorchRL's partial reset merges a reset tensordict: an entry
     that ``rows`` lacks (e.g. the last action) becomes 0 in those rows, an entry that only
@@ -32,8 +33,10 @@ def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase
 
     Every entry written is a new tensor (``index_copy``/``index_fill`` out of place): the
     running tensordict shares its entries with the last transition's ``"next"``, which must
-    keep the observations that ended the episodes."""
+    keep the observations that ended the episodes. The entries ``skip`` are left to the caller."""
     for key in list(tensordict.keys(include_nested=True, leaves_only=True)):
+        if key in skip:
+            continue
         value, new = tensordict.get(key), rows.get(key, None)
         if new is None:
             value = value.index_fill(0, idx, 0)
@@ -45,7 +48,7 @@ def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase
             value = torch.where(mask.reshape(-1, *[1] * (value.dim() - 1)), full, value)
         tensordict.set(key, value)
     for key in rows.keys(include_nested=True, leaves_only=True):
-        if key not in tensordict.keys(include_nested=True, leaves_only=True):
+        if key not in skip and key not in tensordict.keys(include_nested=True, leaves_only=True):
             new = rows.get(key)
             tensordict.set(key, new.new_zeros(tensordict.shape[0], *new.shape[1:]).index_copy_(0, idx, new))
     return tensordict
@@ -89,4 +92,14 @@ class BeliefEnv(TransformedEnv):
         idx = done.reshape(-1).nonzero().squeeze(-1)
         if idx.numel() == 0:
             return tensordict
-        return put_rows(tensordict, idx, transform.reset_rows(self.base_env.reset_envs(idx)))
+        if transform.state_key is not None:
+            return put_rows(tensordict, idx, transform.reset_rows(self.base_env.reset_envs(idx)))
+        # A factored state: the reset rows go into the stacked state (which the step just
+        # wrote, so reading it stacks nothing), and the beliefs become its views again, so the
+        # next step reads it as it is. The same values as copying the rows into each belief.
+        running = transform.read_state(tensordict)
+        rows = transform.reset_rows(self.base_env.reset_envs(idx))
+        state = running.index_copy(0, idx, transform.read_state(rows))
+        beliefs = tuple(belief_key(a) for a in transform.attributes)
+        put_rows(tensordict, idx, rows, skip=beliefs)
+        return transform.write_state(tensordict, state)

@@ -28,6 +28,17 @@ def belief_key(attribute: str) -> str:
     return f"belief_{attribute}"
 
 
+def _views_of(marginals: dict[str, torch.Tensor], beliefs: dict[str, torch.Tensor]) -> bool:
+    """Whether every belief is the tensor view ``marginals[a]`` (same memory, dtype, shape and
+    strides)."""
+    for a, v in marginals.items():
+        b = beliefs.get(a)
+        if (b is None or b.data_ptr() != v.data_ptr() or b.dtype != v.dtype or b.shape != v.shape
+                or b.stride() != v.stride() or b.device != v.device):
+            return False
+    return True
+
+
 class BeliefTransform(Transform):
     """Runs a :class:`~dbelief.core.update.BeliefUpdate` on each observation.
 
@@ -75,6 +86,8 @@ class BeliefTransform(Transform):
         self.state_key = None if update.factored else state_key
         self.compile = bool(compile)
         self._compiled = None
+        # The factored state last written (see read_state).
+        self._last_state = None
 
     # ------------------------------------------------------------------ the parts
     @property
@@ -111,15 +124,30 @@ class BeliefTransform(Transform):
         return torch.stack([td.get(OBS_KEYS[a]) for a in self.attributes], dim=-1)
 
     def read_state(self, td: TensorDictBase) -> torch.Tensor:
+        """The filter's state in ``td``: the entry under ``state_key``, or the factored state
+        ``(..., n_attr, M_max)`` stacked from the belief keys. Where those are the very views
+        that :meth:`write_state` last wrote (the same memory, shape and strides; an in-place
+        edit of a view is an edit of the state), that state is returned as it is instead of
+        being stacked again."""
         if self.state_key is not None:
             return td.get(self.state_key)
-        return self.update.filter.stack({a: td.get(belief_key(a)) for a in self.attributes})
+        beliefs = {a: td.get(belief_key(a)) for a in self.attributes}
+        last = self._last_state
+        if last is not None and _views_of(self.update.marginals(last), beliefs):
+            return last
+        return self.update.filter.stack(beliefs)
 
     def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
         if self.state_key is not None:
             td.set(self.state_key, state)
-        for a, b in self.update.marginals(state).items():
+        marginals = self.update.marginals(state)
+        for a, b in marginals.items():
             td.set(belief_key(a), b)
+        # Kept for read_state where the beliefs are its views: a factored state is zero on the
+        # padded values (dbelief.core.filter.FactoredBeliefFilter), so stacking those views
+        # would give back this very state.
+        self._last_state = state if self.state_key is None and _views_of(marginals, {
+            a: td.get(belief_key(a)) for a in marginals}) else None
         return td
 
     def _step_fn(self):
