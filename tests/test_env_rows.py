@@ -110,3 +110,19 @@ def test_put_rows_pads_and_adds():
     assert out["a"].tolist() == [0.0, 1.0, 9.0, 3.0] and a_before.tolist() == [0.0, 1.0, 2.0, 3.0]
     assert out["n", "b"][:, 0].tolist() == [1, 1, 0, 1]
     assert out["c"].tolist() == [False, False, True, False]
+
+
+def test_read_state_reuses_only_its_own_views():
+    """read_state gives back the state write_state wrote while the beliefs are its views, and
+    stacks them again once an entry is replaced (or edited through a copy)."""
+    env = make_env(make_cfg("method=proposed"), 8)
+    t = env.transform
+    td = env.reset()
+    state = t.read_state(td)
+    assert t.read_state(td) is state
+    assert torch.equal(state, t.update.filter.stack({a: td[f"belief_{a}"] for a in t.attributes}))
+    td["belief_x"] = td["belief_x"].clone()
+    again = t.read_state(td)
+    assert again is not state and torch.equal(again, state)
+    td["belief_y"] = torch.full_like(td["belief_y"], 1 / 13)
+    assert torch.equal(t.read_state(td)[:, 1, :13], td["belief_y"])
