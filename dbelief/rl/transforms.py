@@ -28,6 +28,17 @@ def belief_key(attribute: str) -> str:
     return f"belief_{attribute}"
 
 
+def _views_of(marginals: dict[str, torch.Tensor], beliefs: dict[str, torch.Tensor]) -> bool:
+    """Whether every belief is the tensor view ``marginals[a]`` (same memory, dtype, shape and
+    strides)."""
+    for a, v in marginals.items():
+        b = beliefs.get(a)
+        if (b is None or b.data_ptr() != v.data_ptr() or b.dtype != v.dtype or b.shape != v.shape
+                or b.stride() != v.stride() or b.device != v.device):
+            return False
+    return True
+
+
 class BeliefTransform(Transform):
     """Runs a :class:`~dbelief.core.update.BeliefUpdate` on each observation.
 
@@ -75,6 +86,8 @@ class BeliefTransform(Transform):
         self.state_key = None if update.factored else state_key
         self.compile = bool(compile)
         self._compiled = None
+        # The factored state last written (see read_state).
+        self._last_state = None
 
     # ------------------------------------------------------------------ the parts
     @property
@@ -111,15 +124,30 @@ class BeliefTransform(Transform):
         return torch.stack([td.get(OBS_KEYS[a]) for a in self.attributes], dim=-1)
 
     def read_state(self, td: TensorDictBase) -> torch.Tensor:
+        """The filter's state in ``td``: the entry under ``state_key``, or the factored state
+        ``(..., n_attr, M_max)`` stacked from the belief keys. Where those are the very views
+        that :meth:`write_state` last wrote (the same memory, shape and strides; an in-place
+        edit of a view is an edit of the state), that state is returned as it is instead of
+        being stacked again."""
         if self.state_key is not None:
             return td.get(self.state_key)
-        return self.update.filter.stack({a: td.get(belief_key(a)) for a in self.attributes})
+        beliefs = {a: td.get(belief_key(a)) for a in self.attributes}
+        last = self._last_state
+        if last is not None and _views_of(self.update.marginals(last), beliefs):
+            return last
+        return self.update.filter.stack(beliefs)
 
     def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
         if self.state_key is not None:
             td.set(self.state_key, state)
-        for a, b in self.update.marginals(state).items():
+        marginals = self.update.marginals(state)
+        for a, b in marginals.items():
             td.set(belief_key(a), b)
+        # Kept for read_state where the beliefs are its views: a factored state is zero on the
+        # padded values (dbelief.core.filter.FactoredBeliefFilter), so stacking those views
+        # would give back this very state.
+        self._last_state = state if self.state_key is None and _views_of(marginals, {
+            a: td.get(belief_key(a)) for a in marginals}) else None
         return td
 
     def _step_fn(self):
@@ -130,18 +158,24 @@ class BeliefTransform(Transform):
         return self._compiled
 
     # ------------------------------------------------------------------ TorchRL hooks
+    def reset_rows(self, rows: TensorDictBase) -> TensorDictBase:
+        """Write the reset belief ``b^0`` (model §3, §6) of envs whose first observations are
+        ``rows`` (batch ``(n,)``) into ``rows`` and return it: the rows that a partial reset
+        puts into the running tensordict (:class:`~dbelief.rl.env.BeliefEnv`)."""
+        return self.write_state(rows, self.update.reset(self.observations(rows)))
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        obs = self.observations(tensordict_reset)
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         if mask is None or bool(mask.all()):
-            return self.write_state(tensordict_reset, self.update.reset(obs))
+            return self.reset_rows(tensordict_reset)
         # Only the envs being reset get a new belief; TorchRL takes the others' beliefs from
-        # the input tensordict, so their rows here are never read. Computing just the reset
-        # rows keeps a partial reset at large B far cheaper than a full belief step.
+        # the input tensordict, so their rows here are never read (zeros). Computing just the
+        # reset rows keeps a partial reset at large B far cheaper than a full belief step.
         idx = mask.reshape(-1).nonzero().squeeze(-1)
-        sub = self.update.reset(obs[idx])
-        state = sub.new_zeros(obs.shape[0], *sub.shape[1:])
-        state[idx] = sub
+        obs = torch.stack([tensordict_reset.get(OBS_KEYS[a]).index_select(0, idx)
+                           for a in self.attributes], dim=-1)
+        sub = self.update.reset(obs)
+        state = sub.new_zeros(tensordict_reset.shape[0], *sub.shape[1:]).index_copy_(0, idx, sub)
         return self.write_state(tensordict_reset, state)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
