@@ -201,6 +201,14 @@ def test_evaluate_equals_the_runs_eval_json(tiny_run, capsys):
     assert json.loads((tiny_run / "eval.json").read_text()) == saved  # left as it was
 
 
+def test_evaluate_a_run_keyed_by_the_true_state(tmp_path):
+    """A learner that reads the true state (learner.key=true_state) is re-evaluated on an env
+    that provides it, with the run's own result."""
+    train(tiny("learner.key=true_state", tmp_path=tmp_path))
+    assert reevaluate(tmp_path, out=None) | {"overrides": None} == \
+        json.loads((tmp_path / "eval.json").read_text()) | {"overrides": None}
+
+
 def test_evaluate_with_overrides(tiny_run):
     rec = reevaluate(tiny_run, ["eval.episodes=7", "eval.num_envs=7"], out="eval_7.json")
     assert rec["episodes"] == 7 and rec["overrides"] == ["eval.episodes=7", "eval.num_envs=7"]

@@ -17,7 +17,7 @@ import sys
 
 import torch
 
-from dbelief.rl.builders import filter_name, make_env
+from dbelief.rl.builders import filter_name, make_env, reads_true_state
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.saved import SavedRun
 from dbelief.runtime.budget import Budget, positive_int
@@ -43,7 +43,8 @@ def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
     budget = Budget.from_cfg(cfg)
     if cfg.get("num_threads"):
         torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
-    env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset), start="hall")
+    env = make_env(cfg, budget.eval_envs, seed=int(cfg.seed) + int(cfg.eval.seed_offset), start="hall",
+                   return_state=reads_true_state(cfg))
     learner = run.learner(env)
     # The training command evaluates right after its last checkpoint, so the global generators
     # (read by library parts such as a network's dropout or TorchRL's modules) start there.

@@ -233,6 +233,14 @@ def make_belief_transform(
     return BeliefTransform(update, compile=compile)
 
 
+def reads_true_state(cfg: DictConfig) -> bool:
+    """Whether the learner reads the true state from the tensordict (an env made with
+    ``return_state=True``): a tabular learner keyed by it (``learner.key``), a planner or a
+    demonstrator acting on it (``learner.rule``, ``learner.demo_rule``)."""
+    lc = cfg.learner
+    return "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
+
+
 def make_env(
     cfg: DictConfig,
     batch_size,

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from dbelief.rl.builders import filter_name, make_env, make_learner
+from dbelief.rl.builders import filter_name, make_env, make_learner, reads_true_state
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.loop import TrainingLoop, metric_fields
 from dbelief.runtime.budget import Budget, integer, positive_int
@@ -75,10 +75,8 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
     # checkpoint. dbelief's own draws use their own generators.
     torch.manual_seed(seed)
     # Everything is built (and validated) before the first step.
-    # A learner keyed by the true state, or a planner or demonstrator acting on it, reads the
-    # true state from the tensordict (only then is it there).
-    lc = cfg.learner
-    state = "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
+    # Only a learner that reads the true state gets it in the tensordict.
+    state = reads_true_state(cfg)
     env = make_env(cfg, budget.num_envs, return_state=state)
     eval_seed = seed + integer("eval.seed_offset", cfg.eval.seed_offset)
     eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall", return_state=state)
