@@ -27,3 +27,14 @@ def test_relative_links_exist(path):
         if "://" in target:
             continue
         assert (path.parent / target).exists(), f"{path.name} links to missing {target}"
+
+
+def test_study_random_policy_script(capsys):
+    """docs/why_table1/random_policy.py runs and counts every episode as crash, time-out or success."""
+    import runpy
+
+    script = runpy.run_path(str(ROOT / "docs" / "why_table1" / "random_policy.py"))
+    ends = script["main"](["--episodes", "300", "--envs", "32", "--start", "any"])
+    assert ends["episodes"] == 300 and ends["start"] == "any"
+    assert ends["success_rate"] + ends["crash_rate"] + ends["timeout_rate"] == pytest.approx(1.0)
+    assert 1 <= ends["mean_length"] <= 200 and ends["crash_rate"] > 0.5
