@@ -468,6 +468,13 @@ def write_against(paths, key: str, out_dir=None, eval_file: str = "eval.json") -
         lines: dict[str, list[dict]] = defaultdict(list)
         for p in points:
             lines[p["line"]].append(p)
+        # Lines of one filter/method that are the same curve (a key that method does not read,
+        # e.g. r for `normal`) are drawn once, under the bare name.
+        same: dict[tuple, list[str]] = defaultdict(list)
+        for name, pts in lines.items():
+            same[(name.split(" [")[0], tuple((p[key], p["mean"]) for p in pts))].append(name)
+        lines = {(names[0] if len(names) == 1 else base): lines[names[0]]
+                 for (base, _), names in same.items()}
         for name, pts in lines.items():
             xs = [p[key] for p in pts]
             numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs)
