@@ -226,12 +226,18 @@ def test_joblib_and_submitit_local_sweeps_give_same_report(tmp_path):
     assert [r["mean_return"] for r in a] == [r["mean_return"] for r in b]
 
 
-@pytest.mark.parametrize("preset, learner", [("paper_table", "tabular"), ("dqn_table", "dqn"), ("optuna_revision", "tabular")])
+@pytest.mark.parametrize("preset, learner", [("paper_table", "tabular"), ("dqn_table", "dqn"), ("optuna_revision", "tabular"),
+    ("why_key", "tabular"), ("why_budget", "tabular"), ("why_start", "tabular"), ("why_beta", "qmdp"),
+    ("why_demo", "dqn"), ("why_explore", "tabular")])
 def test_experiment_presets_compose(preset, learner):
     from conftest import make_cfg
 
     cfg = make_cfg(f"+experiment={preset}")
     assert cfg.learner.name == learner
+    if preset == "why_explore":
+        assert cfg.learner.q_init == 100.0 and cfg.method.name == "normal"
+    if preset == "why_start":
+        assert cfg.env.start == "any"
 
 
 def test_belief_eval_preset_composes():

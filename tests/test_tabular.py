@@ -72,6 +72,28 @@ def test_q_update_hand_computed():
     assert q.q[rows[0], 2].item() == pytest.approx(1.0)
 
 
+def test_optimistic_initial_values():
+    """q_init: an unseen (key, action) is worth q_init, to act on and to bootstrap from, and a
+    first update moves it from there; rows added by growing the table start there too."""
+    q = TabularQLearner(SIZES, total_episodes=10, alpha=0.5, gamma=1.0, q_init=100.0)
+    s = state([[1.0, 0.0, 0.0]], [[1.0, 0.0]], [[1.0, 0.0]], [0], [False])
+    s2 = state([[0.0, 1.0, 0.0]], [[1.0, 0.0]], [[1.0, 0.0]], [0], [False])
+    assert q.q_values(q.rows(q.digits(s))).tolist() == [[100.0] * 4]
+    tr = s.clone()
+    tr["action"] = torch.tensor([2])
+    tr["next"] = s2.clone()
+    tr["next", "reward"] = torch.tensor([[-1.0]])
+    tr["next", "terminated"] = torch.tensor([[False]])
+    q.update(tr)
+    row = q.index.lookup(q.digits(s))[0]
+    # target = -1 + max Q(s2) = -1 + 100 (unseen); Q = 100 + 0.5 * (99 - 100) = 99.5
+    assert q.q[row].tolist() == [100.0, 100.0, 99.5, 100.0]
+    q._grow(5000)
+    assert bool((q.q[1:] == 100.0).all()) and q.q[row, 2].item() == 99.5
+    with pytest.raises(ValueError, match="q_init"):
+        TabularQLearner(SIZES, total_episodes=10, q_init=float("inf"))
+
+
 def test_truncated_bootstraps_terminated_does_not():
     q = TabularQLearner(SIZES, total_episodes=10, alpha=1.0, gamma=1.0)
     s = state([[1.0, 0.0, 0.0]] * 2, [[1.0, 0.0]] * 2, [[1.0, 0.0]] * 2, [0, 1], [False] * 2)

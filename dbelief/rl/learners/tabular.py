@@ -3,6 +3,8 @@ vectorized over the batch of envs."""
 
 from __future__ import annotations
 
+import math
+
 from typing import Protocol
 
 import torch
@@ -92,7 +94,9 @@ class TabularQLearner(Learner):
         n_actions: size of the action space.
         total_episodes: training episodes, for the ε schedule.
         alpha, alpha_decay, alpha_decay_every, gamma, epsilon_start, epsilon_end,
-            epsilon_fraction, levels, key, alpha_decay_count: see ``conf/learner/tabular.yaml``.
+            epsilon_fraction, levels, key, alpha_decay_count, q_init: see
+            ``conf/learner/tabular.yaml``. ``q_init`` (``None``: 0, model §7) is the value of
+            every (key, action) not yet updated.
         seed: seed of the learner's generator (exploration and tie-breaking).
         device: torch device of the table.
     """
@@ -114,6 +118,7 @@ class TabularQLearner(Learner):
         epsilon_fraction: float = 0.5,
         levels: int = 10,
         key: str = "belief",
+        q_init: float | None = None,
         seed: int = 0,
         device=None,
     ):
@@ -134,6 +139,9 @@ class TabularQLearner(Learner):
             raise ValueError(f"levels must be an integer >= 1, got {levels!r}")
         if key not in KEYS:
             raise ValueError(f"key must be one of {KEYS}, got {key!r}")
+        if q_init is not None and not (isinstance(q_init, (int, float)) and math.isfinite(q_init)):
+            raise ValueError(f"q_init must be a finite number or null, got {q_init!r}")
+        self.q_init = 0.0 if q_init is None else float(q_init)
         self.key = key
         self.attributes = tuple(sizes)
         self.n_actions = n_actions
@@ -147,7 +155,7 @@ class TabularQLearner(Learner):
         else:  # a cell (x, y) with heading and holding
             n_digits, base = 4, max(sizes["x"], sizes["y"], 4)
         self.index: KeyIndex = self.make_index(n_digits, base=base)
-        self.q = torch.zeros(1024, n_actions, device=self.device)
+        self.q = torch.full((1024, n_actions), self.q_init, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
@@ -224,7 +232,7 @@ class TabularQLearner(Learner):
     def q_values(self, rows: torch.Tensor) -> torch.Tensor:
         seen = rows >= 0
         q = self.q.index_select(0, rows.clamp_min(0).reshape(-1)).view(*rows.shape, self.n_actions)
-        return torch.where(seen.unsqueeze(-1), q, torch.zeros((), device=self.device))
+        return torch.where(seen.unsqueeze(-1), q, torch.full((), self.q_init, device=self.device))
 
     # ------------------------------------------------------------------ Learner
     def rows(self, digits: torch.Tensor) -> torch.Tensor:
@@ -298,7 +306,7 @@ class TabularQLearner(Learner):
     def _grow(self, n: int) -> None:
         if n > self.q.shape[0]:
             cap = max(n, 2 * self.q.shape[0])
-            q = torch.zeros(cap, self.n_actions, dtype=self.q.dtype, device=self.device)
+            q = torch.full((cap, self.n_actions), self.q_init, dtype=self.q.dtype, device=self.device)
             q[: self.q.shape[0]] = self.q
             self.q = q
 
@@ -330,7 +338,7 @@ class TabularQLearner(Learner):
         self.index.load_state_dict(state["index"])
         self._next_cache = self._keyed = None
         q = state["q"].to(self.device)
-        self.q = torch.zeros(max(1024, q.shape[0]), self.n_actions, dtype=q.dtype, device=self.device)
+        self.q = torch.full((max(1024, q.shape[0]), self.n_actions), self.q_init, dtype=q.dtype, device=self.device)
         self.q[: q.shape[0]] = q
         self.rng.set_state(state["rng"])
         self.episodes = int(state["episodes"])
