@@ -23,6 +23,11 @@ def test_quantized_key():
     td = state([[0.04, 0.05, 0.91]], [[0.449, 0.551]], [[1.0, 0.0]], [3], [True])
     # floor(10 b + 0.5): 0.04 -> 0, 0.05 -> 1 (rounds half up), 0.91 -> 9, 0.449 -> 4, 0.551 -> 6
     assert q.digits(td).tolist() == [[0, 1, 9, 4, 6, 10, 0, 3, 1]]
+    # digits of 0.5 (levels=2): the digits are 0..2, the heading keeps its four values
+    coarse = TabularQLearner(SIZES, total_episodes=10, levels=2)
+    keys = [coarse.digits(state([[0.04, 0.05, 0.91]], [[0.449, 0.551]], [[1.0, 0.0]], [d], [True])).tolist()[0]
+            for d in range(4)]
+    assert keys == [[0, 0, 2, 1, 1, 2, 0, d, 1] for d in range(4)]
 
 
 def test_other_keys():

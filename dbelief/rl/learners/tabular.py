@@ -202,9 +202,12 @@ class TabularQLearner(Learner):
             n = b.shape[-1]
             out = torch.empty(*b.shape[:-1], n + 2, dtype=torch.long, device=b.device)
             out[..., :n] = torch.floor(b * self.levels + 0.5)
+            # Only the digits are clamped (to 0..levels): heading 0..3 and holding stay
+            # distinct whatever `levels` is.
+            out[..., :n].clamp_(0, self.levels)
             out[..., n] = td.get("heading")
             out[..., n + 1] = td.get("holding")
-            return out.clamp_(0, self.levels)
+            return out
         dh = [td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)]
         if self.key == "true_state":
             state = td.get("state", None)
