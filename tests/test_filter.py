@@ -67,3 +67,63 @@ def test_stacked_step_equals_per_attribute(fetch_map):
         assert torch.allclose(b, ref[a], atol=1e-12), a
     # padded entries stay exactly zero
     assert (stacked[:, 2, 4:] == 0).all()
+
+
+def _bits(t):
+    return t.view(torch.int32 if t.dtype == torch.float32 else torch.int64)
+
+
+def _random_step_inputs(ff, B, g, dtype):
+    state = torch.rand(B, *ff.uniform_prior(dtype).shape, generator=g, dtype=dtype) ** 3
+    for k, M in enumerate(ff.sizes().values()):
+        state[:, k, M:] = 0
+    state = state / state.sum(-1, keepdim=True)
+    act = torch.randint(4, (B,), generator=g)
+    d = torch.randint(4, (B,), generator=g)
+    h = torch.randint(2, (B,), generator=g).bool()
+    return state, act, d, h
+
+
+def test_predict_of_moving_rows_is_the_batched_matrix_product_bit_for_bit(fetch_map):
+    """The eager CPU prediction (only the (env, attribute) rows whose T moves, as ordered sums
+    of products) gives the bits of ``state @ T`` by ``torch.bmm`` over every env, in float32
+    and float64, on the map's T and on a random row-stochastic T with many terms per entry
+    that keeps some identity rows."""
+    g = torch.Generator().manual_seed(3)
+    for dtype in (torch.float32, torch.float64):
+        ff = FactoredFilter.from_map(fetch_map).to(dtype)
+        assert ff.row_identity.sum() > ff.identity.sum() * len(ff.attributes)  # a Move keeps one row
+        T = ff.T_stack.clone()
+        n, K = len(ff.attributes), ff.identity.numel()
+        for k, M in enumerate(ff.sizes().values()):
+            block = torch.rand(K, M, M, generator=g, dtype=dtype) * (torch.rand(K, M, M, generator=g) < 0.7)
+            block[..., 0] += 0.01
+            keep = ff.row_identity[k * K:(k + 1) * K]
+            T[k * K:(k + 1) * K, :M, :M] = torch.where(keep[:, None, None], T[k * K:(k + 1) * K, :M, :M],
+                                                       block / block.sum(-1, keepdim=True))
+        for trial in range(2):
+            if trial:
+                ff.set_transitions(T)
+            state, act, d, h = _random_step_inputs(ff, 700, g, dtype)
+            T_all = ff.transitions()
+            ref = (state.unsqueeze(-2) @ T_all[ff.condition(act, d, h).unsqueeze(-1) + ff.attr_offset]).squeeze(-2)
+            got = ff.predict(state, act, d, h)
+            assert ff._any_identity and torch.equal(_bits(got), _bits(ref)), (dtype, trial)
+
+
+def test_bayes_update_skips_the_fallback_only_where_it_adds_nothing():
+    """Without a ruled-out row the update is ``post / Σ post`` bit for bit (what adding the
+    zero fallback gives); a ruled-out row still gets the normalized likelihood."""
+    from dbelief.core.factored import bayes_update
+
+    g = torch.Generator().manual_seed(0)
+    prior = torch.rand(500, 3, 13, generator=g) * (torch.rand(500, 3, 13, generator=g) < 0.5)
+    lik = torch.rand(500, 3, 13, generator=g)
+    prior[:, :, 0] += 0.1
+    post = lik * prior
+    ref = torch.addcmul(post, lik, torch.zeros(500, 3, 1))
+    assert torch.equal(_bits(bayes_update(prior, lik)), _bits(ref / ref.sum(-1, keepdim=True)))
+    prior[7, 1] = 0
+    out = bayes_update(prior, lik)
+    assert torch.equal(out[7, 1], lik[7, 1] / lik[7, 1].sum())
+    assert torch.equal(_bits(out[8:]), _bits((post / post.sum(-1, keepdim=True))[8:]))

@@ -23,6 +23,10 @@ from dbelief.core.filter import FactoredBeliefFilter
 
 __all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
 
+#: ``torch.bmm`` on the CPU multiplies ``(1, M) @ (M, M)`` matrices by its own plain loop (a
+#: multiply then an add per term, in order) while ``M * M`` is below this; above, by BLAS.
+_BMM_PLAIN_LOOP = 400
+
 
 def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     """``prior · lik``, normalized over the last dim; where that is 0 everywhere (the
@@ -30,11 +34,16 @@ def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
 
     The fallback is added as ``lik · [Σ = 0]`` rather than chosen by ``torch.where``: where the
     sum is not 0 that adds exact zeros (the result is bit for bit ``post / Σ post``), and a
-    ``where`` over the whole belief costs far more than a multiply on the CPU.
+    ``where`` over the whole belief costs far more than a multiply on the CPU. Eager on the
+    CPU, where no row is ruled out (nearly always) the fallback is skipped: it would add only
+    zeros (the likelihood is finite), so ``post`` and its sum would stay as they are.
     """
     post = lik * prior
-    ruled_out = (post.sum(-1, keepdim=True) == 0).to(post.dtype)
-    post = torch.addcmul(post, lik, ruled_out)
+    total = post.sum(-1, keepdim=True)
+    ruled_out = total == 0
+    if post.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(ruled_out.any()):
+        return post / total
+    post = torch.addcmul(post, lik, ruled_out.to(post.dtype))
     return post / post.sum(-1, keepdim=True)
 
 
@@ -184,7 +193,11 @@ class FactoredFilter(FactoredBeliefFilter):
         self._n_cond = K
         # Derived from T_stack, refreshed where it changes (set_transitions, load_state_dict).
         self.register_buffer("identity", torch.zeros(K, dtype=torch.bool), persistent=False)
+        self.register_buffer("row_identity", torch.zeros(n * K, dtype=torch.bool), persistent=False)
         self._any_identity = False
+        # T_stack laid out (M_max, n_attr * K, M_max) for _predict_moving, with the T_stack
+        # (memory, version, dtype) it was made from.
+        self._k_major = None
         self.refresh()
         self.register_load_state_dict_post_hook(_after_load)
 
@@ -199,10 +212,12 @@ class FactoredFilter(FactoredBeliefFilter):
         }, learnable_transitions=learnable_transitions)
 
     def refresh(self) -> None:
-        """Re-derive :attr:`identity` from the fixed transitions: ``identity[c]`` says that
-        condition ``c``'s ``T`` is the identity on every attribute's values, so its prediction
-        leaves a belief unchanged (in the map-derived filter, every action but Move). Called on
-        construction, by :meth:`set_transitions` and after ``load_state_dict``."""
+        """Re-derive :attr:`identity` and :attr:`row_identity` from the fixed transitions:
+        ``identity[c]`` says that condition ``c``'s ``T`` is the identity on every attribute's
+        values, so its prediction leaves a belief unchanged (in the map-derived filter, every
+        action but Move); ``row_identity[i * K + c]`` says it of attribute ``i`` alone (a Move
+        along a row leaves the row's belief as it is). Called on construction, by
+        :meth:`set_transitions` and after ``load_state_dict``."""
         if self.learnable_transitions:
             return
         n, K, M = len(self.filters), self._n_cond, self.max_size
@@ -210,9 +225,10 @@ class FactoredFilter(FactoredBeliefFilter):
         for k, f in enumerate(self.filters.values()):
             eye[k, range(f.size), range(f.size)] = 1
         T = self.T_stack.view(n, K, M, M)
-        identity = (T == eye.unsqueeze(1)).flatten(-2).all(-1).all(0)
-        self.identity = identity.to(self.identity.device)
-        self._any_identity = bool(identity.any())
+        rows = (T == eye.unsqueeze(1)).flatten(-2).all(-1)  # (n_attr, K)
+        self.identity = rows.all(0).to(self.identity.device)
+        self.row_identity = rows.reshape(-1).to(self.row_identity.device)
+        self._any_identity = bool(rows.any())
 
     def transitions(self) -> torch.Tensor:
         """The stacked ``T``, ``(n_attr * K, M_max, M_max)``; zero rows on padded values."""
@@ -300,20 +316,45 @@ class FactoredFilter(FactoredBeliefFilter):
         return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))
 
     def _predict_moving(self, state, cond, T_all) -> torch.Tensor:
-        """The prediction computed only for the envs whose condition moves the belief; the
-        others' prior is their belief (``b @ I = b`` exactly, padded values being 0).
+        """The prediction computed only for the rows (env, attribute) whose ``T`` moves the
+        belief; the others' prior is their belief (``b @ I = b`` exactly, padded values being 0).
 
-        Eager CPU only: on the default map three actions in four skip the gather and the
-        matrix product. The subset has a data-dependent size, which would cost a GPU a host
-        synchronization and ``torch.compile`` a graph break, so there every env is predicted.
-        ``torch.bmm`` of one env's matrices does not depend on the others, so both give the
-        same bits."""
-        flat = state.reshape(-1, *state.shape[-2:])
-        cond = cond.reshape(-1)
-        idx = (~self.identity[cond]).nonzero().squeeze(-1)
-        T = take_rows(T_all, cond[idx].unsqueeze(-1) + self.attr_offset)
-        moved = (flat[idx].unsqueeze(-2) @ T).squeeze(-2)
+        Eager CPU only: on the default map three actions in four skip every attribute, and a
+        Move along a row or a column skips one more. The subset has a data-dependent size,
+        which would cost a GPU a host synchronization and ``torch.compile`` a graph break, so
+        there every env is predicted.
+
+        The product ``b (1, M) @ T (M, M)`` of each row is written as the sum over ``k`` in
+        order of the products ``b_k T_kj`` (one multiply, then one add each), which is how
+        ``torch.bmm`` computes matrices this small on the CPU (its plain loop below 400
+        multiply-adds per matrix), so the bits are those of the batched matrix product
+        (a test compares the two). Laid out ``(k, rows, j)``, each of the ``2 M - 1`` ops runs
+        over all the rows at once instead of one small matrix after another. Larger matrices
+        (``M_max >= 20``) go to ``torch.bmm``, row by row."""
+        M = state.shape[-1]
+        flat = state.reshape(-1, M)  # (B * n_attr, M): one row per env and attribute
+        t_rows = (cond.reshape(-1, 1) + self.attr_offset).reshape(-1)  # the T row of each
+        idx = (~self.row_identity.index_select(0, t_rows)).nonzero().squeeze(-1)
+        t_rows = t_rows.index_select(0, idx)
+        if M * M >= _BMM_PLAIN_LOOP:
+            moved = (flat.index_select(0, idx).unsqueeze(-2) @ T_all.index_select(0, t_rows)).squeeze(-2)
+        else:
+            T = self._transitions_k_major(T_all).index_select(1, t_rows)  # (M, r, M)
+            b = flat.index_select(0, idx).t()  # (M, r)
+            moved = T[0] * b[0].unsqueeze(-1)
+            for k in range(1, M):
+                moved += T[k] * b[k].unsqueeze(-1)
         return flat.index_copy(0, idx, moved).reshape(state.shape)
+
+    def _transitions_k_major(self, T_all: torch.Tensor) -> torch.Tensor:
+        """``T_all`` ``(n_attr * K, M, M)`` as ``(M, n_attr * K, M)`` (the row index ``k``
+        first), made again unless ``T_all`` is the very tensor of the last call, unmodified
+        since (its in-place version counter). The cache holds that tensor, so no other one
+        can take its memory meanwhile."""
+        cached = self._k_major
+        if cached is None or cached[0] is not T_all or cached[1] != T_all._version:
+            cached = self._k_major = (T_all, T_all._version, T_all.permute(1, 0, 2).contiguous())
+        return cached[2]
 
     def reset(self, obs: Mapping[str, torch.Tensor], init: Mapping[str, torch.Tensor | None], dtype=None):
         """:meth:`BayesFilter.reset` of every attribute, on dicts keyed by attribute."""
