@@ -204,3 +204,38 @@ def test_dqn_buffers_round_trip_through_weights_only_checkpoints():
                          env, total_episodes=100)
     with pytest.raises(ValueError, match="buffer_size"):
         small.load_state_dict(state)
+
+
+def test_tabular_adds_unseen_keys_from_the_lookup_probe_as_an_index_without_one_would():
+    """The learner keeps the probe stops of its lookups, so that the update adds the keys the
+    actor found unseen without searching for them again, and the actor does not look up again
+    a key that was unseen when the index has not changed since; the Q-table, its keys and the
+    actions are those of an index that only has ``lookup`` and ``add``."""
+    from dbelief.rl.qtable import DigitKeyTable
+
+    class PlainIndex(DigitKeyTable):
+        probe_digits = None  # the learner falls back to lookup / add
+
+    class Plain(TabularQLearner):
+        def make_index(self, n_digits, base):
+            return PlainIndex(n_digits, base=base)
+
+    sizes = {"x": 13, "y": 13, "l": 4}
+    learners = [TabularQLearner(sizes, total_episodes=200), Plain(sizes, total_episodes=200)]
+    rollouts = [Rollout(make_env(make_cfg(), 64), learner.policy) for learner in learners]
+    trusted = []
+    insert = learners[0].index.insert
+    learners[0].index.insert = lambda w, probe=None: trusted.append(
+        probe is not None and probe[2] == learners[0].index.version) or insert(w, probe)
+    for step in range(40):
+        actions = []
+        for rollout, learner in zip(rollouts, learners):
+            learner.set_progress(step)
+            transition = rollout.step()
+            learner.update(transition)
+            actions.append(transition["action"])
+        assert torch.equal(*actions)
+    (a, b) = learners
+    assert len(a.index) == len(b.index) > 0 and torch.equal(a.index.keys(), b.index.keys())
+    assert torch.equal(a.q, b.q)
+    assert len(trusted) >= 30 and all(trusted[1:])

@@ -195,3 +195,31 @@ def test_cuda_matches_cpu():
         assert torch.equal(gpu.insert(batch.cuda()).cpu(), cpu.insert(batch))
     assert gpu.slot_ids.device.type == "cuda" and len(gpu) == len(cpu)
     assert torch.equal(gpu.find(keys.cuda()).cpu(), cpu.find(keys))
+
+
+def test_insert_from_a_probe_is_the_plain_insert_and_a_stale_probe_is_searched_again():
+    """``insert(words, probe)`` with the probe of those keys (rows picked from a larger
+    probe, repeats and found keys included) gives the ids and the table of a plain insert,
+    without searching; a probe from before a change of the table is not trusted."""
+    g = torch.Generator().manual_seed(5)
+    old = torch.randint(-2**62, 2**62, (3000, 2), generator=g)
+    batch = torch.cat([old[:500], torch.randint(-2**62, 2**62, (700, 2), generator=g)])
+    batch = torch.cat([batch, batch[600:650]])[torch.randperm(1250, generator=g)]
+    a, b = KeyTable(2, capacity=8192), KeyTable(2, capacity=8192)
+    a.insert(old), b.insert(old)
+    ids, stops, version = a.probe(batch)
+    assert torch.equal(ids, a.find(batch)) and version == a.version
+    pick = torch.arange(100, 1250)
+    searched = []
+    find = a._find
+    a._find = lambda w: searched.append(w.shape[0]) or find(w)
+    got = a.insert(batch[pick], (ids[pick], stops[pick], version))
+    assert searched == [] and a.version != version
+    assert torch.equal(got, b.insert(batch[pick])) and torch.equal(a.keys(), b.keys())
+    # stale: the table changed since; the keys are searched again and get their real ids
+    more = torch.randint(-2**62, 2**62, (10, 2), generator=g)
+    ids, stops, version = a.probe(more)
+    a.insert(more[:3])
+    searched.clear()
+    got = a.insert(more, (ids, stops, version))
+    assert searched == [10] and torch.equal(got, b.insert(more)) and torch.equal(a.keys(), b.keys())

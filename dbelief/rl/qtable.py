@@ -86,9 +86,13 @@ class KeyTable:
         mult = torch.tensor(_multipliers(2 * n_words), device=self.device)
         self._mult_lo, self._mult_hi = mult[:n_words], mult[n_words:]
         self.n = 0
+        #: Counts the changes of the table's slots (an insertion of new keys, a rebuild): a
+        #: :meth:`probe` answer holds while the version is the one it was made at.
+        self.version = 0
         self._allocate(max(2, 1 << (capacity - 1).bit_length()))
 
     def _allocate(self, capacity: int) -> None:
+        self.version += 1
         self.capacity, self.mask = capacity, capacity - 1
         self.slot_ids = torch.full((capacity,), -1, dtype=torch.long, device=self.device)
         self.slot_keys = torch.zeros(capacity, self.n_words, dtype=torch.long, device=self.device)
@@ -159,6 +163,14 @@ class KeyTable:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
         return self._find(_int64_rows(words, self.n_words, "keys"))[0]
 
+    def probe(self, words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """:meth:`find` with what an insertion of the absent keys needs: ``(ids, stops,
+        version)``, ``stops`` ``(B,)`` the slot where each key's probe stopped. Passed to
+        :meth:`insert` (of some of these keys, in any order) while the table is still at
+        ``version``, it spares that insertion the search."""
+        ids, stops = self._find(_int64_rows(words, self.n_words, "keys"))
+        return ids, stops, self.version
+
     # ------------------------------------------------------------------ insertion
     def _place(self, words: torch.Tensor, tags: torch.Tensor, s: torch.Tensor,
                dedup: bool) -> torch.Tensor:
@@ -189,13 +201,19 @@ class KeyTable:
             w = w.index_select(0, keep)
             s = (s.index_select(0, keep) + 1) & self.mask
 
-    def insert(self, words: torch.Tensor) -> torch.Tensor:
+    def insert(self, words: torch.Tensor, probe: tuple | None = None) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, inserting the absent ones first.
 
         New keys get ids ``len(self), len(self) + 1, ...`` in the order of their first
-        occurrence in ``words``; repeated keys in the batch share one id."""
+        occurrence in ``words``; repeated keys in the batch share one id. ``probe``: the
+        ``(ids, stops, version)`` of these very keys from :meth:`probe` (rows picked from its
+        answer); used only while the table is at that version, where it is the search's
+        own answer, else the keys are searched again."""
         words = _int64_rows(words, self.n_words, "keys")
-        ids, end = self._find(words)
+        if probe is not None and probe[2] == self.version:
+            ids, end = probe[0].clone(), probe[1]
+        else:
+            ids, end = self._find(words)
         miss = (ids < 0).nonzero().squeeze(-1)
         if miss.numel() == 0:
             return ids
@@ -215,6 +233,7 @@ class KeyTable:
         k = first.numel()
         self.slot_ids.index_copy_(0, first, torch.arange(self.n, self.n + k, device=self.device))
         self.n += k
+        self.version += 1
         return ids.index_copy_(0, miss, self.slot_ids.index_select(0, slots))
 
     def _grow(self, n: int) -> None:
@@ -299,7 +318,12 @@ class DigitKeyTable(KeyTable):
         """Row ids ``(B,)`` of the digit rows, -1 where unseen."""
         return self._find(self.pack(digits))[0]
 
-    def add(self, digits: torch.Tensor) -> torch.Tensor:
+    def probe_digits(self, digits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """:meth:`lookup` as :meth:`KeyTable.probe` answers it: ``(ids, stops, version)``."""
+        return self.probe(self.pack(digits))
+
+    def add(self, digits: torch.Tensor, probe: tuple | None = None) -> torch.Tensor:
         """Row ids ``(B,)`` of the digit rows, giving unseen ones the next ids (first
-        occurrence first)."""
-        return self.insert(self.pack(digits))
+        occurrence first); ``probe`` as for :meth:`KeyTable.insert`, from
+        :meth:`probe_digits` of these rows."""
+        return self.insert(self.pack(digits), probe)

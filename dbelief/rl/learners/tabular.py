@@ -154,6 +154,8 @@ class TabularQLearner(Learner):
         self._next_cache = None
         # The actor's last key and the entries it was computed from (see key_sources).
         self._keyed = None
+        # The actor's last key with its rows and the index's probe stops (see rows).
+        self._probed = None
         # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
         # actions and the coins), in that order.
         self._policy = TensorDictSequential(
@@ -227,33 +229,55 @@ class TabularQLearner(Learner):
         return torch.where(seen.unsqueeze(-1), q, torch.zeros((), device=self.device))
 
     # ------------------------------------------------------------------ Learner
+    def _probe(self, digits: torch.Tensor) -> tuple:
+        """``(rows, stops, version)`` of ``digits``: the index's ``probe_digits`` where it has
+        one (:meth:`DigitKeyTable.probe_digits <dbelief.rl.qtable.DigitKeyTable.probe_digits>`),
+        else its ``lookup`` with ``stops = version = None``."""
+        probe = getattr(self.index, "probe_digits", None)
+        if probe is None:
+            return self.index.lookup(digits), None, None
+        return probe(digits)
+
     def rows(self, digits: torch.Tensor) -> torch.Tensor:
         """Row ids of ``digits`` (-1 where unseen), reusing the next-state rows that the last
         :meth:`update` looked up where the key is the same (after a step every env that was
         not reset has exactly that key). Keys are never removed and ids never change, so a
-        found row stays valid; only rows whose key differs (reset envs) or was unseen are
-        looked up."""
+        found row stays valid, and an unseen key stays unseen while the index is at the
+        version of that lookup (nothing was added since); only the other rows are looked up.
+        The probe stops are kept with the rows, so that :meth:`update` adds the unseen keys
+        without searching for them again."""
         cached = self._next_cache
         if cached is None or cached[0] is not self.index or cached[1].shape != digits.shape:
-            return self.index.lookup(digits)
-        _, prev, rows = cached
-        redo = (rows < 0) | (prev != digits).any(-1)
-        if bool(redo.any()):
-            idx = redo.nonzero().squeeze(-1)
-            rows = rows.clone()
-            rows[idx] = self.index.lookup(digits[idx])
+            rows, stops, version = self._probe(digits)
+        else:
+            _, prev, rows, stops, version = cached
+            redo = (prev != digits).any(-1)
+            if version is None or version != self.index.version:
+                redo |= rows < 0
+                stops = None if version is None else torch.full_like(rows, -1)
+            if bool(redo.any()):
+                idx = redo.nonzero().squeeze(-1)
+                found, at, version = self._probe(digits.index_select(0, idx))
+                rows = rows.index_copy(0, idx, found)
+                stops = None if stops is None else stops.index_copy(0, idx, at)
+        self._probed = (digits, rows, stops, version)
         return rows
 
     def _add_rows(self, transition: TensorDictBase) -> torch.Tensor:
         """Row ids of the transition's keys, adding the unseen ones. The rows the actor left
         in the transition are reused where its key is the transition's own; the others are
         passed to ``index.add``, which gives the same ids as adding them all would (a key
-        that was found has every part already in the index)."""
+        that was found has every part already in the index). Where the actor's rows come
+        with probe stops of the index as it still is, the unseen keys are added from there."""
         key, rows = transition.get(KEY, None), transition.get(ROW, None)
         keyed, self._keyed = self._keyed, None
+        probed, self._probed = self._probed, None
+        stops = None
         if (key is not None and rows is not None and keyed is not None and key is keyed[0]
                 and self._same_sources(keyed[1], self.key_sources(transition))):
             # The actor computed this key from these very entries: it is the transition's.
+            if probed is not None and probed[0] is key and probed[1] is rows and probed[2] is not None:
+                stops, version = probed[2], probed[3]
             rows = rows.clone()
         else:
             digits = self.digits(transition)
@@ -264,7 +288,11 @@ class TabularQLearner(Learner):
         miss = rows < 0
         if bool(miss.any()):
             idx = miss.nonzero().squeeze(-1)
-            rows[idx] = self.index.add(key.index_select(0, idx))
+            if stops is None:
+                rows[idx] = self.index.add(key.index_select(0, idx))
+            else:
+                probe = (rows.index_select(0, idx), stops.index_select(0, idx), version)
+                rows[idx] = self.index.add(key.index_select(0, idx), probe)
         return rows
 
     @staticmethod
@@ -280,8 +308,8 @@ class TabularQLearner(Learner):
         target = nxt.get("reward").reshape(-1).to(self.q.dtype)
         if self.gamma > 0:
             next_digits = self.digits(nxt)
-            next_rows = self.index.lookup(next_digits)
-            self._next_cache = (self.index, next_digits, next_rows)
+            next_rows, stops, version = self._probe(next_digits)
+            self._next_cache = (self.index, next_digits, next_rows, stops, version)
             q_next = self.q_values(next_rows).max(-1).values
             alive = ~nxt.get("terminated").reshape(-1)
             target = target + self.gamma * q_next * alive
@@ -328,7 +356,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
-        self._next_cache = self._keyed = None
+        self._next_cache = self._keyed = self._probed = None
         q = state["q"].to(self.device)
         self.q = torch.zeros(max(1024, q.shape[0]), self.n_actions, dtype=q.dtype, device=self.device)
         self.q[: q.shape[0]] = q
