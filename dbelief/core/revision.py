@@ -54,13 +54,22 @@ def _safe_log(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _general(lu, lv, pu, pv, log1mb, logb, r):
-    """``log(((1 - β) u^r + β v^r)^(1/r))`` for ``r != 0`` (a float or a tensor)."""
-    a = r * lu + log1mb
-    b = r * lv + logb
+    """``log(((1 - β) u^r + β v^r)^(1/r))`` for ``r != 0`` (a float or a tensor).
+
+    A float ``r = 1`` (the paper's) skips the products and the quotient by 1, which leave
+    every value as it is; a float ``r`` decides the zero rule in Python."""
+    unit = isinstance(r, float) and r == 1.0
+    a = (lu if unit else r * lu) + log1mb
+    b = (lv if unit else r * lv) + logb
     both = pu & pv
     # One side 0: for r > 0 it drops out of the sum; both sides 0 or r < 0: the mean is 0.
-    s = torch.where(both, torch.logaddexp(a, b), torch.where(pu, a, b)) / r
-    keep = both | ((pu | pv) & (r > 0))
+    s = torch.where(both, torch.logaddexp(a, b), torch.where(pu, a, b))
+    if not unit:
+        s = s / r
+    if isinstance(r, float):
+        keep = (pu | pv) if r > 0 else both
+    else:
+        keep = both | ((pu | pv) & (r > 0))
     return torch.where(keep, s, torch.full_like(s, -math.inf))
 
 

@@ -34,7 +34,8 @@ def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase
     Every entry written is a new tensor (``index_copy``/``index_fill`` out of place): the
     running tensordict shares its entries with the last transition's ``"next"``, which must
     keep the observations that ended the episodes. The entries ``skip`` are left to the caller."""
-    for key in list(tensordict.keys(include_nested=True, leaves_only=True)):
+    keys = list(tensordict.keys(include_nested=True, leaves_only=True))
+    for key in keys:
         if key in skip:
             continue
         value, new = tensordict.get(key), rows.get(key, None)
@@ -48,7 +49,7 @@ def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase
             value = torch.where(mask.reshape(-1, *[1] * (value.dim() - 1)), full, value)
         tensordict.set(key, value)
     for key in rows.keys(include_nested=True, leaves_only=True):
-        if key not in skip and key not in tensordict.keys(include_nested=True, leaves_only=True):
+        if key not in skip and key not in keys:
             new = rows.get(key)
             tensordict.set(key, new.new_zeros(tensordict.shape[0], *new.shape[1:]).index_copy_(0, idx, new))
     return tensordict
@@ -94,12 +95,13 @@ class BeliefEnv(TransformedEnv):
             return tensordict
         if transform.state_key is not None:
             return put_rows(tensordict, idx, transform.reset_rows(self.base_env.reset_envs(idx)))
-        # A factored state: the reset rows go into the stacked state (which the step just
-        # wrote, so reading it stacks nothing), and the beliefs become its views again, so the
-        # next step reads it as it is. The same values as copying the rows into each belief.
+        # A factored state: the reset rows' states go straight into the stacked state (which
+        # the step just wrote, so reading it stacks nothing), and the beliefs become its views
+        # again, so the next step reads it as it is. The same values as copying the rows'
+        # beliefs into each belief.
         running = transform.read_state(tensordict)
-        rows = transform.reset_rows(self.base_env.reset_envs(idx))
-        state = running.index_copy(0, idx, transform.read_state(rows))
+        rows = self.base_env.reset_envs(idx)
+        state = running.index_copy(0, idx, transform.reset_state(rows))
         beliefs = tuple(belief_key(a) for a in transform.attributes)
         put_rows(tensordict, idx, rows, skip=beliefs)
         return transform.write_state(tensordict, state)

@@ -158,11 +158,16 @@ class BeliefTransform(Transform):
         return self._compiled
 
     # ------------------------------------------------------------------ TorchRL hooks
+    def reset_state(self, rows: TensorDictBase) -> torch.Tensor:
+        """The filter's reset state ``b^0`` (model §3, §6) of envs whose first observations are
+        ``rows`` (batch ``(n,)``): ``(n, *state)``."""
+        return self.update.reset(self.observations(rows))
+
     def reset_rows(self, rows: TensorDictBase) -> TensorDictBase:
         """Write the reset belief ``b^0`` (model §3, §6) of envs whose first observations are
         ``rows`` (batch ``(n,)``) into ``rows`` and return it: the rows that a partial reset
         puts into the running tensordict (:class:`~dbelief.rl.env.BeliefEnv`)."""
-        return self.write_state(rows, self.update.reset(self.observations(rows)))
+        return self.write_state(rows, self.reset_state(rows))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         mask = tensordict.get("_reset", None) if tensordict is not None else None
