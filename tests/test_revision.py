@@ -200,3 +200,21 @@ def test_fast_path_is_chosen_once_and_follows_loaded_values():
     assert n._fixed[1] == 0.0
     n.refresh()
     assert n._fixed[1] == 1.0
+
+
+def test_power_mean_float_r_shortcuts_are_the_tensor_r_arithmetic_bit_for_bit():
+    """A float ``r`` (1: no products or quotient by r; any sign: the zero rule decided in
+    Python) gives the bits of the same mean with ``r`` as a tensor, zeros included."""
+    from dbelief.core.revision import _general, _safe_log
+
+    g = torch.Generator().manual_seed(1)
+    u = torch.rand(4000, generator=g) * (torch.rand(4000, generator=g) < 0.8)
+    v = torch.rand(4000, generator=g) * (torch.rand(4000, generator=g) < 0.8)
+    (lu, pu), (lv, pv) = _safe_log(u), _safe_log(v)
+    beta = torch.tensor(0.3)
+    log1mb, logb = torch.log1p(-beta), torch.log(beta)
+    for r in (1.0, 2.5, -1.5):
+        got = _general(lu, lv, pu, pv, log1mb, logb, r)
+        ref = _general(lu, lv, pu, pv, log1mb, logb, torch.tensor(r))
+        assert torch.equal(got.view(torch.int32), ref.view(torch.int32)), r
+        assert bool(torch.isneginf(got).any()) and bool(torch.isfinite(got).any())
