@@ -29,8 +29,8 @@ def assert_same(a, b, where):
 ])
 def test_row_reset_equals_torchrl_generic_path(overrides, return_state):
     """The same transitions and running tensordicts, entry for entry, as TorchRL's own
-    ``maybe_reset`` on a plain ``TransformedEnv`` of the same env and transform; with the
-    tabular policy, whose extra root entries are carried and zeroed in the reset rows."""
+    ``step`` and ``maybe_reset`` on a plain ``TransformedEnv`` of the same env and transform;
+    with the tabular policy, whose extra root entries are carried and zeroed in the reset rows."""
     cfg = make_cfg(*overrides)
     fast = make_env(cfg, 24, return_state=return_state)
     ref = make_env(cfg, 24, return_state=return_state)
@@ -126,3 +126,22 @@ def test_read_state_reuses_only_its_own_views():
     assert again is not state and torch.equal(again, state)
     td["belief_y"] = torch.full_like(td["belief_y"], 1 / 13)
     assert torch.equal(t.read_state(td)[:, 1, :13], td["belief_y"])
+
+
+def test_step_is_taken_directly_unless_the_input_asks_for_torchrl_s_own():
+    """``step_and_maybe_reset`` steps the env and the transform without TorchRL's generic
+    ``TransformedEnv._step``; an input with a preset ``"next"`` takes TorchRL's path, which
+    keeps the preset's extra entries."""
+    from unittest import mock
+
+    env = make_env(make_cfg("method=normal"), 6)
+    td = env.reset()
+    with mock.patch.object(TransformedEnv, "_step", autospec=True, side_effect=TransformedEnv._step) as generic:
+        for _ in range(3):
+            td["action"] = torch.randint(4, (6,))
+            transition, td = env.step_and_maybe_reset(td)
+        assert generic.call_count == 0 and "belief_x" in transition["next"].keys()
+        td["action"] = torch.randint(4, (6,))
+        td["next"] = TensorDict({"extra": torch.ones(6)}, batch_size=[6])
+        transition, td = env.step_and_maybe_reset(td)
+        assert generic.call_count == 1 and torch.equal(transition["next", "extra"], torch.ones(6))

@@ -9,7 +9,9 @@ tensordict calls for a handful of rows. :class:`BeliefEnv` resets only the done 
 (:meth:`FetchEnv.reset_envs <dbelief.envs.fetch.FetchEnv.reset_envs>`, then the reset belief
 of model §3 by :meth:`BeliefTransform.reset_rows
 <dbelief.rl.transforms.BeliefTransform.reset_rows>`) and copies those rows in; the result is
-TorchRL's, entry for entry and bit for bit (a test compares the two).
+TorchRL's, entry for entry and bit for bit (a test compares the two). The step before it
+calls ``FetchEnv._step`` and ``BeliefTransform._step`` directly, without the generic
+``TransformedEnv.step``'s per-call Python work (:meth:`BeliefEnv._step_and_maybe_reset`).
 """
 
 from __future__ import annotations
@@ -57,8 +59,9 @@ def put_rows(tensordict: TensorDictBase, idx: torch.Tensor, rows: TensorDictBase
 
 class BeliefEnv(TransformedEnv):
     """``TransformedEnv(FetchEnv, BeliefTransform)`` whose auto-reset touches only the done
-    envs' rows (module docstring). Everything else is TorchRL's ``TransformedEnv``: ``step``,
-    ``reset``, ``rollout``, the specs, appending transforms, collectors.
+    envs' rows (module docstring), after a direct step (:meth:`_step_and_maybe_reset`).
+    Everything else is TorchRL's ``TransformedEnv``: ``step``, ``reset``, ``rollout``, the
+    specs, appending transforms, collectors.
 
     :meth:`maybe_reset` (what ``step_and_maybe_reset`` calls after ``step_mdp``) takes the
     row path while the env is exactly a :class:`~dbelief.envs.fetch.FetchEnv` under one
@@ -81,6 +84,27 @@ class BeliefEnv(TransformedEnv):
         if not isinstance(t, BeliefTransform) or not isinstance(self.base_env, FetchEnv):
             return None
         return t
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's ``step_and_maybe_reset`` (the transition, and the root of the next step
+        with the done envs reset), with the step itself taken directly: ``FetchEnv._step``,
+        then ``BeliefTransform._step``, into ``"next"`` of the input. TorchRL's generic
+        ``step`` would add only Python work here: a shallow copy of the input for the inverse
+        transforms (there are none), the done entries completed and the reward reshaped
+        (``FetchEnv`` writes them whole, in the specs' shapes), no partial steps. ``step_mdp``,
+        the post-step hooks and :meth:`maybe_reset` are TorchRL's and this class's as before.
+        Any other case (see :meth:`maybe_reset`; an input with ``"next"`` or ``"_step"``, on
+        another device, type checks on) takes TorchRL's own path."""
+        transform = self._belief_transform()
+        if (transform is None or type(tensordict) is not TensorDict or tensordict.device != self.device
+                or tensordict.batch_size != self.batch_size or self.run_type_checks
+                or self.__dict__.get("_torchrl_native_autoreset", False)
+                or "next" in tensordict.keys() or "_step" in tensordict.keys()):
+            return super()._step_and_maybe_reset(tensordict)
+        next_tensordict = transform._step(tensordict, self.base_env._step(tensordict))
+        tensordict.set("next", next_tensordict)
+        tensordict, tensordict_ = self._post_step_mdp_hooks(tensordict, self._step_mdp(tensordict))
+        return tensordict, self.maybe_reset(tensordict_)
 
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Reset the envs whose ``"done"`` is set (the output of ``step_mdp``) and return
