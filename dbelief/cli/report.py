@@ -335,9 +335,16 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
         ax.grid(alpha=0.3)
     # A rate: the whole range, so that an all-zero curve reads as 0 %, not as noise around it.
     axes[0].set_ylim(-0.02, 1.02)
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(fontsize=8)
-    fig.tight_layout()
+    handles, names = axes[0].get_legend_handles_labels()
+    if handles:
+        # Below the panels, one line per row, so that long config labels cover no curve.
+        rows = len(names)
+        height = 4.5 + 0.17 * rows
+        fig.set_size_inches(12, height)
+        fig.legend(handles, names, loc="lower left", fontsize=7, frameon=False)
+        fig.tight_layout(rect=(0, (0.2 + 0.17 * rows) / height, 1, 1))
+    else:
+        fig.tight_layout()
     fig.savefig(path, dpi=110)
     limits = {"success_rate": axes[0].get_ylim(), "mean_return": axes[1].get_ylim()}
     plt.close(fig)
