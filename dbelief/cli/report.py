@@ -315,11 +315,15 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for (filt, method, learner, label), members in sorted(sound.items()):
+    rows = [(key, members) for key, members in sorted(sound.items())
+            if any(r.curve and len(r.curve["episodes"]) for r in members)]
+    # Past ten lines the default colour cycle repeats: one colour each from a larger map,
+    # and a dash pattern per group of ten, so that no two lines look alike.
+    cmap = plt.get_cmap("tab20" if len(rows) > 10 else "tab10")
+    for i, ((filt, method, learner, label), members) in enumerate(rows):
         # A planner (train.episodes=0) has no training curve: it has nothing to plot.
         curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
-        if not curves:
-            continue
+        style = {"color": cmap(i % cmap.N), "linestyle": ("-", "--", ":")[(i // cmap.N) % 3]}
         end = min(c["episodes"][-1] for c in curves)
         grid = np.linspace(min(c["episodes"][0] for c in curves), end, 60)
         for ax, k in zip(axes, ("success_rate", "mean_return")):
@@ -327,8 +331,8 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
             mean = ys.mean(0)
             band = ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
             name = f"{filt}/{method}/{learner}" + (f" [{label}]" if label else "")
-            (line,) = ax.plot(grid, mean, label=f"{name} (n={len(ys)})")
-            ax.fill_between(grid, mean - band, mean + band, color=line.get_color(), alpha=0.2)
+            ax.plot(grid, mean, label=f"{name} (n={len(ys)})", **style)
+            ax.fill_between(grid, mean - band, mean + band, color=style["color"], alpha=0.2)
     for ax, title in zip(axes, ("success rate", "mean return")):
         ax.set_xlabel("training episodes (the learner's own; demonstrations not counted)")
         ax.set_title(title)
