@@ -155,7 +155,7 @@ class TabularQLearner(Learner):
         else:  # a cell (x, y) with heading and holding
             n_digits, base = 4, max(sizes["x"], sizes["y"], 4)
         self.index: KeyIndex = self.make_index(n_digits, base=base)
-        self.q = torch.full((1024, n_actions), self.q_init, device=self.device)
+        self.q = self._new_table(1024)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
@@ -234,10 +234,15 @@ class TabularQLearner(Learner):
         sources += [td.get("heading", None), td.get("holding", None)]
         return tuple((t, None if t is None else t._version) for t in sources)
 
+    def _new_table(self, rows: int, dtype=None) -> torch.Tensor:
+        """A Q-table of ``rows`` keys, ``(rows, n_actions)``, every entry ``q_init``."""
+        return torch.full((rows, self.n_actions), self.q_init, dtype=dtype, device=self.device)
+
     def q_values(self, rows: torch.Tensor) -> torch.Tensor:
         seen = rows >= 0
         q = self.q.index_select(0, rows.clamp_min(0).reshape(-1)).view(*rows.shape, self.n_actions)
-        return torch.where(seen.unsqueeze(-1), q, torch.full((), self.q_init, device=self.device))
+        # An unseen row reads q_init (index_select copied, so filling in place is safe).
+        return q.masked_fill_(~seen.unsqueeze(-1), self.q_init)
 
     # ------------------------------------------------------------------ Learner
     def _probe(self, digits: torch.Tensor) -> tuple:
@@ -337,7 +342,7 @@ class TabularQLearner(Learner):
     def _grow(self, n: int) -> None:
         if n > self.q.shape[0]:
             cap = max(n, 2 * self.q.shape[0])
-            q = torch.full((cap, self.n_actions), self.q_init, dtype=self.q.dtype, device=self.device)
+            q = self._new_table(cap, self.q.dtype)
             q[: self.q.shape[0]] = self.q
             self.q = q
 
@@ -369,7 +374,7 @@ class TabularQLearner(Learner):
         self.index.load_state_dict(state["index"])
         self._next_cache = self._keyed = self._probed = None
         q = state["q"].to(self.device)
-        self.q = torch.full((max(1024, q.shape[0]), self.n_actions), self.q_init, dtype=q.dtype, device=self.device)
+        self.q = self._new_table(max(1024, q.shape[0]), q.dtype)
         self.q[: q.shape[0]] = q
         self.rng.set_state(state["rng"])
         self.episodes = int(state["episodes"])
