@@ -23,6 +23,7 @@ from dbelief.core.revision import (
     JeffreyRevision,
     NoRevision,
     Normalization,
+    _jeffrey_value_major,
     power_mean,
 )
 
@@ -137,6 +138,21 @@ def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
             out, ref = fast(b, bias), general(b, bias)
         assert out.dtype == b.dtype, name
         assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"{name} r={r} beta={beta}")
+
+
+@EXAMPLES
+@given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
+def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
+    """The transposed form of the fixed Jeffrey step that ``torch.compile`` traces
+    (``_jeffrey_value_major``), run eagerly here, equals the eager fast path on the same draws
+    (zero rules, one-hots and ``b(i) = 1`` included) within the fast paths' tolerances."""
+    b, bias = pair
+    op = JeffreyRevision(beta, r, threshold)
+    with torch.no_grad():
+        out = _jeffrey_value_major(b, bias, op.beta, op._fixed[1], op._threshold)
+        ref = op(b, bias)
+    assert out.shape == b.shape and out.dtype == b.dtype
+    assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"r={r} beta={beta} t={threshold}")
 
 
 @EXAMPLES

@@ -17,7 +17,9 @@ r the log-space mean of the general path; none of them calls ``softmax``, and mo
 are applied by multiplying with 0/1 masks (``sign`` of a non-negative tensor) instead of
 ``torch.where`` over the whole belief, which on the CPU costs ~40 multiplies. Hard Jeffrey
 (Algorithm 1) with fixed values is written the same way. They are differentiable in the belief
-and the bias. Learnable operators keep the general path.
+and the bias. Learnable operators keep the general path. Traced by ``torch.compile``, the fixed
+Jeffrey step takes a transposed form that Inductor's CPU code runs faster
+(:func:`_jeffrey_value_major`), equal to the eager one up to rounding.
 """
 
 from __future__ import annotations
@@ -303,6 +305,8 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
     an op between a ``(..., 1)`` row and a ``(..., M)`` tensor runs a slow scalar loop; there
     are one or two here.)
     """
+    if torch.compiler.is_compiling():
+        return _jeffrey_value_major(belief, bias, beta, r, threshold)
     bias = bias.to(belief)
     delta, i = (bias - belief).abs().max(-1, keepdim=True)  # the first index on ties, as argmax
     b_i = belief.gather(-1, i)
@@ -322,6 +326,41 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
         return out
     spread = _rows_of(_spread_table(bias), i.squeeze(-1))
     return torch.addcmul(out, spread, fire * certain * (1 - new_i))
+
+
+def _jeffrey_value_major(belief, bias, beta, r: float, threshold: float) -> torch.Tensor:
+    """:func:`_jeffrey_fixed` written on the transposed rows ``(M, rows)``, for ``torch.compile``.
+
+    Inductor's CPU code vectorizes along the innermost dim: on ``(..., M)`` with a small ``M``
+    (13 here) every reduction over values is a short masked vector and a horizontal reduce per
+    row, and the compiled step ran slower than the eager one. Written on the transpose, each
+    reduction over values is an elementwise op across ``rows`` vectors, and the index ``i`` a
+    one-hot mask instead of a gather and a scatter. The same arithmetic as
+    :func:`_jeffrey_fixed` (``b̂(i)`` by :func:`power_mean`, the rest rescaled by
+    ``(1 - b̂(i)) / Σ_{j≠i} b(j)``, the spread of :func:`_spread_table` where ``b(i) = 1``), so
+    the values are equal up to float rounding (a test compares them in eager mode).
+
+    Shapes: ``belief`` ``(..., M)``, ``bias`` broadcastable to it; returns ``(..., M)``."""
+    M = belief.shape[-1]
+    # Materialized transposed (one copy each): Inductor orders its loops by the inputs' memory
+    # layout, so a transposed view would be read row by row again.
+    x = belief.reshape(-1, M).t().contiguous()  # (M, rows)
+    z = bias.to(belief).expand_as(belief).reshape(-1, M).t().contiguous()
+    delta, i = (z - x).abs().max(0, keepdim=True)  # (1, rows), the first index on ties
+    at_i = torch.arange(M, device=belief.device).unsqueeze(-1) == i  # (M, rows)
+    b_i = torch.where(at_i, x, 0.0).sum(0, keepdim=True)
+    new_i = power_mean(b_i, torch.where(at_i, z, 0.0).sum(0, keepdim=True), beta, r)
+    off = torch.where(at_i, 0.0, x)
+    rest = off.sum(0, keepdim=True)  # 1 - b(i) without its cancellation
+    certain = rest <= 0
+    scale = ((1 - new_i) / torch.where(certain, 1.0, rest)).clamp_max(torch.finfo(belief.dtype).max)
+    prior = torch.where(at_i, 0.0, z)
+    mass = prior.sum(0, keepdim=True)
+    spread = torch.where(mass > 0, prior / mass.clamp_min(torch.finfo(belief.dtype).tiny),
+                         (~at_i).to(belief.dtype) / max(M - 1, 1))
+    rescaled = torch.where(certain, spread * (1 - new_i), off * scale)
+    out = torch.where(delta > threshold, torch.where(at_i, new_i, rescaled), x)
+    return out.t().reshape(belief.shape)
 
 
 def _check_beta(beta) -> float:
