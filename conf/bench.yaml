@@ -23,10 +23,10 @@ bench:
   train_sizes: [64, 1024, 4096]
   quick_sizes: [1, 64]
   quick_train_sizes: [64]
-  dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s)
+  dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s); at dqn_update_envs it is timed interleaved with the plain update
   quick_dqn_sizes: [8]
   dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
-  dqn_update_envs: 256   # envs that fill the replay buffer of the dqn_update / dqn_plain rows (train.num_envs)
+  dqn_update_envs: 256   # envs of the dqn_train / dqn_plain / dqn_update rows timed together (train.num_envs)
   compile_sizes: [4096]  # make_env_compiled rows (compile=true beside eager, every method; not in quick mode)
   job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
   job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]

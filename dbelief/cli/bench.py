@@ -219,13 +219,18 @@ def bench_dqn(cfg, B, device) -> tuple[float, float]:
 
 def _dqn_learner(cfg, device):
     """The bench's DQN learner (demonstrations off) on a fresh env, its replay buffer filled
-    up to ``learning_starts`` by the training step, and that step."""
+    up to ``learning_starts`` by the training step."""
+    return _dqn_learner_and_step(cfg, device)[0]
+
+
+def _dqn_learner_and_step(cfg, device):
+    """:func:`_dqn_learner` and its training step (policy, env step, replay write, updates)."""
     mcfg = _method_cfg("normal", device, cfg.get("compile", False), "learner=dqn",
                        "learner.demo_episodes=0", *cfg.bench.get("dqn_overrides", []))
     step, learner = _training_step(mcfg, int(cfg.bench.dqn_update_envs))
     while learner.updates == 0:
         step()
-    return learner
+    return learner, step
 
 
 def dqn_update_shares(cfg, learner, device) -> dict[str, float]:
@@ -371,6 +376,8 @@ def run(cfg: DictConfig) -> dict:
         add("tabular_train", "proposed", B, rate, table_keys=learner.table_size,
             table_mb=round(learner.table_bytes() / 2**20, 2))
     for B in list(cfg.bench.quick_dqn_sizes if quick else cfg.bench.dqn_sizes):
+        if B == int(cfg.bench.dqn_update_envs):
+            continue  # timed beside the plain update (add_dqn_update_rows)
         _reset_peak()
         rate, updates = bench_dqn(cfg, B, device)
         add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
@@ -384,15 +391,29 @@ def run(cfg: DictConfig) -> dict:
 
 
 def add_dqn_update_rows(cfg, device, add) -> None:
-    """``dqn_plain`` (:class:`PlainDoubleDQN`) beside ``dqn_update`` (the learner's update,
-    with the share of each part), on the same transitions; their steps/s are updates/s times
-    ``transitions_per_update``: the env steps/s that the updates alone would keep up with."""
+    """``dqn_train`` at ``B = bench.dqn_update_envs`` (the whole training step),
+    ``dqn_plain`` (:class:`PlainDoubleDQN`) and ``dqn_update`` (the learner's update, with the
+    share of each part), all three on the same learner and timed in interleaved repeats, so
+    that the goal's ratio (training ÷ plain update) compares figures taken under the same load.
+    The update rows' steps/s are updates/s times ``transitions_per_update``: the env steps/s
+    that the updates alone would keep up with."""
     _reset_peak()
-    learner = _dqn_learner(cfg, device)
+    learner, step = _dqn_learner_and_step(cfg, device)
     B, per = int(cfg.bench.dqn_update_envs), learner.transitions_per_update
+    counted = {"calls": 0, "updates": 0}
+
+    def train():
+        before = learner.updates
+        step()
+        counted["calls"] += 1
+        counted["updates"] += learner.updates - before
+
     rates = timed_alternating({
+        "train": train,
         "plain": PlainDoubleDQN(learner).update,
         "update": lambda: learner._gradient_step(learner._draw())}, cfg, device)
+    per_call = counted["updates"] / max(counted["calls"], 1)
+    add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * per_call, 1))
     add("dqn_plain", "normal", B, rates["plain"] * per, updates_per_s=round(rates["plain"], 1))
     add("dqn_update", "normal", B, rates["update"] * per, updates_per_s=round(rates["update"], 1),
         **dqn_update_shares(cfg, learner, device))
