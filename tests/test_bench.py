@@ -70,3 +70,21 @@ def test_train_job_row_runs_the_training_command(tmp_path):
     job = bench.bench_train_job(cfg)
     assert job["env_steps"] > 0 and job["wall_s"] > 0 and job["steps_per_s"] > 0
     assert job["command"].startswith("python -m dbelief.train train.progress=false")
+
+
+def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
+    """``make_env_compiled`` rows carry the eager figure they were interleaved with and the
+    ratio of the two (traced with the ``aot_eager`` backend here: seconds, the same graph)."""
+    compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compile(fn, backend="aot_eager", **kw))
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = quick_cfg(tmp_path)
+        cfg.bench.compile_sizes = [8]
+        records = []
+        bench.add_compile_rows(cfg, "cpu", lambda what, method, B, rate, **extra: records.append(
+            {"what": what, "method": method, "B": B, "steps_per_s": rate, **extra}), [], quick=False)
+    assert [(r["method"], r["B"]) for r in records] == [(m, 8) for m in cfg.bench.methods]
+    for r in records:
+        assert r["steps_per_s"] > 0 and r["eager_steps_per_s"] > 0
+        assert abs(r["vs_eager"] - r["steps_per_s"] / r["eager_steps_per_s"]) <= 0.005 + 1e-6
+    assert bench.compile_markdown(records).count("\n") == len(records) + 1

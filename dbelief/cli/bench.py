@@ -115,11 +115,15 @@ def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> Dict
                                         f"compile={bool(compile)}", *extra])
 
 
+def _make_env_step(method, B, device, filter="factored", compile: bool = False):
+    """One rollout step of ``make_env`` under a random policy."""
+    env = make_env(_method_cfg(method, device, compile, f"filter={filter}"), B)
+    return Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
+
+
 def bench_make_env(cfg, method, B, device, filter="factored", compile: bool | None = None):
     compile = cfg.get("compile", False) if compile is None else compile
-    env = make_env(_method_cfg(method, device, compile, f"filter={filter}"), B)
-    rollout = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0)))
-    return timed(rollout.step, B, cfg, device)
+    return timed(_make_env_step(method, B, device, filter, compile), B, cfg, device)
 
 
 def bench_bare(cfg, method, B, device, filter="factored"):
@@ -421,19 +425,20 @@ def add_dqn_update_rows(cfg, device, add) -> None:
 
 def add_compile_rows(cfg, device, add, records, quick) -> None:
     """``make_env_compiled``: ``make_env`` with ``compile=true`` at ``bench.compile_sizes``,
-    for every method, with ``vs_eager``, its ratio to the eager ``make_env`` row of the same
-    run (the goal: >= 1 for every method). Compilation happens in the warm-up, untimed."""
+    for every method, with ``vs_eager``, its ratio to an eager ``make_env`` of the same size
+    timed in interleaved repeats with it (the goal: >= 1 for every method); ``eager_steps_per_s``
+    is that eager figure. Compilation happens in the warm-up, untimed."""
     if quick or cfg.get("compile", False):
         return
-    eager = {(r["method"], r["B"]): r["steps_per_s"] for r in records
-             if r["what"] == "make_env" and r.get("filter", "factored") == "factored"}
     for method in cfg.bench.methods:
         for B in cfg.bench.compile_sizes:
             _reset_peak()
-            rate = bench_make_env(cfg, method, B, device, compile=True)
-            base = eager.get((method, B))
-            add("make_env_compiled", method, B, rate,
-                **({"vs_eager": round(rate / base, 2)} if base else {}))
+            rates = timed_alternating({
+                "compiled": _make_env_step(method, B, device, compile=True),
+                "eager": _make_env_step(method, B, device, compile=False)}, cfg, device)
+            add("make_env_compiled", method, B, rates["compiled"] * B,
+                vs_eager=round(rates["compiled"] / rates["eager"], 2),
+                eager_steps_per_s=round(rates["eager"] * B, 1))
 
 
 def markdown(records: list[dict]) -> str:
@@ -458,10 +463,12 @@ def markdown(records: list[dict]) -> str:
 
 def compile_markdown(records: list[dict]) -> str:
     """``compile=true`` beside eager (the ``make_env_compiled`` rows)."""
-    lines = ["| method | B | compiled steps/s | ÷ eager |", "|---|---|---|---|"]
+    lines = ["| method | B | compiled steps/s | eager steps/s (interleaved) | ÷ eager |",
+             "|---|---|---|---|---|"]
     for r in records:
         if r["what"] == "make_env_compiled":
             lines.append(f"| {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
+                         f"{r.get('eager_steps_per_s', float('nan')):,.0f} | "
                          f"{r.get('vs_eager', float('nan')):.2f} |")
     return "\n".join(lines)
 
