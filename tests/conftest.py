@@ -1,5 +1,6 @@
 """Shared fixtures: configs come from conf/ through Hydra's compose API (one source of truth)."""
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -59,3 +60,15 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cuda" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_dynamo():
+    """Forget what ``torch.compile`` cached in a test: compiled steps of one test's modules
+    would otherwise count towards Dynamo's recompile limit (8 per code object) in the next
+    ones, and a ``fullgraph`` trace past that limit fails whichever test comes eighth."""
+    yield
+    dynamo = sys.modules.get("torch._dynamo")
+    if dynamo is not None:
+        dynamo.reset()
+
