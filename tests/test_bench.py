@@ -82,7 +82,7 @@ def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
         cfg.bench.compile_sizes = [8]
         records = []
         bench.add_compile_rows(cfg, "cpu", lambda what, method, B, rate, **extra: records.append(
-            {"what": what, "method": method, "B": B, "steps_per_s": rate, **extra}), [], quick=False)
+            {"what": what, "method": method, "B": B, "steps_per_s": rate, **extra}), quick=False)
     assert [(r["method"], r["B"]) for r in records] == [(m, 8) for m in cfg.bench.methods]
     for r in records:
         assert r["steps_per_s"] > 0 and r["eager_steps_per_s"] > 0

@@ -386,7 +386,7 @@ def run(cfg: DictConfig) -> dict:
         rate, updates = bench_dqn(cfg, B, device)
         add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
     add_dqn_update_rows(cfg, device, add)
-    add_compile_rows(cfg, device, add, records, quick)
+    add_compile_rows(cfg, device, add, quick)
     if cfg.bench.job and not quick:
         _reset_peak()
         job = bench_train_job(cfg)
@@ -423,7 +423,7 @@ def add_dqn_update_rows(cfg, device, add) -> None:
         **dqn_update_shares(cfg, learner, device))
 
 
-def add_compile_rows(cfg, device, add, records, quick) -> None:
+def add_compile_rows(cfg, device, add, quick) -> None:
     """``make_env_compiled``: ``make_env`` with ``compile=true`` at ``bench.compile_sizes``,
     for every method, with ``vs_eager``, its ratio to an eager ``make_env`` of the same size
     timed in interleaved repeats with it (the goal: >= 1 for every method); ``eager_steps_per_s``

@@ -332,20 +332,18 @@ def _jeffrey_value_major(belief, bias, beta, r: float, threshold: float) -> torc
     """:func:`_jeffrey_fixed` written on the transposed rows ``(M, rows)``, for ``torch.compile``.
 
     Inductor's CPU code vectorizes along the innermost dim: on ``(..., M)`` with a small ``M``
-    (13 here) every reduction over values is a short masked vector and a horizontal reduce per
-    row, and the compiled step ran slower than the eager one. Written on the transpose, each
-    reduction over values is an elementwise op across ``rows`` vectors, and the index ``i`` a
-    one-hot mask instead of a gather and a scatter. The same arithmetic as
-    :func:`_jeffrey_fixed` (``b̂(i)`` by :func:`power_mean`, the rest rescaled by
+    (13 here) the direct form's reductions over values (the max and its index, the gather, the
+    scatter, the sums) became short masked vectors with a horizontal reduce per row, and the
+    compiled step ran slower than the eager one (docs/bench.md). On the transpose, with the
+    index ``i`` as a one-hot mask, part of those loops run across rows instead. The same
+    arithmetic as :func:`_jeffrey_fixed` (``b̂(i)`` by :func:`power_mean`, the rest rescaled by
     ``(1 - b̂(i)) / Σ_{j≠i} b(j)``, the spread of :func:`_spread_table` where ``b(i) = 1``), so
-    the values are equal up to float rounding (a test compares them in eager mode).
+    the values are equal up to float rounding (a property test compares them in eager mode).
 
     Shapes: ``belief`` ``(..., M)``, ``bias`` broadcastable to it; returns ``(..., M)``."""
     M = belief.shape[-1]
-    # Materialized transposed (one copy each): Inductor orders its loops by the inputs' memory
-    # layout, so a transposed view would be read row by row again.
-    x = belief.reshape(-1, M).t().contiguous()  # (M, rows)
-    z = bias.to(belief).expand_as(belief).reshape(-1, M).t().contiguous()
+    x = belief.reshape(-1, M).t()  # (M, rows)
+    z = bias.to(belief).expand_as(belief).reshape(-1, M).t()
     delta, i = (z - x).abs().max(0, keepdim=True)  # (1, rows), the first index on ties
     at_i = torch.arange(M, device=belief.device).unsqueeze(-1) == i  # (M, rows)
     b_i = torch.where(at_i, x, 0.0).sum(0, keepdim=True)
