@@ -195,3 +195,60 @@ def test_compiled_step_with_inductor():
     """The default backend (Inductor's generated code, tens of seconds to compile here) on the
     paper's method, to rounding."""
     _compare(*_envs("proposed", 4), B=4, steps=8)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("method", ["normal", "jeffrey", "proposed", "projected/proposed"])
+def test_cuda_belief_step_matches_cpu(method):
+    """The belief update built with ``device=cuda`` gives the CPU's beliefs on the same
+    observations and actions, to rounding, step after step (the GPU runs the dense prediction
+    and always adds Jeffrey's spread term, the CPU its exact skips)."""
+    over = [f"filter={method.split('/')[0]}", f"method={method.split('/')[1]}"] if "/" in method \
+        else [f"method={method}"]
+    cpu = make_env(make_cfg(*over), 1).transform.update
+    gpu = make_env(make_cfg(*over, "device=cuda"), 1).transform.update
+    assert gpu.prior().device.type == "cuda"
+    sizes = torch.tensor([cpu.filter.sizes()[a] for a in cpu.filter.attributes])
+    g = torch.Generator().manual_seed(0)
+    B = 512
+
+    def draw():
+        obs = (torch.rand(B, len(sizes), generator=g) * sizes).long()
+        return (torch.randint(4, (B,), generator=g), obs, torch.randint(4, (B,), generator=g),
+                torch.randint(2, (B,), generator=g).bool())
+
+    obs0 = draw()[1]
+    b_cpu, b_gpu = cpu.reset(obs0), gpu.reset(obs0.cuda())
+    torch.testing.assert_close(b_gpu.cpu(), b_cpu, rtol=1e-5, atol=1e-6)
+    for _ in range(20):
+        a, obs, d, h = draw()
+        # both from the CPU's last beliefs, so that rounding cannot add up over the steps
+        b_gpu = gpu.step(b_cpu.cuda(), a.cuda(), obs.cuda(), d.cuda(), h.cuda())
+        b_cpu = cpu.step(b_cpu, a, obs, d, h)
+        assert b_gpu.device.type == "cuda"
+        torch.testing.assert_close(b_gpu.cpu(), b_cpu, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.cuda
+def test_cuda_tabular_training_step_runs_on_the_gpu():
+    """The tabular training step (policy, env step with resets, Q-update) with ``device=cuda``:
+    the beliefs, the key table and the Q-values stay on the GPU and the beliefs stay
+    distributions."""
+    from dbelief.rl.builders import make_learner
+    from dbelief.rl.rollout import Rollout
+
+    cfg = make_cfg("device=cuda", "env.max_steps=6")
+    env = make_env(cfg, 256)
+    learner = make_learner(cfg, env, total_episodes=1000)
+    rollout = Rollout(env, learner.policy)
+    done = 0
+    for _ in range(30):
+        transition = rollout.step()
+        learner.update(transition)
+        done += int(transition["next", "done"].sum())
+    assert done > 0 and learner.table_size > 0
+    assert learner.q.device.type == "cuda"
+    for k in ("belief_x", "belief_y", "belief_l"):
+        b = rollout.td[k]
+        assert b.device.type == "cuda"
+        torch.testing.assert_close(b.sum(-1), torch.ones_like(b[..., 0]), rtol=0, atol=1e-5)
