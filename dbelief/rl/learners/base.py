@@ -24,8 +24,8 @@ def greedy(q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Argmax over the last dim with ties broken uniformly at random (unseen states have all-zero
     Q-values, so a fixed tie rule would always pick action 0)."""
     noise = torch.rand(q.shape, generator=generator, device=q.device)
-    best = q == q.max(-1, keepdim=True).values
-    return torch.where(best, noise, torch.full_like(noise, -1.0)).argmax(-1)
+    # amax: the values of max without its indices (a third of its time on (B, 4) here)
+    return noise.masked_fill_(q != q.amax(-1, keepdim=True), -1.0).argmax(-1)
 
 
 class EpsilonSchedule:

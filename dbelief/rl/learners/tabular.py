@@ -327,7 +327,7 @@ class TabularQLearner(Learner):
             next_digits = self.digits(nxt)
             next_rows, stops, version = self._probe(next_digits)
             self._next_cache = (self.index, next_digits, next_rows, stops, version)
-            q_next = self.q_values(next_rows).max(-1).values
+            q_next = self.q_values(next_rows).amax(-1)
             alive = ~nxt.get("terminated").reshape(-1)
             target = target + self.gamma * q_next * alive
         flat = rows * self.n_actions + transition.get("action").reshape(-1).long()
