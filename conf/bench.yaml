@@ -23,7 +23,7 @@ bench:
   train_sizes: [64, 1024, 4096]
   quick_sizes: [1, 64]
   quick_train_sizes: [64]
-  dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s); at dqn_update_envs it is timed interleaved with the plain update
+  dqn_sizes: [64, 256]   # DQN training step (env steps/s, gradient updates/s); the size equal to dqn_update_envs is timed interleaved with the plain update
   quick_dqn_sizes: [8]
   dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
   dqn_update_envs: 256   # envs of the dqn_train / dqn_plain / dqn_update rows timed together (train.num_envs)

@@ -38,7 +38,8 @@ def test_quick_bench_records(tmp_path):
     projected = {(r["what"], r["method"], r["B"]) for r in recs if r["filter"] == "projected"}
     assert projected == {(w, m, 8) for w in ("make_env", "bare") for m in ("normal", "proposed")}
     dqn = [r for r in recs if r["what"] == "dqn_train"]
-    assert dqn and dqn[0]["updates_per_s"] > 0
+    # one row at B = 8: timed beside the plain update, not a second time on its own
+    assert [r["B"] for r in dqn] == [8] and dqn[0]["updates_per_s"] > 0
     (update,) = [r for r in recs if r["what"] == "dqn_update"]
     assert [r["what"] for r in recs].count("dqn_plain") == 1
     shares = [update[f"share_{k}"] for k in ("sample", "loss", "backward_step", "target")]
@@ -86,5 +87,6 @@ def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
     assert [(r["method"], r["B"]) for r in records] == [(m, 8) for m in cfg.bench.methods]
     for r in records:
         assert r["steps_per_s"] > 0 and r["eager_steps_per_s"] > 0
-        assert abs(r["vs_eager"] - r["steps_per_s"] / r["eager_steps_per_s"]) <= 0.005 + 1e-6
+        # vs_eager is the ratio rounded to 2 decimals; eager_steps_per_s is rounded to 0.1
+        assert abs(r["vs_eager"] - r["steps_per_s"] / r["eager_steps_per_s"]) <= 0.006
     assert bench.compile_markdown(records).count("\n") == len(records) + 1

@@ -23,6 +23,7 @@ from dbelief.core.revision import (
     JeffreyRevision,
     NoRevision,
     Normalization,
+    _jeffrey_fixed,
     _jeffrey_value_major,
     power_mean,
 )
@@ -153,6 +154,45 @@ def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
         ref = op(b, bias)
     assert out.shape == b.shape and out.dtype == b.dtype
     assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"r={r} beta={beta} t={threshold}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("r", [1.0, 0.0, 2.5, -1.5])
+def test_compiled_jeffrey_form_on_batches(dtype, r):
+    """The transposed form on a batch ``(rows, attributes, M)`` with an unbatched and a batched
+    bias: rows with ties in the max, ``b(i) = 1`` rows (with and without bias mass off ``i``),
+    all-zero beliefs under a one-hot bias (the uniform spread), zero-padded values and rows
+    that do not fire; values and gradients in the belief and the bias equal the eager form's."""
+    g = torch.Generator().manual_seed(3)
+    M, A, n = 7, 3, 40
+    bias = torch.rand(A, M, generator=g, dtype=dtype)
+    bias[2, 4:] = 0  # a padded attribute
+    bias[1] = 0
+    bias[1, 5] = 1.0  # one-hot: b(i) = 1 elsewhere leaves no bias mass off i
+    bias = bias / bias.sum(-1, keepdim=True)
+    b = torch.rand(n, A, M, generator=g, dtype=dtype) * (bias > 0)
+    b[::4, 0] = 0
+    b[::4, 0, 2] = 1.0  # b(i) = 1
+    b[1::4, 1] = 0
+    b[1::4, 1, 0] = 1.0  # b(i) = 1 with a one-hot bias elsewhere: the uniform spread
+    b[2::4, 1] = 0  # all zero
+    b[3::4, 0] = bias[0]  # no revision
+    b[5, 2, :4] = 0.25  # ties in |b* - b|
+    total = b.sum(-1, keepdim=True)
+    b = b / torch.where(total > 0, total, torch.ones_like(total))
+    beta = torch.tensor(0.3, dtype=dtype)
+    for z in (bias, bias.expand(n, A, M).clone()):
+        b1, z1 = b.clone().requires_grad_(), z.clone().requires_grad_()
+        b2, z2 = b.clone().requires_grad_(), z.clone().requires_grad_()
+        ref = _jeffrey_fixed(b1, z1, beta, 0.3, r, 0.1)
+        out = _jeffrey_value_major(b2, z2, beta, r, 0.1)
+        w = torch.rand(ref.shape, generator=g, dtype=dtype)
+        (ref * w).sum().backward()
+        (out * w).sum().backward()
+        tol = FAST_TOL[dtype]
+        assert_close(out, ref, rtol=0, atol=tol, where=f"values r={r}")
+        assert_close(b2.grad, b1.grad, rtol=0, atol=10 * tol, where=f"d/db r={r}")
+        assert_close(z2.grad, z1.grad, rtol=0, atol=10 * tol, where=f"d/db* r={r}")
 
 
 @EXAMPLES

@@ -10,10 +10,12 @@ repeats):
   proposed revision, quantized key), checked first to produce the same beliefs as the torch
   code on the same observations;
 - ``tabular_train``: the training loop's step (policy, env step, Q-update) and the table's memory;
-- ``dqn_train``: DQN's training step (env steps/s and gradient updates/s);
+- ``dqn_train``: DQN's training step (env steps/s and gradient updates/s); at
+  ``bench.dqn_update_envs`` timed in the interleaved repeats of the two update rows;
 - ``dqn_plain`` / ``dqn_update``: a plain-torch double-DQN update (:class:`PlainDoubleDQN`)
   beside the learner's own update, with the share of each of its parts;
-- ``make_env_compiled``: ``make_env`` with ``compile=true``, beside the eager row;
+- ``make_env_compiled``: ``make_env`` with ``compile=true``, timed in interleaved repeats with
+  an eager env of the same size (the row keeps that figure and the ratio);
 - ``train_job``: ``python -m dbelief.train`` end to end in a subprocess (wall time, env steps/s).
 
 Prints a markdown table and writes ``bench.json`` (one record per row: what, method, B,
@@ -379,13 +381,15 @@ def run(cfg: DictConfig) -> dict:
         rate, learner = bench_tabular(cfg, B, device)
         add("tabular_train", "proposed", B, rate, table_keys=learner.table_size,
             table_mb=round(learner.table_bytes() / 2**20, 2))
-    for B in list(cfg.bench.quick_dqn_sizes if quick else cfg.bench.dqn_sizes):
+    dqn_sizes = [int(B) for B in (cfg.bench.quick_dqn_sizes if quick else cfg.bench.dqn_sizes)]
+    for B in dqn_sizes:
         if B == int(cfg.bench.dqn_update_envs):
             continue  # timed beside the plain update (add_dqn_update_rows)
         _reset_peak()
         rate, updates = bench_dqn(cfg, B, device)
         add("dqn_train", "normal", B, rate, updates_per_s=round(updates, 1))
-    add_dqn_update_rows(cfg, device, add)
+    add_dqn_update_rows(cfg, device, add,
+                        train_row=int(cfg.bench.dqn_update_envs) in dqn_sizes)
     add_compile_rows(cfg, device, add, quick)
     if cfg.bench.job and not quick:
         _reset_peak()
@@ -394,13 +398,13 @@ def run(cfg: DictConfig) -> dict:
     return {"records": records, "numpy_max_abs_diff": worst}
 
 
-def add_dqn_update_rows(cfg, device, add) -> None:
-    """``dqn_train`` at ``B = bench.dqn_update_envs`` (the whole training step),
-    ``dqn_plain`` (:class:`PlainDoubleDQN`) and ``dqn_update`` (the learner's update, with the
-    share of each part), all three on the same learner and timed in interleaved repeats, so
-    that the goal's ratio (training ÷ plain update) compares figures taken under the same load.
-    The update rows' steps/s are updates/s times ``transitions_per_update``: the env steps/s
-    that the updates alone would keep up with."""
+def add_dqn_update_rows(cfg, device, add, train_row: bool = True) -> None:
+    """``dqn_plain`` (:class:`PlainDoubleDQN`), ``dqn_update`` (the learner's update, with the
+    share of each part) and, with ``train_row`` (``bench.dqn_update_envs`` is one of the DQN
+    sizes), ``dqn_train`` at that size (the whole training step): all on the same learner and
+    timed in interleaved repeats, so that the goal's ratio (training ÷ plain update) compares
+    figures taken under the same load. The update rows' steps/s are updates/s times
+    ``transitions_per_update``: the env steps/s that the updates alone would keep up with."""
     _reset_peak()
     learner, step = _dqn_learner_and_step(cfg, device)
     B, per = int(cfg.bench.dqn_update_envs), learner.transitions_per_update
@@ -412,12 +416,14 @@ def add_dqn_update_rows(cfg, device, add) -> None:
         counted["calls"] += 1
         counted["updates"] += learner.updates - before
 
+    steps = {"train": train} if train_row else {}
     rates = timed_alternating({
-        "train": train,
+        **steps,
         "plain": PlainDoubleDQN(learner).update,
         "update": lambda: learner._gradient_step(learner._draw())}, cfg, device)
-    per_call = counted["updates"] / max(counted["calls"], 1)
-    add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * per_call, 1))
+    if train_row:
+        per_call = counted["updates"] / max(counted["calls"], 1)
+        add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * per_call, 1))
     add("dqn_plain", "normal", B, rates["plain"] * per, updates_per_s=round(rates["plain"], 1))
     add("dqn_update", "normal", B, rates["update"] * per, updates_per_s=round(rates["update"], 1),
         **dqn_update_shares(cfg, learner, device))

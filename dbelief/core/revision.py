@@ -356,7 +356,10 @@ def _jeffrey_value_major(belief, bias, beta, r: float, threshold: float) -> torc
     mass = prior.sum(0, keepdim=True)
     spread = torch.where(mass > 0, prior / mass.clamp_min(torch.finfo(belief.dtype).tiny),
                          (~at_i).to(belief.dtype) / max(M - 1, 1))
-    rescaled = torch.where(certain, spread * (1 - new_i), off * scale)
+    # The spread is added with a 0/1 factor rather than chosen: where b(i) = 1 the other
+    # entries are 0, so the sum has the chosen value, and the gradient in b is the eager
+    # form's there too (the rescaling's factor).
+    rescaled = off * scale + spread * ((1 - new_i) * certain.to(belief.dtype))
     out = torch.where(delta > threshold, torch.where(at_i, new_i, rescaled), x)
     return out.t().reshape(belief.shape)
 

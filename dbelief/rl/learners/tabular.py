@@ -202,12 +202,12 @@ class TabularQLearner(Learner):
             # into one int64 row (the float -> int64 copy truncates, as .long() does).
             b = torch.cat(beliefs, dim=-1)  # a new tensor, so the quantization runs in place
             n = b.shape[-1]
-            # Only the digits are clamped (to 0..levels): heading 0..3 and holding stay
-            # distinct whatever `levels` is. Clamping the whole numbers before the cast gives
-            # the cast's clamp, on a contiguous float tensor instead of an int64 slice.
-            b.mul_(self.levels).add_(0.5).floor_().clamp_(0, self.levels)
             out = torch.empty(*b.shape[:-1], n + 2, dtype=torch.long, device=b.device)
-            out[..., :n] = b
+            out[..., :n] = b.mul_(self.levels).add_(0.5).floor_()
+            # Only the digits are clamped (to 0..levels): heading 0..3 and holding stay
+            # distinct whatever `levels` is. After the cast, so that whatever a belief holds
+            # (NaN, inf) its digits stay in range for the table's packing.
+            out[..., :n].clamp_(0, self.levels)
             out[..., n] = td.get("heading")
             out[..., n + 1] = td.get("holding")
             return out
