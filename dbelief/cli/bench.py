@@ -404,26 +404,19 @@ def add_dqn_update_rows(cfg, device, add, train_row: bool = True) -> None:
     sizes), ``dqn_train`` at that size (the whole training step): all on the same learner and
     timed in interleaved repeats, so that the goal's ratio (training ÷ plain update) compares
     figures taken under the same load. The update rows' steps/s are updates/s times
-    ``transitions_per_update``: the env steps/s that the updates alone would keep up with."""
+    ``transitions_per_update``: the env steps/s that the updates alone would keep up with; the
+    training step's updates/s are its steps/s over ``transitions_per_update`` (the learner's
+    schedule: one update per that many stored transitions)."""
     _reset_peak()
     learner, step = _dqn_learner_and_step(cfg, device)
     B, per = int(cfg.bench.dqn_update_envs), learner.transitions_per_update
-    counted = {"calls": 0, "updates": 0}
-
-    def train():
-        before = learner.updates
-        step()
-        counted["calls"] += 1
-        counted["updates"] += learner.updates - before
-
-    steps = {"train": train} if train_row else {}
+    steps = {"train": step} if train_row else {}
     rates = timed_alternating({
         **steps,
         "plain": PlainDoubleDQN(learner).update,
         "update": lambda: learner._gradient_step(learner._draw())}, cfg, device)
     if train_row:
-        per_call = counted["updates"] / max(counted["calls"], 1)
-        add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * per_call, 1))
+        add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * B / per, 1))
     add("dqn_plain", "normal", B, rates["plain"] * per, updates_per_s=round(rates["plain"], 1))
     add("dqn_update", "normal", B, rates["update"] * per, updates_per_s=round(rates["update"], 1),
         **dqn_update_shares(cfg, learner, device))

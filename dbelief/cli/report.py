@@ -342,11 +342,10 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
     handles, names = axes[0].get_legend_handles_labels()
     if handles:
         # Below the panels, one line per row, so that long config labels cover no curve.
-        rows = len(names)
-        height = 4.5 + 0.17 * rows
+        height = 4.5 + 0.17 * len(names)
         fig.set_size_inches(12, height)
         fig.legend(handles, names, loc="lower left", fontsize=7, frameon=False)
-        fig.tight_layout(rect=(0, (0.2 + 0.17 * rows) / height, 1, 1))
+        fig.tight_layout(rect=(0, (0.2 + 0.17 * len(names)) / height, 1, 1))
     else:
         fig.tight_layout()
     fig.savefig(path, dpi=110)

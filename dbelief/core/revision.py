@@ -320,9 +320,10 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
     scale = ((1 - new_i) / (rest + certain)).clamp_max(torch.finfo(belief.dtype).max)
     out = belief * (fire * scale + (1 - fire))
     out = out.scatter_(-1, i, fire * new_i + (1 - fire) * b_i)
-    if belief.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(certain.any()):
-        # Eager CPU: b(i) = 1 is rare, and where no row has it the spread adds only zeros;
-        # elsewhere (a GPU would synchronize, a traced graph would break) it is always added.
+    if belief.device.type == "cpu" and not bool(certain.any()):
+        # Eager CPU (a traced step took the transposed form above): b(i) = 1 is rare, and
+        # where no row has it the spread adds only zeros; on a GPU, which would synchronize
+        # here, it is always added.
         return out
     spread = _rows_of(_spread_table(bias), i.squeeze(-1))
     return torch.addcmul(out, spread, fire * certain * (1 - new_i))

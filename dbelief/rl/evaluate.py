@@ -66,8 +66,6 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
             length = length.masked_fill(done, 0)
             count += done.long()
     out = summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())
-    n = out["episodes"]
-    out["crash_rate"] = float(torch.cat(crashes).double().mean()) if n else float("nan")
-    out["timeout_rate"] = float(torch.cat(timeouts).double().mean()) if n else float("nan")
-    out["mean_length"] = float(torch.cat(lengths).double().mean()) if n else float("nan")
+    for key, parts in (("crash_rate", crashes), ("timeout_rate", timeouts), ("mean_length", lengths)):
+        out[key] = float(torch.cat(parts).double().mean()) if out["episodes"] else float("nan")
     return out

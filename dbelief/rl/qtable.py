@@ -161,7 +161,7 @@ class KeyTable:
 
     def find(self, words: torch.Tensor) -> torch.Tensor:
         """Row ids ``(B,)`` of the keys ``(B, n_words)``, -1 for keys not in the table."""
-        return self._find(_int64_rows(words, self.n_words, "keys"))[0]
+        return self.probe(words)[0]
 
     def probe(self, words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
         """:meth:`find` with what an insertion of the absent keys needs: ``(ids, stops,
