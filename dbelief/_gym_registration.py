@@ -13,7 +13,7 @@ import importlib.machinery
 import sys
 
 ENV_ID = "dbelief/Fetch-v0"
-ENTRY_POINT = "dbelief.envs.gym:FetchGymEnv"
+ENTRY_POINT = "dbelief.runtime.gym:FetchGymEnv"
 MAX_EPISODE_STEPS = 200  # the default map's max_steps (conf/env/fetch.yaml); the env truncates itself too
 
 

@@ -19,7 +19,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from dbelief import BeliefUpdate, FactoredFilter, JeffreyNormalization, Knowledge
-from dbelief.envs import FetchEnv
+from dbelief.domains.fetch import FetchEnv
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
 from dbelief.runtime.paths import CONF_DIR
@@ -29,14 +29,14 @@ class RevisingQNet(nn.Module):
     """Q-values ``(B, T, 4)`` from sequences of observations, with the belief revised each step.
 
     Args:
-        fetch_map: the :class:`~dbelief.envs.grid.FetchMap` (filter and knowledge come from it).
+        fetch_map: the :class:`~dbelief.domains.fetch.grid.FetchMap` (filter and knowledge come from it).
         hidden: width of the Q-head.
     """
 
     def __init__(self, fetch_map, hidden: int = 64):
         super().__init__()
         revision = JeffreyNormalization(beta=0.3, r=1.0, threshold=0.1, temperature=0.05, learnable=True)
-        self.update = BeliefUpdate(FactoredFilter.from_map(fetch_map), revision, bias=Knowledge.from_map(fetch_map))
+        self.update = BeliefUpdate(FactoredFilter.from_model(fetch_map.model()), revision, bias=Knowledge.from_model(fetch_map.model()))
         n_in = self.update.prior().numel() + 4 + 1
         self.q = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, 4))
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from dbelief.envs import FetchEnv
+from dbelief.domains.fetch import FetchEnv
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 

@@ -9,7 +9,7 @@ from torch.autograd import gradcheck
 from torch.func import functional_call
 
 from dbelief import FactoredFilter, JeffreyNormalization, JeffreyRevision, Knowledge, Normalization
-from dbelief.envs import FetchMap
+from dbelief.domains.fetch import FetchMap
 from dbelief.core.exact import ExactFilter
 from dbelief.core.knowledge import bias_belief
 from dbelief.rl.modules import FilterModule, RevisionModule
@@ -119,7 +119,7 @@ class TestRelaxedJeffrey:
 
 class TestKnowledge:
     def test_learnable_matches_fixed_and_gradcheck(self, fetch_map):
-        fixed, learn = Knowledge.from_map(fetch_map), Knowledge.from_map(fetch_map, learnable=True)
+        fixed, learn = Knowledge.from_model(fetch_map.model()), Knowledge.from_model(fetch_map.model(), learnable=True)
         for a in ("x", "y", "l"):
             assert torch.allclose(fixed.bias(a), learn.bias(a).detach(), atol=1e-10)
         assert {n for n, _ in learn.named_parameters()} == {f"logit_{n}" for n, _ in fixed.named_buffers()}
@@ -130,7 +130,7 @@ class TestKnowledge:
         assert gradcheck(lambda A, B: bias_belief(A.softmax(-1), B.softmax(-1)), logits)
 
     def test_implicit_gradient_equals_long_power_iteration(self, fetch_map):
-        k = Knowledge.from_map(fetch_map, learnable=True).double()
+        k = Knowledge.from_model(fetch_map.model(), learnable=True).double()
         w = {a: torch.arange(M, dtype=D).sin() for a, M in zip("xyl", (13, 13, 4))}
         sum((k.bias(a) * w[a]).sum() for a in "xyl").backward()
         implicit = {n: p.grad.clone() for n, p in k.named_parameters()}
@@ -150,7 +150,7 @@ class TestKnowledge:
 
 def test_gradcheck_filter_steps():
     m = FetchMap(**SMALL)
-    f = FactoredFilter.from_map(m, learnable_transitions=True)
+    f = FactoredFilter.from_model(m.model(), learnable_transitions=True)
     B = 3
     g = torch.Generator().manual_seed(0)
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in m.sizes], -1)
@@ -167,7 +167,7 @@ def test_gradcheck_filter_steps():
 
     # fast_mode: random projections instead of one column per logit (thousands of them)
     assert gradcheck(step, (belief.requires_grad_(), logits), fast_mode=True)
-    ex = ExactFilter(m)
+    ex = ExactFilter(m.model())
     jb = rand_belief(B, ex.size, seed=5).requires_grad_()
     assert gradcheck(lambda b: ex(b, obs, a, d, h), (jb,))
 
@@ -182,7 +182,7 @@ def test_batch_dims_and_dtypes(dtype):
         flat = torch.stack([mod(row, bs) for row in b.reshape(-1, 6)])
         assert torch.allclose(out.reshape(-1, 6), flat, atol=1e-6)
     m = FetchMap(**SMALL)
-    f = FactoredFilter.from_map(m)
+    f = FactoredFilter.from_model(m.model())
     shape = (2, 3)
     belief = f.stack({k: rand_belief(*shape, M, dtype=dtype) for k, M in zip("xyl", m.sizes)})
     obs = torch.zeros(*shape, 3, dtype=torch.long)
@@ -210,7 +210,7 @@ def test_tensordict_modules():
     td = TensorDict({"belief_x": b, "bias_x": bs.expand(5, 4)}, [5])
     assert torch.equal(mod(td)["revised_x"], rev(b, bs))
     m = FetchMap(**SMALL)
-    bf = FactoredFilter.from_map(m).filters["x"]
+    bf = FactoredFilter.from_model(m.model()).filters["x"]
     fm = FilterModule(bf, in_keys=["belief_x", "obs_x", "action", "heading", "holding"], out_keys=["belief_x"])
     z = torch.zeros(5, dtype=torch.long)
     td = TensorDict({"belief_x": rand_belief(5, 4, dtype=torch.float32), "obs_x": z, "action": z + 2,

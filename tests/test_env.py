@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from dbelief.envs import FetchEnv
+from dbelief.domains.fetch import FetchEnv
 
 L, R, M, G = 0, 1, 2, 3
 # From (6, 6) facing North: up the corridor, east along row 2, north to (1, 12), grab the
@@ -34,7 +34,7 @@ def test_scripted_shortest_path(env_kwargs):
 
 
 def test_shortest_path_planner_agrees(fetch_map):
-    from dbelief.envs.planning import shortest_path_lengths
+    from dbelief.domains.fetch.planning import shortest_path_lengths
 
     assert shortest_path_lengths(fetch_map)[6, 6, 0, 0] == 33
 

@@ -6,9 +6,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import StepCounter, TransformedEnv
 
-from dbelief.envs.fetch import FetchEnv
+from dbelief.domains.fetch.env import FetchEnv
 from dbelief.rl.builders import make_env, make_learner
-from dbelief.rl.env import BeliefEnv, put_rows
+from dbelief.rl.belief_env import BeliefEnv, put_rows
 from dbelief.rl.rollout import Rollout
 
 from conftest import make_cfg

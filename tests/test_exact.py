@@ -8,11 +8,11 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from dbelief import FactoredFilter, make_env
-from dbelief.envs import FetchMap
+from dbelief.domains.fetch import FetchMap
 from dbelief.core.exact import ExactFilter
 from dbelief.rl.exact_transform import CELL_KEY
 from dbelief.rl.fitting import record
-from dbelief.envs.grid import fetch_map
+from dbelief.domains.fetch.grid import fetch_map
 from dbelief.rl.training import train
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
@@ -25,7 +25,7 @@ def test_agrees_with_factored_filter_where_the_state_factorizes():
     # An open one-area rectangle while holding the object: Move is blocked only by the grid's
     # edges, so x and y evolve independently and the factored filter is exact.
     m = FetchMap(map=["hhhhh"] * 4, areas="h", hall="h", target=[0, 0], object=[3, 4])
-    ex, fa = ExactFilter(m), FactoredFilter.from_map(m)
+    ex, fa = ExactFilter(m.model()), FactoredFilter.from_model(m.model())
     g = torch.Generator().manual_seed(0)
     B, (H, W, _) = 6, m.sizes
     x, y = torch.randint(H, (B,), generator=g), torch.randint(W, (B,), generator=g)
@@ -56,7 +56,7 @@ def test_agrees_with_factored_filter_where_the_state_factorizes():
 
 def test_move_success_and_collisions(fetch_map):
     m = FetchMap(map=list(fetch_map.map), move_success=0.75)
-    ex = ExactFilter(m)
+    ex = ExactFilter(m.model())
     idx = m.cell_index()
     b = torch.zeros(1, ex.size, dtype=D)
     b[0, idx[6, 0]] = 1.0

@@ -50,7 +50,7 @@ def test_batch_dims_and_dtype():
 
 
 def test_stacked_step_equals_per_attribute(fetch_map):
-    ff = FactoredFilter.from_map(fetch_map)
+    ff = FactoredFilter.from_model(fetch_map.model())
     g = torch.Generator().manual_seed(0)
     B = 50
     beliefs = {}
@@ -91,7 +91,7 @@ def test_predict_of_moving_rows_is_the_batched_matrix_product_bit_for_bit(fetch_
     that keeps some identity rows."""
     g = torch.Generator().manual_seed(3)
     for dtype in (torch.float32, torch.float64):
-        ff = FactoredFilter.from_map(fetch_map).to(dtype)
+        ff = FactoredFilter.from_model(fetch_map.model()).to(dtype)
         assert ff.row_identity.sum() > ff.identity.sum() * len(ff.attributes)  # a Move keeps one row
         T = ff.T_stack.clone()
         n, K = len(ff.attributes), ff.identity.numel()

@@ -8,7 +8,7 @@ import torch
 
 from dbelief import Knowledge, make_env
 from dbelief.rl.fitting import compare_knowledge, fit, record
-from dbelief.envs.grid import fetch_map
+from dbelief.domains.fetch.grid import fetch_map
 from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
 from dbelief.runtime.params import ParamsError
 from dbelief.rl.training import train
@@ -109,7 +109,7 @@ def test_knowledge_from_counts_hand_and_uniform(fetch_map):
     draws = cells[torch.randint(len(cells), (100_000,), generator=torch.Generator().manual_seed(0))]
     rep = compare_knowledge(draws, fetch_map)
     assert rep["visits"]["max_tv"] < 0.05 and rep["distinct"]["max_tv"] == 0.0
-    est, ref = knowledge_from_counts(draws, dict(zip("xyl", fetch_map.sizes))), Knowledge.from_map(fetch_map)
+    est, ref = knowledge_from_counts(draws, dict(zip("xyl", fetch_map.sizes))), Knowledge.from_model(fetch_map.model())
     assert row_total_variation(est.conditional("x", "y"), ref.conditional("x", "y")).max() < 0.05
 
 

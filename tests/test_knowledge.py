@@ -26,7 +26,7 @@ def test_averaged_chain_not_averaged_fixed_points():
 
 
 def test_default_map_bias_is_free_cell_marginal(fetch_map):
-    kn = Knowledge.from_map(fetch_map)
+    kn = Knowledge.from_model(fetch_map.model())
     for a in ("x", "y", "l"):
         b = kn.bias(a)
         assert torch.allclose(b, fetch_map.marginal(a), atol=1e-6), a
@@ -48,7 +48,7 @@ def test_map_knowledge_rows(fetch_map):
 
 
 def test_unseen_conditioning_value_is_uniform():
-    from dbelief.envs import FetchMap
+    from dbelief.domains.fetch import FetchMap
 
     # area '2' only in an unusual place; area index for 'c' never occurs
     m = FetchMap(map=["1#2", "hhh"], areas="1c2h", hall="h", target=[0, 0], object=[0, 2])
@@ -81,7 +81,7 @@ def test_mismatched_shapes():
 
 
 def test_knowledge_module_buffers(fetch_map):
-    kn = Knowledge.from_map(fetch_map)
+    kn = Knowledge.from_model(fetch_map.model())
     names = {k for k, _ in kn.named_buffers()}
     assert "P_y_given_x" in names and "P_x_given_l" in names and len(names) == 6
     with pytest.raises(ValueError, match="lacks"):

@@ -9,10 +9,10 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from dbelief.core.exact import ExactFilter
-from dbelief.envs import FetchEnv
-from dbelief.envs.grid import fetch_map as fetch_map_of_env
-from dbelief.envs.mdp import GRAB, MOVE, TURN_LEFT, TURN_RIGHT
-from dbelief.envs.planning import value_iteration
+from dbelief.domains.fetch import FetchEnv
+from dbelief.domains.fetch.grid import fetch_map as fetch_map_of_env
+from dbelief.domains.fetch.mdp import GRAB, MOVE, TURN_LEFT, TURN_RIGHT
+from dbelief.domains.fetch.planning import value_iteration
 
 from conftest import make_cfg
 
@@ -134,7 +134,7 @@ def test_observation_sampler_is_the_inverse_cdf(env_kwargs):
 
 def test_exact_filter_follows_the_table(fetch_map):
     m = dataclasses.replace(fetch_map, move_success=0.75)
-    ex, idx = ExactFilter(m), m.cell_index()
+    ex, idx = ExactFilter(m.model()), m.cell_index()
     one = lambda v: torch.tensor([v])  # noqa: E731
     b = torch.zeros(1, ex.size, dtype=D)
     b[0, idx[1, 12]] = 1.0  # just south of the object, facing it

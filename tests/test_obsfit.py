@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from dbelief.core.factored import BayesFilter, FactoredFilter, bayes_update
-from dbelief.core.projected import ProjectedFilter, map_knowledge
-from dbelief.envs.grid import FetchMap, fetch_map as make_map
+from dbelief.domains.fetch.projected import GridProjectedFilter, map_knowledge
+from dbelief.domains.fetch.grid import FetchMap, fetch_map as make_map
 from dbelief.rl.fitting import _projected_step, fit, projected_rollout, record
 from dbelief.rl.trajectories import check_recording
-from dbelief.viz import knowledge_rgb
+from dbelief.domains.fetch.viz import knowledge_rgb
 
 from conftest import make_cfg
 
@@ -43,7 +43,7 @@ def test_bayes_log_normalizer_by_hand():
 
 def test_factored_log_normalizers_sum_to_the_predictive_likelihood():
     m = small_map()
-    f = FactoredFilter.from_map(m).double()
+    f = FactoredFilter.from_model(m.model()).double()
     g = torch.Generator().manual_seed(0)
     sizes = f.sizes()
     b = f.stack({a: torch.softmax(torch.randn(5, n, generator=g, dtype=torch.float64), -1) for a, n in sizes.items()})
@@ -70,9 +70,9 @@ def test_factored_log_normalizers_sum_to_the_predictive_likelihood():
 # ---------------------------------------------------------------- the projected filter's K from uniform
 def test_uniform_knowledge_init_is_all_ones_K():
     m = make_map(make_cfg().env)
-    fixed = ProjectedFilter.from_map(m, knowledge="uniform")
+    fixed = GridProjectedFilter.from_map(m, knowledge="uniform")
     assert torch.equal(fixed.knowledge(), torch.ones(13, 13, 4, dtype=torch.float64))
-    learn = ProjectedFilter.from_map(m, knowledge="uniform", learnable_knowledge=True, smoothing=0.0)
+    learn = GridProjectedFilter.from_map(m, knowledge="uniform", learnable_knowledge=True, smoothing=0.0)
     K = learn.knowledge()
     assert torch.allclose(K, torch.full_like(K, 0.25))  # every area alike, P(wall) = 0
     # ... so it filters as the all-ones K does (K's scale cancels in step 1)
@@ -92,7 +92,7 @@ def test_fit_starts_from_uniform_and_the_loss_decreases(tmp_path):
     from tensordict import TensorDict
     val = TensorDict(data, batch_size=data["obs"].shape[:2])[6:]
     with torch.no_grad():
-        _, ll, _ = projected_rollout(ProjectedFilter.from_map(make_map(make_cfg().env), knowledge="uniform"), val)
+        _, ll, _ = projected_rollout(GridProjectedFilter.from_map(make_map(make_cfg().env), knowledge="uniform"), val)
     assert abs(r["initial_val_nll"] - float(-ll.double().mean())) < 1e-5
     train = [h["train_nll"] for h in r["history"][1:]]
     assert train[-1] < train[0] and r["val_nll"] < r["initial_val_nll"]
@@ -162,7 +162,7 @@ def test_projected_step_adapter_takes_either_name():
             raise AssertionError("the adapter must prefer step_with_likelihood")
 
     assert _projected_step(Renamed(), 1, 2, 3, 4, 5) == ("beliefs", "ll") and calls == [(1, 2, 3, 4, 5)]
-    f = ProjectedFilter.from_map(small_map())
+    f = GridProjectedFilter.from_map(small_map())
     b = f.reset(torch.tensor([[1, 1, 2]]))
     out, ll = _projected_step(f, b, torch.tensor([[1, 1, 2]]), torch.tensor([2]), torch.tensor([0]),
                               torch.tensor([False]))
@@ -172,7 +172,7 @@ def test_projected_step_adapter_takes_either_name():
 def test_knowledge_picture_of_the_map():
     m = small_map()
     img = knowledge_rgb(map_knowledge(m))
-    from dbelief.viz import _AREA_RGB, _WALL_RGB
+    from dbelief.domains.fetch.viz import _AREA_RGB, _WALL_RGB
     assert img.shape == (2, 3, 3)
     assert tuple(img[0, 1]) == _WALL_RGB and tuple(img[0, 0]) == _AREA_RGB[0] and tuple(img[1, 1]) == _AREA_RGB[2]
     half = knowledge_rgb(0.5 * map_knowledge(m))  # P(wall) = 1/2 on every free cell

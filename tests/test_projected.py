@@ -8,11 +8,11 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from dbelief import ExactFilter, FactoredFilter, FetchEnv, Knowledge, ProjectedFilter
-from dbelief.core.projected import (
+from dbelief import ExactFilter, FactoredFilter, FetchEnv, Knowledge, GridProjectedFilter
+from dbelief.domains.fetch.projected import (
     STAY, knowledge_support, map_knowledge, match_marginals, move_tables, projected_step,
 )
-from dbelief.envs import FetchMap
+from dbelief.domains.fetch import FetchMap
 from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect, nll_per_step
 
 D = torch.float64
@@ -65,7 +65,7 @@ def observe(g, truth_x, truth_y, truth_l, sizes):
     ((1, 1), WEST, False, GRAB, (1, 1, 2)),
 ])
 def test_point_mass_prediction(cell, heading, holding, action, expect):
-    f = ProjectedFilter.from_map(tiny_map())
+    f = GridProjectedFilter.from_map(tiny_map())
     q = f.joint_prediction(point(*cell, 2), t(action), t(heading), t(holding))
     want = torch.zeros(2, 3, 3, dtype=D)
     want[expect] = 1.0
@@ -73,7 +73,7 @@ def test_point_mass_prediction(cell, heading, holding, action, expect):
 
 
 def test_move_success_and_a_hand_computed_update():
-    f = ProjectedFilter.from_map(tiny_map(move_success=0.75))
+    f = GridProjectedFilter.from_map(tiny_map(move_success=0.75))
     b = point(1, 1, 2, batch=(1,))
     q = f.joint_prediction(b, t([MOVE]), t([WEST]), t([False]))
     assert q[0, 1, 0, 2] == 0.75 and q[0, 1, 1, 2] == 0.25 and q.sum() == 1.0
@@ -91,7 +91,7 @@ def test_soft_knowledge_moves_with_the_front_cells_probability():
     m = tiny_map()
     K = map_knowledge(m)
     K[1, 0] = torch.tensor([0.2, 0.0, 0.3], dtype=D)   # (1, 0): free with probability 0.5
-    f = ProjectedFilter.from_map(m, knowledge=K)
+    f = GridProjectedFilter.from_map(m, knowledge=K)
     q = f.joint_prediction(point(1, 1, 2), t(MOVE), t(WEST), t(False))
     assert torch.allclose(q[1, 0], torch.tensor([0.2, 0.0, 0.3], dtype=D))
     assert torch.allclose(q[1, 1], torch.tensor([0.0, 0.0, 0.5], dtype=D))
@@ -99,7 +99,7 @@ def test_soft_knowledge_moves_with_the_front_cells_probability():
 
 
 def test_reset_is_knowledge_times_likelihood(fetch_map):
-    f = ProjectedFilter.from_map(fetch_map)
+    f = GridProjectedFilter.from_map(fetch_map)
     obs = t([[7, 3, 3], [0, 0, 0]])
     b, log_lik = f.reset_step(obs, dtype=D)
     K = map_knowledge(fetch_map)
@@ -129,7 +129,7 @@ def test_moves_are_the_env_steps_for_every_cell(env_kwargs):
     st.update(x=x, y=y, d=d, h=h.bool(), t=torch.zeros(B, dtype=torch.long))
     env.load_state(st)
     nxt = env.step(td.set("action", torch.full((B,), MOVE)))["next"]
-    f = ProjectedFilter.from_map(m)
+    f = GridProjectedFilter.from_map(m)
     H, W, L = m.sizes
     area = torch.tensor([m.area_of(int(a), int(b)) for a, b in zip(x, y)])
     b = {"x": torch.nn.functional.one_hot(x, H).double(), "y": torch.nn.functional.one_hot(y, W).double(),
@@ -147,7 +147,7 @@ def test_step_equals_its_joint(fetch_map, sweeps):
     """The step's marginals and log-likelihood are those of q' Z on the joint, for a soft
     (learnable) K, move_success < 1 and random beliefs."""
     m = FetchMap(map=list(fetch_map.map), move_success=0.8)
-    f = ProjectedFilter.from_map(m, learnable_knowledge=True, sweeps=sweeps)
+    f = GridProjectedFilter.from_map(m, learnable_knowledge=True, sweeps=sweeps)
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():
         f.K_logits.normal_(generator=g)
@@ -167,7 +167,7 @@ def test_step_equals_its_joint(fetch_map, sweeps):
 
 
 def test_invariants_and_fallbacks(fetch_map):
-    f = ProjectedFilter.from_map(fetch_map)
+    f = GridProjectedFilter.from_map(fetch_map)
     g = torch.Generator().manual_seed(2)
     for dtype in (torch.float32, D):
         B = 200
@@ -196,8 +196,8 @@ def test_uniform_knowledge_without_walls_factorizes():
     # independently, the arrival area is uniform, and with a uniform b_l the predicted joint is
     # the product of the factored filter's exact predictions.
     m = FetchMap(map=["hhhhh"] * 4, areas="12h", hall="h", target=[0, 0], object=[3, 4])
-    f = ProjectedFilter.from_map(m, knowledge="uniform")
-    fa = FactoredFilter.from_map(m)
+    f = GridProjectedFilter.from_map(m, knowledge="uniform")
+    fa = FactoredFilter.from_model(m.model())
     g = torch.Generator().manual_seed(3)
     B = 32
     b = random_beliefs(g, m.sizes, (B,))
@@ -220,20 +220,20 @@ def test_knowledge_support_of_the_default_map_is_the_maps(fetch_map):
     K = map_knowledge(fetch_map)
     assert K.shape == (13, 13, 4) and K.sum() == fetch_map.n_free == 149
     assert torch.equal(K[2, 6], torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=D))   # corridor
-    assert torch.equal(knowledge_support(Knowledge.from_map(fetch_map)), K)
-    f = ProjectedFilter.from_map(fetch_map, knowledge=Knowledge.from_map(fetch_map))
+    assert torch.equal(knowledge_support(Knowledge.from_model(fetch_map.model())), K)
+    f = GridProjectedFilter.from_map(fetch_map, knowledge=Knowledge.from_model(fetch_map.model()))
     assert torch.equal(f.knowledge(), K)
 
 
 def test_user_knowledge_support_and_learnable_knowledge(fetch_map):
-    kn = Knowledge.from_map(fetch_map).conditionals()
+    kn = Knowledge.from_model(fetch_map.model()).conditionals()
     # A user who says the hall is only in rows 8..12: P(l = hall | x) = 0 for x = 6, 7.
     P = kn[("x", "l")].clone()
     P[6:8] = torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=D)
     kn[("x", "l")] = P
     K = knowledge_support(Knowledge(kn))
     assert K[6:8].sum() == 0 and torch.equal(K[8:], map_knowledge(fetch_map)[8:])
-    f = ProjectedFilter.from_map(fetch_map, learnable_knowledge=True, smoothing=1e-3)
+    f = GridProjectedFilter.from_map(fetch_map, learnable_knowledge=True, smoothing=1e-3)
     assert f.K_logits.shape == (13, 13, 5)
     Kl = f.knowledge()
     assert (Kl > 0).all() and (Kl.sum(-1) < 1).all()
@@ -242,7 +242,7 @@ def test_user_knowledge_support_and_learnable_knowledge(fetch_map):
     b, log_lik = f.step_with_likelihood(b, t([[8, 3, 3]]), t([MOVE]), t([SOUTH]), t([False]))
     log_lik.sum().backward()
     assert torch.isfinite(f.K_logits.grad).all() and f.K_logits.grad.abs().sum() > 0
-    uniform = ProjectedFilter.from_map(fetch_map, knowledge="uniform").knowledge()
+    uniform = GridProjectedFilter.from_map(fetch_map, knowledge="uniform").knowledge()
     assert torch.equal(uniform, torch.ones(13, 13, 4, dtype=D))
 
 
@@ -268,20 +268,20 @@ def test_match_marginals_reproduces_the_beliefs(fetch_map):
 
 def test_errors(fetch_map):
     with pytest.raises(ValueError, match="knowledge must be 'map'"):
-        ProjectedFilter.from_map(fetch_map, knowledge="walls")
+        GridProjectedFilter.from_map(fetch_map, knowledge="walls")
     with pytest.raises(ValueError, match="knowledge has shape"):
-        ProjectedFilter.from_map(fetch_map, knowledge=torch.ones(3, 3, 3))
+        GridProjectedFilter.from_map(fetch_map, knowledge=torch.ones(3, 3, 3))
     with pytest.raises(ValueError, match="non-negative"):
-        ProjectedFilter.from_map(fetch_map, knowledge=-map_knowledge(fetch_map))
+        GridProjectedFilter.from_map(fetch_map, knowledge=-map_knowledge(fetch_map))
     with pytest.raises(ValueError, match="sweeps"):
-        ProjectedFilter.from_map(fetch_map, sweeps=-1)
+        GridProjectedFilter.from_map(fetch_map, sweeps=-1)
     with pytest.raises(ValueError, match="chunk"):
-        ProjectedFilter.from_map(fetch_map, chunk=0)
+        GridProjectedFilter.from_map(fetch_map, chunk=0)
     with pytest.raises(ValueError, match="smoothing"):
-        ProjectedFilter.from_map(fetch_map, learnable_knowledge=True, smoothing=1.0)
-    f = ProjectedFilter.from_map(fetch_map)
+        GridProjectedFilter.from_map(fetch_map, learnable_knowledge=True, smoothing=1.0)
+    f = GridProjectedFilter.from_map(fetch_map)
     with pytest.raises(ValueError, match="move_prob"):
-        ProjectedFilter({a: getattr(f, f"Z_{a}").t() for a in "xyl"}, f.K, f.front[:8].view(4, 2, -1),
+        GridProjectedFilter({a: getattr(f, f"Z_{a}").t() for a in "xyl"}, f.K, f.front[:8].view(4, 2, -1),
                         torch.full((4, 2, 169), 2.0))
 
 
@@ -289,7 +289,7 @@ def test_errors(fetch_map):
 @pytest.mark.parametrize("sweeps", [0, 1])
 def test_gradcheck_belief_knowledge_transition(sweeps):
     m = tiny_map(move_success=0.9)
-    f = ProjectedFilter.from_map(m, learnable_knowledge=True)
+    f = GridProjectedFilter.from_map(m, learnable_knowledge=True)
     g = torch.Generator().manual_seed(5)
     B = 3
     bel = random_beliefs(g, m.sizes, (B,))
@@ -308,14 +308,14 @@ def test_gradcheck_belief_knowledge_transition(sweeps):
 
 
 def test_batched_over_two_leading_dims(fetch_map):
-    f = ProjectedFilter.from_map(fetch_map, chunk=4)   # several chunks, and one shorter
+    f = GridProjectedFilter.from_map(fetch_map, chunk=4)   # several chunks, and one shorter
     g = torch.Generator().manual_seed(6)
     b = random_beliefs(g, fetch_map.sizes, (2, 5))
     obs = torch.stack([torch.randint(M, (2, 5), generator=g) for M in fetch_map.sizes], -1)
     a, d, h = (torch.randint(n, (2, 5), generator=g) for n in (4, 4, 2))
     post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
     assert post["y"].shape == (2, 5, 13) and log_lik.shape == (2, 5)
-    whole = ProjectedFilter.from_map(fetch_map, chunk=None)
+    whole = GridProjectedFilter.from_map(fetch_map, chunk=None)
     flat, flat_ll = whole.step_with_likelihood({k: v.reshape(10, -1) for k, v in b.items()}, obs.reshape(10, 3),
                                a.reshape(10), d.reshape(10), h.bool().reshape(10))
     for k in "xyl":
@@ -329,7 +329,7 @@ def test_batched_over_two_leading_dims(fetch_map):
 
 
 def test_compiled_equals_eager(fetch_map):
-    f = ProjectedFilter.from_map(fetch_map, sweeps=1)
+    f = GridProjectedFilter.from_map(fetch_map, sweeps=1)
     g = torch.Generator().manual_seed(7)
     B = 16
     b = random_beliefs(g, fetch_map.sizes, (B,), torch.float32)
@@ -346,7 +346,7 @@ def test_compiled_equals_eager(fetch_map):
 @pytest.mark.parametrize("sweeps", [0, 1])
 def test_agrees_with_the_exact_filter_from_a_point_mass(fetch_map, sweeps):
     m = FetchMap(map=list(fetch_map.map), move_success=0.75)
-    f, ex = ProjectedFilter.from_map(m, sweeps=sweeps), ExactFilter(m)
+    f, ex = GridProjectedFilter.from_map(m, sweeps=sweeps), ExactFilter(m.model())
     g = torch.Generator().manual_seed(8)
     cells = torch.tensor(m.free_cells)
     pick = torch.randint(len(cells), (300,), generator=g)
@@ -366,7 +366,7 @@ def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
     env = FetchEnv(**env_kwargs, batch_size=[48], seed=11, return_state=True)
     policy = EpsilonPolicy(ShortestPathPolicy(env.map), 0.2, 4, torch.Generator().manual_seed(0))
     data = collect(env, policy, 80)
-    pf, fa = ProjectedFilter.from_map(env.map), FactoredFilter.from_map(env.map)
+    pf, fa = GridProjectedFilter.from_map(env.map), FactoredFilter.from_model(env.map.model())
     nll = {"projected": 0.0, "factored": 0.0}
     obs, act, head, hold, first = (data[k] for k in ("obs", "action", "heading", "holding", "first"))
     for step in range(data.batch_size[1]):
@@ -389,7 +389,7 @@ def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
 def test_docstring_examples():
     import doctest
 
-    import dbelief.core.projected as module
+    import dbelief.domains.fetch.projected as module
 
     assert doctest.testmod(module).failed == 0
 
@@ -398,14 +398,14 @@ def test_docstring_examples():
 def test_tables_are_rebuilt_on_load_state_dict(fetch_map):
     """The step's tables are buffers derived from K (no cache keyed on storage): loading another
     K rebuilds them, and a learnable K has none (computed with grad in every call)."""
-    f = ProjectedFilter.from_map(fetch_map)
-    other = ProjectedFilter.from_map(fetch_map, knowledge="uniform")
+    f = GridProjectedFilter.from_map(fetch_map)
+    other = GridProjectedFilter.from_map(fetch_map, knowledge="uniform")
     assert not torch.equal(f.tables(D)["move"], other.tables(D)["move"])
     f.load_state_dict(other.state_dict())
     for k, v in other.tables(D).items():
         assert torch.equal(f.tables(D)[k], v), k
     assert "table_move" not in f.state_dict()   # derived, never saved
-    learn = ProjectedFilter.from_map(fetch_map, learnable_knowledge=True)
+    learn = GridProjectedFilter.from_map(fetch_map, learnable_knowledge=True)
     assert learn.tables(D)["move"].requires_grad and not hasattr(learn, "table_move")
 
 
@@ -417,7 +417,7 @@ def test_make_env_with_the_projected_filter(source):
     cfg = make_cfg("filter=projected", f"filter.knowledge={source}", "method=proposed", "dtype=float64")
     env = make_env(cfg, batch_size=6)
     f = env.transform.filter
-    assert isinstance(f, ProjectedFilter) and f.sweeps == 1
+    assert isinstance(f, GridProjectedFilter) and f.sweeps == 1
     want = torch.ones(13, 13, 4, dtype=D) if source == "uniform" else map_knowledge(env.base_env.map)
     assert torch.equal(f.knowledge(), want)   # support of the pairwise knowledge = the map's K
     td = env.rollout(8, break_when_any_done=False)

@@ -271,7 +271,7 @@ def _method(name):
 
 @functools.cache
 def _fetch_map():
-    from dbelief.envs import FetchEnv
+    from dbelief.domains.fetch import FetchEnv
 
     return FetchEnv(**OmegaConf.to_container(make_cfg().env, resolve=True), batch_size=[1]).map
 

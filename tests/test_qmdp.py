@@ -7,9 +7,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from dbelief.envs import FetchEnv
+from dbelief.domains.fetch import FetchEnv
 from dbelief.rl.learners import QMDPPlanner
-from dbelief.envs.planning import shortest_path_lengths, value_iteration
+from dbelief.domains.fetch.planning import shortest_path_lengths, value_iteration
 from dbelief.rl.training import train
 
 from conftest import tiny

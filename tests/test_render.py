@@ -15,9 +15,9 @@ from dbelief import _gym_registration
 from dbelief.cli.evaluate import main as evaluate_main
 from dbelief.cli.evaluate import reevaluate
 from dbelief.cli.render import render
-from dbelief.envs import FetchEnv
-from dbelief.envs.fetch import as_batch_size
-from dbelief.envs.gym import FetchGymEnv, default_env_config
+from dbelief.domains.fetch import FetchEnv
+from dbelief.domains.fetch.env import as_batch_size
+from dbelief.runtime.gym import FetchGymEnv, default_env_config
 from dbelief.rl.builders import make_env
 from dbelief.rl.training import train
 from dbelief.rl.variants import Variant

@@ -10,7 +10,7 @@ import torch
 from dbelief import BeliefUpdate, ExactFilter, FactoredFilter, JeffreyNormalization, Knowledge, make_env
 from dbelief.core.filter import FactoredBeliefFilter
 from dbelief.core.revision import NoRevision
-from dbelief.envs import FetchMap
+from dbelief.domains.fetch import FetchMap
 from dbelief.rl.transforms import INIT_KEY, belief_key
 
 from conftest import make_cfg
@@ -22,7 +22,7 @@ BELIEFS = [belief_key(a) for a in "xyl"]
 def test_reset_and_step_by_hand():
     """b^0 = revise(filter.init(o^0, b_init), b*), b^1 = revise(filter.step(b^0, ...), b*)."""
     m = FetchMap(**SMALL)
-    f, rev, kn = FactoredFilter.from_map(m), JeffreyNormalization(0.5, 1.0, 0.1), Knowledge.from_map(m)
+    f, rev, kn = FactoredFilter.from_model(m.model()), JeffreyNormalization(0.5, 1.0, 0.1), Knowledge.from_model(m.model())
     u = BeliefUpdate(f, rev, bias=kn)
     bias = f.stack(kn.biases()).float()
     obs = torch.tensor([[1, 2, 3], [0, 4, 0]])
@@ -41,7 +41,7 @@ def test_reset_and_step_by_hand():
 def test_batched_over_leading_dims_and_differentiable():
     m = FetchMap(**SMALL)
     rev = JeffreyNormalization(0.4, 0.5, 0.1, temperature=0.05, learnable=True)
-    u = BeliefUpdate(FactoredFilter.from_map(m), rev, bias=Knowledge.from_map(m, learnable=True),
+    u = BeliefUpdate(FactoredFilter.from_model(m.model()), rev, bias=Knowledge.from_model(m.model(), learnable=True),
                      dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     obs = torch.stack([torch.randint(M, (2, 3), generator=g) for M in m.sizes], -1)  # (2, 3, n_attr)
@@ -58,7 +58,7 @@ def test_batched_over_leading_dims_and_differentiable():
 
 def test_scan_is_the_step_recursion_with_resets():
     m = FetchMap(**SMALL)
-    u = BeliefUpdate(FactoredFilter.from_map(m), JeffreyNormalization(0.5, 1.0, 0.1), bias=Knowledge.from_map(m))
+    u = BeliefUpdate(FactoredFilter.from_model(m.model()), JeffreyNormalization(0.5, 1.0, 0.1), bias=Knowledge.from_model(m.model()))
     g = torch.Generator().manual_seed(1)
     B, T = 3, 6
     obs = torch.stack([torch.randint(M, (B, T), generator=g) for M in m.sizes], -1)
@@ -124,13 +124,13 @@ def test_any_filter_with_the_interface_plugs_in():
 
 def test_exact_filter_and_bad_arguments():
     m = FetchMap(**SMALL)
-    ex = ExactFilter(m)
+    ex = ExactFilter(m.model())
     u = BeliefUpdate(ex)
     b = u.reset(torch.tensor([[0, 0, 0]]))
     assert b.shape == (1, ex.size) and set(u.marginals(b)) == {"x", "y", "l"}
     with pytest.raises(ValueError, match="takes no revision"):
         BeliefUpdate(ex, JeffreyNormalization())
-    f = FactoredFilter.from_map(m)
+    f = FactoredFilter.from_model(m.model())
     with pytest.raises(ValueError, match="needs the bias"):
         BeliefUpdate(f, JeffreyNormalization())
     with pytest.raises(ValueError, match="init='bias' needs"):

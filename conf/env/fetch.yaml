@@ -1,5 +1,6 @@
-# The fetch domain (model §1-2). Every key is a keyword argument of dbelief.envs.FetchEnv.
+# The fetch domain (model §1-2). Every key but _target_ is a keyword argument of FetchEnv.
 # '#' is a wall; every other character is the cell's area, in the order of `areas`.
+_target_: dbelief.domains.fetch.env.FetchEnv
 map:
   - "11111#c#22222"
   - "11111#c#22222"

@@ -6,7 +6,7 @@ repeats):
 - ``make_env``: env + belief filter + revision steps/s through the TorchRL env and transform;
 - ``bare``: the same filter and revision modules on plain tensors (no env, no TorchRL), so the
   framework's overhead shows as the ratio of the two;
-- ``numpy_loop``: the per-env numpy loop of :mod:`dbelief.envs.baseline` (env, observation, filter,
+- ``numpy_loop``: the per-env numpy loop of :mod:`dbelief.domains.fetch.reference` (env, observation, filter,
   proposed revision, quantized key), checked first to produce the same beliefs as the torch
   code on the same observations;
 - ``tabular_train``: the training loop's step (policy, env step, Q-update) and the table's memory;
@@ -41,9 +41,9 @@ from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
 from dbelief.runtime.paths import CONF_DIR
-from dbelief.envs.baseline import NumpyFetchBelief
+from dbelief.domains.fetch.reference import NumpyFetchBelief
 from dbelief.rl.builders import make_env, make_learner, resolve_device
-from dbelief.envs.grid import ATTRIBUTES
+from dbelief.domains.fetch.grid import ATTRIBUTES
 from dbelief.rl.rollout import RandomPolicy, Rollout
 from dbelief.rl.transforms import belief_key
 

@@ -11,7 +11,7 @@ Rolls out one episode per belief variant (``render.methods``: ``"method"`` or
   (:class:`~dbelief.rl.trajectories.ShortestPathPolicy`): every variant then sees the same
   actions and observations, and only the beliefs differ.
 
-Each step is drawn by :func:`dbelief.viz.draw_frames` (the map with the true cell and heading,
+Each step is drawn by :func:`dbelief.domains.fetch.viz.draw_frames` (the map with the true cell and heading,
 the belief over cells -- ``b_x ⊗ b_y`` on free cells for factored beliefs, the joint for the
 exact filter (model §3c) --, the three marginals with the true value in orange, the action and the
 reward), the variants side by side. Writes ``render.png`` (the first ``render.strip_frames``
@@ -30,7 +30,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from dbelief import viz
+from dbelief.domains.fetch import viz
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.exact_transform import CELL_KEY
 from dbelief.rl.saved import SavedRun

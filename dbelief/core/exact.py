@@ -1,9 +1,9 @@
-"""The exact joint Bayes filter over the robot's cell, an oracle for the factored filter.
+"""The exact Bayes filter on the joint over a model's hidden states (docs/model.md §3c).
 
-``x`` and ``y`` are tracked jointly over the map's free cells and ``l`` is a function of the
-cell, so with ``d`` and ``h`` observed this is the exact POMDP belief of the fetch task (model
-§1-3) under the env's own dynamics; the factored filter of paper Eq. 1 approximates it by a
-product of marginals. Comparing the two shows what the factorization costs.
+For any :class:`~dbelief.core.model.FactoredPOMDP` with the context observed, the belief over
+its ``N`` hidden states is the exact POMDP belief under the model's own dynamics; the factored
+filter of paper Eq. 1 approximates it by a product of marginals, so comparing the two shows
+what the factorization costs.
 """
 
 from __future__ import annotations
@@ -12,111 +12,121 @@ import torch
 
 from dbelief.core.factored import bayes_update
 from dbelief.core.filter import BeliefFilter
-from dbelief.envs.grid import ATTRIBUTES, FetchMap
 
 __all__ = ["ExactFilter"]
 
 
 class ExactFilter(BeliefFilter):
-    """Predict/update on the joint belief over the ``N`` free cells (model §3 without the
-    factorization).
+    """Predict/update on the joint belief ``(..., N)`` over a model's hidden states
+    (docs/model.md §3c).
 
-    The dynamics are the env's, read off :meth:`FetchMap.mdp`: a Move that is not blocked goes
-    to the front cell with probability ``move_success`` (otherwise the robot stays), every
-    other action leaves the cell unchanged; the observation likelihood is the product of the three Eq. 8 windows,
-    ``Z_x(o_x | x) Z_y(o_y | y) Z_l(o_l | l(cell))``. Beliefs are ``(..., N)`` in the order of
-    :attr:`FetchMap.free_cells`: this is the filter's state in
-    :class:`~dbelief.core.update.BeliefUpdate` (a joint, so it takes no revision).
+    ``b'(n') ∝ Π_i Z_i(o_i | f_i(n'), a, c) · Σ_{n, s} prob[a, c, n, s] [successor[a, c, n, s] = n'] b(n)``.
+    This is the filter's state in :class:`~dbelief.core.update.BeliefUpdate` (a joint, so it
+    takes no revision); :meth:`marginals` gives the beliefs a policy sees.
 
     Args:
-        fetch_map: the :class:`~dbelief.envs.grid.FetchMap`.
+        model: the :class:`~dbelief.core.model.FactoredPOMDP`.
 
     Examples:
+        >>> from dbelief.domains.fetch import FetchMap, fetch_model
         >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
-        >>> f = ExactFilter(m)
-        >>> b = f.reset(torch.tensor([[0, 0, 0]]))
-        >>> f.marginals(b)["x"].shape
-        torch.Size([1, 2])
+        >>> f = ExactFilter(fetch_model(m))
+        >>> b = f.init(torch.tensor([[0, 0, 0]]), f.uniform_prior())
+        >>> b.shape, f.marginals(b)["x"].shape  # 5 free cells; rows 0..1
+        (torch.Size([1, 5]), torch.Size([1, 2]))
     """
 
-    def __init__(self, fetch_map: FetchMap):
+    def __init__(self, model):
         super().__init__()
-        cells = fetch_map.free_cells
-        index = fetch_map.cell_index().view(-1)
-        N = len(cells)
-        free = index >= 0
-        # Row k = (a * 4 + d) * 2 + h of the MDP's cell dynamics over the free cells:
-        # successor[k, c] is the cell that the action leads to when it succeeds (the cell
-        # itself for turns, grabs and blocked moves), p_move[k, c] the chance that it does.
-        rows = lambda t: t.permute(2, 0, 1, 3).reshape(4 * 4 * 2, -1)[:, free].contiguous()  # noqa: E731
-        dest, p = fetch_map.mdp().cell_dynamics()
-        self.register_buffer("successor", index[rows(dest)])
-        self.register_buffer("p_move", rows(p))
-        xyl = torch.tensor([(x, y, fetch_map.area_of(x, y)) for x, y in cells], dtype=torch.long)
-        self.register_buffer("cell_values", xyl)
-        self.sizes_ = dict(zip(ATTRIBUTES, fetch_map.sizes))
-        for k, a in enumerate(ATTRIBUTES):
-            Z = fetch_map.observation_matrix(a)
-            # Z_t[o, c] = P(o | value of a at cell c)
-            self.register_buffer(f"Z_{a}", Z.t()[:, xyl[:, k]].contiguous())
-            onehot = torch.zeros(N, self.sizes_[a], dtype=torch.float64)
-            onehot[torch.arange(N), xyl[:, k]] = 1.0
-            self.register_buffer(f"onehot_{a}", onehot)
+        self._attributes = tuple(model.attributes)
+        self.sizes_ = dict(model.sizes)
+        self.n_actions, self.n_contexts = model.n_actions, model.n_contexts
+        N, S = model.n_states, model.n_successors
+        self.register_buffer("successor", model.successor.reshape(-1, N, S).clone())
+        self.register_buffer("prob", model.prob.reshape(-1, N, S).clone())
+        self.succ_broadcast = tuple(model.successor.shape[:2])
+        self.register_buffer("cell_values", model.states.clone())
+        for k, a in enumerate(self._attributes):
+            v = model.states[:, k]
+            # Z_t[a', c', o, n] = P(o | value of a at hidden state n)
+            Z = model.observation[a][..., v, :].transpose(-1, -2).contiguous()
+            self.register_buffer(f"Z_{a}", Z)
+            self.register_buffer(f"Z0_{a}", model.observation0[a][..., v, :].transpose(-1, -2).contiguous())
+            self.register_buffer(f"onehot_{a}", model.value_onehot(a))
 
     @property
     def size(self) -> int:
-        return self.successor.shape[-1]
+        return self.cell_values.shape[0]
 
     @property
     def attributes(self) -> tuple[str, ...]:
-        return ATTRIBUTES
+        return self._attributes
 
     def sizes(self) -> dict[str, int]:
         return dict(self.sizes_)
 
     def uniform_prior(self, dtype=None, device=None) -> torch.Tensor:
-        """Uniform over the free cells, ``(N,)``."""
+        """Uniform over the hidden states, ``(N,)``."""
         return torch.full((self.size,), 1.0 / self.size, dtype=dtype or torch.get_default_dtype(),
                           device=device)
 
-    def likelihood(self, obs: torch.Tensor) -> torch.Tensor:
-        """``P(o_x, o_y, o_l | cell)`` for every cell, ``(..., N)``; ``obs`` is ``(..., 3)``."""
-        return self.Z_x[obs[..., 0]] * self.Z_y[obs[..., 1]] * self.Z_l[obs[..., 2]]
+    @staticmethod
+    def _pick(Z, action, context, obs):
+        A1, C1 = Z.shape[0] > 1, Z.shape[1] > 1
+        if not (A1 or C1):
+            return Z[0, 0][obs]
+        a = action.long() if A1 else torch.zeros_like(obs)
+        c = context.long() if C1 else torch.zeros_like(obs)
+        return Z[a, c, obs]
 
-    def predict(self, belief, action, heading, holding) -> torch.Tensor:
-        k = (action * 4 + heading) * 2 + holding.long()
-        idx = self.successor[k]
-        p = self.p_move.to(belief.dtype)[k]
-        moved = torch.zeros_like(belief).scatter_add(-1, idx.expand_as(belief), belief * p)
-        return moved + (1 - p) * belief
+    def likelihood(self, obs: torch.Tensor, action=None, context=None) -> torch.Tensor:
+        """``Π_i Z_i(o_i | f_i(n), a, c)`` for every hidden state, ``(..., N)``; ``obs``
+        ``(..., n_attr)``."""
+        lik = None
+        for k, a in enumerate(self._attributes):
+            z = self._pick(getattr(self, f"Z_{a}"), action, context, obs[..., k])
+            lik = z if lik is None else lik * z
+        return lik
 
-    def update(self, prior: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Bayes' rule; the normalized likelihood where the prior rules ``obs`` out (model §3)."""
-        return bayes_update(prior, self.likelihood(obs).to(prior.dtype))
+    def init_likelihood(self, obs: torch.Tensor, context=None) -> torch.Tensor:
+        """The first observation's likelihood of every hidden state, ``(..., N)``."""
+        lik = None
+        for k, a in enumerate(self._attributes):
+            Z0 = getattr(self, f"Z0_{a}")
+            o = obs[..., k]
+            z = Z0[0][o] if Z0.shape[0] == 1 else Z0[context.long(), o]
+            lik = z if lik is None else lik * z
+        return lik
 
-    def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """``b^0 ∝ P(o^0 | cell) prior(cell)``; ``obs`` ``(..., 3)``, ``prior`` ``(N,)``."""
-        return self.update(prior.expand(*obs.shape[:-1], self.size), obs)
+    def predict(self, belief, action, context) -> torch.Tensor:
+        """``Σ_{n, s} prob[a, c, n, s] b(n)`` pushed onto ``successor[a, c, n, s]``, ``(..., N)``."""
+        A1, C1 = self.succ_broadcast
+        a = action.long() if A1 > 1 else torch.zeros_like(action, dtype=torch.long)
+        c = context.long() if C1 > 1 else torch.zeros_like(action, dtype=torch.long)
+        k = a * C1 + c
+        idx = self.successor[k]                                   # (..., N, S)
+        p = self.prob.to(belief.dtype)[k]
+        mass = (belief.unsqueeze(-1) * p).flatten(-2)
+        return torch.zeros_like(belief).scatter_add(-1, idx.flatten(-2), mass)
 
-    def step(self, state, action, obs, heading, holding) -> torch.Tensor:
-        """Predict with ``(a, d, h)`` of ``t - 1``, update with ``obs`` of ``t``."""
-        return self.update(self.predict(state, action, heading, holding), obs)
+    def init(self, obs: torch.Tensor, prior: torch.Tensor, context=None) -> torch.Tensor:
+        """``b^0 ∝ P(o^0 | n) prior(n)``; ``obs`` ``(..., n_attr)``, ``prior`` ``(N,)``."""
+        return bayes_update(prior.expand(*obs.shape[:-1], self.size),
+                            self.init_likelihood(obs, context).to(prior.dtype))
 
-    def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
-        """:meth:`init`; ``init`` defaults to uniform over free cells."""
-        dtype = dtype or (init.dtype if init is not None else torch.get_default_dtype())
-        prior = self.uniform_prior(dtype, obs.device) if init is None else init.to(dtype)
-        return self.init(obs, prior)
+    def step(self, state, action, obs, context) -> torch.Tensor:
+        """Predict with ``(a, c)`` of ``t - 1``, update with ``obs`` of ``t``."""
+        prior = self.predict(state, action, context)
+        return bayes_update(prior, self.likelihood(obs, action, context).to(prior.dtype))
 
-    def forward(self, belief, obs, action, heading, holding) -> torch.Tensor:
-        return self.step(belief, action, obs, heading, holding)
+    def forward(self, belief, obs, action, context) -> torch.Tensor:
+        return self.step(belief, action, obs, context)
 
     def marginals(self, belief: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``belief_x``, ``belief_y``, ``belief_l`` of a joint belief (sums over cells).
-
-        Renormalized, so float rounding of the sum never puts an entry above 1."""
+        """Each attribute's marginal of a joint belief, ``{a: (..., M_a)}``; renormalized, so
+        float rounding of the sum never puts an entry above 1."""
         out = {}
-        for a in ATTRIBUTES:
+        for a in self._attributes:
             m = belief @ getattr(self, f"onehot_{a}").to(belief.dtype)
             out[a] = m / m.sum(-1, keepdim=True)
         return out

@@ -1,15 +1,19 @@
 """The interface every belief filter offers :class:`~dbelief.core.update.BeliefUpdate` (model §3).
 
 A filter owns a belief *state*: the factored filter's and the projected filter's (model §3b) is
-the factored belief itself, the exact filter's the joint over free cells. ``BeliefUpdate``
-drives any filter through five hooks, all on plain tensors with any leading batch dims ``(...)``:
+the factored belief itself, the exact filter's the joint over the model's hidden states.
+``BeliefUpdate`` drives any filter through five hooks, all on plain tensors with any leading
+batch dims ``(...)``:
 
 - ``attributes``: the partially observable attributes, in the order of the last dim of ``obs``;
 - ``sizes()``: ``{attribute: number of values}``;
-- ``init(obs, prior) -> state``: the reset update ``b^0 ∝ Z(o^0 | ·) · prior`` with no
-  prediction; ``obs`` is ``(..., n_attr)`` (integer), ``prior`` a state without batch dims;
-- ``step(state, action, obs, heading, holding) -> state``: predict with the action and the fully
-  observable ``heading``, ``holding`` *before* it (all ``(...)``), then update with ``obs``;
+- ``init(obs, prior, context=None) -> state``: the reset update ``b^0 ∝ Z^0(o^0 | ·) · prior``
+  with no prediction; ``obs`` is ``(..., n_attr)`` (integer), ``prior`` a state without batch
+  dims, ``context`` the first context ``(...)`` (read only where the first observation's model
+  depends on it);
+- ``step(state, action, obs, context) -> state``: predict with the action and the fully
+  observed context *before* it (both ``(...)``; see :class:`~dbelief.core.model.FactoredPOMDP`),
+  then update with ``obs``;
 - ``marginals(state) -> {attribute: (..., M_attr)}``: the beliefs a policy sees;
 - ``uniform_prior(dtype, device) -> state``: the uniform initial belief, without batch dims.
 
@@ -50,13 +54,13 @@ class BeliefFilter(nn.Module, abc.ABC):
         """``{attribute: number of values}``."""
 
     @abc.abstractmethod
-    def init(self, obs: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """``b^0 ∝ Z(o^0 | ·) · prior`` (model §3, at reset); ``obs`` ``(..., n_attr)``."""
+    def init(self, obs: torch.Tensor, prior: torch.Tensor, context=None) -> torch.Tensor:
+        """``b^0 ∝ Z^0(o^0 | ·) · prior`` (model §3, at reset); ``obs`` ``(..., n_attr)``."""
 
     @abc.abstractmethod
-    def step(self, state, action, obs, heading, holding) -> torch.Tensor:
-        """One predict/update step (paper Eq. 1); ``action``, ``heading``, ``holding`` are those
-        of ``t - 1`` and ``obs`` that of ``t``."""
+    def step(self, state, action, obs, context) -> torch.Tensor:
+        """One predict/update step (paper Eq. 1); ``action`` and ``context`` are those of
+        ``t - 1`` and ``obs`` that of ``t``."""
 
     @abc.abstractmethod
     def marginals(self, state: torch.Tensor) -> dict[str, torch.Tensor]:

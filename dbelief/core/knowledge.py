@@ -169,9 +169,9 @@ class Knowledge(nn.Module):
         learnable: store the matrices as trainable row-softmax logits.
 
     Examples:
-        >>> from dbelief.envs.grid import FetchMap
+        >>> from dbelief.domains.fetch import FetchMap
         >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
-        >>> Knowledge.from_map(m).biases()["l"]
+        >>> Knowledge.from_model(m.model()).biases()["l"]
         tensor([0.2000, 0.2000, 0.6000], dtype=torch.float64)
     """
 
@@ -211,15 +211,11 @@ class Knowledge(nn.Module):
         return f"P_{of}_given_{given}"
 
     @classmethod
-    def from_map(cls, fetch_map, learnable: bool = False) -> Knowledge:
-        """The map's knowledge: a uniform draw over its free cells (model §4)."""
-        from dbelief.envs.grid import ATTRIBUTES
-
-        return cls(
-            {(g, o): fetch_map.conditional(g, o) for g, o in itertools.permutations(ATTRIBUTES, 2)},
-            ATTRIBUTES,
-            learnable=learnable,
-        )
+    def from_model(cls, model, learnable: bool = False) -> Knowledge:
+        """The pairwise knowledge of a :class:`~dbelief.core.model.FactoredPOMDP`
+        (:meth:`~dbelief.core.model.FactoredPOMDP.pairwise_knowledge`: by default a uniform
+        draw over its hidden states, model §4)."""
+        return cls(model.pairwise_knowledge(), model.attributes, learnable=learnable)
 
     def conditional(self, given: str, of: str) -> torch.Tensor:
         """``P[i, j] = P(of = j | given = i)``."""

@@ -1,7 +1,9 @@
 """The belief update of paper Algorithm 2, lines 5-8, as one module on plain tensors (model §3, §6).
 
     b^0 = revise(init(o^0, b_init), b*)
-    b^t = revise(step(b^{t-1}, a^{t-1}, o^t, d^{t-1}, h^{t-1}), b*)
+    b^t = revise(step(b^{t-1}, a^{t-1}, o^t, c^{t-1}), b*)
+
+with ``c`` the fully observed context (fetch: heading and holding, ``c = d * 2 + h``).
 
 ``init`` / ``step`` are the filter's (:mod:`dbelief.core.filter`: factored, projected or exact),
 ``revise`` the method's revision (model §5-6) with the bias belief ``b*`` (Eq. 6), and ``b_init``
@@ -26,7 +28,8 @@ class BeliefUpdate(nn.Module):
 
     The belief *state* is the filter's: for the factored and projected filters the zero-padded
     stack ``(..., n_attr, M_max)`` of the attributes' beliefs (:meth:`marginals` gives
-    ``{attribute: (..., M_attr)}``), for the exact filter the joint ``(..., N)`` over free cells.
+    ``{attribute: (..., M_attr)}``), for the exact filter the joint ``(..., N)`` over the
+    model's hidden states.
     Every call is batched over any leading dims ``(...)`` and differentiable in the state, the
     filter's and the revision's parameters and a learnable knowledge.
 
@@ -42,20 +45,21 @@ class BeliefUpdate(nn.Module):
             call (differentiably) unless a call passes ``bias=`` (see :meth:`current_bias`).
             Needed by a revision and by ``init="bias"``.
         init: the initial belief ``b_init`` (model §6): ``"uniform"``, ``"bias"`` (``b*``), or a
-            state without batch dims (e.g. the start distribution over the exact filter's cells).
+            state without batch dims (e.g. the start distribution over the exact filter's states).
         dtype: dtype of the beliefs.
 
     Examples:
         >>> from dbelief.core.factored import FactoredFilter
         >>> from dbelief.core.knowledge import Knowledge
         >>> from dbelief.core.revision import JeffreyNormalization
-        >>> from dbelief.envs.grid import FetchMap
-        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
-        >>> update = BeliefUpdate(FactoredFilter.from_map(m), JeffreyNormalization(0.5, 1.0, 0.1),
-        ...                       bias=Knowledge.from_map(m))
+        >>> from dbelief.domains.fetch import FetchMap, fetch_model
+        >>> model = fetch_model(FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0],
+        ...                              object=[0, 2]))
+        >>> update = BeliefUpdate(FactoredFilter.from_model(model), JeffreyNormalization(0.5, 1.0, 0.1),
+        ...                       bias=Knowledge.from_model(model))
         >>> b = update.reset(torch.tensor([[1, 0, 2], [0, 2, 1]]))  # two envs' first observations
         >>> b = update.step(b, torch.tensor([2, 0]), torch.tensor([[1, 1, 2], [0, 2, 1]]),
-        ...                 heading=torch.tensor([1, 0]), holding=torch.tensor([False, False]))
+        ...                 context=torch.tensor([2, 0]))  # heading * 2 + holding
         >>> {a: tuple(p.shape) for a, p in update.marginals(b).items()}
         {'x': (2, 2), 'y': (2, 3), 'l': (2, 3)}
     """
@@ -153,53 +157,56 @@ class BeliefUpdate(nn.Module):
         return self.filter.marginals(state)
 
     # ------------------------------------------------------------------ the recursion
-    def reset(self, obs: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-        """``b^0 = revise(b_init · Z(o^0 | ·) / Σ, b*)`` (model §3, §6): the first observation
-        with no prediction. ``obs`` ``(..., n_attr)``, integer, in ``filter.attributes`` order."""
+    def reset(self, obs: torch.Tensor, bias: torch.Tensor | None = None, context=None) -> torch.Tensor:
+        """``b^0 = revise(b_init · Z^0(o^0 | ·) / Σ, b*)`` (model §3, §6): the first observation
+        with no prediction. ``obs`` ``(..., n_attr)``, integer, in ``filter.attributes`` order;
+        ``context`` ``(...)`` the first context (needed only where ``Z^0`` depends on it)."""
         if self.learnable_knowledge and bias is None and (self.revises or self.init == "bias"):
             bias = self.current_bias()
-        return self.revise(self.filter.init(obs, self.prior(bias)), bias)
+        return self.revise(self.filter.init(obs, self.prior(bias), context), bias)
 
-    def step(self, belief, action, obs, heading, holding, bias: torch.Tensor | None = None) -> torch.Tensor:
+    def step(self, belief, action, obs, context, bias: torch.Tensor | None = None) -> torch.Tensor:
         """One filter step (paper Eq. 1) and the revision.
 
         Args:
             belief: the state after the previous step, ``(..., *state)``.
             action: the action taken after it, ``(...)``.
             obs: the observation that followed, ``(..., n_attr)``.
-            heading, holding: the fully observable attributes *before* the action, ``(...)``
-                (``T`` is conditioned on them, model §3).
+            context: the fully observed context *before* the action, ``(...)`` (``T`` is
+                conditioned on it, model §3).
             bias: the stacked bias belief, if already computed (see :meth:`current_bias`).
         """
-        return self.revise(self.filter.step(belief, action, obs, heading, holding), bias)
+        return self.revise(self.filter.step(belief, action, obs, context), bias)
 
     forward = step
 
-    def scan(self, obs, action, heading, holding, first, state: torch.Tensor | None = None) -> torch.Tensor:
+    def scan(self, obs, action, context, first, state: torch.Tensor | None = None,
+             now=None) -> torch.Tensor:
         """The recursion over a time dim: the state after every step, ``(..., T, *state)``.
 
-        Step ``t`` is ``reset(obs[..., t])`` where ``first[..., t]`` (and at ``t = 0`` if
-        ``state`` is ``None``), else ``step(previous, action[..., t], obs[..., t],
-        heading[..., t], holding[..., t])``: ``action``, ``heading`` and ``holding`` at ``t``
-        are those *before* ``obs`` at ``t`` (the caller aligns them). Shapes: ``obs``
-        ``(..., T, n_attr)``; the others ``(..., T)``. A learnable knowledge's bias is computed
-        once for the whole scan.
+        Step ``t`` is ``reset(obs[..., t], context=now[..., t])`` where ``first[..., t]`` (and
+        at ``t = 0`` if ``state`` is ``None``), else ``step(previous, action[..., t],
+        obs[..., t], context[..., t])``: ``action`` and ``context`` at ``t`` are those *before*
+        ``obs`` at ``t`` (the caller aligns them); ``now`` is the context observed with
+        ``obs`` (default: none given to the reset). Shapes: ``obs`` ``(..., T, n_attr)``; the
+        others ``(..., T)``. A learnable knowledge's bias is computed once for the whole scan.
         """
         bias = self.current_bias() if self.learnable_knowledge else None
         T = obs.shape[-2]
         states = []
         for t in range(T):
             o = obs[..., t, :]
+            c0 = None if now is None else now[..., t]
             if state is None:
-                state = self.reset(o, bias)
+                state = self.reset(o, bias, c0)
             else:
-                nxt = self.step(state, action[..., t], o, heading[..., t], holding[..., t], bias)
+                nxt = self.step(state, action[..., t], o, context[..., t], bias)
                 f = first[..., t]
                 # Offline: the reset update is only computed at steps where some stream starts
                 # an episode (a host sync per step, which the RL path does not pay).
                 if bool(f.any()):
                     mask = f.reshape(*f.shape, *([1] * (nxt.ndim - f.ndim)))
-                    nxt = torch.where(mask, self.reset(o, bias), nxt)
+                    nxt = torch.where(mask, self.reset(o, bias, c0), nxt)
                 state = nxt
             states.append(state)
         return torch.stack(states, obs.ndim - 2)

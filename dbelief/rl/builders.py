@@ -8,14 +8,14 @@ from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import TransformedEnv
 
-from dbelief.envs.fetch import FetchEnv
-from dbelief.envs.grid import FetchMap
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
-from dbelief.core.projected import ProjectedFilter, knowledge_support
+from dbelief.core.model import FactoredPOMDP
 from dbelief.core.update import BeliefUpdate
+from dbelief.domains.fetch.grid import FetchMap
+from dbelief.domains.fetch.projected import GridProjectedFilter, knowledge_support
 from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
-from dbelief.rl.env import BeliefEnv
+from dbelief.rl.belief_env import BeliefEnv
 from dbelief.rl.exact_transform import ExactBeliefTransform
 from dbelief.rl.transforms import BeliefTransform
 
@@ -51,28 +51,50 @@ def _env_kwargs(cfg: DictConfig) -> dict:
     return kw
 
 
-def make_knowledge(spec, fetch_map: FetchMap) -> Knowledge:
-    """The domain knowledge (model §4): ``None`` or ``"map"`` derives it from the map; a mapping
-    ``{"P_<of>_given_<given>": matrix, ...}`` supplies matrices (every ordered pair of x, y, l)."""
+def model_of(domain, start="hall") -> FactoredPOMDP:
+    """The :class:`~dbelief.core.model.FactoredPOMDP` of ``domain``: a model as it is, an env's
+    ``.model``, or a fetch map's (:meth:`~dbelief.domains.fetch.grid.FetchMap.model`)."""
+    if isinstance(domain, FactoredPOMDP):
+        return domain
+    if isinstance(domain, FetchMap):
+        return domain.model(start)
+    model = getattr(domain, "model", None)
+    if isinstance(model, FactoredPOMDP):
+        return model
+    raise TypeError(f"expected a FactoredPOMDP, an env with .model or a FetchMap, got {type(domain).__name__}")
+
+
+def _fetch_map_of(domain) -> FetchMap | None:
+    if isinstance(domain, FetchMap):
+        return domain
+    m = getattr(domain, "map", None)
+    return m if isinstance(m, FetchMap) else None
+
+
+def make_knowledge(spec, model: FactoredPOMDP) -> Knowledge:
+    """The domain knowledge (model §4): ``None`` or ``"map"`` takes the model's (by default a
+    uniform draw over its hidden states); a mapping ``{"P_<of>_given_<given>": matrix, ...}``
+    supplies matrices (every ordered pair of the model's attributes)."""
     if spec is None or spec == "map":
-        return Knowledge.from_map(fetch_map)
+        return Knowledge.from_model(model)
     if isinstance(spec, str):
         raise ValueError(f"knowledge must be 'map' or a mapping of matrices, got {spec!r}")
     spec = OmegaConf.to_container(spec, resolve=True) if OmegaConf.is_config(spec) else dict(spec)
-    sizes = dict(zip(("x", "y", "l"), fetch_map.sizes))
+    sizes = model.sizes
+    names = ", ".join(model.attributes)
     matrices = {}
     for name, value in spec.items():
         of, sep, given = str(name).removeprefix("P_").partition("_given_")
         if not sep or of not in sizes or given not in sizes or of == given:
-            raise ValueError(f"knowledge key {name!r} must be P_<of>_given_<given> with of, given in x, y, l")
+            raise ValueError(f"knowledge key {name!r} must be P_<of>_given_<given> with of, given in {names}")
         P = torch.as_tensor(value, dtype=torch.float64)
         if P.shape != (sizes[given], sizes[of]):
             raise ValueError(
-                f"knowledge {name} has shape {tuple(P.shape)}; the map needs "
+                f"knowledge {name} has shape {tuple(P.shape)}; the model needs "
                 f"({sizes[given]}, {sizes[of]})"
             )
         matrices[(given, of)] = P
-    return Knowledge(matrices)
+    return Knowledge(matrices, model.attributes)
 
 
 def _accepts(node, name: str) -> bool:
@@ -99,9 +121,9 @@ def filter_name(cfg: DictConfig) -> str:
     return name
 
 
-def load_knowledge_K(path, fetch_map: FetchMap) -> torch.Tensor:
-    """The learned ``K (M_x, M_y, M_l)`` of a ``knowledge.pt`` written by ``python -m dbelief.fit
-    filter=projected``; a clear error for a missing, corrupt or foreign file."""
+def load_knowledge_K(path, shape) -> torch.Tensor:
+    """The learned ``K`` of a ``knowledge.pt`` written by ``python -m dbelief.fit
+    filter=projected``, of the given shape; a clear error for a missing, corrupt or foreign file."""
     from pathlib import Path
 
     path = Path(str(path)).expanduser()
@@ -112,69 +134,100 @@ def load_knowledge_K(path, fetch_map: FetchMap) -> torch.Tensor:
     except Exception as e:  # a truncated or foreign file: say which, not torch's internals
         raise ValueError(f"filter.knowledge: {path} is not a readable knowledge.pt ({type(e).__name__})") from None
     K = data.get("K") if isinstance(data, dict) else None
-    if not isinstance(K, torch.Tensor) or tuple(K.shape) != tuple(fetch_map.sizes):
-        raise ValueError(f"filter.knowledge: {path} holds no K of shape {tuple(fetch_map.sizes)} for this map")
+    if not isinstance(K, torch.Tensor) or tuple(K.shape) != tuple(shape):
+        raise ValueError(f"filter.knowledge: {path} holds no K of shape {tuple(shape)} for this domain")
     if not bool(torch.isfinite(K).all()) or bool((K < 0).any()):
         raise ValueError(f"filter.knowledge: {path} has negative or non-finite entries")
     return K.double()
 
 
-def make_filter(cfg: DictConfig, fetch_map: FetchMap, learn_transitions: bool = False):
-    """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``).
+def _filter_kwargs(node) -> dict:
+    kw = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else dict(node)
+    kw.pop("name", None)
+    return kw
 
-    The projected filter's ``K`` (``filter.knowledge``) is ``map`` (the map's cells and
-    areas), ``support`` (the support of the pairwise ``knowledge:`` matrices, model §4: a
-    combination is compatible where every pair allows it; on the default map this is the map's
-    ``K``), ``uniform`` (all ones: every combination compatible, no walls known) or the path
-    of a ``knowledge.pt`` that ``python -m dbelief.fit filter=projected`` learned."""
+
+def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False):
+    """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``), built from
+    its ``_target_`` with the domain's model (:func:`model_of`).
+
+    The projected filter's ``K`` (``filter.knowledge``) is ``map`` (the domain's own: on fetch
+    the map's cells and areas), ``support`` (the support of the pairwise ``knowledge:``
+    matrices, model §4), ``uniform`` (all ones) or the path of a ``knowledge.pt`` that
+    ``python -m dbelief.fit filter=projected`` learned. On a fetch map the projected filter
+    is the grid form of the same step (:class:`~dbelief.domains.fetch.projected.GridProjectedFilter`:
+    faster, and it holds a ``K`` with walls anywhere); this is the one place that chooses it."""
     name = filter_name(cfg)
-    if name == "factored":
-        return FactoredFilter.from_map(fetch_map, learnable_transitions=learn_transitions)
+    model = model_of(domain)
+    node = cfg.get("filter")
+    if node is None or name == "factored":
+        kw = _filter_kwargs(node) if node is not None else {}
+        target = kw.pop("_target_", "dbelief.core.factored.FactoredFilter.from_model")
+        return build({"_target_": target, **kw}, "filter", model=model, learnable_transitions=learn_transitions)
     if name != "projected":
         raise ValueError(f"filter={name} has no factored state")
     if learn_transitions:
         raise ValueError("fit.learn.transitions: filter=projected has no factored transition "
-                         "tensors to learn (its dynamics are the map's cell moves); use filter=factored")
-    node = cfg.filter
-    source = node.get("knowledge", "map")
-    if source == "support":
-        K = knowledge_support(make_knowledge(cfg.get("knowledge"), fetch_map))
-    elif source in ("map", "uniform"):
-        K = source
-    elif isinstance(source, str) and source.endswith(".pt"):
-        K = load_knowledge_K(source, fetch_map)
-    else:
-        raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
-    sweeps = node.get("sweeps", 1)
+                         "tensors to learn (its dynamics are the model's); use filter=factored")
+    kw = _filter_kwargs(node)
+    source = kw.pop("knowledge", "map")
+    sweeps = kw.get("sweeps", 1)
     if isinstance(sweeps, bool) or not isinstance(sweeps, int) or sweeps < 0:
         raise ValueError(f"filter.sweeps must be an integer >= 0, got {sweeps!r}")
-    return ProjectedFilter.from_map(fetch_map, knowledge=K, sweeps=sweeps)
+    fetch = _fetch_map_of(domain)
+    if fetch is not None:
+        if source == "support":
+            K = knowledge_support(make_knowledge(cfg.get("knowledge"), model))
+        elif source in ("map", "uniform"):
+            K = source
+        elif isinstance(source, str) and source.endswith(".pt"):
+            K = load_knowledge_K(source, fetch.sizes)
+        else:
+            raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
+        return GridProjectedFilter.from_map(fetch, knowledge=K, sweeps=sweeps)
+    if source == "map":
+        K = None
+    elif source == "uniform":
+        K = "uniform"
+    elif source == "support":
+        P = make_knowledge(cfg.get("knowledge"), model).conditionals()
+        ok = torch.ones(model.n_states, dtype=torch.bool)
+        for (given, of), m in P.items():
+            g, o = model.attributes.index(given), model.attributes.index(of)
+            ok &= m[model.states[:, g], model.states[:, o]] > 0
+        K = ok.double()
+    elif isinstance(source, str) and source.endswith(".pt"):
+        K = load_knowledge_K(source, (model.n_states,))
+    else:
+        raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
+    kw.setdefault("_target_", "dbelief.core.projected.ProjectedFilter")
+    return build(kw, "filter", model=model, knowledge=K)
 
 
-def _exact_transform(cfg: DictConfig, fetch_map: FetchMap, dtype, compile: bool):
+def _exact_transform(cfg: DictConfig, model: FactoredPOMDP, dtype, compile: bool):
     method = cfg.method
     if method.name != "normal":
         raise ValueError(
             f"filter=exact takes only method=normal (got method={method.name}): a revision of its "
-            "marginals cannot be put back into the joint over cells"
+            "marginals cannot be put back into the joint over hidden states"
         )
-    start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall")
     try:
-        return ExactBeliefTransform.from_map(fetch_map, init=method.get("init", "uniform"), dtype=dtype,
-                                             start=start, compile=compile)
+        return ExactBeliefTransform.from_model(model, init=method.get("init", "uniform"), dtype=dtype,
+                                               compile=compile)
     except ValueError as e:
         raise ValueError(f"filter=exact: {e}") from None
 
 
 def make_belief_transform(
     cfg: DictConfig,
-    fetch_map: FetchMap,
+    domain,
     learn_revision: bool = False,
     learn_knowledge: bool = False,
     learn_transitions: bool = False,
 ):
     """The filter of ``cfg.filter``, the knowledge and the method's revision for ``cfg.method``
-    (model §3-6): the revision acts on the marginals after the filter's step.
+    (model §3-6) on ``domain`` (a model, an env with ``.model`` or a fetch map): the revision
+    acts on the marginals after the filter's step.
 
     ``filter=exact`` (model §3c) takes only ``method=normal``. A method with ``params: PATH``
     takes its revision values, knowledge and (if fitted, factored filter only) transitions
@@ -188,22 +241,24 @@ def make_belief_transform(
     compile = bool(cfg.get("compile", False))
     if method.get("removed"):
         raise ValueError(f"method={method.name} is gone: {method.removed}")
+    start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall") if "env" in cfg else "hall"
+    model = model_of(domain, start)
     if filter_name(cfg) == "exact":
-        return _exact_transform(cfg, fetch_map, dtype, compile)
+        return _exact_transform(cfg, model, dtype, compile)
     extra = {"learnable": True} if learn_revision and _accepts(method.revision, "learnable") else {}
     revision = build(method.revision, "method.revision", **extra)
-    ffilter = make_filter(cfg, fetch_map, learn_transitions=learn_transitions)
-    knowledge = make_knowledge(cfg.get("knowledge"), fetch_map)
+    ffilter = make_filter(cfg, domain, learn_transitions=learn_transitions)
+    knowledge = make_knowledge(cfg.get("knowledge"), model)
     path = method.get("params")
     if path:
-        sizes = dict(zip(("x", "y", "l"), fetch_map.sizes))
+        sizes = dict(model.sizes)
         shape = None
         if isinstance(ffilter, FactoredFilter):
             shape = tuple((ffilter.T_support if learn_transitions else ffilter.T_stack).shape)
         data = load_params(path, sizes, shape)
         apply_revision_params(revision, data, path)
         try:
-            knowledge = Knowledge(data["knowledge"])
+            knowledge = Knowledge(data["knowledge"], model.attributes)
         except ValueError as e:
             raise ParamsError(f"method.params: {path}: {e}") from None
         T = data.get("transitions")
@@ -249,9 +304,10 @@ def make_env(
     return_state: bool = False,
     device=None,
 ) -> BeliefEnv:
-    """The transformed fetch env: ``FetchEnv`` + ``BeliefTransform`` from a composed config, as
-    a :class:`~dbelief.rl.env.BeliefEnv` (a ``TransformedEnv`` whose auto-reset touches only
-    the done envs' rows).
+    """The transformed env: the domain's env (``cfg.env._target_``; the fetch task's
+    :class:`~dbelief.domains.fetch.env.FetchEnv` by default, or any model's
+    :class:`~dbelief.domains.model_env.ModelEnv`) + ``BeliefTransform`` from a composed config,
+    as a :class:`~dbelief.rl.belief_env.BeliefEnv`.
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
@@ -262,14 +318,13 @@ def make_env(
         device: default ``cfg.device``.
     """
     device = resolve_device(device or cfg.get("device", "cpu"))
-    kw = _env_kwargs(cfg)
+    kw = OmegaConf.to_container(cfg.env, resolve=True)
+    target = kw.pop("_target_", "dbelief.domains.fetch.env.FetchEnv")
     if start is not None:
         kw["start"] = start
-    base = FetchEnv(
-        **kw, batch_size=batch_size, device=device, return_state=return_state,
-        seed=cfg.seed if seed is None else seed,
-    )
-    transform = make_belief_transform(cfg, base.map).to(device)
+    base = build({"_target_": target, **kw}, "env", batch_size=batch_size, device=device,
+                 return_state=return_state, seed=cfg.seed if seed is None else seed)
+    transform = make_belief_transform(cfg, base).to(device)
     return BeliefEnv(base, transform)
 
 

@@ -42,10 +42,10 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from dbelief.core.knowledge import Knowledge, knowledge_from_counts, row_total_variation
-from dbelief.core.projected import ProjectedFilter, map_knowledge
+from dbelief.domains.fetch.projected import GridProjectedFilter, map_knowledge
 from dbelief.core.update import BeliefUpdate
-from dbelief.envs import grid
-from dbelief.envs.grid import ATTRIBUTES, FetchMap
+from dbelief.domains.fetch import grid
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
 from dbelief.rl.builders import filter_name, make_belief_transform, make_env, make_learner
 from dbelief.rl.transforms import BeliefTransform
 from dbelief.rl.trajectories import (
@@ -113,7 +113,7 @@ def compare_knowledge(states: torch.Tensor, fetch_map: FetchMap, min_samples: in
     """
     sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
     states = states.reshape(-1, len(ATTRIBUTES))
-    ref = Knowledge.from_map(fetch_map)
+    ref = Knowledge.from_model(fetch_map.model())
     out = {"states": int(states.shape[0]), "min_row_samples": int(min_samples)}
     for weighting in ("visits", "distinct"):
         est = knowledge_from_counts(states, sizes, weighting)
@@ -207,7 +207,7 @@ def _projected_step(pf, beliefs, obs, action, heading, holding):
     return step(beliefs, obs, action, heading, holding)
 
 
-def projected_rollout(pf: ProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
+def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
                       dtype=torch.float32):
     """The projected filter (model §3b) over steps ``t0 .. t1 - 1`` of a recording.
 
@@ -270,7 +270,7 @@ def factored_rollout(transform: BeliefTransform, data, t0: int = 0, t1: int | No
 
 
 def _rollout_fn(model, dtype):
-    if isinstance(model, ProjectedFilter):
+    if isinstance(model, GridProjectedFilter):
         return lambda data, t0, t1, carry: projected_rollout(model, data, t0, t1, carry, dtype)
     return lambda data, t0, t1, carry: factored_rollout(model, data, t0, t1, carry)
 
@@ -320,7 +320,7 @@ def evaluate_nll(transform, data, floor) -> float:
 @torch.no_grad()
 def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
     """Observation NLL (nats per step, minus the mean predictive log-likelihood) of ``model``
-    (a :class:`ProjectedFilter` or a factored :class:`BeliefTransform`) on a recording, and,
+    (a :class:`GridProjectedFilter` or a factored :class:`BeliefTransform`) on a recording, and,
     where the recording has the true ``state``, :func:`belief_metrics` (``nll``, ``brier``,
     ``accuracy``, ``ece``: the measures of ``belief_eval``)."""
     marg, ll, _ = _rollout_fn(model, dtype)(data, 0, None, None)
@@ -332,11 +332,11 @@ def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
 
 
 # ---------------------------------------------------------------------- models and outputs
-def _projected_filter(cfg, fetch_map, knowledge_init: str, learnable: bool) -> ProjectedFilter:
+def _projected_filter(cfg, fetch_map, knowledge_init: str, learnable: bool) -> GridProjectedFilter:
     p = cfg.fit.get("projected") or {}
     sweeps = cfg.filter.get("sweeps", 1)
     try:
-        return ProjectedFilter.from_map(fetch_map, knowledge=knowledge_init, learnable_knowledge=learnable,
+        return GridProjectedFilter.from_map(fetch_map, knowledge=knowledge_init, learnable_knowledge=learnable,
                                         smoothing=float(p.get("smoothing", 1e-3)), sweeps=sweeps)
     except ValueError as e:
         raise ValueError(f"fit.projected: {e}") from None
@@ -359,7 +359,7 @@ def _method_config(cfg: DictConfig, name: str, filter: str = "factored") -> Dict
     return c
 
 
-def save_knowledge(path: Path, pf: ProjectedFilter, fetch_map: FetchMap, info: dict | None = None) -> None:
+def save_knowledge(path: Path, pf: GridProjectedFilter, fetch_map: FetchMap, info: dict | None = None) -> None:
     """``knowledge.pt``: the projected filter's ``K`` ``(M_x, M_y, M_l)`` float64, its
     ``P(wall)`` per cell ``(M_x, M_y)`` (``1 - Σ_l K``, clipped at 0), the map's ``K`` and
     ``sizes``; plain tensors and containers (``torch.load(path, weights_only=True)``)."""
@@ -520,7 +520,7 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     if projected:
         save_knowledge(out / "knowledge.pt", transform, fetch_map, info={k: info[k] for k in (
             "filter", "loss", "knowledge_init", "val_nll", "best_epoch")})
-        from dbelief.viz import save_knowledge_png
+        from dbelief.domains.fetch.viz import save_knowledge_png
 
         save_knowledge_png(out / "knowledge.png", fetch_map, transform.knowledge().detach(),
                            title=f"learned K ({loss} loss, from {kinit})")

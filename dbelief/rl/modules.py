@@ -43,14 +43,14 @@ class FilterModule(TensorDictModule):
     :class:`~dbelief.core.exact.ExactFilter`) reading and writing tensordict keys.
 
     Args:
-        filter: called as ``filter(belief, obs, action, heading, holding)``.
-        in_keys: the keys of those five inputs, in that order.
+        filter: called as ``filter(belief, obs, action, context)``.
+        in_keys: the keys of those four inputs, in that order.
         out_keys: where the updated belief goes.
     """
 
     def __init__(self, filter: nn.Module,
-                 in_keys: Sequence = ("belief", "obs", "action", "heading", "holding"),
+                 in_keys: Sequence = ("belief", "obs", "action", "context"),
                  out_keys: Sequence = ("belief",)):
-        if len(in_keys) != 5 or len(out_keys) != 1:
-            raise ValueError(f"FilterModule needs 5 in_keys and 1 out_key, got {list(in_keys)}, {list(out_keys)}")
+        if len(in_keys) != 4 or len(out_keys) != 1:
+            raise ValueError(f"FilterModule needs 4 in_keys and 1 out_key, got {list(in_keys)}, {list(out_keys)}")
         super().__init__(filter, in_keys=list(in_keys), out_keys=list(out_keys))

@@ -9,7 +9,7 @@ TorchRL's collectors take. Whether the policy explores follows TorchRL's explora
 
 Examples:
     >>> from omegaconf import OmegaConf
-    >>> from dbelief.envs import FetchEnv
+    >>> from dbelief.domains.fetch import FetchEnv
     >>> env = FetchEnv(**OmegaConf.load("conf/env/fetch.yaml"), batch_size=[3], seed=0)
     >>> rollout = Rollout(env, RandomPolicy(4, torch.Generator().manual_seed(0)))
     >>> transition = rollout.step()

@@ -19,10 +19,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from dbelief.envs.grid import ATTRIBUTES, FetchMap
-from dbelief.envs.planning import shortest_path_actions
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
+from dbelief.domains.fetch.planning import shortest_path_actions
 from dbelief.rl.rollout import Rollout
-from dbelief.rl.transforms import INIT_KEY, OBS_KEYS, belief_key
+from dbelief.rl.transforms import CONTEXT_KEY, INIT_KEY, belief_key, obs_key
 
 __all__ = [
     "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
@@ -41,7 +41,7 @@ def _shortest_path_table(fetch_map: FetchMap) -> torch.Tensor:
 
 class ShortestPathPolicy(TensorDictModuleBase):
     """The first action of a shortest path to success from the *true* ``(x, y, d, h)``
-    (:func:`~dbelief.envs.planning.shortest_path_actions`). Needs ``return_state=True``.
+    (:func:`~dbelief.domains.fetch.planning.shortest_path_actions`). Needs ``return_state=True``.
 
     Reads ``("state", "x")``, ``("state", "y")``, ``heading``, ``holding``; writes ``"action"``.
     """
@@ -187,11 +187,12 @@ def split_streams(data: TensorDict, val_fraction: float, min_each: int = 1) -> t
 
 def as_rollout(data: TensorDict) -> TensorDict:
     """A recording's steps under the keys of a TorchRL rollout (``obs_x``, ``obs_y``,
-    ``obs_l``, ``heading``, ``holding``, ``action``, ``is_init``), batch ``(B, T)``: what
-    :meth:`~dbelief.rl.transforms.BeliefTransform.scan` reads."""
+    ``obs_l``, ``heading``, ``holding``, ``context``, ``action``, ``is_init``), batch ``(B, T)``:
+    what :meth:`~dbelief.rl.transforms.BeliefTransform.scan` reads."""
     obs = data["obs"]
-    keys = {OBS_KEYS[a]: obs[..., k] for k, a in enumerate(ATTRIBUTES)}
+    keys = {obs_key(a): obs[..., k] for k, a in enumerate(ATTRIBUTES)}
     keys.update({k: data[k] for k in ("heading", "holding", "action")}, **{INIT_KEY: data["first"]})
+    keys[CONTEXT_KEY] = data["heading"] * 2 + data["holding"].long()
     return TensorDict(keys, batch_size=data.batch_size)
 
 

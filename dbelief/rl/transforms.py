@@ -15,9 +15,11 @@ from torchrl.envs import Transform
 
 from dbelief.core.update import BeliefUpdate
 
-__all__ = ["BeliefTransform", "belief_key", "OBS_KEYS", "INIT_KEY"]
+__all__ = ["BeliefTransform", "belief_key", "obs_key", "CONTEXT_KEY", "INIT_KEY"]
 
-OBS_KEYS = {"x": "obs_x", "y": "obs_y", "l": "obs_l"}
+#: The tensordict key of the fully observed context, one integer per env (docs/model.md, "The
+#: model"; fetch: ``heading * 2 + holding``).
+CONTEXT_KEY = "context"
 #: The key that marks the first step of an episode in a recorded tensordict (TorchRL's
 #: ``InitTracker`` writes it).
 INIT_KEY = "is_init"
@@ -28,22 +30,17 @@ def belief_key(attribute: str) -> str:
     return f"belief_{attribute}"
 
 
-def _views_of(marginals: dict[str, torch.Tensor], beliefs: dict[str, torch.Tensor]) -> bool:
-    """Whether every belief is the tensor view ``marginals[a]`` (same memory, dtype, shape and
-    strides)."""
-    for a, v in marginals.items():
-        b = beliefs.get(a)
-        if (b is None or b.data_ptr() != v.data_ptr() or b.dtype != v.dtype or b.shape != v.shape
-                or b.stride() != v.stride() or b.device != v.device):
-            return False
-    return True
+def obs_key(attribute: str) -> str:
+    """The tensordict key of an attribute's observation: ``obs_x``, ...; every env writes these."""
+    return f"obs_{attribute}"
 
 
 class BeliefTransform(Transform):
     """Runs a :class:`~dbelief.core.update.BeliefUpdate` on each observation.
 
     Paper Algorithm 2, lines 5-8: the filter step (Eq. 1), then the revision with each
-    attribute's bias belief. The belief lives in the tensordict, like an RNN state: the previous
+    attribute's bias belief. Reads ``obs_<attribute>`` and ``context`` (the fully observed
+    context, docs/model.md "The model") from the env, and the ``action``. The belief lives in the tensordict, like an RNN state: the previous
     one is read from the root tensordict at ``t`` and the new one written to ``("next", ...)``.
     A factored state is the beliefs ``belief_x``, ``belief_y``, ``belief_l`` themselves; any
     other state (the exact filter's joint) is carried under ``state_key``, with its marginals
@@ -82,14 +79,12 @@ class BeliefTransform(Transform):
         attrs = tuple(update.filter.attributes)
         out_keys = [belief_key(a) for a in attrs] + ([] if update.factored else [state_key])
         super().__init__(
-            in_keys=[OBS_KEYS[a] for a in attrs] + ["heading", "holding", "action"], out_keys=out_keys,
+            in_keys=[obs_key(a) for a in attrs] + [CONTEXT_KEY, "action"], out_keys=out_keys,
         )
         self.update = update
         self.state_key = None if update.factored else state_key
         self.compile = bool(compile)
         self._compiled = None
-        # The factored state last written (see read_state).
-        self._last_state = None
 
     # ------------------------------------------------------------------ the parts
     @property
@@ -123,33 +118,21 @@ class BeliefTransform(Transform):
     # ------------------------------------------------------------------ tensordict <-> state
     def observations(self, td: TensorDictBase) -> torch.Tensor:
         """``(..., n_attr)`` observed values, in :attr:`attributes` order."""
-        return torch.stack([td.get(OBS_KEYS[a]) for a in self.attributes], dim=-1)
+        return torch.stack([td.get(obs_key(a)) for a in self.attributes], dim=-1)
 
     def read_state(self, td: TensorDictBase) -> torch.Tensor:
         """The filter's state in ``td``: the entry under ``state_key``, or the factored state
-        ``(..., n_attr, M_max)`` stacked from the belief keys. Where those are the very views
-        that :meth:`write_state` last wrote (the same memory, shape and strides; an in-place
-        edit of a view is an edit of the state), that state is returned as it is instead of
-        being stacked again."""
+        ``(..., n_attr, M_max)`` stacked from the belief keys."""
         if self.state_key is not None:
             return td.get(self.state_key)
-        beliefs = {a: td.get(belief_key(a)) for a in self.attributes}
-        last = self._last_state
-        if last is not None and _views_of(self.update.marginals(last), beliefs):
-            return last
-        return self.update.filter.stack(beliefs)
+        return self.update.filter.stack({a: td.get(belief_key(a)) for a in self.attributes})
 
     def write_state(self, td: TensorDictBase, state: torch.Tensor) -> TensorDictBase:
+        """Write ``state`` (and its marginals under the belief keys) into ``td``."""
         if self.state_key is not None:
             td.set(self.state_key, state)
-        marginals = self.update.marginals(state)
-        for a, b in marginals.items():
+        for a, b in self.update.marginals(state).items():
             td.set(belief_key(a), b)
-        # Kept for read_state where the beliefs are its views: a factored state is zero on the
-        # padded values (dbelief.core.filter.FactoredBeliefFilter), so stacking those views
-        # would give back this very state.
-        self._last_state = state if self.state_key is None and _views_of(marginals, {
-            a: td.get(belief_key(a)) for a in marginals}) else None
         return td
 
     def _step_fn(self):
@@ -163,12 +146,12 @@ class BeliefTransform(Transform):
     def reset_state(self, rows: TensorDictBase) -> torch.Tensor:
         """The filter's reset state ``b^0`` (model §3, §6) of envs whose first observations are
         ``rows`` (batch ``(n,)``): ``(n, *state)``."""
-        return self.update.reset(self.observations(rows))
+        return self.update.reset(self.observations(rows), context=rows.get(CONTEXT_KEY))
 
     def reset_rows(self, rows: TensorDictBase) -> TensorDictBase:
         """Write the reset belief ``b^0`` (model §3, §6) of envs whose first observations are
         ``rows`` (batch ``(n,)``) into ``rows`` and return it: the rows that a partial reset
-        puts into the running tensordict (:class:`~dbelief.rl.env.BeliefEnv`)."""
+        puts into the running tensordict (:class:`~dbelief.rl.belief_env.BeliefEnv`)."""
         return self.write_state(rows, self.reset_state(rows))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -179,17 +162,17 @@ class BeliefTransform(Transform):
         # the input tensordict, so their rows here are never read (zeros). Computing just the
         # reset rows keeps a partial reset at large B far cheaper than a full belief step.
         idx = mask.reshape(-1).nonzero().squeeze(-1)
-        obs = torch.stack([tensordict_reset.get(OBS_KEYS[a]).index_select(0, idx)
+        obs = torch.stack([tensordict_reset.get(obs_key(a)).index_select(0, idx)
                            for a in self.attributes], dim=-1)
-        sub = self.update.reset(obs)
+        sub = self.update.reset(obs, context=tensordict_reset.get(CONTEXT_KEY).index_select(0, idx))
         state = sub.new_zeros(tensordict_reset.shape[0], *sub.shape[1:]).index_copy_(0, idx, sub)
         return self.write_state(tensordict_reset, state)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # T is conditioned on the fully observable attributes before the action (model §3).
+        # T is conditioned on the context before the action (model §3).
         state = self._step_fn()(
             self.read_state(tensordict), tensordict.get("action").long(), self.observations(next_tensordict),
-            tensordict.get("heading"), tensordict.get("holding"),
+            tensordict.get(CONTEXT_KEY),
         )
         return self.write_state(next_tensordict, state)
 
@@ -200,8 +183,8 @@ class BeliefTransform(Transform):
     def scan(self, tensordict: TensorDictBase, carry: TensorDictBase | None = None):
         """Run the belief recursion over the last batch dim of ``tensordict`` (time).
 
-        Each step ``t`` holds its observation keys, ``heading``, ``holding`` and the
-        ``action`` taken after observing (a TorchRL rollout's root keys, or a recording's);
+        Each step ``t`` holds its observation keys, ``context`` and the ``action`` taken
+        after observing (a TorchRL rollout's root keys, or a recording's);
         ``is_init`` (``(..., T)`` or ``(..., T, 1)``) marks the first step of an episode, where
         the belief is reset. The belief at ``t`` is written at ``t``, as ``_step`` would write
         it into ``("next", ...)`` of ``t - 1``.
@@ -213,26 +196,26 @@ class BeliefTransform(Transform):
 
         Returns:
             ``(tensordict, carry)``: the input with the belief keys written, and the state
-            after its last step with the conditioning (action, heading, holding) of that step.
+            after its last step with the conditioning (action, context) of that step.
         """
         obs = self.observations(tensordict)
         action = tensordict.get("action").long()
-        heading, holding = tensordict.get("heading"), tensordict.get("holding")
+        context = tensordict.get(CONTEXT_KEY)
         first = tensordict.get(INIT_KEY, None)
-        first = torch.zeros_like(heading, dtype=torch.bool) if first is None else first.reshape(heading.shape)
+        first = torch.zeros_like(context, dtype=torch.bool) if first is None else first.reshape(context.shape)
         state = None if carry is None else carry.get("state")
 
-        # Step t is conditioned on the action, heading and holding of t - 1 (model §3).
+        # Step t is conditioned on the action and the context of t - 1 (model §3).
         def before(x, key):
             prev = x[..., :1] if carry is None else carry.get(key).unsqueeze(-1)
             return torch.cat([prev.to(x.dtype), x[..., :-1]], -1)
 
-        states = self.update.scan(obs, before(action, "action"), before(heading, "heading"),
-                                  before(holding, "holding"), first, state)
+        states = self.update.scan(obs, before(action, "action"), before(context, CONTEXT_KEY),
+                                  first, state, now=context)
         self.write_state(tensordict, states)
         time = tensordict.batch_dims - 1
         last = TensorDict({"state": states.select(time, -1), "action": action[..., -1],
-                           "heading": heading[..., -1], "holding": holding[..., -1]},
+                           CONTEXT_KEY: context[..., -1]},
                           batch_size=tensordict.batch_size[:-1])
         return tensordict, last
 

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from dbelief.runtime.checkpoint import atomic_write
-from dbelief.envs.grid import ATTRIBUTES
+from dbelief.domains.fetch.grid import ATTRIBUTES
 
 __all__ = ["FORMAT", "ParamsError", "save_params", "load_params", "apply_revision_params", "target_of"]
 

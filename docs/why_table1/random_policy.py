@@ -12,7 +12,7 @@ import json
 import torch
 from omegaconf import OmegaConf
 
-from dbelief.envs.fetch import FetchEnv
+from dbelief.domains.fetch.env import FetchEnv
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.rollout import RandomPolicy
 from dbelief.runtime.paths import CONF_DIR

@@ -15,9 +15,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from dbelief.envs import grid
+from dbelief.domains.fetch import grid
 from dbelief.rl.learners.base import Learner, greedy
-from dbelief.envs.planning import value_iteration
+from dbelief.domains.fetch.planning import value_iteration
 from dbelief.rl.transforms import belief_key
 
 __all__ = ["QMDPPlanner", "QMDPActor", "RULES"]
@@ -58,7 +58,7 @@ class QMDPActor(TensorDictModuleBase):
 class QMDPPlanner(Learner):
     """Each step, the action maximizing ``Σ_cell b(cell) · Q(cell, d, h, a)``.
 
-    ``Q`` is :func:`~dbelief.envs.planning.value_iteration` on the map of ``env`` (undiscounted,
+    ``Q`` is :func:`~dbelief.domains.fetch.planning.value_iteration` on the map of ``env`` (undiscounted,
     horizon ``env.max_steps``, with its ``move_success`` and ``collision_ends_episode``);
     ``b(cell) = b_x(x) · b_y(y)`` renormalized over the free cells (uniform over them where
     the product puts no mass on any); ``d`` and ``h`` are observed exactly (model §2). The

@@ -6,7 +6,7 @@ TorchRL's ``step_and_maybe_reset`` resets the envs that are done through the gen
 running one with ``torch.where`` over every entry. At ``B = 4096`` with a few dozen envs done
 per step that is a memory pass over every ``(B, ...)`` entry and a dozen Python-level
 tensordict calls for a handful of rows. :class:`BeliefEnv` resets only the done envs
-(:meth:`FetchEnv.reset_envs <dbelief.envs.fetch.FetchEnv.reset_envs>`, then the reset belief
+(:meth:`FetchEnv.reset_envs <dbelief.domains.fetch.env.FetchEnv.reset_envs>`, then the reset belief
 of model §3 by :meth:`BeliefTransform.reset_rows
 <dbelief.rl.transforms.BeliefTransform.reset_rows>`) and copies those rows in; the result is
 TorchRL's, entry for entry and bit for bit (a test compares the two). The step before it
@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, TransformedEnv
 
-from dbelief.envs.fetch import FetchEnv
+from dbelief.domains.fetch.env import FetchEnv
 from dbelief.rl.transforms import BeliefTransform, belief_key
 
 __all__ = ["BeliefEnv", "put_rows"]
@@ -64,13 +64,13 @@ class BeliefEnv(TransformedEnv):
     specs, appending transforms, collectors.
 
     :meth:`maybe_reset` (what ``step_and_maybe_reset`` calls after ``step_mdp``) takes the
-    row path while the env is exactly a :class:`~dbelief.envs.fetch.FetchEnv` under one
+    row path while the env is exactly a :class:`~dbelief.domains.fetch.env.FetchEnv` under one
     :class:`~dbelief.rl.transforms.BeliefTransform` and the tensordict is a plain
     ``TensorDict`` of the env's batch size with the root ``"done"`` entry; in any other case
     (another transform appended, a ``"_reset"`` entry already set, ...) it is TorchRL's own.
 
     Args:
-        env: the base :class:`~dbelief.envs.fetch.FetchEnv`.
+        env: the base :class:`~dbelief.domains.fetch.env.FetchEnv`.
         transform: its belief transform.
     """
 

@@ -1,12 +1,12 @@
 """One fetch env behind gymnasium's API, registered as ``dbelief/Fetch-v0``.
 
-A thin adapter over :class:`~dbelief.envs.fetch.FetchEnv` with ``batch_size=[1]``, so the
+A thin adapter over :class:`~dbelief.domains.fetch.env.FetchEnv` with ``batch_size=[1]``, so the
 dynamics are the same code. Its default map is the one in ``conf/env/fetch.yaml``. With
 ``belief="proposed"`` (any ``"[filter/]method"``, :mod:`dbelief.rl.variants`) the observation also
 holds that method's belief ``belief_x``, ``belief_y``, ``belief_l`` (model §3, §6), computed by
 the same :class:`~dbelief.rl.transforms.BeliefTransform` as in training, so other libraries can
 train on the belief. ``render_mode`` is ``"ansi"`` or ``"rgb_array"``
-(:meth:`~dbelief.envs.fetch.FetchEnv.render`).
+(:meth:`~dbelief.domains.fetch.env.FetchEnv.render`).
 
 Registered with ``max_episode_steps=200``, the default map's ``max_steps``: gymnasium's
 ``TimeLimit`` and the env's own truncation end an episode at the same step. An env made with
@@ -22,7 +22,7 @@ import torch
 from gymnasium import spaces
 
 from dbelief import _gym_registration
-from dbelief.envs.fetch import RENDER_MODES, FetchEnv
+from dbelief.domains.fetch.env import RENDER_MODES, FetchEnv
 from dbelief.runtime.paths import CONF_DIR
 
 __all__ = ["FetchGymEnv", "default_env_config", "ENV_ID"]

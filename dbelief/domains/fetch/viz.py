@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dbelief.envs.grid import ACTIONS, ATTRIBUTES, FetchMap
+from dbelief.domains.fetch.grid import ACTIONS, ATTRIBUTES, FetchMap
 
 __all__ = ["Frame", "cell_belief", "joint_on_grid", "draw_frames", "save_strip", "save_gif", "ansi",
            "map_image", "knowledge_rgb", "save_knowledge_png"]
@@ -194,7 +194,7 @@ def save_knowledge_png(path, fetch_map: FetchMap, K, title: str = "learned K") -
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    from dbelief.core.projected import map_knowledge
+    from dbelief.domains.fetch.projected import map_knowledge
 
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 4.0))
     for ax, k, name in zip(axes, (map_knowledge(fetch_map), K), ("the map's K", title)):

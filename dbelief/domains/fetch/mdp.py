@@ -3,7 +3,7 @@
 Every consumer reads :class:`FetchMDP` instead of re-stating the rules: the batched env's step
 (a gather), the exact filter, the factored transition tensors of model §3, the projected filter
 of model §3b, value iteration and shortest paths, and the numpy baseline. Build it with
-:meth:`dbelief.envs.grid.FetchMap.mdp`; this module imports torch alone.
+:meth:`dbelief.domains.fetch.grid.FetchMap.mdp`; this module imports torch alone.
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ class FetchMDP:
     ``on_grid & ~object_blocks`` (``(H, W, 4)`` and ``(H, W, 4, 2)``), and stays otherwise.
 
     Examples:
-        >>> from dbelief.envs.grid import FetchMap
+        >>> from dbelief.domains.fetch.grid import FetchMap
         >>> mdp = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0],
         ...                object=[0, 2]).mdp()
         >>> mdp.shape, tuple(mdp.reward.shape)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields
 
 import torch
 
-from dbelief.envs.mdp import (  # noqa: F401  (the action names are re-exported)
+from dbelief.domains.fetch.mdp import (  # noqa: F401  (the action names are re-exported)
     ACTIONS, DX, DY, GRAB, HEADINGS, MOVE, TURN_LEFT, TURN_RIGHT, FetchMDP,
 )
 
@@ -156,11 +156,6 @@ class FetchMap:
     def area_of(self, x: int, y: int) -> int:
         return self.areas.index(self.map[x][y])
 
-    def blocked(self, x: int, y: int, d: int, holding: bool) -> bool:
-        """Whether a Move from the free cell ``(x, y)`` facing ``d`` collides (model §1), read
-        off :meth:`mdp` (``~open``)."""
-        return not bool(self.mdp().open[x, y, d, int(holding)])
-
     def _reachable(self, sources, holding: bool) -> set[tuple[int, int]]:
         mdp = self.mdp()
         h = int(holding)
@@ -188,7 +183,7 @@ class FetchMap:
 
     def mdp(self) -> FetchMDP:
         """The fetch MDP's tables over ``(x, y, d, h, a)`` for this map, its ``move_success``
-        and ``collision_ends_episode`` (model §1; see :class:`~dbelief.envs.mdp.FetchMDP`).
+        and ``collision_ends_episode`` (model §1; see :class:`~dbelief.domains.fetch.mdp.FetchMDP`).
         Built once per map and shared: do not modify the tensors."""
 
         def build():
@@ -198,6 +193,14 @@ class FetchMap:
             )
 
         return self._cached("mdp", build)
+
+    def model(self, start="hall"):
+        """The map as a :class:`~dbelief.core.model.FactoredPOMDP`
+        (:func:`~dbelief.domains.fetch.model.fetch_model`), built once per ``start``."""
+        from dbelief.domains.fetch.model import fetch_model
+
+        key = start if isinstance(start, str) else tuple(int(v) for v in start)
+        return self._cached(f"model_{key}", lambda: fetch_model(self, start))
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Lookup tables of the map (int64 / bool, CPU); the dynamics are in :meth:`mdp`.

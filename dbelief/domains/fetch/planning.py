@@ -1,7 +1,7 @@
 """Planning on the fully observable fetch MDP over ``(x, y, d, h)`` (model §1).
 
 Used as the shortest-path behaviour policy on the true state and as the value function of the
-QMDP planner. Everything is derived from a :class:`~dbelief.envs.grid.FetchMap`.
+QMDP planner. Everything is derived from a :class:`~dbelief.domains.fetch.grid.FetchMap`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import dataclasses
 
 import torch
 
-from dbelief.envs.grid import FetchMap
-from dbelief.envs.mdp import REWARD_STEP
+from dbelief.domains.fetch.grid import FetchMap
+from dbelief.domains.fetch.mdp import REWARD_STEP
 
 __all__ = ["shortest_path_lengths", "shortest_path_actions", "value_iteration"]
 
@@ -66,7 +66,7 @@ def value_iteration(
 
     ``Q_k(s, a) = Σ_s' P(s' | s, a) (r(s, a, s') + [s' not terminal] · V_{k-1}(s'))`` with
     ``V_0 = 0`` and ``V_k(s) = max_a Q_k(s, a)``, over the two outcomes of
-    :class:`~dbelief.envs.mdp.FetchMDP`: the table's successor with ``p_success``, else (a Move
+    :class:`~dbelief.domains.fetch.mdp.FetchMDP`: the table's successor with ``p_success``, else (a Move
     that fails, with ``move_success < 1``) staying put at -1. ``collision_ends_episode``
     defaults to the map's; with False a collision costs -10 and the episode goes on from the
     same state. Wall cells carry values but are never visited.

@@ -9,8 +9,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from dbelief.envs.grid import ATTRIBUTES, FetchMap
-from dbelief.envs.mdp import REWARD_STEP
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
+from dbelief.domains.model_env import as_batch_size
+from dbelief.domains.fetch.mdp import REWARD_STEP
 
 __all__ = ["FetchEnv", "as_batch_size", "RENDER_MODES"]
 
@@ -18,38 +19,21 @@ __all__ = ["FetchEnv", "as_batch_size", "RENDER_MODES"]
 RENDER_MODES = ("ansi", "rgb_array")
 
 
-def as_batch_size(batch_size, name: str = "batch_size") -> torch.Size:
-    """``B``, ``[B]`` or ``torch.Size([B])`` as ``torch.Size([B])`` (TorchRL's convention is a
-    list or ``torch.Size``; an int is accepted as the one dim), ``B >= 1``.
-
-    Raises:
-        TypeError: for anything that is neither an int nor a sequence of ints.
-        ValueError: for more than one dim, or ``B < 1``.
-    """
-    ints = lambda v: all(isinstance(d, int) and not isinstance(d, bool) for d in v)  # noqa: E731
-    if isinstance(batch_size, int) and not isinstance(batch_size, bool):
-        dims = [batch_size]
-    elif isinstance(batch_size, Sequence) and not isinstance(batch_size, str) and ints(batch_size):
-        dims = list(batch_size)
-    else:
-        raise TypeError(f"{name} must be an int, a list of ints or a torch.Size, got {batch_size!r}")
-    if len(dims) != 1 or dims[0] < 1:
-        raise ValueError(f"{name} must be [B] with B >= 1, got {dims}")
-    return torch.Size(dims)
-
-
 class FetchEnv(EnvBase):
     """The 13x13 object fetching task, all ``B`` envs stepped by batched torch ops.
 
     The robot's true state is ``(x, y, l, d, h)``; it observes ``obs_x, obs_y, obs_l`` through
-    Eq. 8 and ``heading``, ``holding`` exactly. Rewards, collisions and termination follow
-    model §1: a step is a gather from the map's :class:`~dbelief.envs.mdp.FetchMDP` table, an
+    Eq. 8 and ``heading``, ``holding`` exactly (and, as every env of a
+    :class:`~dbelief.core.model.FactoredPOMDP`, the context ``context = heading * 2 + holding``).
+    :attr:`model` is the task's model (:func:`~dbelief.domains.fetch.model.fetch_model`): this
+    env is its fast sampler, one gather per step from the MDP table. Rewards, collisions and termination follow
+    model §1: a step is a gather from the map's :class:`~dbelief.domains.fetch.mdp.FetchMDP` table, an
     observation an inverse-CDF lookup, with no host synchronisation. Episodes that finish are
     reset through TorchRL's ``"_reset"`` mask.
 
     Args:
         map, areas, hall, target, object, p, obs_radius, move_success, collision_ends_episode:
-            see :class:`~dbelief.envs.grid.FetchMap`.
+            see :class:`~dbelief.domains.fetch.grid.FetchMap`.
         max_steps: truncation length (>= 1).
         start: ``"hall"`` (uniform free hall cell and heading), ``"any"`` (any free cell but the
             object's) or ``[x, y, d]`` (fixed).
@@ -105,6 +89,7 @@ class FetchEnv(EnvBase):
         self.collision_ends_episode = self.map.collision_ends_episode
         self.return_state = bool(return_state)
         self.start = self._check_start(start)
+        self.model = self.map.model(self.start)
         self._make_tables()
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(torch.seed() if seed is None else int(seed))
@@ -143,6 +128,7 @@ class FetchEnv(EnvBase):
         x, y, d, h = (g.reshape(-1) for g in grid)
         area = tables["area"][x, y]
         self._heading, self._holding = d.to(dev), h.bool().to(dev)
+        self._context = (d * 2 + h).to(dev)
         self._xyl = torch.stack([x, y, area]).to(dev)
         # Inverse CDF of Eq. 8 per state and attribute: the observation is the number of
         # entries of the value's CDF row (float32) that lie below a uniform u, clamped to M - 1.
@@ -197,6 +183,7 @@ class FetchEnv(EnvBase):
             "obs_l": Categorical(M_l, shape=B, dtype=torch.long),
             "heading": Categorical(4, shape=B, dtype=torch.long),
             "holding": Categorical(2, shape=B, dtype=torch.bool),
+            "context": Categorical(8, shape=B, dtype=torch.long),
             "success": Categorical(2, shape=(*B, 1), dtype=torch.bool),
         }
         if self.return_state:
@@ -233,6 +220,7 @@ class FetchEnv(EnvBase):
         data = {
             "obs_x": obs_x, "obs_y": obs_y, "obs_l": obs_l,
             "heading": self._heading.index_select(0, s), "holding": self._holding.index_select(0, s),
+            "context": self._context.index_select(0, s),
             "success": success, **done,
         }
         if self.return_state:
@@ -323,12 +311,12 @@ class FetchEnv(EnvBase):
 
     def render(self, mode: str | None = None, index: int = 0):
         """Env ``index`` (default 0) drawn as ``mode`` (default :attr:`render_mode`):
-        ``"ansi"``, the map as text (:func:`dbelief.viz.ansi`: walls ``#``, area letters,
+        ``"ansi"``, the map as text (:func:`dbelief.domains.fetch.viz.ansi`: walls ``#``, area letters,
         target ``T``, object ``O`` until held, the robot as an arrow ``^ > v <``); or
         ``"rgb_array"``, an ``(H, W, 3)`` uint8 image of the map with the robot
-        (:func:`dbelief.viz.map_image`). The belief is not the env's: ``python -m
+        (:func:`dbelief.domains.fetch.viz.map_image`). The belief is not the env's: ``python -m
         dbelief.render`` draws it."""
-        from dbelief import viz
+        from dbelief.domains.fetch import viz
 
         mode = self.render_mode if mode is None else mode
         if mode not in RENDER_MODES:

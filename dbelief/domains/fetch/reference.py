@@ -2,16 +2,16 @@
 
 One env at a time: the fetch dynamics (model §1), an Eq. 8 observation, the factored filter
 (model §3), the proposed revision (model §5-6) and the quantized Q-learning key (model §7), all on
-numpy arrays read off the same :class:`~dbelief.envs.grid.FetchMap` as the torch code (the
-dynamics from its :meth:`~dbelief.envs.grid.FetchMap.mdp` table, one lookup per step).
+numpy arrays read off the same :class:`~dbelief.domains.fetch.grid.FetchMap` as the torch code (the
+dynamics from its :meth:`~dbelief.domains.fetch.grid.FetchMap.mdp` table, one lookup per step).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from dbelief.envs.grid import ATTRIBUTES, FetchMap
-from dbelief.envs.mdp import REWARD_STEP
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
+from dbelief.domains.fetch.mdp import REWARD_STEP
 
 __all__ = ["NumpyFetchBelief"]
 
