@@ -14,6 +14,7 @@ compile: false           # torch.compile the belief step (filter + revision); eq
 output_dir: null         # null: Hydra's run dir (outputs/...); set it to run without Hydra
 knowledge: map           # 'map': P(x|y) etc. from the map (model §4); or {P_y_given_x: [[...]], ...}
 num_threads: 1           # torch intra-op threads; the step is many small ops, where 1 is fastest
+fast_reset: true         # auto-reset only the done envs' rows (dbelief.rl.belief_env); false: TorchRL's plain TransformedEnv, the same rollouts
 
 train:
   episodes: ${learner.train_episodes}  # training episodes (completed, all envs together); each learner's default, 0 for a planner

@@ -2,9 +2,11 @@
 
 Revises a factored belief with domain knowledge through a bias belief, power-mean
 normalization and Jeffrey's rule (T. Nguyen and J. Takeuchi, "Utilization of domain knowledge to
-improve POMDP belief estimation"; see ``docs/model.md``). The operators and filters are plain ``nn.Module``s on
-``(..., M)`` belief tensors in :mod:`dbelief.core`, which imports torch alone; the fetch task is
-a batched TorchRL env, and :class:`BeliefTransform` joins the two.
+improve POMDP belief estimation"; see ``docs/model.md``). The model of a discrete factored POMDP
+(:class:`FactoredPOMDP`), the operators and the filters are plain torch objects on ``(..., M)``
+belief tensors in :mod:`dbelief.core`, which imports torch alone; domains (the fetch task, a
+user's own model) build a model and run as batched TorchRL envs, and :class:`BeliefTransform`
+joins the two.
 
 The package is lazy: ``import dbelief`` loads nothing heavy, and each name below imports its
 module on first use, so ``dbelief.JeffreyNormalization`` costs a torch import and no more.
@@ -30,15 +32,22 @@ _EXPORTS = {
     "BayesFilter": "dbelief.core.factored",
     "FactoredFilter": "dbelief.core.factored",
     "ExactFilter": "dbelief.core.exact",
-    "GridProjectedFilter": "dbelief.domains.fetch.projected",
+    "ProjectedFilter": "dbelief.core.projected",
+    "FactoredPOMDP": "dbelief.core.model",
+    "ModelError": "dbelief.core.model",
+    "value_iteration": "dbelief.core.planning",
     "BeliefFilter": "dbelief.core.filter",
     "FactoredBeliefFilter": "dbelief.core.filter",
     "BeliefUpdate": "dbelief.core.update",
+    # domains
     "FetchMap": "dbelief.domains.fetch.grid",
+    "fetch_model": "dbelief.domains.fetch.model",
+    "GridProjectedFilter": "dbelief.domains.fetch.projected",
     "fetch_map": "dbelief.domains.fetch.grid",
     "FetchMDP": "dbelief.domains.fetch.mdp",
     # TorchRL side
     "FetchEnv": "dbelief.domains.fetch.env",
+    "ModelEnv": "dbelief.domains.model_env",
     "BeliefTransform": "dbelief.rl.transforms",
     "ExactBeliefTransform": "dbelief.rl.exact_transform",
     "FilterModule": "dbelief.rl.modules",

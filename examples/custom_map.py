@@ -27,7 +27,7 @@ def main(output_dir: str, method: str = "normal", episodes: int = 200) -> dict:
     """Evaluate the QMDP planner on :data:`MAP` with ``method``'s beliefs; returns eval.json's record."""
     from hydra import compose, initialize_config_dir
 
-    from dbelief.rl.training import train
+    from dbelief.cli.train import train
     from dbelief.runtime.paths import CONF_DIR
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

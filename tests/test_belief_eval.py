@@ -6,7 +6,7 @@ import json
 import pytest
 
 from dbelief.cli.belief_eval import belief_eval
-from dbelief.runtime.params import ParamsError
+from dbelief.rl.params import ParamsError
 
 from conftest import make_cfg
 

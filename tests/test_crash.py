@@ -14,7 +14,7 @@ from pathlib import Path
 
 import yaml
 
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 from dbelief.runtime.checkpoint import load_checkpoint
 
 from conftest import make_cfg

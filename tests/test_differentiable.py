@@ -154,22 +154,19 @@ def test_gradcheck_filter_steps():
     B = 3
     g = torch.Generator().manual_seed(0)
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in m.sizes], -1)
-    a, d, h = torch.tensor([2, 2, 0]), torch.tensor([0, 3, 1]), torch.tensor([False, True, False])
+    a, c = torch.tensor([2, 2, 0]), torch.tensor([0 * 2 + 0, 3 * 2 + 1, 1 * 2 + 0])  # heading * 2 + holding
     belief = f.stack({k: rand_belief(B, M, seed=i) for i, (k, M) in enumerate(zip("xyl", m.sizes))})
     logits = f.T_logits.detach().clone().requires_grad_()
 
-    obs_d = dict(zip("xyl", obs.unbind(-1)))
-
     def step(b, T_logits):
-        # forward() of a learnable-transition filter runs the stacked step
-        out = functional_call(f, {"T_logits": T_logits}, (f.unstack(b), obs_d, a, d, h))
-        return tuple(out.values())
+        # forward() runs the stacked step of a learnable-transition filter
+        return functional_call(f, {"T_logits": T_logits}, (b, obs, a, c))
 
     # fast_mode: random projections instead of one column per logit (thousands of them)
     assert gradcheck(step, (belief.requires_grad_(), logits), fast_mode=True)
     ex = ExactFilter(m.model())
     jb = rand_belief(B, ex.size, seed=5).requires_grad_()
-    assert gradcheck(lambda b: ex(b, obs, a, d, h), (jb,))
+    assert gradcheck(lambda b: ex(b, obs, a, c), (jb,))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -187,7 +184,7 @@ def test_batch_dims_and_dtypes(dtype):
     belief = f.stack({k: rand_belief(*shape, M, dtype=dtype) for k, M in zip("xyl", m.sizes)})
     obs = torch.zeros(*shape, 3, dtype=torch.long)
     z = torch.zeros(shape, dtype=torch.long)
-    out = f.step(belief, z + 2, obs, z, z.bool())
+    out = f.step(belief, z + 2, obs, z)
     assert out.shape == belief.shape and out.dtype == dtype
 
 
@@ -199,7 +196,7 @@ def test_cuda_matches_cpu():
         cpu = mod(b, bs)
         gpu = mod.cuda()(b.cuda(), bs.cuda())
         assert gpu.device.type == "cuda" and torch.allclose(gpu.cpu(), cpu, atol=1e-5)
-    k = Knowledge.from_map(FetchMap(**SMALL), learnable=True).cuda()
+    k = Knowledge.from_model(FetchMap(**SMALL).model(), learnable=True).cuda()
     assert k.bias("x").device.type == "cuda"
 
 
@@ -211,11 +208,11 @@ def test_tensordict_modules():
     assert torch.equal(mod(td)["revised_x"], rev(b, bs))
     m = FetchMap(**SMALL)
     bf = FactoredFilter.from_model(m.model()).filters["x"]
-    fm = FilterModule(bf, in_keys=["belief_x", "obs_x", "action", "heading", "holding"], out_keys=["belief_x"])
+    fm = FilterModule(bf, in_keys=["belief_x", "obs_x", "action", "context"], out_keys=["belief_x"])
     z = torch.zeros(5, dtype=torch.long)
     td = TensorDict({"belief_x": rand_belief(5, 4, dtype=torch.float32), "obs_x": z, "action": z + 2,
-                     "heading": z, "holding": z.bool()}, [5])
-    expect = bf(td["belief_x"], z, z + 2, z, z.bool())
+                     "context": z}, [5])
+    expect = bf(td["belief_x"], z, z + 2, z)
     assert torch.equal(fm(td)["belief_x"], expect)
     with pytest.raises(ValueError, match="in_keys"):
         RevisionModule(rev, in_keys=["a"], out_keys=["b"])
@@ -232,7 +229,7 @@ def test_transform_with_learnable_knowledge(fetch_map):
     obs = torch.tensor([[7, 3, 3], [2, 10, 2]])
     z = torch.zeros(2, dtype=torch.long)
     state = u.reset(obs)
-    out = u.step(state, z + 2, obs, z, z.bool())
+    out = u.step(state, z + 2, obs, z)
     (out[..., 0, :] * torch.arange(13.0)).sum().backward()
     logits = u.knowledge.logit_P_y_given_x
     assert logits.grad is not None and logits.grad.abs().sum() > 0  # through the bias (Eq. 6)

@@ -10,8 +10,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dbelief.rl.learners import DQNLearner
-from dbelief.rl.loop import METRIC_FIELDS
-from dbelief.rl.training import train
+from dbelief.runtime.loop import METRIC_FIELDS
+from dbelief.cli.train import train
 from dbelief.runtime.checkpoint import load_checkpoint
 
 from conftest import tiny

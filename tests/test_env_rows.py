@@ -112,36 +112,31 @@ def test_put_rows_pads_and_adds():
     assert out["c"].tolist() == [False, False, True, False]
 
 
-def test_read_state_reuses_only_its_own_views():
-    """read_state gives back the state write_state wrote while the beliefs are its views, and
-    stacks them again once an entry is replaced (or edited through a copy)."""
+def test_read_state_stacks_the_belief_keys():
+    """read_state gives back the state write_state wrote (the belief keys, stacked and
+    zero-padded), and follows an entry that is replaced."""
     env = make_env(make_cfg("method=proposed"), 8)
     t = env.transform
     td = env.reset()
     state = t.read_state(td)
-    assert t.read_state(td) is state
+    assert state.shape == (8, 3, 13) and (state[:, 2, 4:] == 0).all()
     assert torch.equal(state, t.update.filter.stack({a: td[f"belief_{a}"] for a in t.attributes}))
     td["belief_x"] = td["belief_x"].clone()
-    again = t.read_state(td)
-    assert again is not state and torch.equal(again, state)
+    assert torch.equal(t.read_state(td), state)
     td["belief_y"] = torch.full_like(td["belief_y"], 1 / 13)
     assert torch.equal(t.read_state(td)[:, 1, :13], td["belief_y"])
 
 
-def test_step_is_taken_directly_unless_the_input_asks_for_torchrl_s_own():
-    """``step_and_maybe_reset`` steps the env and the transform without TorchRL's generic
-    ``TransformedEnv._step``; an input with a preset ``"next"`` takes TorchRL's path, which
-    keeps the preset's extra entries."""
-    from unittest import mock
-
+def test_step_and_maybe_reset_writes_the_beliefs_and_keeps_a_preset_next():
+    """``step_and_maybe_reset`` writes the beliefs into the transition's ``"next"``; an input
+    with a preset ``"next"`` keeps the preset's extra entries."""
     env = make_env(make_cfg("method=normal"), 6)
     td = env.reset()
-    with mock.patch.object(TransformedEnv, "_step", autospec=True, side_effect=TransformedEnv._step) as generic:
-        for _ in range(3):
-            td["action"] = torch.randint(4, (6,))
-            transition, td = env.step_and_maybe_reset(td)
-        assert generic.call_count == 0 and "belief_x" in transition["next"].keys()
+    for _ in range(3):
         td["action"] = torch.randint(4, (6,))
-        td["next"] = TensorDict({"extra": torch.ones(6)}, batch_size=[6])
         transition, td = env.step_and_maybe_reset(td)
-        assert generic.call_count == 1 and torch.equal(transition["next", "extra"], torch.ones(6))
+        assert "belief_x" in transition["next"].keys() and "belief_x" in td.keys()
+    td["action"] = torch.randint(4, (6,))
+    td["next"] = TensorDict({"extra": torch.ones(6)}, batch_size=[6])
+    transition, td = env.step_and_maybe_reset(td)
+    assert torch.equal(transition["next", "extra"], torch.ones(6))

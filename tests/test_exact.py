@@ -11,9 +11,9 @@ from dbelief import FactoredFilter, make_env
 from dbelief.domains.fetch import FetchMap
 from dbelief.core.exact import ExactFilter
 from dbelief.rl.exact_transform import CELL_KEY
-from dbelief.rl.fitting import record
+from dbelief.cli.fit import record
 from dbelief.domains.fetch.grid import fetch_map
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
 
 from conftest import make_cfg, tiny
@@ -37,8 +37,8 @@ def test_agrees_with_factored_filter_where_the_state_factorizes():
                             torch.zeros(B, dtype=torch.long)], -1)
 
     obs = observe()
-    joint = ex.reset(obs, dtype=D)
-    fact = fa.reset(dict(zip("xyl", obs.unbind(-1))), {}, dtype=D)
+    joint = ex.init(obs, ex.uniform_prior(D))
+    fact = fa.init(obs, fa.uniform_prior(D))
     hold = torch.ones(B, dtype=torch.bool)
     for _ in range(12):
         a = torch.randint(4, (B,), generator=g)
@@ -47,11 +47,12 @@ def test_agrees_with_factored_filter_where_the_state_factorizes():
         x = torch.where(move, (x + torch.tensor([-1, 0, 1, 0])[d]).clamp(0, H - 1), x)
         y = torch.where(move, (y + torch.tensor([0, 1, 0, -1])[d]).clamp(0, W - 1), y)
         obs = observe()
-        joint = ex(joint, obs, a, d, hold)
-        fact = fa(fact, dict(zip("xyl", obs.unbind(-1))), a, d, hold)
-        marg = ex.marginals(joint)
+        context = d * 2 + hold.long()
+        joint = ex(joint, obs, a, context)
+        fact = fa(fact, obs, a, context)
+        marg, fmarg = ex.marginals(joint), fa.marginals(fact)
         for k in "xyl":
-            assert torch.allclose(marg[k], fact[k], atol=1e-10), k
+            assert torch.allclose(marg[k], fmarg[k], atol=1e-10), k
 
 
 def test_move_success_and_collisions(fetch_map):
@@ -61,10 +62,10 @@ def test_move_success_and_collisions(fetch_map):
     b = torch.zeros(1, ex.size, dtype=D)
     b[0, idx[6, 0]] = 1.0
     one = lambda v: torch.tensor([v])  # noqa: E731
-    east = ex.predict(b, one(2), one(1), one(False))
+    east = ex.predict(b, one(2), one(1 * 2 + 0))  # Move East, not holding
     assert torch.isclose(east[0, idx[6, 1]], torch.tensor(0.75, dtype=D))
     assert torch.isclose(east[0, idx[6, 0]], torch.tensor(0.25, dtype=D))
-    west = ex.predict(b, one(2), one(3), one(False))  # the wall: stays
+    west = ex.predict(b, one(2), one(3 * 2 + 0))  # the wall: stays
     assert west[0, idx[6, 0]] == 1.0
 
 

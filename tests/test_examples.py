@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 from dbelief import NoRevision
 from dbelief.rl.builders import make_env
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 
 from conftest import make_cfg, tiny
 

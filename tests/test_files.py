@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 from dbelief.runtime.confhelp import config_groups, describe
-from dbelief.runtime.files import atomic_write, write_json
+from dbelief._files import atomic_write, write_json
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.runtime.rundir import remove_if_stray
 

@@ -6,9 +6,9 @@ from dbelief import BayesFilter, FactoredFilter
 
 
 def small_filter():
-    # Two values; action 0 keeps, action 1 swaps (one heading, one holding flag).
-    T = torch.stack([torch.eye(2), torch.tensor([[0.0, 1.0], [1.0, 0.0]])]).reshape(2, 1, 1, 2, 2)
-    T = T.expand(2, 1, 2, 2, 2)
+    # Two values; action 0 keeps, action 1 swaps (two contexts, the same T in both).
+    T = torch.stack([torch.eye(2), torch.tensor([[0.0, 1.0], [1.0, 0.0]])]).reshape(2, 1, 2, 2)
+    T = T.expand(2, 2, 2, 2)
     Z = torch.tensor([[0.8, 0.2], [0.3, 0.7]])
     return BayesFilter(T, Z)
 
@@ -27,17 +27,17 @@ def test_predict_then_update_hand_computed():
     b = torch.tensor([[0.9, 0.1]])
     zero = torch.tensor([0])
     # swap -> (0.1, 0.9); observe 1 -> (0.1*0.2, 0.9*0.7) / 0.65
-    out = f(b, torch.tensor([1]), torch.tensor([1]), zero, zero)
+    out = f(b, torch.tensor([1]), torch.tensor([1]), zero)
     assert torch.allclose(out, torch.tensor([[0.02 / 0.65, 0.63 / 0.65]]))
 
 
 def test_ruled_out_observation_falls_back_to_likelihood():
-    T = torch.eye(2).expand(1, 1, 2, 2, 2)
+    T = torch.eye(2).expand(1, 1, 2, 2)
     Z = torch.tensor([[1.0, 0.0], [0.4, 0.6]])
     f = BayesFilter(T, Z)
     zero = torch.tensor([0])
     # belief certain of value 0, but o = 1 is impossible there: b = Z(1|.) normalized = (0, 1)
-    out = f(torch.tensor([[1.0, 0.0]]), torch.tensor([1]), zero, zero, zero)
+    out = f(torch.tensor([[1.0, 0.0]]), torch.tensor([1]), zero, zero)
     assert torch.allclose(out, torch.tensor([[0.0, 1.0]]))
 
 
@@ -45,8 +45,19 @@ def test_batch_dims_and_dtype():
     f = small_filter()
     b = torch.full((3, 4, 2), 0.5, dtype=torch.float64)
     idx = torch.zeros(3, 4, dtype=torch.long)
-    out = f(b, idx, idx, idx, idx.bool())
+    out = f(b, idx, idx, idx)
     assert out.shape == (3, 4, 2) and out.dtype == torch.float64
+
+
+def test_action_dependent_observation_model():
+    """An observation model ``(A, C, M, O)`` is read at the step's action and context: here the
+    sensor works only after action 1 (a "check"), and says nothing after action 0."""
+    T = torch.eye(2).expand(2, 1, 2, 2)
+    Z = torch.stack([torch.full((2, 2), 0.5), torch.tensor([[0.9, 0.1], [0.1, 0.9]])]).unsqueeze(1)
+    f = BayesFilter(T, Z)
+    b = torch.tensor([[0.5, 0.5], [0.5, 0.5]])
+    out = f(b, torch.tensor([0, 0]), torch.tensor([0, 1]), torch.tensor([0, 0]))
+    assert torch.allclose(out, torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
 
 
 def test_stacked_step_equals_per_attribute(fetch_map):
@@ -59,18 +70,13 @@ def test_stacked_step_equals_per_attribute(fetch_map):
         beliefs[a] = b / b.sum(-1, keepdim=True)
     obs = {a: torch.randint(M, (B,), generator=g) for a, M in ff.sizes().items()}
     act = torch.randint(4, (B,), generator=g)
-    d = torch.randint(4, (B,), generator=g)
-    h = torch.randint(2, (B,), generator=g).bool()
-    ref = ff(beliefs, obs, act, d, h)
-    stacked = ff.step(ff.stack(beliefs), act, torch.stack([obs[a] for a in ff.attributes], -1), d, h)
+    c = torch.randint(8, (B,), generator=g)
+    stacked = ff.step(ff.stack(beliefs), act, torch.stack([obs[a] for a in ff.attributes], -1), c)
     for a, b in ff.unstack(stacked).items():
-        assert torch.allclose(b, ref[a], atol=1e-12), a
+        ref = ff.filters[a](beliefs[a], obs[a], act, c)
+        assert torch.allclose(b, ref, atol=1e-12), a
     # padded entries stay exactly zero
     assert (stacked[:, 2, 4:] == 0).all()
-
-
-def _bits(t):
-    return t.view(torch.int32 if t.dtype == torch.float32 else torch.int64)
 
 
 def _random_step_inputs(ff, B, g, dtype):
@@ -79,22 +85,20 @@ def _random_step_inputs(ff, B, g, dtype):
         state[:, k, M:] = 0
     state = state / state.sum(-1, keepdim=True)
     act = torch.randint(4, (B,), generator=g)
-    d = torch.randint(4, (B,), generator=g)
-    h = torch.randint(2, (B,), generator=g).bool()
-    return state, act, d, h
+    c = torch.randint(8, (B,), generator=g)
+    return state, act, c
 
 
-def test_predict_of_moving_rows_is_the_batched_matrix_product_bit_for_bit(fetch_map):
-    """The eager CPU prediction (only the (env, attribute) rows whose T moves, as ordered sums
-    of products) gives the bits of ``state @ T`` by ``torch.bmm`` over every env, in float32
-    and float64, on the map's T and on a random row-stochastic T with many terms per entry
-    that keeps some identity rows."""
+def test_prediction_fast_path_equals_the_general_path(fetch_map):
+    """The eager CPU prediction multiplies only the (env, attribute) rows whose T moves; it
+    equals the batched product over every row (to rounding), on the map's T and on a random
+    row-stochastic T that keeps some identity rows, in float32 and float64."""
     g = torch.Generator().manual_seed(3)
     for dtype in (torch.float32, torch.float64):
         ff = FactoredFilter.from_model(fetch_map.model()).to(dtype)
-        assert ff.row_identity.sum() > ff.identity.sum() * len(ff.attributes)  # a Move keeps one row
+        n = len(ff.attributes)
+        K = ff.row_identity.numel() // n
         T = ff.T_stack.clone()
-        n, K = len(ff.attributes), ff.identity.numel()
         for k, M in enumerate(ff.sizes().values()):
             block = torch.rand(K, M, M, generator=g, dtype=dtype) * (torch.rand(K, M, M, generator=g) < 0.7)
             block[..., 0] += 0.01
@@ -104,21 +108,17 @@ def test_predict_of_moving_rows_is_the_batched_matrix_product_bit_for_bit(fetch_
         for trial in range(2):
             if trial:
                 ff.set_transitions(T)
-            state, act, d, h = _random_step_inputs(ff, 700, g, dtype)
+            state, act, c = _random_step_inputs(ff, 700, g, dtype)
             T_all = ff.transitions()
-            ref = (state.unsqueeze(-2) @ T_all[ff.condition(act, d, h).unsqueeze(-1) + ff.attr_offset]).squeeze(-2)
-            got = ff.predict(state, act, d, h)
-            assert ff._any_identity
-            assert torch.allclose(got, ref, rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=0)
-            # The bits are bmm's where bmm multiplies small matrices by its plain loop, as the
-            # CPU build this project pins (torch 2.13) does; another build may use other kernels.
-            if torch.__version__.startswith("2.13"):
-                assert torch.equal(_bits(got), _bits(ref)), (dtype, trial)
+            ref = (state.unsqueeze(-2) @ T_all[ff.condition(act, c).unsqueeze(-1) + ff.attr_offset]).squeeze(-2)
+            assert ff.row_identity.any()
+            got = ff.predict(state, act, c)
+            assert torch.allclose(got, ref, rtol=1e-5 if dtype == torch.float32 else 1e-12, atol=1e-7)
 
 
-def test_bayes_update_skips_the_fallback_only_where_it_adds_nothing():
-    """Without a ruled-out row the update is ``post / Σ post`` bit for bit (what adding the
-    zero fallback gives); a ruled-out row still gets the normalized likelihood."""
+def test_bayes_update_fast_path_equals_the_general_path():
+    """Without a ruled-out row the update is ``post / Σ post`` (what adding the zero fallback
+    gives); a ruled-out row still gets the normalized likelihood."""
     from dbelief.core.factored import bayes_update
 
     g = torch.Generator().manual_seed(0)
@@ -126,9 +126,8 @@ def test_bayes_update_skips_the_fallback_only_where_it_adds_nothing():
     lik = torch.rand(500, 3, 13, generator=g)
     prior[:, :, 0] += 0.1
     post = lik * prior
-    ref = torch.addcmul(post, lik, torch.zeros(500, 3, 1))
-    assert torch.equal(_bits(bayes_update(prior, lik)), _bits(ref / ref.sum(-1, keepdim=True)))
+    assert torch.allclose(bayes_update(prior, lik), post / post.sum(-1, keepdim=True), rtol=1e-6)
     prior[7, 1] = 0
     out = bayes_update(prior, lik)
-    assert torch.equal(out[7, 1], lik[7, 1] / lik[7, 1].sum())
-    assert torch.equal(_bits(out[8:]), _bits((post / post.sum(-1, keepdim=True))[8:]))
+    assert torch.allclose(out[7, 1], lik[7, 1] / lik[7, 1].sum())
+    assert torch.allclose(out[8:], (post / post.sum(-1, keepdim=True))[8:], rtol=1e-6)

@@ -7,11 +7,12 @@ import pytest
 import torch
 
 from dbelief import Knowledge, make_env
-from dbelief.rl.fitting import compare_knowledge, fit, record
+from dbelief.cli.fit import fit, record
+from dbelief.rl.fitting import compare_knowledge
 from dbelief.domains.fetch.grid import fetch_map
 from dbelief.core.knowledge import knowledge_from_counts, row_total_variation
-from dbelief.runtime.params import ParamsError
-from dbelief.rl.training import train
+from dbelief.rl.params import ParamsError
+from dbelief.cli.train import train
 
 from conftest import make_cfg, tiny
 

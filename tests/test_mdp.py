@@ -138,12 +138,13 @@ def test_exact_filter_follows_the_table(fetch_map):
     one = lambda v: torch.tensor([v])  # noqa: E731
     b = torch.zeros(1, ex.size, dtype=D)
     b[0, idx[1, 12]] = 1.0  # just south of the object, facing it
-    stay = ex.predict(b, one(MOVE), one(N), one(False))
+    # the context is heading * 2 + holding
+    stay = ex.predict(b, one(MOVE), one(N * 2 + 0))
     assert stay[0, idx[1, 12]] == 1.0
-    held = ex.predict(b, one(MOVE), one(N), one(True))
+    held = ex.predict(b, one(MOVE), one(N * 2 + 1))
     assert held[0, idx[0, 12]].item() == 0.75 and held[0, idx[1, 12]].item() == 0.25
-    assert torch.equal(ex.predict(b, one(GRAB), one(N), one(False)), b)
-    assert torch.equal(ex.predict(b, one(TURN_LEFT), one(N), one(True)), b)
+    assert torch.equal(ex.predict(b, one(GRAB), one(N * 2 + 0)), b)
+    assert torch.equal(ex.predict(b, one(TURN_LEFT), one(N * 2 + 1)), b)
 
 
 def test_transition_tensor_rows_hand_computed(fetch_map):

@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import torch
 from tensordict import TensorDict
 
-from dbelief.rl.loop import DEMO_FIELDS, METRIC_FIELDS, LoopState, TrainingLoop
-from dbelief.rl.training import train
+from dbelief.runtime.loop import DEMO_FIELDS, METRIC_FIELDS, LoopState, TrainingLoop
+from dbelief.cli.train import train
 
 from conftest import tiny
 

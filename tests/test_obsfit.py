@@ -11,7 +11,8 @@ import torch
 from dbelief.core.factored import BayesFilter, FactoredFilter, bayes_update
 from dbelief.domains.fetch.projected import GridProjectedFilter, map_knowledge
 from dbelief.domains.fetch.grid import FetchMap, fetch_map as make_map
-from dbelief.rl.fitting import _projected_step, fit, projected_rollout, record
+from dbelief.cli.fit import fit, record
+from dbelief.rl.fitting import _projected_step, projected_rollout
 from dbelief.rl.trajectories import check_recording
 from dbelief.domains.fetch.viz import knowledge_rgb
 
@@ -32,7 +33,7 @@ def small_map():
 
 # ---------------------------------------------------------------- the factored filter's normalizers
 def test_bayes_log_normalizer_by_hand():
-    T = torch.eye(2).expand(1, 1, 2, 2, 2)
+    T = torch.eye(2).expand(1, 1, 2, 2)
     f = BayesFilter(T, torch.tensor([[0.8, 0.2], [0.0, 1.0]]))
     prior = torch.tensor([[0.5, 0.5], [1.0, 0.0], [0.0, 1.0]])
     got = f.log_normalizer(prior, torch.tensor([0, 1, 0]))
@@ -49,10 +50,11 @@ def test_factored_log_normalizers_sum_to_the_predictive_likelihood():
     b = f.stack({a: torch.softmax(torch.randn(5, n, generator=g, dtype=torch.float64), -1) for a, n in sizes.items()})
     action, heading = torch.tensor([2, 2, 0, 1, 2]), torch.tensor([0, 1, 2, 3, 1])
     holding = torch.tensor([False, True, False, False, True])
+    context = heading * 2 + holding.long()
     obs = torch.tensor([[0, 1, 2], [1, 2, 0], [1, 0, 1], [0, 0, 0], [1, 1, 2]])
-    prior = f.predict(b, action, heading, holding)
+    prior = f.predict(b, action, context)
     # step is the update of this prediction, and each normalizer is that attribute's
-    assert torch.equal(f.step(b, action, obs, heading, holding), bayes_update(prior, f.likelihood(obs, prior.dtype)))
+    assert torch.equal(f.step(b, action, obs, context), bayes_update(prior, f.likelihood(obs, prior.dtype)))
     ll = f.log_normalizers(prior, obs)
     for k, (a, n) in enumerate(sizes.items()):
         assert torch.allclose(ll[:, k], f.filters[a].log_normalizer(prior[:, k, :n], obs[:, k]))
@@ -62,7 +64,7 @@ def test_factored_log_normalizers_sum_to_the_predictive_likelihood():
     joint = torch.einsum("bi,bj,bk->b", pri["x"] * lik["x"], pri["y"] * lik["y"], pri["l"] * lik["l"])
     assert torch.allclose(ll.sum(-1), joint.log())
     # the posterior times the normalizer gives back likelihood x prior
-    post = f.unstack(f.step(b, action, obs, heading, holding))
+    post = f.unstack(f.step(b, action, obs, context))
     for k, a in enumerate(sizes):
         assert torch.allclose(post[a] * ll[:, k].exp().unsqueeze(-1), pri[a] * lik[a])
 
@@ -150,23 +152,21 @@ def test_check_recording_without_state():
         check_recording(data, sizes)
 
 
-def test_projected_step_adapter_takes_either_name():
-    calls = []
-
-    class Renamed:
-        def step_with_likelihood(self, *args):
-            calls.append(args)
-            return "beliefs", "ll"
-
-        def step(self, *args):  # the common filter interface's step, without the likelihood
-            raise AssertionError("the adapter must prefer step_with_likelihood")
-
-    assert _projected_step(Renamed(), 1, 2, 3, 4, 5) == ("beliefs", "ll") and calls == [(1, 2, 3, 4, 5)]
-    f = GridProjectedFilter.from_map(small_map())
-    b = f.reset(torch.tensor([[1, 1, 2]]))
-    out, ll = _projected_step(f, b, torch.tensor([[1, 1, 2]]), torch.tensor([2]), torch.tensor([0]),
-                              torch.tensor([False]))
-    assert set(out) == {"x", "y", "l"} and ll.shape == (1,)
+def test_projected_rollout_steps_with_the_recorded_context():
+    # the recording carries heading and holding; the filter's step takes context = d * 2 + h
+    f = GridProjectedFilter.from_map(make_map(make_cfg().env))
+    data = record(tiny_fit("env.collision_ends_episode=false"), 3, 8, seed=1, start="any")
+    with torch.no_grad():
+        marg, ll, _ = projected_rollout(f, data, dtype=torch.float64)
+        b, _ = f.reset_step(data["obs"][:, 0], dtype=torch.float64)
+        for t in range(1, 8):
+            ctx = data["heading"][:, t - 1] * 2 + data["holding"][:, t - 1].long()
+            b, want = _projected_step(f, b, data["obs"][:, t], data["action"][:, t - 1], ctx)
+            b0, ll0 = f.reset_step(data["obs"][:, t], dtype=torch.float64)
+            first = data["first"][:, t]
+            b = {a: torch.where(first[:, None], b0[a], b[a]) for a in b}
+            want = torch.where(first, ll0, want)
+            assert torch.allclose(ll[:, t], want) and all(torch.allclose(marg[a][:, t], b[a]) for a in b)
 
 
 def test_knowledge_picture_of_the_map():

@@ -1,5 +1,6 @@
-"""Packaging: the torch-only import boundary, the lazy gym registration, and a
-wheel that runs ``python -m dbelief.train`` from another directory with its own config.
+"""Packaging: the torch-only import boundary, the layering that import-linter checks, the lazy
+gym registration, and a wheel that runs ``python -m dbelief.train`` from another directory with
+its own config.
 
 Each check runs in a fresh interpreter: this test process has imported everything already.
 """
@@ -50,6 +51,23 @@ def test_core_names_import_torch_alone(tmp_path):
     assert Path(out["file"]).resolve() == ROOT / "dbelief" / "__init__.py"
     assert set(PROMISED) <= set(out["core"]), "a promised name no longer maps into dbelief.core"
     assert out["loaded"] == [], f"the torch-only core imported {out['loaded']}"
+
+
+# lint-imports has no ``python -m`` entry point; this is its console script, run from the
+# repository root (where it reads pyproject.toml), writing no cache there.
+LINT = "from importlinter.cli import lint_imports_command; lint_imports_command(['--no-cache', '--no-logo'])"
+
+
+def test_import_contracts_hold():
+    """``lint-imports`` passes: the layers cli > runtime > rl > domains > core, the core without
+    TorchRL, tensordict, Hydra, OmegaConf or gymnasium, and the private top-level utilities
+    (``dbelief._files``, ...) without any layer (``[tool.importlinter]`` in pyproject.toml)."""
+    pytest.importorskip("importlinter", reason="import-linter is not installed (pip install -e .[test])")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-c", LINT], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, (done.stdout + done.stderr)[-5000:]
+    assert "0 broken" in done.stdout, done.stdout[-5000:]
 
 
 @pytest.mark.parametrize("order", [

@@ -66,7 +66,7 @@ def observe(g, truth_x, truth_y, truth_l, sizes):
 ])
 def test_point_mass_prediction(cell, heading, holding, action, expect):
     f = GridProjectedFilter.from_map(tiny_map())
-    q = f.joint_prediction(point(*cell, 2), t(action), t(heading), t(holding))
+    q = f.joint_prediction(point(*cell, 2), t(action), t(heading * 2 + int(holding)))
     want = torch.zeros(2, 3, 3, dtype=D)
     want[expect] = 1.0
     assert torch.equal(q, want)
@@ -75,11 +75,11 @@ def test_point_mass_prediction(cell, heading, holding, action, expect):
 def test_move_success_and_a_hand_computed_update():
     f = GridProjectedFilter.from_map(tiny_map(move_success=0.75))
     b = point(1, 1, 2, batch=(1,))
-    q = f.joint_prediction(b, t([MOVE]), t([WEST]), t([False]))
+    q = f.joint_prediction(b, t([MOVE]), t([WEST * 2]))  # context heading * 2 + holding
     assert q[0, 1, 0, 2] == 0.75 and q[0, 1, 1, 2] == 0.25 and q.sum() == 1.0
     # o = (1, 0, 2); Eq. 8 with p = 0.3: Z_x(1 | 1) = 0.3 (window {0, 1}); Z_y(0 | 0) = 0.3,
     # Z_y(0 | 1) = 0.7 / 2 (window {0, 1, 2}); Z_l(2 | 2) = 0.3.
-    post, log_lik = f.step_with_likelihood(b, t([1, 0, 2]), t([MOVE]), t([WEST]), t([False]))
+    post, log_lik = f.step_with_likelihood(b, t([1, 0, 2]), t([MOVE]), t([WEST * 2]))
     w0, w1 = 0.75 * 0.3 * 0.3 * 0.3, 0.25 * 0.3 * 0.35 * 0.3
     assert torch.allclose(post["y"], torch.tensor([[w0, w1, 0.0]], dtype=D) / (w0 + w1))
     assert torch.equal(post["x"], torch.tensor([[0.0, 1.0]], dtype=D))
@@ -92,7 +92,7 @@ def test_soft_knowledge_moves_with_the_front_cells_probability():
     K = map_knowledge(m)
     K[1, 0] = torch.tensor([0.2, 0.0, 0.3], dtype=D)   # (1, 0): free with probability 0.5
     f = GridProjectedFilter.from_map(m, knowledge=K)
-    q = f.joint_prediction(point(1, 1, 2), t(MOVE), t(WEST), t(False))
+    q = f.joint_prediction(point(1, 1, 2), t(MOVE), t(WEST * 2))
     assert torch.allclose(q[1, 0], torch.tensor([0.2, 0.0, 0.3], dtype=D))
     assert torch.allclose(q[1, 1], torch.tensor([0.0, 0.0, 0.5], dtype=D))
     assert torch.allclose(q.sum(), torch.tensor(1.0, dtype=D))
@@ -134,7 +134,7 @@ def test_moves_are_the_env_steps_for_every_cell(env_kwargs):
     area = torch.tensor([m.area_of(int(a), int(b)) for a, b in zip(x, y)])
     b = {"x": torch.nn.functional.one_hot(x, H).double(), "y": torch.nn.functional.one_hot(y, W).double(),
          "l": torch.nn.functional.one_hot(area, L).double()}
-    q = f.joint_prediction(b, torch.full((B,), MOVE), d, h.bool())
+    q = f.joint_prediction(b, torch.full((B,), MOVE), d * 2 + h)
     cell = q.sum(-1).flatten(1).argmax(-1)
     assert torch.equal(q.flatten(1).max(-1).values, torch.ones(B, dtype=D))
     assert torch.equal(cell, nxt["state", "x"] * W + nxt["state", "y"])
@@ -154,10 +154,10 @@ def test_step_equals_its_joint(fetch_map, sweeps):
     B = 64
     b = random_beliefs(g, m.sizes, (B,))
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in m.sizes], -1)
-    a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
+    a, c = (torch.randint(n, (B,), generator=g) for n in (4, 8))
     with torch.no_grad():
-        post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
-        q = f.joint_prediction(b, a, d, h.bool())
+        post, log_lik = f.step_with_likelihood(b, obs, a, c)
+        q = f.joint_prediction(b, a, c)
     zx, zy, zl = f.likelihoods(obs)
     joint = q * zx[:, :, None, None] * zy[:, None, :, None] * zl[:, None, None, :]
     n = joint.sum((1, 2, 3))
@@ -173,21 +173,21 @@ def test_invariants_and_fallbacks(fetch_map):
         B = 200
         b = random_beliefs(g, fetch_map.sizes, (B,), dtype)
         obs = torch.stack([torch.randint(M, (B,), generator=g) for M in fetch_map.sizes], -1)
-        a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
-        post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
+        a, c = (torch.randint(n, (B,), generator=g) for n in (4, 8))
+        post, log_lik = f.step_with_likelihood(b, obs, a, c)
         for v in post.values():
             assert v.dtype == dtype and (v >= 0).all()
             assert torch.allclose(v.sum(-1), torch.ones(B, dtype=dtype), atol=1e-5)
         assert torch.isfinite(log_lik).all() and (log_lik <= 0).all()
     # An observation the prediction rules out (a hall cell, then o_x = 0): the normalized Z.
     b = point(10, 6, 3, sizes=fetch_map.sizes, batch=(1,))
-    post, log_lik = f.step_with_likelihood(b, t([[0, 6, 3]]), t([TURN_LEFT]), t([0]), t([False]))
+    post, log_lik = f.step_with_likelihood(b, t([[0, 6, 3]]), t([TURN_LEFT]), t([0]))
     Zx = fetch_map.observation_matrix("x")[:, 0]
     assert torch.allclose(post["x"][0], Zx / Zx.sum())
     assert log_lik.item() == math.log(torch.finfo(D).tiny)
     # A belief that K rules out entirely (area room1 in the hall): q ∝ K, as a reset.
     b = point(10, 6, 0, sizes=fetch_map.sizes, batch=(1,))
-    post = f(b, t([[10, 6, 3]]), t([TURN_LEFT]), t([0]), t([False]))
+    post = f(b, t([[10, 6, 3]]), t([TURN_LEFT]), t([0]))
     assert torch.allclose(post["x"], f.reset(t([[10, 6, 3]]), dtype=D)["x"])
 
 
@@ -203,14 +203,14 @@ def test_uniform_knowledge_without_walls_factorizes():
     b = random_beliefs(g, m.sizes, (B,))
     b["l"] = torch.full((B, 3), 1 / 3, dtype=D)
     a, d = torch.randint(4, (B,), generator=g), torch.randint(4, (B,), generator=g)
-    hold = torch.ones(B, dtype=torch.bool)
-    q = f.joint_prediction(b, a, d, hold)
-    px, py = (fa.filters[k].predict(b[k], a, d, hold) for k in "xy")
+    c = d * 2 + 1  # holding
+    q = f.joint_prediction(b, a, c)
+    px, py = (fa.filters[k].predict(b[k], a, c) for k in "xy")
     want = px[:, :, None, None] * py[:, None, :, None] * b["l"][:, None, None, :]
     assert torch.allclose(q, want)
     obs = observe(g, px.argmax(-1), py.argmax(-1), torch.zeros(B, dtype=torch.long), m.sizes)
-    post = f(b, obs, a, d, hold)
-    fact = fa(b, dict(zip("xyl", obs.unbind(-1))), a, d, hold)
+    post = f(b, obs, a, c)
+    fact = fa.unstack(fa(fa.stack(b), obs, a, c))
     for k in "xy":
         assert torch.allclose(post[k], fact[k])
 
@@ -239,7 +239,7 @@ def test_user_knowledge_support_and_learnable_knowledge(fetch_map):
     assert (Kl > 0).all() and (Kl.sum(-1) < 1).all()
     assert torch.allclose(Kl, map_knowledge(fetch_map), atol=1e-3)
     b = f.reset(t([[7, 3, 3]]), dtype=D)
-    b, log_lik = f.step_with_likelihood(b, t([[8, 3, 3]]), t([MOVE]), t([SOUTH]), t([False]))
+    b, log_lik = f.step_with_likelihood(b, t([[8, 3, 3]]), t([MOVE]), t([SOUTH * 2]))
     log_lik.sum().backward()
     assert torch.isfinite(f.K_logits.grad).all() and f.K_logits.grad.abs().sum() > 0
     uniform = GridProjectedFilter.from_map(fetch_map, knowledge="uniform").knowledge()
@@ -312,16 +312,16 @@ def test_batched_over_two_leading_dims(fetch_map):
     g = torch.Generator().manual_seed(6)
     b = random_beliefs(g, fetch_map.sizes, (2, 5))
     obs = torch.stack([torch.randint(M, (2, 5), generator=g) for M in fetch_map.sizes], -1)
-    a, d, h = (torch.randint(n, (2, 5), generator=g) for n in (4, 4, 2))
-    post, log_lik = f.step_with_likelihood(b, obs, a, d, h.bool())
+    a, c = (torch.randint(n, (2, 5), generator=g) for n in (4, 8))
+    post, log_lik = f.step_with_likelihood(b, obs, a, c)
     assert post["y"].shape == (2, 5, 13) and log_lik.shape == (2, 5)
     whole = GridProjectedFilter.from_map(fetch_map, chunk=None)
     flat, flat_ll = whole.step_with_likelihood({k: v.reshape(10, -1) for k, v in b.items()}, obs.reshape(10, 3),
-                               a.reshape(10), d.reshape(10), h.bool().reshape(10))
+                               a.reshape(10), c.reshape(10))
     for k in "xyl":
         assert torch.allclose(post[k].reshape(10, -1), flat[k])
     assert torch.allclose(log_lik.reshape(10), flat_ll)
-    stacked = f.step(f.stack(b), a, obs, d, h.bool())   # the filter interface, stacked state
+    stacked = f.step(f.stack(b), a, obs, c)   # the filter interface, stacked state
     assert stacked.shape == (2, 5, 3, 13) and torch.equal(f.unstack(stacked)["l"], post["l"])
     assert (stacked[..., 0, 13:] == 0).all() and (stacked[..., 2, 4:] == 0).all()   # padding
     init = f.init(obs, f.uniform_prior(D))
@@ -334,9 +334,9 @@ def test_compiled_equals_eager(fetch_map):
     B = 16
     b = random_beliefs(g, fetch_map.sizes, (B,), torch.float32)
     obs = torch.stack([torch.randint(M, (B,), generator=g) for M in fetch_map.sizes], -1)
-    a, d, h = (torch.randint(n, (B,), generator=g) for n in (4, 4, 2))
-    eager = f.step_with_likelihood(b, obs, a, d, h.bool())
-    compiled = torch.compile(f.step_with_likelihood, dynamic=False)(b, obs, a, d, h.bool())
+    a, c = (torch.randint(n, (B,), generator=g) for n in (4, 8))
+    eager = f.step_with_likelihood(b, obs, a, c)
+    compiled = torch.compile(f.step_with_likelihood, dynamic=False)(b, obs, a, c)
     for k in "xyl":
         assert torch.allclose(compiled[0][k], eager[0][k], atol=1e-6)
     assert torch.allclose(compiled[1], eager[1], atol=1e-5)
@@ -352,14 +352,45 @@ def test_agrees_with_the_exact_filter_from_a_point_mass(fetch_map, sweeps):
     pick = torch.randint(len(cells), (300,), generator=g)
     x, y = cells[pick].unbind(-1)
     area = m.tensors()["area"][x, y]
-    a, d, h = (torch.randint(n, (300,), generator=g) for n in (4, 4, 2))
+    a, c = (torch.randint(n, (300,), generator=g) for n in (4, 8))
     b = {k: torch.nn.functional.one_hot(v, M).double() for k, v, M in zip("xyl", (x, y, area), m.sizes)}
     joint = torch.nn.functional.one_hot(m.cell_index()[x, y], ex.size).double()
     obs = observe(g, x, y, area, m.sizes)
-    post = f(b, obs, a, d, h.bool())
-    want = ex.marginals(ex(joint, obs, a, d, h.bool()))
+    post = f(b, obs, a, c)
+    want = ex.marginals(ex(joint, obs, a, c))
     for k in "xyl":
         assert torch.allclose(post[k], want[k]), k
+
+
+@pytest.mark.parametrize("sweeps", [0, 1])
+def test_generic_projected_filter_equals_the_grid_one_along_a_rollout(env_kwargs, sweeps):
+    """dbelief.core.projected.ProjectedFilter on the fetch model (its joint over the free
+    cells) is GridProjectedFilter with the map's K (factorized over the whole grid), step by
+    step along a random rollout of the default map, resets included."""
+    from dbelief.core.projected import ProjectedFilter
+
+    env = FetchEnv(**env_kwargs, batch_size=[24], seed=12, return_state=True)
+    m = env.map
+    policy = EpsilonPolicy(ShortestPathPolicy(m), 0.5, 4, torch.Generator().manual_seed(1))
+    data = collect(env, policy, 40)
+    assert data["first"][:, 1:].any()   # episodes end and restart inside the rollout
+    obs, act, first = data["obs"], data["action"], data["first"]
+    context = data["heading"] * 2 + data["holding"].long()
+    generic, grid = ProjectedFilter(m.model(), sweeps=sweeps), GridProjectedFilter.from_map(m, sweeps=sweeps)
+    assert generic.attributes == grid.attributes and generic.sizes() == grid.sizes()
+    for dtype, tol in ((D, 1e-9), (torch.float32, 1e-5)):
+        bg = bm = None
+        for step in range(data.batch_size[1]):
+            o = obs[:, step]
+            rg, rm = generic.init(o, generic.uniform_prior(dtype)), grid.init(o, grid.uniform_prior(dtype))
+            if step:
+                keep = ~first[:, step, None, None]
+                prev = (act[:, step - 1], o, context[:, step - 1])
+                rg = torch.where(keep, generic.step(bg, *prev), rg)
+                rm = torch.where(keep, grid.step(bm, *prev), rm)
+            bg, bm = rg, rm
+            assert bg.dtype == bm.dtype == dtype and bg.shape == bm.shape == (24, 3, 13)
+            torch.testing.assert_close(bg, bm, rtol=0, atol=tol, msg=lambda e: f"{dtype} step {step}: {e}")
 
 
 def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
@@ -368,21 +399,20 @@ def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
     data = collect(env, policy, 80)
     pf, fa = GridProjectedFilter.from_map(env.map), FactoredFilter.from_model(env.map.model())
     nll = {"projected": 0.0, "factored": 0.0}
-    obs, act, head, hold, first = (data[k] for k in ("obs", "action", "heading", "holding", "first"))
+    obs, act, first = (data[k] for k in ("obs", "action", "first"))
+    context = data["heading"] * 2 + data["holding"].long()
     for step in range(data.batch_size[1]):
         o = obs[:, step]
-        od = dict(zip("xyl", o.unbind(-1)))
-        bp, bf = pf.reset(o, dtype=D), fa.reset(od, {}, dtype=D)
+        bp, bf = pf.init(o, pf.uniform_prior(D)), fa.init(o, fa.uniform_prior(D))
         if step:
-            prev = (act[:, step - 1], head[:, step - 1], hold[:, step - 1])
-            keep = ~first[:, step, None]
-            sp, sf = pf(bp_prev, o, *prev), fa(bf_prev, od, *prev)
-            bp = {k: torch.where(keep, sp[k], bp[k]) for k in bp}
-            bf = {k: torch.where(keep, sf[k], bf[k]) for k in bf}
+            prev = (act[:, step - 1], o, context[:, step - 1])
+            keep = ~first[:, step, None, None]
+            bp = torch.where(keep, pf.step(bp_prev, *prev), bp)
+            bf = torch.where(keep, fa.step(bf_prev, *prev), bf)
         bp_prev, bf_prev = bp, bf
         truth = data["state"][:, step]
-        nll["projected"] += nll_per_step(bp, truth).mean().item() / data.batch_size[1]
-        nll["factored"] += nll_per_step(bf, truth).mean().item() / data.batch_size[1]
+        nll["projected"] += nll_per_step(pf.unstack(bp), truth).mean().item() / data.batch_size[1]
+        nll["factored"] += nll_per_step(fa.unstack(bf), truth).mean().item() / data.batch_size[1]
     assert nll["projected"] < nll["factored"] - 0.6, nll
 
 
@@ -436,7 +466,7 @@ def test_train_records_the_filter(tmp_path):
     import json
 
     from conftest import tiny
-    from dbelief.rl.training import train
+    from dbelief.cli.train import train
 
     train(tiny("learner=qmdp", "method=normal", "filter=projected", tmp_path=tmp_path))
     record = json.loads((tmp_path / "eval.json").read_text())

@@ -24,7 +24,7 @@ from dbelief.core.revision import (
     NoRevision,
     Normalization,
     _jeffrey_fixed,
-    _jeffrey_value_major,
+    jeffrey,
     power_mean,
 )
 
@@ -144,13 +144,14 @@ def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
 def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
-    """The transposed form of the fixed Jeffrey step that ``torch.compile`` traces
-    (``_jeffrey_value_major``), run eagerly here, equals the eager fast path on the same draws
-    (zero rules, one-hots and ``b(i) = 1`` included) within the fast paths' tolerances."""
+    """The form of the fixed Jeffrey step that ``torch.compile`` traces (the general
+    :func:`~dbelief.core.revision.jeffrey`), run eagerly here, equals the eager fast path on the
+    same draws (zero rules, one-hots and ``b(i) = 1`` included) within the fast paths'
+    tolerances."""
     b, bias = pair
     op = JeffreyRevision(beta, r, threshold)
     with torch.no_grad():
-        out = _jeffrey_value_major(b, bias, op.beta, op._fixed[1], op._threshold)
+        out = jeffrey(b, bias, op.beta, op.r, op.threshold.to(b))
         ref = op(b, bias)
     assert out.shape == b.shape and out.dtype == b.dtype
     assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"r={r} beta={beta} t={threshold}")
@@ -159,9 +160,9 @@ def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("r", [1.0, 0.0, 2.5, -1.5])
 def test_compiled_jeffrey_form_on_batches(dtype, r):
-    """The transposed form on a batch ``(rows, attributes, M)`` with an unbatched and a batched
-    bias: rows with ties in the max, ``b(i) = 1`` rows (with and without bias mass off ``i``),
-    all-zero beliefs under a one-hot bias (the uniform spread), zero-padded values and rows
+    """The traced form (:func:`~dbelief.core.revision.jeffrey`) on a batch
+    ``(rows, attributes, M)`` with an unbatched and a batched bias: rows with ties in the max,
+    ``b(i) = 1`` rows (with and without bias mass off ``i``), all-zero beliefs under a one-hot bias (the uniform spread), zero-padded values and rows
     that do not fire; values and gradients in the belief and the bias equal the eager form's."""
     g = torch.Generator().manual_seed(3)
     M, A, n = 7, 3, 40
@@ -185,7 +186,7 @@ def test_compiled_jeffrey_form_on_batches(dtype, r):
         b1, z1 = b.clone().requires_grad_(), z.clone().requires_grad_()
         b2, z2 = b.clone().requires_grad_(), z.clone().requires_grad_()
         ref = _jeffrey_fixed(b1, z1, beta, 0.3, r, 0.1)
-        out = _jeffrey_value_major(b2, z2, beta, r, 0.1)
+        out = jeffrey(b2, z2, beta, r, 0.1)
         w = torch.rand(ref.shape, generator=g, dtype=dtype)
         (ref * w).sum().backward()
         (out * w).sum().backward()

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from dbelief.domains.fetch import FetchEnv
 from dbelief.rl.learners import QMDPPlanner
 from dbelief.domains.fetch.planning import shortest_path_lengths, value_iteration
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 
 from conftest import tiny
 

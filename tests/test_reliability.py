@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from dbelief.runtime.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 from dbelief.runtime.signals import Interrupted
 
 from conftest import TINY, tiny

@@ -19,8 +19,8 @@ from dbelief.domains.fetch import FetchEnv
 from dbelief.domains.fetch.env import as_batch_size
 from dbelief.runtime.gym import FetchGymEnv, default_env_config
 from dbelief.rl.builders import make_env
-from dbelief.rl.training import train
-from dbelief.rl.variants import Variant
+from dbelief.cli.train import train
+from dbelief.runtime.variants import Variant
 
 from conftest import make_cfg, tiny
 

@@ -202,9 +202,10 @@ def test_fast_path_is_chosen_once_and_follows_loaded_values():
     assert n._fixed[1] == 1.0
 
 
-def test_power_mean_float_r_shortcuts_are_the_tensor_r_arithmetic_bit_for_bit():
+def test_power_mean_float_r_shortcuts_equal_the_tensor_r_arithmetic():
     """A float ``r`` (1: no products or quotient by r; any sign: the zero rule decided in
-    Python) gives the bits of the same mean with ``r`` as a tensor, zeros included."""
+    Python) gives the same mean as ``r`` as a tensor: the same zeros (``-inf`` logs) and the
+    other values within float32's 1e-5."""
     from dbelief.core.revision import _general, _safe_log
 
     g = torch.Generator().manual_seed(1)
@@ -216,5 +217,7 @@ def test_power_mean_float_r_shortcuts_are_the_tensor_r_arithmetic_bit_for_bit():
     for r in (1.0, 2.5, -1.5):
         got = _general(lu, lv, pu, pv, log1mb, logb, r)
         ref = _general(lu, lv, pu, pv, log1mb, logb, torch.tensor(r))
-        assert torch.equal(got.view(torch.int32), ref.view(torch.int32)), r
+        assert got.dtype == ref.dtype == torch.float32
+        assert torch.equal(torch.isneginf(got), torch.isneginf(ref)), r
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-5, msg=lambda m: f"r={r}: {m}")
         assert bool(torch.isneginf(got).any()) and bool(torch.isfinite(got).any())

@@ -8,8 +8,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from dbelief.rl.evaluate import evaluate
-from dbelief.rl.loop import METRIC_FIELDS
-from dbelief.rl.training import train
+from dbelief.runtime.loop import METRIC_FIELDS
+from dbelief.cli.train import train
 
 from conftest import make_cfg, tiny
 
@@ -97,19 +97,23 @@ def test_logger_backend_is_validated(tmp_path):
 
 
 def test_entry_points_do_not_import_one_another():
-    """What two commands share lives in dbelief.rl or dbelief.runtime, never in a command."""
+    """What two commands share lives in dbelief.rl or dbelief.runtime, never in a command; the
+    exceptions are two commands that run another whole (soak trains through train's
+    ``train``, belief_eval fits through fit's ``fit``), as pyproject.toml's independence
+    contract of the commands lists them."""
     import ast
     from pathlib import Path
 
     import dbelief.cli
 
+    runs_another = {"soak.py: dbelief.cli.train", "belief_eval.py: dbelief.cli.fit"}
     offenders = []
     for path in Path(dbelief.cli.__file__).parent.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("dbelief.cli")]
-    assert offenders == []
+    assert set(offenders) - runs_another == set()
 
 
 def test_tensorboard_logger_event_files_read_back(tmp_path):

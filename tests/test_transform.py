@@ -36,15 +36,16 @@ def test_transform_matches_filter_and_revision_by_hand():
     t = env.transform
     td = env.reset()
     ff, rev = t.filter, t.revision
-    obs = {"x": td["obs_x"], "y": td["obs_y"], "l": td["obs_l"]}
-    b0 = ff.reset(obs, {})
+    obs = torch.stack([td["obs_x"], td["obs_y"], td["obs_l"]], -1)
+    b0 = ff.unstack(ff.init(obs, ff.uniform_prior(torch.float32)))
     for a in ("x", "y", "l"):
-        assert torch.allclose(td[belief_key(a)], rev(b0[a].float(), t.biases()[a]), atol=1e-6)
+        assert torch.allclose(td[belief_key(a)], rev(b0[a], t.biases()[a]), atol=1e-6)
     td["action"] = torch.tensor([0, 1, 2, 3])
+    assert torch.equal(td["context"], td["heading"] * 2 + td["holding"].long())
     nxt = env.step(td)["next"]
-    obs1 = {"x": nxt["obs_x"], "y": nxt["obs_y"], "l": nxt["obs_l"]}
-    prev = {a: td[belief_key(a)] for a in ("x", "y", "l")}
-    b1 = ff(prev, obs1, td["action"], td["heading"], td["holding"])
+    obs1 = torch.stack([nxt["obs_x"], nxt["obs_y"], nxt["obs_l"]], -1)
+    prev = ff.stack({a: td[belief_key(a)] for a in ("x", "y", "l")})
+    b1 = ff.unstack(ff.step(prev, td["action"], obs1, td["context"]))
     for a in ("x", "y", "l"):
         assert torch.allclose(nxt[belief_key(a)], rev(b1[a], t.biases()[a]), atol=1e-6)
 
@@ -214,17 +215,17 @@ def test_cuda_belief_step_matches_cpu(method):
 
     def draw():
         obs = (torch.rand(B, len(sizes), generator=g) * sizes).long()
-        return (torch.randint(4, (B,), generator=g), obs, torch.randint(4, (B,), generator=g),
-                torch.randint(2, (B,), generator=g).bool())
+        # the action, the observation and the context heading * 2 + holding
+        return torch.randint(4, (B,), generator=g), obs, torch.randint(8, (B,), generator=g)
 
     obs0 = draw()[1]
     b_cpu, b_gpu = cpu.reset(obs0), gpu.reset(obs0.cuda())
     torch.testing.assert_close(b_gpu.cpu(), b_cpu, rtol=1e-5, atol=1e-6)
     for _ in range(20):
-        a, obs, d, h = draw()
+        a, obs, c = draw()
         # both from the CPU's last beliefs, so that rounding cannot add up over the steps
-        b_gpu = gpu.step(b_cpu.cuda(), a.cuda(), obs.cuda(), d.cuda(), h.cuda())
-        b_cpu = cpu.step(b_cpu, a, obs, d, h)
+        b_gpu = gpu.step(b_cpu.cuda(), a.cuda(), obs.cuda(), c.cuda())
+        b_cpu = cpu.step(b_cpu, a, obs, c)
         assert b_gpu.device.type == "cuda"
         torch.testing.assert_close(b_gpu.cpu(), b_cpu, rtol=1e-5, atol=1e-6)
 

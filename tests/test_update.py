@@ -28,10 +28,10 @@ def test_reset_and_step_by_hand():
     obs = torch.tensor([[1, 2, 3], [0, 4, 0]])
     b0 = u.reset(obs)
     assert torch.equal(b0, rev(f.init(obs, f.uniform_prior(torch.float32)), bias))
-    a, d, h = torch.tensor([2, 0]), torch.tensor([1, 2]), torch.tensor([False, True])
-    b1 = u.step(b0, a, obs, d, h)
-    assert torch.equal(b1, rev(f.step(b0, a, obs, d, h), bias))
-    assert torch.equal(u(b0, a, obs, d, h), b1)  # forward is step
+    a, c = torch.tensor([2, 0]), torch.tensor([1 * 2 + 0, 2 * 2 + 1])  # context heading * 2 + holding
+    b1 = u.step(b0, a, obs, c)
+    assert torch.equal(b1, rev(f.step(b0, a, obs, c), bias))
+    assert torch.equal(u(b0, a, obs, c), b1)  # forward is step
     # init="bias": the first observation updates b* (model §6)
     ub = BeliefUpdate(f, bias=kn, init="bias")
     expect = bias * f.likelihood(obs, torch.float32)
@@ -46,10 +46,10 @@ def test_batched_over_leading_dims_and_differentiable():
     g = torch.Generator().manual_seed(0)
     obs = torch.stack([torch.randint(M, (2, 3), generator=g) for M in m.sizes], -1)  # (2, 3, n_attr)
     a, d = torch.randint(4, (2, 3), generator=g), torch.randint(4, (2, 3), generator=g)
-    h = torch.zeros(2, 3, dtype=torch.bool)
-    b = u.step(u.reset(obs), a, obs, d, h)
+    c = d * 2  # not holding
+    b = u.step(u.reset(obs), a, obs, c)
     assert b.shape == (2, 3, 3, max(m.sizes)) and b.dtype == torch.float64
-    flat = u.step(u.reset(obs.reshape(6, 3)), a.reshape(6), obs.reshape(6, 3), d.reshape(6), h.reshape(6))
+    flat = u.step(u.reset(obs.reshape(6, 3)), a.reshape(6), obs.reshape(6, 3), c.reshape(6))
     assert torch.allclose(b.reshape(6, *b.shape[2:]), flat, atol=1e-12)
     (b[..., 0, :] * torch.arange(float(b.shape[-1]), dtype=torch.float64)).sum().backward()
     for p in (rev.beta_logit, rev.r, rev.threshold, u.knowledge.logit_P_y_given_x):
@@ -63,19 +63,20 @@ def test_scan_is_the_step_recursion_with_resets():
     B, T = 3, 6
     obs = torch.stack([torch.randint(M, (B, T), generator=g) for M in m.sizes], -1)
     a, d = torch.randint(4, (B, T), generator=g), torch.randint(4, (B, T), generator=g)
-    h = torch.randint(2, (B, T), generator=g).bool()
+    h = torch.randint(2, (B, T), generator=g)
+    c = d * 2 + h
     first = torch.zeros(B, T, dtype=torch.bool)
     first[1, 3] = True
-    states = u.scan(obs, a, d, h, first)
+    states = u.scan(obs, a, c, first)
     assert states.shape == (B, T, 3, max(m.sizes))
     b = u.reset(obs[:, 0])
     assert torch.equal(states[:, 0], b)
     for t in range(1, T):
-        b = u.step(b, a[:, t], obs[:, t], d[:, t], h[:, t])
+        b = u.step(b, a[:, t], obs[:, t], c[:, t])
         b[1] = u.reset(obs[1:2, t])[0] if first[1, t] else b[1]
         assert torch.equal(states[:, t], b), t
     # continuing from a state is the same as one scan
-    cont = u.scan(obs[:, 4:], a[:, 4:], d[:, 4:], h[:, 4:], first[:, 4:], state=states[:, 3])
+    cont = u.scan(obs[:, 4:], a[:, 4:], c[:, 4:], first[:, 4:], state=states[:, 3])
     assert torch.equal(cont, states[:, 4:])
 
 
@@ -105,12 +106,12 @@ def test_any_filter_with_the_interface_plugs_in():
         def sizes(self):
             return {"x": 2}
 
-        def init(self, obs, prior):
+        def init(self, obs, prior, context=None):
             lik = torch.tensor([[0.9, 0.1], [0.1, 0.9]], dtype=prior.dtype)[obs]
             post = lik * prior
             return post / post.sum(-1, keepdim=True)
 
-        def step(self, state, action, obs, heading, holding):
+        def step(self, state, action, obs, context):
             return self.init(obs, torch.full_like(state, 0.5))
 
     u = BeliefUpdate(Forgetful(), JeffreyNormalization(0.5, 1.0, 0.1), bias={"x": torch.tensor([0.75, 0.25])})
@@ -119,7 +120,7 @@ def test_any_filter_with_the_interface_plugs_in():
     # Jeffrey: |b* - b| = 0.65 at index 0 -> (0.425, 0.575); normalized with b*: (0.5875, 0.4125)
     assert torch.allclose(b, torch.tensor([[[0.5875, 0.4125]]]), atol=1e-6)
     z = torch.zeros(1, dtype=torch.long)
-    assert torch.allclose(u.step(b, z, torch.tensor([[1]]), z, z.bool()), b, atol=1e-6)
+    assert torch.allclose(u.step(b, z, torch.tensor([[1]]), z), b, atol=1e-6)
 
 
 def test_exact_filter_and_bad_arguments():

@@ -1,6 +1,6 @@
-# The fetch domain (model §1-2). Every key but _target_ is a keyword argument of FetchEnv.
+# The fetch domain (model §1-2). Every key is a keyword argument of dbelief.domains.fetch.FetchEnv
+# (an env config without `_target_` is the fetch task; conf/env/model.yaml runs any other model).
 # '#' is a wall; every other character is the cell's area, in the order of `areas`.
-_target_: dbelief.domains.fetch.env.FetchEnv
 map:
   - "11111#c#22222"
   - "11111#c#22222"

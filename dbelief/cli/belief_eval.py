@@ -27,10 +27,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform
-from dbelief.rl.fitting import compare_knowledge, fit, record
+from dbelief.cli.fit import fit, record
+from dbelief.rl.fitting import compare_knowledge
 from dbelief.domains.fetch import grid
 from dbelief.rl.trajectories import belief_metrics, belief_rollout
-from dbelief.runtime.files import atomic_write, write_json
+from dbelief._files import atomic_write, write_json
 from dbelief.runtime.rundir import run_dir
 
 log = logging.getLogger("dbelief.cli.belief_eval")

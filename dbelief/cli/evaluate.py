@@ -1,7 +1,7 @@
 """Re-evaluate a saved run: ``python -m dbelief.evaluate RUN_DIR [eval.episodes=N ...]``.
 
 Rebuilds the run's evaluation env and learner from its ``config.yaml`` and ``checkpoint.pt``
-(:class:`~dbelief.rl.saved.SavedRun`), restores the global generators as they were when the
+(:class:`~dbelief.runtime.saved_run.SavedRun`), restores the global generators as they were when the
 checkpoint was written, and runs the greedy evaluation of ``dbelief.train`` (model §7). With no
 overrides, the record equals the run's own ``eval.json``; with overrides (``eval.episodes``,
 ``eval.num_envs``, ``eval.seed_offset``, ``device``, ...) it is a new evaluation of the same
@@ -19,10 +19,10 @@ import torch
 
 from dbelief.rl.builders import filter_name, make_env, reads_true_state
 from dbelief.rl.evaluate import evaluate
-from dbelief.rl.saved import SavedRun
+from dbelief.runtime.saved_run import SavedRun
 from dbelief.runtime.budget import Budget, positive_int
 from dbelief.runtime.checkpoint import set_rng_state
-from dbelief.runtime.files import write_json
+from dbelief._files import write_json
 
 __all__ = ["reevaluate", "main"]
 

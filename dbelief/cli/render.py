@@ -1,10 +1,10 @@
 """Pictures of beliefs: ``python -m dbelief.render [render.run=RUN_DIR] [render.methods=[...]]``.
 
 Rolls out one episode per belief variant (``render.methods``: ``"method"`` or
-``"filter/method"``, :mod:`dbelief.rl.variants`), all on the same env seed, under one policy:
+``"filter/method"``, :mod:`dbelief.runtime.variants`), all on the same env seed, under one policy:
 
 - ``run``: the learner of a run dir of ``python -m dbelief.train``, restored from its checkpoint
-  (:class:`~dbelief.rl.saved.SavedRun`), acting greedily;
+  (:class:`~dbelief.runtime.saved_run.SavedRun`), acting greedily;
 - ``learner``: the config's learner as built, for a planner that needs no training
   (``learner=qmdp``);
 - ``shortest_path``: the shortest path on the *true* state
@@ -33,12 +33,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from dbelief.domains.fetch import viz
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.exact_transform import CELL_KEY
-from dbelief.rl.saved import SavedRun
+from dbelief.runtime.saved_run import SavedRun
 from dbelief.rl.trajectories import ShortestPathPolicy
 from dbelief.rl.transforms import belief_key
-from dbelief.rl.variants import variant_config
+from dbelief.runtime.variants import variant_config
 from dbelief.runtime.budget import positive_int
-from dbelief.runtime.files import write_json
+from dbelief._files import write_json
 from dbelief.runtime.paths import CONF_DIR
 
 __all__ = ["render", "rollout_frames", "main", "POLICIES"]

@@ -1,6 +1,6 @@
 """Soak run: ``python -m dbelief.soak [overrides ...]``.
 
-Trains through the real loop (``dbelief.rl.training.train``: checkpoints, metrics, evaluation) for
+Trains through the real loop (``dbelief.cli.train.train``: checkpoints, metrics, evaluation) for
 ``train.max_env_steps`` env steps (default 2,000,000) on ``train.num_envs`` envs (default
 4,096), and samples the process's memory at every metrics row. It prints, and writes to
 ``soak.json`` in the run dir, the peak RSS at the first row ("start") and at the last training
@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from dbelief.rl.training import train
+from dbelief.cli.train import train
 from dbelief.runtime.paths import CONF_DIR
 
 CONF = CONF_DIR

@@ -118,6 +118,14 @@ class BayesFilter(nn.Module):
         prior rules the observation out."""
         return bayes_update(prior, self.likelihood(obs, action, context).to(prior.dtype))
 
+    def log_normalizer(self, prior: torch.Tensor, obs: torch.Tensor, action=None, context=None) -> torch.Tensor:
+        """``log Σ_f Z(o | f) prior(f)``, ``(...)``: the log of :meth:`update`'s normalizer, the
+        predictive log-likelihood of ``obs`` under a predicted (or initial) belief ``prior``
+        ``(..., M)`` (docs/model.md §3d). Where the prior rules ``obs`` out it is the log of the
+        dtype's smallest normal number."""
+        z = (self.likelihood(obs, action, context).to(prior.dtype) * prior).sum(-1)
+        return torch.log(z.clamp_min(torch.finfo(z.dtype).tiny))
+
     def reset(self, obs: torch.Tensor, init: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
         """``b^0 ∝ Z(o^0 | f) b_init(f)``: the first observation, with no prediction step
         (the observation model of action 0 and context 0; ``init`` defaults to uniform)."""

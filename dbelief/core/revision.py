@@ -10,16 +10,14 @@ masked rather than passed through ``log 0`` (so gradients stay finite where filt
 exactly 0), ``r`` is smooth through 0, and Algorithm 1's hard argmax and threshold have a relaxed
 form (:func:`jeffrey_relaxed`, ``JeffreyRevision(temperature=τ > 0)``) that is exact at ``τ = 0``.
 
-Fast paths. An operator whose β, r (and threshold) are fixed picks its arithmetic once, when it
-is built or a value is loaded (:meth:`~_PowerMeanRevision.refresh`), never per step: at r = 1 Eq.
-7 is a weighted arithmetic mean and one division, at r = 0 a weighted geometric mean, at any other
-r the log-space mean of the general path; none of them calls ``softmax``, and model §5's zero rules
-are applied by multiplying with 0/1 masks (``sign`` of a non-negative tensor) instead of
-``torch.where`` over the whole belief, which on the CPU costs ~40 multiplies. Hard Jeffrey
-(Algorithm 1) with fixed values is written the same way. They are differentiable in the belief
-and the bias. Learnable operators keep the general path. Traced by ``torch.compile``, the fixed
-Jeffrey step takes a transposed form that Inductor's CPU code runs faster
-(:func:`_jeffrey_value_major`), equal to the eager one up to rounding.
+Fast paths, one per operator, chosen once when the operator is built or a value is loaded
+(:meth:`~_PowerMeanRevision.refresh`), never per step: Eq. 7 at a fixed β and r = 1 (every
+method's default) is a weighted arithmetic mean and one division (:func:`_normalize_fixed`);
+hard Jeffrey (Algorithm 1) at fixed values chooses by 0/1 row factors instead of ``torch.where``
+over the whole belief, which on the CPU costs several multiplies (:func:`_jeffrey_fixed`). Both
+are differentiable in the belief and the bias, and property tests hold them to the general
+paths. Any other value of r runs the general log-space path. Learnable operators keep the general path, and so does a step traced by
+``torch.compile`` for hard Jeffrey (the fast path's host check is an eager-only shortcut).
 """
 
 from __future__ import annotations
@@ -28,8 +26,6 @@ import math
 
 import torch
 from torch import nn
-
-from dbelief.core._ops import take_rows
 
 __all__ = [
     "power_mean",
@@ -206,66 +202,18 @@ def jeffrey_relaxed(belief, bias, beta, r, threshold, temperature) -> torch.Tens
     return gate * revised + (1 - gate) * belief
 
 
-def _positive(t: torch.Tensor) -> torch.Tensor:
-    """``1`` where ``t > 0``, ``0`` where ``t = 0``, for ``t >= 0``, in ``t``'s dtype."""
-    return torch.sign(t)
-
-
-def _fixed_mean_unnormalized(belief, bias, beta, beta_f: float, r: float):
-    """For r != 1: Eq. 7's power mean of ``belief`` and ``bias`` up to a positive factor per row (the
-    renormalization removes it), at fixed β and r, with model §5's zero rules; ``bias`` is
-    already in ``belief``'s dtype and broadcastable.
-
-    Work on ``bias`` alone (its logs, masks and weights) is done on its own, usually unbatched,
-    shape. Zero entries are masked by multiplication: their logs are taken of 1 (finite values
-    and gradients), and the mask zeroes them afterwards. At r = 0 the mean of two entries lies
-    between them, so it cannot underflow; at any other r a side alone is scaled by
-    ``(1 - β)^(1/r)`` or ``β^(1/r)`` (e.g. ``0.5^1000`` at r = 0.001), so the log-mean is shifted
-    by its row maximum before ``exp``, as a softmax would.
-    """
-    pu, pv = _positive(belief), _positive(bias)
-    if r == 0.0:
-        # u^(1 - β) v^β: 0 where either side is 0.
-        lu, lv = torch.log(belief + (1 - pu)), torch.log(bias + (1 - pv))
-        return torch.exp(lu * (1.0 - beta_f) + lv * beta_f) * (pu * pv)
-    if abs(r) < _R_EPS:
-        log_m = _log_power_mean(belief, bias, beta, r)
-        keep = pu * pv if r < 0 else pu + pv - pu * pv
-    else:
-        lu, lv = torch.log(belief + (1 - pu)), torch.log(bias + (1 - pv))
-        beta = beta.to(belief.dtype)
-        a = r * lu + torch.log1p(-beta)
-        b = r * lv + torch.log(beta)
-        if r < 0:
-            keep = pu * pv  # 0 where either side is 0
-        else:
-            # A side that is 0 drops out: its term is exp(-inf) in the log-sum. Where both are
-            # 0 both terms stay finite (logaddexp(-inf, -inf) has a NaN gradient) and the mask
-            # zeroes the entry.
-            keep = pu + pv - pu * pv
-            a = a + torch.log(1 - (1 - pu) * pv)
-            b = b + torch.log(1 - (1 - pv) * pu)
-        # logaddexp of a broadcast operand takes a scalar loop whose last bit differs from the
-        # vectorized one, and ``/ r`` magnifies a bit by 1 / |r|: b gets a's full layout.
-        log_m = torch.logaddexp(a, b.expand_as(a).contiguous()) / r
-    log_m = log_m + torch.log(keep)  # -inf where the mean is 0
-    top = log_m.amax(-1, keepdim=True).clamp_min(torch.finfo(log_m.dtype).min)
-    return torch.exp(log_m - top)
-
-
 def _renormalize(m: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``m / Σ m`` over the last dim; ``bias`` where ``Σ m = 0`` (model §5). The fallback is
-    added with a 0/1 row factor, which leaves every other row bit for bit ``m / Σ m``."""
+    added with a 0/1 row factor, which adds exact zeros to every other row."""
     total = m.sum(-1, keepdim=True)
     empty = (total == 0).to(m.dtype)
     return torch.addcmul(m / (total + empty), bias, empty)
 
 
-def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tensor:
-    """:func:`normalize` at fixed β and r (the fast paths of the module docstring)."""
+def _normalize_fixed(belief, bias, beta, beta_f: float) -> torch.Tensor:
+    """:func:`normalize` at a fixed β and ``r = 1`` (every method's default): the fast path of
+    Eq. 7, a weighted arithmetic mean and one division, with no logs and no ``softmax``."""
     bias = bias.to(belief)
-    if r != 1.0:
-        return _renormalize(_fixed_mean_unnormalized(belief, bias, beta, beta_f, r), bias)
     # (1 - β) b + β b*: where one side is 0 it drops out by itself (model §5, r > 0).
     m = torch.add(bias * beta_f, belief, alpha=1.0 - beta_f)
     if 0.0 < beta_f < 1.0:
@@ -275,38 +223,17 @@ def _normalize_fixed(belief, bias, beta, beta_f: float, r: float) -> torch.Tenso
     return _renormalize(m, bias)
 
 
-def _spread_table(bias: torch.Tensor) -> torch.Tensor:
-    """``D[..., i, j]``: where ``b(i) = 1``, the share of the remaining mass that ``j`` gets
-    (model §5): ``b*(j) / Σ_{k≠i} b*(k)`` off ``i``, or ``1 / (M - 1)`` where that sum is 0;
-    ``D[..., i, i] = 0``. ``(..., M, M)`` from ``bias`` ``(..., M)``: computed on the bias's own
-    (usually unbatched) shape, like :func:`_spread` for every ``i`` at once."""
-    M = bias.shape[-1]
-    others = 1 - torch.eye(M, dtype=bias.dtype, device=bias.device)
-    prior = bias.unsqueeze(-2) * others
-    mass = prior.sum(-1, keepdim=True)
-    return torch.where(mass > 0, prior / mass.clamp_min(torch.finfo(bias.dtype).tiny), others / max(M - 1, 1))
-
-
-def _rows_of(table: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
-    """``table[..., i, :]`` for an index ``i`` of a (possibly larger) batch shape: one row
-    lookup into the flattened table (``take_along_dim`` would broadcast the table first)."""
-    batch = table.shape[:-2]
-    rows = torch.arange(math.prod(batch), device=i.device).reshape(batch) * table.shape[-2]
-    return take_rows(table.flatten(0, -2), rows + i)
-
-
 def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float) -> torch.Tensor:
-    """:func:`jeffrey` at fixed β, r and threshold, with its choices made by 0/1 row factors.
+    """:func:`jeffrey` at fixed β, r and threshold, with its choices made by 0/1 row factors:
+    the fast path of hard Jeffrey (eager; the general path :func:`jeffrey` serves learnable
+    values and ``torch.compile``, which traces it whole).
 
     With ``g = [δ > threshold]`` per row: ``b̂ = b · s`` with ``s = g (1 - b̂(i)) / Σ_{j≠i} b(j)
     + 1 - g``, then entry ``i`` set to ``g b̂(i) + (1 - g) b(i)`` (one small scatter), plus
-    ``g [b(i) = 1] (1 - b̂(i)) D[i]`` (:func:`_spread_table`). Each factor is exactly 0 or 1
-    where it selects, so every entry is bit for bit what :func:`jeffrey` computes. (On the CPU
-    an op between a ``(..., 1)`` row and a ``(..., M)`` tensor runs a slow scalar loop; there
-    are one or two here.)
+    ``g [b(i) = 1] (1 - b̂(i))`` times :func:`_spread` where some row has ``b(i) = 1`` (rare:
+    one host check instead of the spread's passes over the belief). No ``torch.where`` over
+    the whole belief, which on the CPU costs several multiplies (docs/bench.md).
     """
-    if torch.compiler.is_compiling():
-        return _jeffrey_value_major(belief, bias, beta, r, threshold)
     bias = bias.to(belief)
     delta, i = (bias - belief).abs().max(-1, keepdim=True)  # the first index on ties, as argmax
     b_i = belief.gather(-1, i)
@@ -321,48 +248,18 @@ def _jeffrey_fixed(belief, bias, beta, beta_f: float, r: float, threshold: float
     out = belief * (fire * scale + (1 - fire))
     out = out.scatter_(-1, i, fire * new_i + (1 - fire) * b_i)
     if belief.device.type == "cpu" and not bool(certain.any()):
-        # Eager CPU (a traced step took the transposed form above): b(i) = 1 is rare, and
-        # where no row has it the spread adds only zeros; on a GPU, which would synchronize
-        # here, it is always added.
+        # b(i) = 1 is rare, and where no row has it the spread adds only zeros; on a GPU,
+        # which would synchronize here, it is always added.
         return out
-    spread = _rows_of(_spread_table(bias), i.squeeze(-1))
-    return torch.addcmul(out, spread, fire * certain * (1 - new_i))
+    return torch.addcmul(out, _spread(belief, bias.expand_as(belief), i), fire * certain * (1 - new_i))
 
 
-def _jeffrey_value_major(belief, bias, beta, r: float, threshold: float) -> torch.Tensor:
-    """:func:`_jeffrey_fixed` written on the transposed rows ``(M, rows)``, for ``torch.compile``.
-
-    Inductor's CPU code vectorizes along the innermost dim: on ``(..., M)`` with a small ``M``
-    (13 here) the direct form's reductions over values (the max and its index, the gather, the
-    scatter, the sums) became short masked vectors with a horizontal reduce per row, and the
-    compiled step ran slower than the eager one (docs/bench.md). On the transpose, with the
-    index ``i`` as a one-hot mask, part of those loops run across rows instead. The same
-    arithmetic as :func:`_jeffrey_fixed` (``b̂(i)`` by :func:`power_mean`, the rest rescaled by
-    ``(1 - b̂(i)) / Σ_{j≠i} b(j)``, the spread of :func:`_spread_table` where ``b(i) = 1``), so
-    the values are equal up to float rounding (a property test compares them in eager mode).
-
-    Shapes: ``belief`` ``(..., M)``, ``bias`` broadcastable to it; returns ``(..., M)``."""
-    M = belief.shape[-1]
-    x = belief.reshape(-1, M).t()  # (M, rows)
-    z = bias.to(belief).expand_as(belief).reshape(-1, M).t()
-    delta, i = (z - x).abs().max(0, keepdim=True)  # (1, rows), the first index on ties
-    at_i = torch.arange(M, device=belief.device).unsqueeze(-1) == i  # (M, rows)
-    b_i = torch.where(at_i, x, 0.0).sum(0, keepdim=True)
-    new_i = power_mean(b_i, torch.where(at_i, z, 0.0).sum(0, keepdim=True), beta, r)
-    off = torch.where(at_i, 0.0, x)
-    rest = off.sum(0, keepdim=True)  # 1 - b(i) without its cancellation
-    certain = rest <= 0
-    scale = ((1 - new_i) / torch.where(certain, 1.0, rest)).clamp_max(torch.finfo(belief.dtype).max)
-    prior = torch.where(at_i, 0.0, z)
-    mass = prior.sum(0, keepdim=True)
-    spread = torch.where(mass > 0, prior / mass.clamp_min(torch.finfo(belief.dtype).tiny),
-                         (~at_i).to(belief.dtype) / max(M - 1, 1))
-    # The spread is added with a 0/1 factor rather than chosen: where b(i) = 1 the other
-    # entries are 0, so the sum has the chosen value, and the gradient in b is the eager
-    # form's there too (the rescaling's factor).
-    rescaled = off * scale + spread * ((1 - new_i) * certain.to(belief.dtype))
-    out = torch.where(delta > threshold, torch.where(at_i, new_i, rescaled), x)
-    return out.t().reshape(belief.shape)
+def _normalization(belief, bias, op) -> torch.Tensor:
+    """Eq. 7 with ``op``'s β and r: the fast path where they are fixed and ``r = 1``, else the
+    general log-space :func:`normalize`. The one place that chooses."""
+    if op._fixed is not None and op._fixed[1] == 1.0:
+        return _normalize_fixed(belief, bias, op.beta, op._fixed[0])
+    return normalize(belief, bias, op.beta, op.r)
 
 
 def _check_beta(beta) -> float:
@@ -477,9 +374,7 @@ class Normalization(_PowerMeanRevision):
     """
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        if self._fixed is None:
-            return normalize(belief, bias, self.beta, self.r)
-        return _normalize_fixed(belief, bias, self.beta, *self._fixed)
+        return _normalization(belief, bias, self)
 
 
 class JeffreyRevision(_PowerMeanRevision):
@@ -536,7 +431,7 @@ class JeffreyRevision(_PowerMeanRevision):
     def _jeffrey(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         if self._relaxed:
             return jeffrey_relaxed(belief, bias, self.beta, self.r, self.threshold, self.temperature)
-        if self._fixed is None:
+        if self._fixed is None or torch.compiler.is_compiling():
             return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
         return _jeffrey_fixed(belief, bias, self.beta, *self._fixed, self._threshold)
 
@@ -562,7 +457,4 @@ class JeffreyNormalization(JeffreyRevision):
     """
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        revised = self._jeffrey(belief, bias)
-        if self._fixed is None:
-            return normalize(revised, bias, self.beta, self.r)
-        return _normalize_fixed(revised, bias, self.beta, *self._fixed)
+        return _normalization(self._jeffrey(belief, bias), bias, self)

@@ -14,7 +14,7 @@ from dbelief.core.model import FactoredPOMDP
 from dbelief.core.update import BeliefUpdate
 from dbelief.domains.fetch.grid import FetchMap
 from dbelief.domains.fetch.projected import GridProjectedFilter, knowledge_support
-from dbelief.runtime.params import ParamsError, apply_revision_params, load_params
+from dbelief.rl.params import ParamsError, apply_revision_params, load_params
 from dbelief.rl.belief_env import BeliefEnv
 from dbelief.rl.exact_transform import ExactBeliefTransform
 from dbelief.rl.transforms import BeliefTransform
@@ -303,7 +303,8 @@ def make_env(
     start=None,
     return_state: bool = False,
     device=None,
-) -> BeliefEnv:
+    fast_reset: bool | None = None,
+) -> TransformedEnv:
     """The transformed env: the domain's env (``cfg.env._target_``; the fetch task's
     :class:`~dbelief.domains.fetch.env.FetchEnv` by default, or any model's
     :class:`~dbelief.domains.model_env.ModelEnv`) + ``BeliefTransform`` from a composed config,
@@ -316,7 +317,12 @@ def make_env(
         start: override of ``cfg.env.start`` (evaluation passes ``"hall"``).
         return_state: also write the true state under ``"state"``.
         device: default ``cfg.device``.
+        fast_reset: a :class:`~dbelief.rl.belief_env.BeliefEnv` (auto-reset on the done envs'
+            rows, the env's one fast path) or TorchRL's plain ``TransformedEnv`` (the same
+            rollouts); default ``cfg.fast_reset`` (true).
     """
+    if fast_reset is None:
+        fast_reset = bool(cfg.get("fast_reset", True))
     device = resolve_device(device or cfg.get("device", "cpu"))
     kw = OmegaConf.to_container(cfg.env, resolve=True)
     target = kw.pop("_target_", "dbelief.domains.fetch.env.FetchEnv")
@@ -325,7 +331,7 @@ def make_env(
     base = build({"_target_": target, **kw}, "env", batch_size=batch_size, device=device,
                  return_state=return_state, seed=cfg.seed if seed is None else seed)
     transform = make_belief_transform(cfg, base).to(device)
-    return BeliefEnv(base, transform)
+    return BeliefEnv(base, transform) if fast_reset else TransformedEnv(base, transform)
 
 
 def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):

@@ -1,107 +1,37 @@
-"""Fit belief parameters by gradient descent from trajectories (``python -m dbelief.fit``
-runs :func:`fit`; ``dbelief.belief_eval`` uses it and :func:`record`).
+"""Fitting belief parameters by gradient descent from recorded trajectories: the library part
+of ``python -m dbelief.fit`` (:mod:`dbelief.cli.fit` records, validates, writes the run dir and
+drives the epochs), usable on any recording without a run dir.
 
-Records trajectories from a behaviour policy (by default the shortest path on the true state
-with 20 % random actions) and fits the filter's parameters by truncated back-propagation
-through time over windows of ``fit.window`` steps, with one of two losses (model §3d):
+- :func:`projected_rollout`, :func:`factored_rollout`: the filters' recursions over a
+  recording with the predictive log-likelihood of each observation (model §3d);
+- :func:`train_epoch`: one pass of truncated back-propagation through time over windows, with
+  the state loss (the log-likelihood of the true ``x, y, l`` under the revised belief along the
+  filter's recursion: paper Eq. 1 and Algorithm 2, with the method's revision: Eq. 7 /
+  Algorithm 1) or the observation loss (``log Σ_c Z(o_t | c) q'_t(c)``, the normalizer of the
+  update, from actions and observations alone);
+- :func:`evaluate`, :func:`evaluate_nll`: the scores of a recording;
+- :func:`compare_knowledge`: knowledge from co-occurrence counts of the visited states vs the
+  map's (model §4); :func:`uniform_knowledge`, :func:`revision_values`.
 
-- ``fit.loss=state`` (the default): the log-likelihood of the true ``x, y, l`` under the
-  revised belief along the filter's recursion (paper Eq. 1 and Algorithm 2, with the method's
-  revision: Eq. 7 / Algorithm 1);
-- ``fit.loss=observation``: the one-step predictive log-likelihood of each observation,
-  ``log Σ_c Z(o_t | c) q'_t(c)`` (the normalizer of the update), from actions and observations
-  alone: the recording's ``state`` is dropped before fitting, so neither the loss nor the early
-  stopping can read it. Its training streams are recorded as ``fit.observation`` says (by
-  default as for the state loss: from the hall, a crash ending the episode).
-
-The ``filter`` config group picks the filter: ``factored`` (model §3, with the method's revision; the
-parameters are the revision's β, r, threshold, temperature, the knowledge matrices' logits and
-optionally the transition tensors) or ``projected`` (model §3b, the knowledge ``K(x, y, l)`` as a
-softmax per cell over the areas and "wall"; no revision). ``fit.knowledge_init`` starts the
-knowledge from the map's or from none (``uniform``: every combination compatible, no walls).
-Early stopping on validation streams keeps the best epoch; held-out streams (``fit.heldout``,
-by default those of ``belief_eval``) score the result with the true state, evaluation only.
-Writes into the run dir: ``config.yaml``, ``trajectories.pt``, ``fit.json``, ``knowledge.json``
-(knowledge estimated from co-occurrence counts of the visited states, compared with the map's)
-and, for the factored filter, ``params.pt`` (load it with ``method=learned
-method.params=PATH``), for the projected filter ``knowledge.pt`` (the learned ``K``) and
-``knowledge.png`` (it beside the map's).
+Recordings (:mod:`dbelief.rl.trajectories`) carry ``heading`` and ``holding``; the filters take
+the context ``heading * 2 + holding`` (:func:`context_of`).
 """
 
 from __future__ import annotations
 
-import copy
 import itertools
-import logging
-import math
-import time
-from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
 
 from dbelief.core.knowledge import Knowledge, knowledge_from_counts, row_total_variation
-from dbelief.domains.fetch.projected import GridProjectedFilter, map_knowledge
-from dbelief.core.update import BeliefUpdate
-from dbelief.domains.fetch import grid
 from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
-from dbelief.rl.builders import filter_name, make_belief_transform, make_env, make_learner
+from dbelief.domains.fetch.projected import GridProjectedFilter
 from dbelief.rl.transforms import BeliefTransform
-from dbelief.rl.trajectories import (
-    EpsilonPolicy, ShortestPathPolicy, belief_metrics, belief_rollout, check_recording, collect,
-    nll_per_step, split_streams,
-)
-from dbelief.runtime.budget import positive_int
-from dbelief.runtime.checkpoint import load_checkpoint
-from dbelief.runtime.files import atomic_write, write_json
-from dbelief.runtime.params import save_params
-from dbelief.runtime.paths import CONF_DIR
-from dbelief.runtime.rundir import run_dir
+from dbelief.rl.trajectories import belief_metrics, belief_rollout, nll_per_step
 
-log = logging.getLogger("dbelief.fit")
-
-__all__ = ["fit", "record", "behaviour_env_and_policy", "compare_knowledge",
-           "revision_values", "evaluate_nll", "filter_name", "projected_rollout",
-           "factored_rollout", "evaluate", "save_knowledge"]
-
-LOSSES = ("state", "observation")
-FITTABLE = ("factored", "projected")
-
-
-def behaviour_env_and_policy(cfg: DictConfig, num_envs: int, seed: int, start):
-    """The recording env (``return_state=True``) and the behaviour policy of ``cfg.fit``.
-
-    ``policy=shortest_path``: the shortest path on the true state; ``policy=checkpoint``: the
-    greedy policy of a learner saved by ``dbelief.train`` (its env carries that run's method,
-    whose belief the learner reads). Either way with ``epsilon`` random actions
-    (:class:`~dbelief.rl.trajectories.EpsilonPolicy`).
-    """
-    beh = cfg.fit.behaviour
-    gen = torch.Generator().manual_seed(int(seed) + 7919)
-    if beh.policy == "shortest_path":
-        env = make_env(cfg, num_envs, seed=seed, start=start, return_state=True)
-        base = ShortestPathPolicy(env.base_env.map, device=env.device)
-    elif beh.policy == "checkpoint":
-        if not beh.get("checkpoint"):
-            raise ValueError("fit.behaviour.policy=checkpoint needs fit.behaviour.checkpoint=PATH")
-        ckpt = load_checkpoint(beh.checkpoint)
-        pcfg = OmegaConf.create(ckpt["config"])
-        if list(pcfg.env.map) != list(cfg.env.map):
-            raise ValueError(f"fit.behaviour.checkpoint {beh.checkpoint} was trained on another map")
-        env = make_env(pcfg, num_envs, seed=seed, start=start, return_state=True)
-        learner = make_learner(pcfg, env, int(pcfg.train.episodes))
-        learner.load_state_dict(ckpt["learner"])
-        base = learner.policy
-    else:
-        raise ValueError(f"fit.behaviour.policy must be shortest_path or checkpoint, got {beh.policy!r}")
-    return env, EpsilonPolicy(base, beh.epsilon, int(env.action_spec.space.n), gen)
-
-
-def record(cfg: DictConfig, num_envs: int, steps: int, seed: int, start="hall"):
-    """Record ``num_envs`` streams of ``steps`` steps from the behaviour policy of ``cfg.fit``."""
-    env, policy = behaviour_env_and_policy(cfg, num_envs, seed, start)
-    return collect(env, policy, steps)
+__all__ = ["compare_knowledge", "revision_values", "context_of", "projected_rollout",
+           "factored_rollout", "rollout_fn", "train_epoch", "evaluate_nll", "evaluate",
+           "uniform_knowledge"]
 
 
 def compare_knowledge(states: torch.Tensor, fetch_map: FetchMap, min_samples: int = 100) -> dict:
@@ -140,71 +70,19 @@ def revision_values(revision) -> dict[str, float]:
     return out
 
 
-def _validate(cfg: DictConfig) -> dict:
-    f = cfg.fit
-    checked = {
-        "num_envs": positive_int("fit.num_envs", f.num_envs),
-        "steps": positive_int("fit.steps", f.steps),
-        "window": positive_int("fit.window", f.window),
-        "max_epochs": positive_int("fit.max_epochs", f.max_epochs),
-        "patience": positive_int("fit.patience", f.patience),
-    }
-    if not (isinstance(f.lr, (int, float)) and f.lr > 0 and math.isfinite(f.lr)):
-        raise ValueError(f"fit.lr must be a positive number, got {f.lr!r}")
-    if f.knowledge not in ("map", "counts"):
-        raise ValueError(f"fit.knowledge must be map or counts, got {f.knowledge!r}")
-    if f.counts_weighting not in ("visits", "distinct"):
-        raise ValueError(f"fit.counts_weighting must be visits or distinct, got {f.counts_weighting!r}")
-    loss, kinit, filt = f.get("loss", "state"), f.get("knowledge_init", "map"), filter_name(cfg)
-    if loss not in LOSSES:
-        raise ValueError(f"fit.loss must be one of {list(LOSSES)}, got {loss!r}")
-    if kinit not in ("map", "uniform"):
-        raise ValueError(f"fit.knowledge_init must be map or uniform, got {kinit!r}")
-    if filt not in FITTABLE:
-        raise ValueError(f"filter={filt} has nothing to fit; fit takes filter=factored or filter=projected")
-    if kinit == "uniform" and f.knowledge == "counts":
-        raise ValueError("fit.knowledge_init=uniform and fit.knowledge=counts are two initial knowledges; pick one")
-    if filt == "projected":
-        if f.knowledge == "counts":
-            raise ValueError("fit.knowledge=counts is for the factored filter (filter=factored)")
-        if f.learn.get("transitions", False):
-            raise ValueError("fit.learn.transitions is for the factored filter; the projected "
-                             "filter's dynamics are the map's (model §3b)")
-        if not f.learn.get("knowledge", False):
-            raise ValueError("nothing to fit: filter=projected learns its knowledge K only "
-                             "(fit.learn.knowledge=true)")
-    elif cfg.method.get("transform") is not None:
-        raise ValueError(f"method {cfg.method.name!r} has no parameters to fit (it is not a factored method)")
-    h = f.get("heldout") or {}
-    n = h.get("num_envs", 0)
-    if not (isinstance(n, int) and n >= 0):
-        raise ValueError(f"fit.heldout.num_envs must be an integer >= 0 (0: no held-out score), got {n!r}")
-    checked["heldout"] = n
-    if n:
-        checked["heldout_steps"] = positive_int("fit.heldout.steps", h.get("steps"))
-    checked.update(loss=loss, knowledge_init=kinit, filter=filt)
-    return checked
-
-
-def _load_data(path, sizes, require_state: bool = True):
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"fit.data: no trajectories file at {path}")
-    try:
-        # Plain tensors and containers only (as fit writes them): opening a file runs no code.
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"fit.data: {path} is not a readable trajectories file: {e}") from None
-    return check_recording(data, sizes, where=f"fit.data {path}", require_state=require_state)
-
-
 # ---------------------------------------------------------------------- the recursions
-def _projected_step(pf, beliefs, obs, action, heading, holding):
-    """The projected filter's step with its predictive log-likelihood, ``(beliefs, (B,))``,
-    under either name of that method (``step_with_likelihood``, or ``step`` before the filter
-    interface took that name)."""
-    step = getattr(pf, "step_with_likelihood", None) or pf.step
-    return step(beliefs, obs, action, heading, holding)
+def context_of(data, t0: int = 0, t1: int | None = None) -> torch.Tensor:
+    """The fully observed context ``heading * 2 + holding`` (the fetch model's, docs/model.md
+    "The model") of steps ``t0 .. t1 - 1`` of a recording, ``(B, t1 - t0)`` int64: recordings
+    carry ``heading`` and ``holding``, the filters take the context."""
+    return data["heading"][:, t0:t1] * 2 + data["holding"][:, t0:t1].long()
+
+
+def _projected_step(pf, beliefs, obs, action, context):
+    """The projected filter's step with its predictive log-likelihood, ``(beliefs, (B,))``
+    (:meth:`~dbelief.domains.fetch.projected.GridProjectedFilter.step_with_likelihood`, on the
+    dicts of beliefs; the filter interface's ``step`` takes the stacked state instead)."""
+    return pf.step_with_likelihood(beliefs, obs, action, context)
 
 
 def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
@@ -212,14 +90,15 @@ def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None
     """The projected filter (model §3b) over steps ``t0 .. t1 - 1`` of a recording.
 
     Step ``t`` is the reset update (``reset_step``, uniform ``b_init``) where ``first[:, t]`` (and
-    at ``t = 0`` without a ``carry``), else the step with the action, heading and holding of
-    ``t - 1``. Reads ``obs``, ``action``, ``heading``, ``holding``, ``first`` only. Returns
+    at ``t = 0`` without a ``carry``), else the step with the action and the context
+    (:func:`context_of`) of ``t - 1``. Reads ``obs``, ``action``, ``heading``, ``holding``,
+    ``first`` only. Returns
     ``({attr: (B, t1 - t0, M)}, log_lik (B, t1 - t0), carry)``, ``log_lik`` the predictive
     log-likelihood of each observation; ``carry`` (the beliefs after ``t1 - 1``) continues.
     """
     t1 = data.batch_size[1] if t1 is None else t1
     obs, first = data["obs"], data["first"]
-    action, heading, holding = data["action"], data["heading"], data["holding"]
+    action, context = data["action"], context_of(data)
     b = carry
     margs, lls = {a: [] for a in ATTRIBUTES}, []
     for t in range(t0, t1):
@@ -227,7 +106,7 @@ def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None
         if b is None:
             b, ll = pf.reset_step(o, dtype=dtype)
         else:
-            b, ll = _projected_step(pf, b, o, action[:, t - 1], heading[:, t - 1], holding[:, t - 1])
+            b, ll = _projected_step(pf, b, o, action[:, t - 1], context[:, t - 1])
             idx = first[:, t].nonzero().squeeze(-1)
             # Offline: the reset update only for the streams that start an episode here.
             if idx.numel():
@@ -244,8 +123,10 @@ def factored_rollout(transform: BeliefTransform, data, t0: int = 0, t1: int | No
     """The factored filter and the method's revision (:func:`belief_rollout`) over steps
     ``t0 .. t1 - 1``, with the predictive log-likelihood of each observation: the sum over
     attributes of :meth:`~dbelief.core.factored.FactoredFilter.log_normalizers` of the
-    prediction from the previous (revised) belief, or of the initial belief where an episode
-    starts. Returns ``(marginals, log_lik (B, t1 - t0), carry)`` as :func:`projected_rollout`."""
+    prediction from the previous (revised) belief with the action and context of ``t - 1``, or,
+    where an episode starts, of the initial belief under the first observation's model ``Z^0``
+    with the context of ``t`` (as the filter's reset update reads them). Returns
+    ``(marginals, log_lik (B, t1 - t0), carry)`` as :func:`projected_rollout`."""
     t1 = data.batch_size[1] if t1 is None else t1
     marg, new_carry = belief_rollout(transform, data, t0, t1, carry)
     filt, update = transform.update.filter, transform.update
@@ -258,18 +139,26 @@ def factored_rollout(transform: BeliefTransform, data, t0: int = 0, t1: int | No
         prev = torch.cat([carry["state"].unsqueeze(1).to(states.dtype), states[:, :-1]], 1)
     lo = max(t0 - 1, 0)
 
-    def before(key):
-        x = data[key][:, lo:t1 - 1]
-        return torch.cat([data[key][:, :1], x], 1) if t0 == 0 else x
+    def before(key):  # the step before each of t0 .. t1 - 1 (step 0 reads its own: it starts)
+        v = context_of(data) if key == "context" else data[key]
+        x = v[:, lo:t1 - 1]
+        return torch.cat([v[:, :1], x], 1) if t0 == 0 else x
 
-    prior = filt.predict(prev, before("action"), before("heading"), before("holding"))
+    action, context = before("action"), before("context")
+    obs = data["obs"][:, t0:t1]
+    prior = filt.predict(prev, action, context)
+    ll = filt.log_normalizers(prior, obs, action, context).sum(-1)
+    # Where an episode starts: log Σ_f Z^0(o | f, c) b_init(f), c the context observed with o.
     init = update.prior().to(states.dtype).expand_as(prior)
-    prior = torch.where(first[..., None, None], init, prior)
-    ll = filt.log_normalizers(prior, data["obs"][:, t0:t1]).sum(-1)
-    return marg, ll, new_carry
+    z0 = (filt.init_likelihood(obs, states.dtype, context_of(data, t0, t1)) * init).sum(-1)
+    ll0 = torch.log(z0.clamp_min(torch.finfo(z0.dtype).tiny)).sum(-1)
+    return marg, torch.where(first, ll0, ll), new_carry
 
 
-def _rollout_fn(model, dtype):
+def rollout_fn(model, dtype=torch.float32):
+    """``rollout(data, t0, t1, carry) -> (marginals, log_lik, carry)`` of ``model``: a
+    :class:`GridProjectedFilter` (:func:`projected_rollout`) or a factored
+    :class:`BeliefTransform` (:func:`factored_rollout`)."""
     if isinstance(model, GridProjectedFilter):
         return lambda data, t0, t1, carry: projected_rollout(model, data, t0, t1, carry, dtype)
     return lambda data, t0, t1, carry: factored_rollout(model, data, t0, t1, carry)
@@ -287,9 +176,11 @@ def _loss(kind, marg, ll, data, t0, t1, floor):
     return -ll.mean()
 
 
-def _epoch(transform, data, window, optimizer, floor, loss="state", rollout=None):
+def train_epoch(transform, data, window, optimizer, floor, loss="state", rollout=None) -> float:
     """One pass of truncated BPTT over the streams: the belief is carried across windows but
-    its graph is cut at each window boundary. ``loss=observation`` reads no ``state``."""
+    its graph is cut at each window boundary. ``loss=observation`` reads no ``state``;
+    ``rollout`` is :func:`rollout_fn`'s (``None``: the factored filter's state loss through
+    :func:`belief_rollout`). Returns the mean training loss per step."""
     T = data.batch_size[1]
     state, total, n = None, 0.0, 0
     for t0 in range(0, T, window):
@@ -323,7 +214,7 @@ def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
     (a :class:`GridProjectedFilter` or a factored :class:`BeliefTransform`) on a recording, and,
     where the recording has the true ``state``, :func:`belief_metrics` (``nll``, ``brier``,
     ``accuracy``, ``ece``: the measures of ``belief_eval``)."""
-    marg, ll, _ = _rollout_fn(model, dtype)(data, 0, None, None)
+    marg, ll, _ = rollout_fn(model, dtype)(data, 0, None, None)
     out = {"obs_nll": float(-ll.double().mean())}
     if "state" in data.keys():
         m = belief_metrics(marg, data["state"], floor=floor, bins=bins)
@@ -331,214 +222,9 @@ def evaluate(model, data, floor, dtype=torch.float32, bins: int = 10) -> dict:
     return out
 
 
-# ---------------------------------------------------------------------- models and outputs
-def _projected_filter(cfg, fetch_map, knowledge_init: str, learnable: bool) -> GridProjectedFilter:
-    p = cfg.fit.get("projected") or {}
-    sweeps = cfg.filter.get("sweeps", 1)
-    try:
-        return GridProjectedFilter.from_map(fetch_map, knowledge=knowledge_init, learnable_knowledge=learnable,
-                                        smoothing=float(p.get("smoothing", 1e-3)), sweeps=sweeps)
-    except ValueError as e:
-        raise ValueError(f"fit.projected: {e}") from None
-
-
-def _uniform_knowledge(fetch_map, learnable: bool) -> Knowledge:
+def uniform_knowledge(fetch_map, learnable: bool) -> Knowledge:
     """Pairwise knowledge with no information: every row of every ``P(of | given)`` uniform."""
     sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
     mats = {(g, o): torch.full((sizes[g], sizes[o]), 1.0 / sizes[o], dtype=torch.float64)
             for g, o in itertools.permutations(ATTRIBUTES, 2)}
     return Knowledge(mats, learnable=learnable)
-
-
-def _method_config(cfg: DictConfig, name: str, filter: str = "factored") -> DictConfig:
-    """``cfg`` with ``method=<name>`` and ``filter=<filter>`` (conf/method, conf/filter)."""
-    c = cfg.copy()
-    OmegaConf.set_struct(c, False)
-    c.method = OmegaConf.load(CONF_DIR / "method" / f"{name}.yaml")
-    c.filter = OmegaConf.load(CONF_DIR / "filter" / f"{filter}.yaml")
-    return c
-
-
-def save_knowledge(path: Path, pf: GridProjectedFilter, fetch_map: FetchMap, info: dict | None = None) -> None:
-    """``knowledge.pt``: the projected filter's ``K`` ``(M_x, M_y, M_l)`` float64, its
-    ``P(wall)`` per cell ``(M_x, M_y)`` (``1 - Σ_l K``, clipped at 0), the map's ``K`` and
-    ``sizes``; plain tensors and containers (``torch.load(path, weights_only=True)``)."""
-    with torch.no_grad():
-        K = pf.knowledge().detach().double().cpu()
-    data = {"K": K, "wall": (1.0 - K.sum(-1)).clamp_min(0.0), "map_K": map_knowledge(fetch_map),
-            "sizes": dict(zip(ATTRIBUTES, fetch_map.sizes)), "info": dict(info or {})}
-    atomic_write(path, lambda fh: torch.save(data, fh))
-
-
-def fit(cfg: DictConfig, out: Path | None = None) -> dict:
-    """Record (or load) trajectories, fit, and write the run's outputs; returns ``fit.json``'s
-    content (its ``val_nll`` is the best validation loss, nats per step: the true-state NLL
-    for ``fit.loss=state``, the observation NLL for ``fit.loss=observation``).
-
-    Everything is validated and the data recorded before the first file is written, so a bad
-    input leaves an existing run dir as it was.
-    """
-    checked = _validate(cfg)
-    if cfg.get("num_threads"):
-        torch.set_num_threads(positive_int("num_threads", cfg.num_threads))
-    f = cfg.fit
-    loss, filt, kinit = checked["loss"], checked["filter"], checked["knowledge_init"]
-    fetch_map = grid.fetch_map(cfg.env)
-    sizes = dict(zip(ATTRIBUTES, fetch_map.sizes))
-    dtype = torch.float64 if cfg.get("dtype", "float32") == "float64" else torch.float32
-    learn = {k: bool(f.learn.get(k, False)) for k in ("revision", "knowledge", "transitions")}
-    if filt == "projected":
-        learn.update(revision=False, transitions=False)
-        transform = _projected_filter(cfg, fetch_map, kinit, learnable=True)
-    else:
-        transform = make_belief_transform(
-            cfg, fetch_map, learn_revision=learn["revision"], learn_knowledge=learn["knowledge"],
-            learn_transitions=learn["transitions"],
-        )
-        if kinit == "uniform":
-            u = transform.update
-            transform = BeliefTransform(BeliefUpdate(u.filter, u.revision, bias=_uniform_knowledge(
-                fetch_map, learn["knowledge"]), init=u.init, dtype=u.dtype))
-    params = [p for p in transform.parameters() if p.requires_grad]
-    if not params and f.knowledge != "counts":
-        raise ValueError(
-            f"nothing to fit: method {cfg.method.name!r} with fit.learn={dict(learn)} has no trainable "
-            "parameters (fit.knowledge=counts estimates the knowledge without gradients)"
-        )
-    t0 = time.perf_counter()
-    rec_cfg, start, env_overrides = cfg, f.start, {}
-    if loss == "observation":
-        obs_node = f.get("observation") or {}
-        start = obs_node.get("start", start)
-        if obs_node.get("env"):
-            env_overrides = OmegaConf.to_container(obs_node.env, resolve=True)
-            rec_cfg = OmegaConf.merge(cfg, {"env": env_overrides})
-    if f.get("data"):
-        data = _load_data(f.data, sizes, require_state=loss == "state")
-    else:
-        data = record(rec_cfg, checked["num_envs"], checked["steps"], int(f.seed), start)
-    heldout = None
-    if checked["heldout"]:
-        h = f.heldout
-        heldout = record(cfg, checked["heldout"], checked["heldout_steps"], int(f.seed) + int(h.seed_offset),
-                         h.get("start", "hall"))
-    record_time = time.perf_counter() - t0
-    # A diagnostic of the recording only (written to knowledge.json, never fitted on).
-    knowledge_report = (compare_knowledge(data["state"], fetch_map, int(f.min_row_samples))
-                        if "state" in data.keys() else None)
-    if loss == "observation":
-        # From here on the fit cannot read the true state: it is not in the data.
-        data = data.exclude("state")
-    train_data, val_data = split_streams(data, f.val_fraction)
-    if f.knowledge == "counts":
-        est = knowledge_from_counts(train_data["state"].reshape(-1, 3), sizes, f.counts_weighting)
-        kn = Knowledge(est.conditionals(), learnable=learn["knowledge"])
-        u = transform.update
-        transform = BeliefTransform(BeliefUpdate(u.filter, u.revision, bias=kn, init=u.init, dtype=u.dtype))
-        params = [p for p in transform.parameters() if p.requires_grad]
-    out = Path(out) if out is not None else run_dir(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    atomic_write(out / "trajectories.pt", lambda fh: torch.save(data.to_dict(), fh))
-
-    floor = float(f.prob_floor)
-    projected = filt == "projected"
-    # The factored filter's state loss keeps its original recursion (the same numbers as ever).
-    rollout = None if (loss == "state" and not projected) else _rollout_fn(transform, dtype)
-
-    def val_loss():
-        if rollout is None:
-            return evaluate_nll(transform, val_data, floor)
-        ev = evaluate(transform, val_data, floor, dtype)
-        return ev["nll"] if loss == "state" else ev["obs_nll"]
-
-    def values():
-        return {} if projected else revision_values(transform.revision)
-
-    label = cfg.method.name if not projected else "projected"
-    # With nothing trainable (knowledge from counts only) the loop is skipped: zero epochs.
-    optimizer = torch.optim.Adam(params, lr=float(f.lr)) if params else None
-    initial_val = val_loss()
-    best = {"val_nll": initial_val, "epoch": 0, "state": copy.deepcopy(transform.state_dict())}
-    history = [{"epoch": 0, "train_nll": None, "val_nll": initial_val, **values()}]
-    log.info("fit %s (%s filter, %s loss, knowledge from %s) on %d train / %d val streams x %d steps; "
-             "initial val NLL %.4f", label, filt, loss, kinit if kinit == "uniform" else f.knowledge,
-             train_data.batch_size[0], val_data.batch_size[0], data.batch_size[1], initial_val)
-    bar = tqdm(range(1, (checked["max_epochs"] if params else 0) + 1), desc=f"fit {label}", unit="epoch",
-               disable=not f.get("progress", True))
-    t1 = time.perf_counter()
-    stale = 0
-    for epoch in bar:
-        train_nll = _epoch(transform, train_data, checked["window"], optimizer, floor, loss, rollout)
-        val_nll = val_loss()
-        history.append({"epoch": epoch, "train_nll": train_nll, "val_nll": val_nll, **values()})
-        bar.set_postfix(train=f"{train_nll:.4f}", val=f"{val_nll:.4f}", refresh=False)
-        if val_nll < best["val_nll"] - float(f.min_delta):
-            best = {"val_nll": val_nll, "epoch": epoch, "state": copy.deepcopy(transform.state_dict())}
-            stale = 0
-        else:
-            stale += 1
-            if stale >= checked["patience"]:
-                break
-    bar.close()
-    fit_time = time.perf_counter() - t1
-    transform.load_state_dict(best["state"])
-    result = {
-        "method": None if projected else cfg.method.name,
-        "filter": filt,
-        "loss": loss,
-        "val_nll": best["val_nll"],
-        "initial_val_nll": initial_val,
-        "best_epoch": best["epoch"],
-        "epochs": len(history) - 1,
-        "learn": learn,
-        "knowledge_init": "uniform" if kinit == "uniform" else f.knowledge,
-        "fitted": values(),
-        "train_streams": train_data.batch_size[0],
-        "val_streams": val_data.batch_size[0],
-        "steps_per_stream": data.batch_size[1],
-        "recording": {"start": start, "env_overrides": env_overrides,
-                      "behaviour": OmegaConf.to_container(f.behaviour, resolve=True)},
-        "record_time_s": round(record_time, 3),
-        "fit_time_s": round(fit_time, 3),
-    }
-    if heldout is not None:
-        t2 = time.perf_counter()
-        ev = evaluate(transform, heldout, floor, dtype)
-        result.update(heldout_state_nll=ev["nll"], heldout_obs_nll=ev["obs_nll"],
-                      heldout={"streams": heldout.batch_size[0], "steps": heldout.batch_size[1],
-                               "seed": int(f.seed) + int(f.heldout.seed_offset),
-                               "start": f.heldout.get("start", "hall"), **ev})
-        if f.heldout.get("references", True):
-            # The same streams under the map's knowledge: the bars an observation fit is read against.
-            refs = {"factored/normal": make_belief_transform(_method_config(cfg, "normal"), fetch_map),
-                    "projected/map": _projected_filter(cfg, fetch_map, "map", learnable=False)}
-            result["heldout_references"] = {k: evaluate(m, heldout, floor, dtype) for k, m in refs.items()}
-        result["heldout_time_s"] = round(time.perf_counter() - t2, 3)
-    result["history"] = history
-    info = {k: v for k, v in result.items() if k != "history"}
-    if projected:
-        save_knowledge(out / "knowledge.pt", transform, fetch_map, info={k: info[k] for k in (
-            "filter", "loss", "knowledge_init", "val_nll", "best_epoch")})
-        from dbelief.domains.fetch.viz import save_knowledge_png
-
-        save_knowledge_png(out / "knowledge.png", fetch_map, transform.knowledge().detach(),
-                           title=f"learned K ({loss} loss, from {kinit})")
-    else:
-        T = transform.filter.transitions() if learn["transitions"] else None
-        save_params(out / "params.pt", method=cfg.method.name, revision=transform.revision,
-                    knowledge=transform.knowledge, sizes=sizes, transitions=T, info=info)
-    write_json(out / "fit.json", result)
-    if knowledge_report is not None:
-        write_json(out / "knowledge.json", knowledge_report)
-    log.info("best val NLL %.4f at epoch %d (from %.4f); fitted %s; outputs in %s",
-             best["val_nll"], best["epoch"], initial_val, result["fitted"], out)
-    if heldout is not None:
-        log.info("held-out: true-state NLL %.4f, observation NLL %.4f per step", result["heldout_state_nll"],
-                 result["heldout_obs_nll"])
-    if knowledge_report is not None:
-        log.info("knowledge from %d visited states vs the map's: max row TV %.4f (visit counts), %.4f "
-                 "(distinct states), rows with >= %d samples", knowledge_report["states"],
-                 knowledge_report["visits"]["max_tv"], knowledge_report["distinct"]["max_tv"],
-                 knowledge_report["min_row_samples"])
-    return result

@@ -1,7 +1,7 @@
 """The one rollout path: a policy module writes ``"action"``, the batched env steps, and the
 episodes that finished are reset in place (TorchRL's ``step_and_maybe_reset``).
 
-Training (:mod:`dbelief.rl.loop`), greedy evaluation (:mod:`dbelief.rl.evaluate`), the fit's
+Training (:mod:`dbelief.runtime.loop`), greedy evaluation (:mod:`dbelief.rl.evaluate`), the fit's
 recording (:func:`dbelief.rl.trajectories.collect`) and the bench all step through
 :class:`Rollout`; a learner's ``policy`` is the same module that ``env.rollout(policy=...)`` and
 TorchRL's collectors take. Whether the policy explores follows TorchRL's exploration type:

@@ -55,9 +55,7 @@ class BeliefTransform(Transform):
     Args:
         update: the belief update (filter, revision, bias and initial belief).
         compile: step with ``torch.compile(update.step)``: the eager step itself, traced (any
-            revision, a user's own too; the built-in fixed Jeffrey step in a transposed form
-            that compiles to faster code, :func:`dbelief.core.revision._jeffrey_value_major`).
-            Equal to the eager step up to float rounding.
+            filter and revision, a user's own too). Equal to the eager step up to float rounding.
         state_key: where a state that is not the factored belief is carried (required then).
 
     Examples:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from dbelief.runtime.files import atomic_write
+from dbelief._files import atomic_write
 
 __all__ = [
     "save_checkpoint", "load_checkpoint", "config_differences", "check_config", "rng_state",

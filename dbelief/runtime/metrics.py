@@ -7,7 +7,7 @@ import csv
 import io
 from pathlib import Path
 
-from dbelief.runtime.files import atomic_write
+from dbelief._files import atomic_write
 
 __all__ = ["MetricsCSV"]
 

@@ -1,4 +1,4 @@
-"""The interface every learner offers to the one training loop (:mod:`dbelief.rl.loop`), and
+"""The interface every learner offers to the one training loop (:mod:`dbelief.runtime.loop`), and
 the exploration parts the learners share."""
 
 from __future__ import annotations

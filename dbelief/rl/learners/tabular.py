@@ -4,7 +4,7 @@ vectorized over the batch of envs."""
 from __future__ import annotations
 
 import math
-
+from collections.abc import Mapping
 from typing import Protocol
 
 import torch
@@ -50,15 +50,16 @@ class TabularActor(TensorDictModuleBase):
     """The greedy half of the tabular policy: the quantized key of each env's belief (model §7),
     its Q-values, and their argmax with ties broken at random (the learner's generator).
 
-    Reads the belief keys, ``heading`` and ``holding``; writes ``"action"``,
+    Reads what the learner's key is made of (:attr:`TabularQLearner.key_in_keys`: the belief
+    keys and the model's context attributes, by their names); writes ``"action"``,
     ``"action_value"`` ``(B, A)`` and the key and row it looked up (``"table_key"``,
-    ``"table_row"``), which :meth:`TabularQLearner.update` reuses where the transition's key is
-    that one.
+    ``"table_row"``), which :meth:`TabularQLearner.update` reuses where the transition's own
+    key is that one.
     """
 
     def __init__(self, learner: TabularQLearner):
         super().__init__()
-        self.in_keys = [belief_key(a) for a in learner.attributes] + ["heading", "holding"]
+        self.in_keys = list(learner.key_in_keys)
         self.out_keys = ["action", "action_value", KEY, ROW]
         self.learner = learner
 
@@ -67,20 +68,19 @@ class TabularActor(TensorDictModuleBase):
         digits = learner.digits(tensordict)
         rows = learner.rows(digits)
         q = learner.q_values(rows)
-        tensordict.update({"action": greedy(q, learner.rng), "action_value": q,
-                           KEY: digits, ROW: rows})
-        learner._keyed = (digits, learner.key_sources(tensordict))
-        return tensordict
+        return tensordict.update({"action": greedy(q, learner.rng), "action_value": q,
+                                  KEY: digits, ROW: rows})
 
 
 class TabularQLearner(Learner):
     """Q-learning over the quantized belief key (model §7).
 
-    The key is each belief probability of ``x, y, l`` quantized as ``floor(levels · b + 0.5)``,
-    with the heading and the holding flag. Unseen keys have Q = 0. The table grows as keys
-    appear. α decays by ``alpha_decay`` every ``alpha_decay_every`` training episodes; ε is
-    linear (:class:`~dbelief.rl.learners.base.EpsilonSchedule`). A truncated episode bootstraps
-    from its last observation, a terminated one does not.
+    The key is each belief probability of the model's attributes quantized as
+    ``floor(levels · b + 0.5)``, followed by the values of the model's context attributes
+    (fetch: the heading, then the holding flag). Unseen keys have Q = 0. The table grows as
+    keys appear. α decays by ``alpha_decay`` every ``alpha_decay_every`` training episodes; ε
+    is linear (:class:`~dbelief.rl.learners.base.EpsilonSchedule`). A truncated episode
+    bootstraps from its last observation, a terminated one does not.
 
     Batched update: where several envs update the same ``(key, action)`` in one step, the
     entry moves by α times their mean TD error (one update toward the mean target), so a batch
@@ -90,22 +90,29 @@ class TabularQLearner(Learner):
     table with random tie-breaking, then ε-greedy while exploring.
 
     Args:
-        sizes: number of values of each attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
+        sizes: number of values of each belief attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``
+            (default: the model's).
         n_actions: size of the action space.
         total_episodes: training episodes, for the ε schedule.
         alpha, alpha_decay, alpha_decay_every, gamma, epsilon_start, epsilon_end,
             epsilon_fraction, levels, key, alpha_decay_count, q_init: see
             ``conf/learner/tabular.yaml``. ``q_init`` (``None``: 0, model §7) is the value of
-            every (key, action) not yet updated.
+            every (key, action) not yet updated. ``key="true_state"`` and ``"ml_cell"`` key
+            by a cell ``(x, y)``: they need attributes named ``x`` and ``y`` (the fetch grid's).
         seed: seed of the learner's generator (exploration and tie-breaking).
         device: torch device of the table.
+        model: the :class:`~dbelief.core.model.FactoredPOMDP` the beliefs are over
+            (:func:`~dbelief.rl.builders.make_learner` passes the env's): its attribute sizes
+            and context attributes.
+        contexts: the context attributes ``{name: size}`` read into the key, in order
+            (default: ``model.context_sizes``; none without a model).
     """
 
     name = "tabular"
 
     def __init__(
         self,
-        sizes: dict[str, int],
+        sizes: Mapping[str, int] | None = None,
         n_actions: int = 4,
         total_episodes: int = 20000,
         alpha: float = 0.1,
@@ -121,6 +128,8 @@ class TabularQLearner(Learner):
         q_init: float | None = None,
         seed: int = 0,
         device=None,
+        model=None,
+        contexts: Mapping[str, int] | None = None,
     ):
         if not 0 < float(alpha) <= 1:
             raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
@@ -141,29 +150,40 @@ class TabularQLearner(Learner):
             raise ValueError(f"key must be one of {KEYS}, got {key!r}")
         if q_init is not None and not (isinstance(q_init, (int, float)) and math.isfinite(q_init)):
             raise ValueError(f"q_init must be a finite number or null, got {q_init!r}")
+        if sizes is None:
+            if model is None:
+                raise ValueError("sizes or model is needed: the belief attributes and their sizes")
+            sizes = model.sizes
+        if contexts is None:
+            contexts = model.context_sizes if model is not None else {}
+        sizes, contexts = dict(sizes), dict(contexts)
+        if key != "belief" and not {"x", "y"} <= set(sizes):
+            raise ValueError(f"key={key} keys the table by a grid cell (x, y), which this model "
+                             f"has not (its attributes are {list(sizes)}); use key=belief")
         self.q_init = 0.0 if q_init is None else float(q_init)
         self.key = key
         self.attributes = tuple(sizes)
+        self.context_names = tuple(contexts)
         self.n_actions = n_actions
         self.alpha0, self.alpha_decay, self.alpha_every = float(alpha), float(alpha_decay), alpha_decay_every
         self.gamma = float(gamma)
         self.levels = levels
         self.epsilon = EpsilonSchedule(epsilon_start, epsilon_end, epsilon_fraction, total_episodes)
         self.device = torch.device(device or "cpu")
+        # Every digit below the base: the quantized beliefs 0..levels, each context attribute
+        # 0..size - 1 (so the context values stay distinct whatever `levels` is).
+        widest = max(contexts.values(), default=2)
         if key == "belief":
-            n_digits, base = sum(sizes.values()) + 2, max(levels + 1, 4)  # + heading + holding
-        else:  # a cell (x, y) with heading and holding
-            n_digits, base = 4, max(sizes["x"], sizes["y"], 4)
+            n_digits, base = sum(sizes.values()) + len(contexts), max(levels + 1, widest)
+        else:  # a cell (x, y) with the context
+            n_digits, base = 2 + len(contexts), max(sizes["x"], sizes["y"], widest)
         self.index: KeyIndex = self.make_index(n_digits, base=base)
         self.q = self._new_table(1024)
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
+        # The next-state rows of the last update, for the next step's lookup (see rows).
         self._next_cache = None
-        # The actor's last key and the entries it was computed from (see key_sources).
-        self._keyed = None
-        # The actor's last key with its rows and the index's probe stops (see rows).
-        self._probed = None
         # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
         # actions and the coins), in that order.
         self._policy = TensorDictSequential(
@@ -190,28 +210,41 @@ class TabularQLearner(Learner):
         self.episodes = int(episodes)
 
     # ------------------------------------------------------------------ keys
+    @property
+    def key_in_keys(self) -> list:
+        """The tensordict entries the key is made of: the belief keys (``key=belief``,
+        ``ml_cell``) or the true cell ``("state", "x" | "y")`` (``true_state``), then the
+        context attributes by name."""
+        if self.key == "true_state":
+            cell = [("state", "x"), ("state", "y")]
+        elif self.key == "ml_cell":
+            cell = [belief_key("x"), belief_key("y")]
+        else:
+            cell = [belief_key(a) for a in self.attributes]
+        return [*cell, *self.context_names]
+
     def digits(self, td: TensorDictBase) -> torch.Tensor:
-        """The state's key, int64: ``(B, sum(M) + 2)`` quantized belief digits with heading and
-        holding for ``key="belief"`` (model §7); ``(B, 4)`` cell, heading and holding for the
-        other keys (``true_state``: the env's ``("state", "x" | "y")``, which needs an env made
-        with ``return_state=True``; ``ml_cell``: the mode of ``b_x`` and of ``b_y``, the first
-        index on ties)."""
+        """The state's key, int64: ``(B, sum(M) + n_contexts)`` quantized belief digits with
+        the context attributes' values for ``key="belief"`` (model §7); ``(B, 2 + n_contexts)``
+        cell and context for the other keys (``true_state``: the env's ``("state", "x" |
+        "y")``, which needs an env made with ``return_state=True``; ``ml_cell``: the mode of
+        ``b_x`` and of ``b_y``, the first index on ties)."""
+        context = [td.get(name) for name in self.context_names]
         if self.key == "belief":
             beliefs = [td.get(belief_key(a)) for a in self.attributes]
-            # One quantization over the concatenated beliefs, written with heading and holding
-            # into one int64 row (the float -> int64 copy truncates, as .long() does).
+            # One quantization over the concatenated beliefs, written with the context into
+            # one int64 row (the float -> int64 copy truncates, as .long() does).
             b = torch.cat(beliefs, dim=-1)  # a new tensor, so the quantization runs in place
             n = b.shape[-1]
-            out = torch.empty(*b.shape[:-1], n + 2, dtype=torch.long, device=b.device)
+            out = torch.empty(*b.shape[:-1], n + len(context), dtype=torch.long, device=b.device)
             out[..., :n] = b.mul_(self.levels).add_(0.5).floor_()
-            # Only the digits are clamped (to 0..levels): heading 0..3 and holding stay
-            # distinct whatever `levels` is. After the cast, so that whatever a belief holds
-            # (NaN, inf) its digits stay in range for the table's packing.
+            # Only the digits are clamped (to 0..levels): the context values stay distinct
+            # whatever `levels` is. After the cast, so that whatever a belief holds (NaN, inf)
+            # its digits stay in range for the table's packing.
             out[..., :n].clamp_(0, self.levels)
-            out[..., n] = td.get("heading")
-            out[..., n + 1] = td.get("holding")
+            for j, v in enumerate(context):
+                out[..., n + j] = v
             return out
-        dh = [td.get("heading").long().unsqueeze(-1), td.get("holding").long().unsqueeze(-1)]
         if self.key == "true_state":
             state = td.get("state", None)
             if state is None:
@@ -220,20 +253,7 @@ class TabularQLearner(Learner):
             cell = [state.get(a).long().unsqueeze(-1) for a in ("x", "y")]
         else:
             cell = [td.get(belief_key(a)).argmax(-1, keepdim=True) for a in ("x", "y")]
-        return torch.cat([*cell, *dh], dim=-1)
-
-    def key_sources(self, td: TensorDictBase) -> tuple:
-        """The entries of ``td`` that :meth:`digits` reads, each with its in-place version
-        counter: where a later tensordict holds the very same tensors, unmodified, its key is
-        the one already computed."""
-        keys = [belief_key(a) for a in self.attributes] if self.key != "true_state" else []
-        if self.key == "true_state":
-            state = td.get("state", None)
-            sources = [] if state is None else [state.get(a, None) for a in ("x", "y")]
-        else:
-            sources = [td.get(k, None) for k in keys]
-        sources += [td.get("heading", None), td.get("holding", None)]
-        return tuple((t, None if t is None else t._version) for t in sources)
+        return torch.cat([*cell, *(v.long().unsqueeze(-1) for v in context)], dim=-1)
 
     def _new_table(self, rows: int, dtype=None) -> torch.Tensor:
         """A Q-table of ``rows`` keys, ``(rows, n_actions)``, every entry ``q_init``."""
@@ -255,67 +275,50 @@ class TabularQLearner(Learner):
             return self.index.lookup(digits), None, None
         return probe(digits)
 
-    def rows(self, digits: torch.Tensor) -> torch.Tensor:
-        """Row ids of ``digits`` (-1 where unseen), reusing the next-state rows that the last
-        :meth:`update` looked up where the key is the same (after a step every env that was
-        not reset has exactly that key). Keys are never removed and ids never change, so a
-        found row stays valid, and an unseen key stays unseen while the index is at the
-        version of that lookup (nothing was added since); only the other rows are looked up.
-        The probe stops are kept with the rows, so that :meth:`update` adds the unseen keys
-        without searching for them again."""
+    def lookup(self, digits: torch.Tensor) -> tuple:
+        """``(rows, stops, version)`` of ``digits`` as :meth:`_probe` answers them, reusing the
+        next-state lookup of the last :meth:`update` row by row where the key is the same
+        (after a step every env that was not reset has exactly that key). Keys are never
+        removed and ids never change, so a found row stays valid, and an unseen key's row and
+        probe stop stay valid while the index is at the version of that lookup (nothing was
+        added since); only the other rows are looked up again. The answer is checked against
+        the keys themselves, not against where they came from."""
         cached = self._next_cache
         if cached is None or cached[0] is not self.index or cached[1].shape != digits.shape:
-            rows, stops, version = self._probe(digits)
-        else:
-            _, prev, rows, stops, version = cached
-            redo = (prev != digits).any(-1)
-            if version is None or version != self.index.version:
-                redo |= rows < 0
-                stops = None if version is None else torch.full_like(rows, -1)
-            if bool(redo.any()):
-                idx = redo.nonzero().squeeze(-1)
-                found, at, version = self._probe(digits.index_select(0, idx))
-                rows = rows.index_copy(0, idx, found)
-                stops = None if stops is None else stops.index_copy(0, idx, at)
-        self._probed = (digits, rows, stops, version)
-        return rows
+            return self._probe(digits)
+        _, prev, rows, stops, version = cached
+        redo = (prev != digits).any(-1)
+        if version is None or version != self.index.version:
+            redo |= rows < 0
+            # the unseen rows are all looked up again below, at the index's version now
+            stops = None if version is None else torch.full_like(rows, -1)
+            version = None if version is None else self.index.version
+        if not bool(redo.any()):
+            return rows.clone(), stops, version  # a copy: what a caller does with it is its own
+        idx = redo.nonzero().squeeze(-1)
+        found, at, version = self._probe(digits.index_select(0, idx))
+        rows = rows.index_copy(0, idx, found)
+        stops = None if stops is None else stops.index_copy(0, idx, at)
+        return rows, stops, version
+
+    def rows(self, digits: torch.Tensor) -> torch.Tensor:
+        """Row ids of ``digits`` ``(B,)``, -1 where unseen (:meth:`lookup`)."""
+        return self.lookup(digits)[0]
 
     def _add_rows(self, transition: TensorDictBase) -> torch.Tensor:
-        """Row ids of the transition's keys, adding the unseen ones. The rows the actor left
-        in the transition are reused where its key is the transition's own; the others are
-        passed to ``index.add``, which gives the same ids as adding them all would (a key
-        that was found has every part already in the index). Where the actor's rows come
-        with probe stops of the index as it still is, the unseen keys are added from there."""
-        key, rows = transition.get(KEY, None), transition.get(ROW, None)
-        keyed, self._keyed = self._keyed, None
-        probed, self._probed = self._probed, None
-        stops = None
-        if (key is not None and rows is not None and keyed is not None and key is keyed[0]
-                and self._same_sources(keyed[1], self.key_sources(transition))):
-            # The actor computed this key from these very entries: it is the transition's.
-            if probed is not None and probed[0] is key and probed[1] is rows and probed[2] is not None:
-                stops, version = probed[2], probed[3]
-            rows = rows.clone()
-        else:
-            digits = self.digits(transition)
-            if key is None or rows is None or key.shape != digits.shape:
-                return self.index.add(digits)
-            rows = torch.where((key == digits).all(-1), rows, torch.full_like(rows, -1))
-            key = digits
+        """Row ids of the transition's keys, adding the unseen ones. The keys are computed
+        from the transition itself and looked up as :meth:`lookup` does; the unseen ones are
+        added from where their probes stopped (the ids are those of adding them all: a key
+        that was found has every part already in the index)."""
+        digits = self.digits(transition)
+        rows, stops, version = self.lookup(digits)
         miss = rows < 0
-        if bool(miss.any()):
-            idx = miss.nonzero().squeeze(-1)
-            if stops is None:
-                rows[idx] = self.index.add(key.index_select(0, idx))
-            else:
-                probe = (rows.index_select(0, idx), stops.index_select(0, idx), version)
-                rows[idx] = self.index.add(key.index_select(0, idx), probe)
-        return rows
-
-    @staticmethod
-    def _same_sources(a: tuple, b: tuple) -> bool:
-        return len(a) == len(b) and all(
-            t is u and t is not None and v == w for (t, v), (u, w) in zip(a, b))
+        if not bool(miss.any()):
+            return rows
+        idx = miss.nonzero().squeeze(-1)
+        probe = None if stops is None else (rows.index_select(0, idx), stops.index_select(0, idx), version)
+        add = self.index.add if probe is None else (lambda d: self.index.add(d, probe))
+        return rows.index_copy(0, idx, add(digits.index_select(0, idx)))
 
     def update(self, transition: TensorDictBase) -> None:
         nxt = transition.get("next")
@@ -373,7 +376,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
-        self._next_cache = self._keyed = self._probed = None
+        self._next_cache = None
         q = state["q"].to(self.device)
         self.q = self._new_table(max(1024, q.shape[0]), q.dtype)
         self.q[: q.shape[0]] = q

@@ -128,7 +128,7 @@ class TrainingLoop:
                  desc: str = "train"):
         if not isinstance(env, StatefulEnv):
             raise TypeError(f"the training env must offer state() and load_state() "
-                            f"(dbelief.rl.loop.StatefulEnv); {type(env).__name__} does not")
+                            f"(dbelief.runtime.loop.StatefulEnv); {type(env).__name__} does not")
         self.env, self.learner, self.budget = env, learner, budget
         self.checkpoint, self.config = Path(checkpoint), config
         self.on_row, self.progress, self.desc = on_row, progress, desc

@@ -3,7 +3,9 @@
 
 A params file holds the revision's ``state_dict`` (β as its logit, r, and for Jeffrey the
 threshold and log-temperature), the knowledge matrices (model §4) and, if they were fitted, the
-stacked transition tensors (model §3), tagged with :data:`FORMAT` and the map's attribute sizes.
+stacked transition tensors (model §3), tagged with :data:`FORMAT` and the model's attribute sizes.
+Nothing here knows a domain: the attributes are the keys of the ``sizes`` that the caller gives
+(:func:`dbelief.rl.builders.make_belief_transform` passes its model's).
 """
 
 from __future__ import annotations
@@ -14,8 +16,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from dbelief.runtime.checkpoint import atomic_write
-from dbelief.domains.fetch.grid import ATTRIBUTES
+from dbelief._files import atomic_write
 
 __all__ = ["FORMAT", "ParamsError", "save_params", "load_params", "apply_revision_params", "target_of"]
 
@@ -49,7 +50,9 @@ def save_params(path, *, method: str, revision: nn.Module, knowledge, sizes: dic
 
 
 def load_params(path, sizes: dict[str, int], transitions_shape: tuple[int, ...] | None = None) -> dict:
-    """Load and check a params file against the map's attribute ``sizes``.
+    """Load and check a params file against the attribute ``sizes`` (``{attribute: number of
+    values}``, in the model's attribute order: its keys are the attributes whose knowledge
+    matrices the file must hold).
 
     Returns the payload with ``knowledge`` as ``{(given, of): matrix}``.
 
@@ -73,7 +76,7 @@ def load_params(path, sizes: dict[str, int], transitions_shape: tuple[int, ...] 
             f"this map has {dict(sizes)}"
         )
     knowledge = {}
-    for g, o in itertools.permutations(ATTRIBUTES, 2):
+    for g, o in itertools.permutations(sizes, 2):
         P = data.get("knowledge", {}).get(f"{o}|{g}")
         if not isinstance(P, torch.Tensor) or tuple(P.shape) != (sizes[g], sizes[o]):
             shape = None if not isinstance(P, torch.Tensor) else tuple(P.shape)
