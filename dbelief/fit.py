@@ -1,6 +1,11 @@
 """``python -m dbelief.fit``: the command lives in :mod:`dbelief.cli.fit`."""
 
 if __name__ == "__main__":
+    import sys
+
+    from dbelief.runtime.paths import refuse_removed_options
+
+    refuse_removed_options(sys.argv[1:])
     from dbelief.cli.fit import main
 
     main()

@@ -1,6 +1,11 @@
 """``python -m dbelief.render``: the command lives in :mod:`dbelief.cli.render`."""
 
 if __name__ == "__main__":
+    import sys
+
+    from dbelief.runtime.paths import refuse_removed_options
+
+    refuse_removed_options(sys.argv[1:])
     from dbelief.cli.render import main
 
     main()

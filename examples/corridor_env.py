@@ -57,11 +57,12 @@ class CorridorBeliefEnv(gym.Env):
         self.n, self.zones, self.max_steps, self.render_mode = n, zones, max_steps, render_mode
         w = n // zones
         zone_of = torch.arange(n) // w
-        # Moves: x -> x -/+ 1, clipped at the walls. T[a, d, h, x, x'] with one heading, one flag.
-        Tx = torch.zeros(2, 1, 2, n, n, dtype=torch.float64)
+        # Moves: x -> x -/+ 1, clipped at the walls. T[a, c, x, x'] with one context (nothing
+        # else is observed).
+        Tx = torch.zeros(2, 1, n, n, dtype=torch.float64)
         for x in range(n):
-            Tx[0, 0, :, x, max(0, x - 1)] = 1.0
-            Tx[1, 0, :, x, min(n - 1, x + 1)] = 1.0
+            Tx[0, 0, x, max(0, x - 1)] = 1.0
+            Tx[1, 0, x, min(n - 1, x + 1)] = 1.0
         P_z_given_x = torch.nn.functional.one_hot(zone_of, zones).double()  # (n, zones)
         P_x_given_z = P_z_given_x.t() / P_z_given_x.sum(0, keepdim=True).t()  # uniform within a zone
         Tz = P_x_given_z @ Tx @ P_z_given_x  # the zone's move, a cell of the zone drawn uniformly
@@ -103,8 +104,8 @@ class CorridorBeliefEnv(gym.Env):
         a = int(action)
         self._x = max(0, self._x - 1) if a == 0 else min(self.n - 1, self._x + 1)
         self._t += 1
-        zero = torch.zeros(1, dtype=torch.long)
-        self._state = self.update.step(self._state, torch.tensor([a]), self._observe(), zero, zero.bool())
+        context = torch.zeros(1, dtype=torch.long)  # the one context: nothing is fully observed
+        self._state = self.update.step(self._state, torch.tensor([a]), self._observe(), context)
         terminated = self._x == self.n - 1
         reward = 10.0 if terminated else -1.0
         return self._obs(), reward, terminated, self._t >= self.max_steps and not terminated, {"x": self._x}

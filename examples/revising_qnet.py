@@ -3,9 +3,10 @@
 A small Q-network that keeps its own belief: a :class:`~dbelief.core.update.BeliefUpdate` runs
 the factored filter (paper Eq. 1) and the proposed revision ``Normalization(JeffreyRevision(b,
 b*), b*)`` (Section III-D) with a learnable β and r over the whole sequence, then a head scores
-the four actions from each step's revised belief and the observed heading and holding flag. Its own loss, here imitation of the shortest-path action on the true
-state, trains the Q-head *and* β, r (and the relaxed Jeffrey step's threshold and temperature)
-end to end, through the whole recursion.
+the four actions from each step's revised belief and the observed heading and holding flag.
+Its own loss, here imitation of the shortest-path action on the true state, trains the Q-head
+*and* β, r (and the relaxed Jeffrey step's threshold and temperature) end to end, through the
+whole recursion.
 
 Run: ``python examples/revising_qnet.py`` (a few seconds on a CPU).
 """
@@ -20,7 +21,6 @@ from torch import nn
 
 from dbelief import BeliefUpdate, FactoredFilter, JeffreyNormalization, Knowledge
 from dbelief.domains.fetch import FetchEnv
-from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
 from dbelief.runtime.paths import CONF_DIR
 
@@ -36,16 +36,19 @@ class RevisingQNet(nn.Module):
     def __init__(self, fetch_map, hidden: int = 64):
         super().__init__()
         revision = JeffreyNormalization(beta=0.3, r=1.0, threshold=0.1, temperature=0.05, learnable=True)
-        self.update = BeliefUpdate(FactoredFilter.from_model(fetch_map.model()), revision, bias=Knowledge.from_model(fetch_map.model()))
+        model = fetch_map.model()
+        self.update = BeliefUpdate(FactoredFilter.from_model(model), revision, bias=Knowledge.from_model(model))
         n_in = self.update.prior().numel() + 4 + 1
         self.q = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, 4))
 
     def forward(self, obs, action, heading, holding, first):
         """``obs`` ``(B, T, 3)``; ``action``, ``heading``, ``holding``, ``first`` ``(B, T)``, the
         action at ``t`` taken after the observation at ``t``."""
-        # The belief at t is predicted with the action, heading and holding of t - 1.
+        # The belief at t is predicted with the action and the context (heading * 2 + holding,
+        # the fully observed part of the state) of t - 1.
         before = lambda x: torch.cat([x[:, :1], x[:, :-1]], 1)  # noqa: E731
-        belief = self.update.scan(obs, before(action), before(heading), before(holding), first)
+        context = heading * 2 + holding.long()
+        belief = self.update.scan(obs, before(action), before(context), first)
         features = torch.cat([
             belief.flatten(2), nn.functional.one_hot(heading, 4).float(), holding[..., None].float(),
         ], -1)

@@ -83,11 +83,9 @@ def test_exact_method_in_rl(tmp_path):
     assert torch.equal(td["belief_l"], torch.tensor([[0.0, 0.0, 0.0, 1.0]]).expand(4, 4))
     with pytest.raises(ValueError, match="filter=exact: init must be"):
         make_env(make_cfg("filter=exact", "method=normal", "method.init=bias"), batch_size=1)
-    # a revision of the joint's marginals cannot be put back into it; method=exact is gone
+    # a revision of the joint's marginals cannot be put back into it
     with pytest.raises(ValueError, match="filter=exact takes only method=normal"):
         make_env(make_cfg("filter=exact", "method=proposed"), batch_size=1)
-    with pytest.raises(ValueError, match="use filter=exact method=normal"):
-        make_env(make_cfg("method=exact"), batch_size=1)
 
 
 def test_exact_is_an_oracle_on_recorded_data():

@@ -131,7 +131,6 @@ def _snapshot(path):
     (["fit.num_envs=1"], "too few trajectories"),
     (["fit.val_fraction=0.01"], "too few trajectories"),
     (["method=normal", "fit.learn.knowledge=false"], "nothing to fit"),
-    (["method=exact"], "use filter=exact method=normal"),
     (["filter=exact", "method=normal"], "nothing to fit"),
     (["filter=projected", "fit.learn.transitions=true"], "fit.learn.transitions is for the factored filter"),
     (["fit.lr=-1"], "fit.lr"),

@@ -64,12 +64,12 @@ def test_collector_batches_train_the_learner(name):
 
 def test_exploration_type_turns_exploration_off():
     # ε = 1: exploring, every action is uniform; with exploration off, the table's argmax.
-    learner = TabularQLearner({"x": 13, "y": 13, "l": 4}, epsilon_start=1.0, epsilon_end=1.0,
-                              total_episodes=10)
     env = make_env(make_cfg(), 64)
+    learner = TabularQLearner(model=env.base_env.model, epsilon_start=1.0, epsilon_end=1.0,
+                              total_episodes=10)
     td = env.reset()
     rows = learner.index.add(learner.digits(td))
-    learner._grow(len(learner.index))
+    assert int(rows.max()) < learner.q.shape[0]  # the first table holds 1,024 rows
     learner.q[rows] = torch.tensor([0.0, 0.0, 0.0, 5.0])  # Grab is best everywhere
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         greedy = learner.policy(td.clone())
@@ -81,7 +81,7 @@ def test_exploration_type_turns_exploration_off():
 
 
 def test_tabular_update_does_not_trust_stale_table_entries():
-    """The actor's key and row travel in the tensordict, and a root tensordict carries the
+    """The actor leaves its key and row in the tensordict, and a root tensordict carries the
     previous step's entries forward. A loop that sets the action by other means leaves those
     stale entries in the transition: the update must still be the one its own key gives."""
     cfg = make_cfg()
@@ -100,6 +100,8 @@ def test_tabular_update_does_not_trust_stale_table_entries():
 
 
 def test_tabular_policy_rows_are_reused_as_the_plain_update_would():
+    """Whatever the policy looked up (and left in the transition) the update gives what it
+    gives on a transition without those entries."""
     cfg = make_cfg()
     a, b = (make_learner(cfg, make_env(cfg, 8), 100) for _ in range(2))
     ra, rb = Rollout(make_env(cfg, 8), a.policy), Rollout(make_env(cfg, 8), b.policy)
@@ -142,9 +144,9 @@ def test_key_index_can_be_swapped():
         def make_index(self, n_digits, base):
             return DictIndex()
 
-    sizes = {"x": 13, "y": 13, "l": 4}
-    learners = [TabularQLearner(sizes, total_episodes=100), DictTabular(sizes, total_episodes=100)]
-    env = [make_env(make_cfg(), 8) for _ in learners]
+    env = [make_env(make_cfg(), 8) for _ in range(2)]
+    model = env[0].base_env.model
+    learners = [TabularQLearner(model=model, total_episodes=100), DictTabular(model=model, total_episodes=100)]
     rollouts = [Rollout(e, learner.policy) for e, learner in zip(env, learners)]
     for _ in range(30):
         for rollout, learner in zip(rollouts, learners):
@@ -207,10 +209,10 @@ def test_dqn_buffers_round_trip_through_weights_only_checkpoints():
 
 
 def test_tabular_adds_unseen_keys_from_the_lookup_probe_as_an_index_without_one_would():
-    """The learner keeps the probe stops of its lookups, so that the update adds the keys the
-    actor found unseen without searching for them again, and the actor does not look up again
-    a key that was unseen when the index has not changed since; the Q-table, its keys and the
-    actions are those of an index that only has ``lookup`` and ``add``."""
+    """The learner keeps the probe stops of its last lookup, so that the update adds the keys
+    the actor found unseen without searching for them again, and the actor does not look up
+    again a key that was unseen when the index has not changed since; the Q-table, its keys and
+    the actions are those of an index that only has ``lookup`` and ``add``."""
     from dbelief.rl.qtable import DigitKeyTable
 
     class PlainIndex(DigitKeyTable):
@@ -220,9 +222,10 @@ def test_tabular_adds_unseen_keys_from_the_lookup_probe_as_an_index_without_one_
         def make_index(self, n_digits, base):
             return PlainIndex(n_digits, base=base)
 
-    sizes = {"x": 13, "y": 13, "l": 4}
-    learners = [TabularQLearner(sizes, total_episodes=200), Plain(sizes, total_episodes=200)]
-    rollouts = [Rollout(make_env(make_cfg(), 64), learner.policy) for learner in learners]
+    envs = [make_env(make_cfg(), 64) for _ in range(2)]
+    model = envs[0].base_env.model
+    learners = [TabularQLearner(model=model, total_episodes=200), Plain(model=model, total_episodes=200)]
+    rollouts = [Rollout(env, learner.policy) for env, learner in zip(envs, learners)]
     trusted = []
     insert = learners[0].index.insert
     learners[0].index.insert = lambda w, probe=None: trusted.append(

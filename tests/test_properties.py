@@ -162,8 +162,9 @@ def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
 def test_compiled_jeffrey_form_on_batches(dtype, r):
     """The traced form (:func:`~dbelief.core.revision.jeffrey`) on a batch
     ``(rows, attributes, M)`` with an unbatched and a batched bias: rows with ties in the max,
-    ``b(i) = 1`` rows (with and without bias mass off ``i``), all-zero beliefs under a one-hot bias (the uniform spread), zero-padded values and rows
-    that do not fire; values and gradients in the belief and the bias equal the eager form's."""
+    ``b(i) = 1`` rows (with and without bias mass off ``i``), all-zero beliefs under a one-hot
+    bias (the uniform spread), zero-padded values and rows that do not fire; values and
+    gradients in the belief and the bias equal the eager form's."""
     g = torch.Generator().manual_seed(3)
     M, A, n = 7, 3, 40
     bias = torch.rand(A, M, generator=g, dtype=dtype)

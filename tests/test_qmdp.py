@@ -1,20 +1,42 @@
-"""Value iteration on the fetch MDP and the QMDP planner."""
+"""Value iteration on the fetch MDP and the QMDP planner on any model."""
 
 import dataclasses
 import json
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from dbelief.domains.fetch import FetchEnv
-from dbelief.rl.learners import QMDPPlanner
-from dbelief.domains.fetch.planning import shortest_path_lengths, value_iteration
 from dbelief.cli.train import train
+from dbelief.core.planning import value_iteration as model_value_iteration
+from dbelief.domains.fetch import FetchEnv
+from dbelief.domains.fetch.planning import shortest_path_lengths, value_iteration
+from dbelief.rl.builders import make_env, make_learner
+from dbelief.rl.evaluate import evaluate
+from dbelief.rl.learners import QMDPPlanner
 
-from conftest import tiny
+from conftest import make_cfg, tiny
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from examples.corridor_model import corridor  # noqa: E402
 
 SIZES = {"x": 13, "y": 13, "l": 4}
+HORIZON = 200
+
+
+def planner_of(fetch_map, **kw):
+    return QMDPPlanner(fetch_map.model(), horizon=HORIZON, **kw)
+
+
+def fetch_td(bx, by, heading, holding, bl=None):
+    """A tensordict of beliefs and the fetch context ``heading * 2 + holding``."""
+    B = bx.shape[0]
+    heading, holding = torch.as_tensor(heading), torch.as_tensor(holding)
+    bl = torch.full((B, 4), 0.25) if bl is None else bl
+    return TensorDict({"belief_x": bx, "belief_y": by, "belief_l": bl,
+                       "context": heading * 2 + holding.long()}, [B])
 
 
 def test_values_are_shortest_paths(fetch_map):
@@ -44,15 +66,54 @@ def test_move_success_and_collision_rule(fetch_map):
         value_iteration(fetch_map, 0)
 
 
-def test_one_hot_belief_follows_a_shortest_path(env_kwargs):
+@pytest.mark.parametrize("move_success", [1.0, 0.7])
+def test_fetch_q_and_actions_are_the_fetch_planners(fetch_map, move_success):
+    """On the fetch model the planner's Q is the fetch MDP's value iteration, and its belief
+    average of the x and y beliefs on the free cells is the one the fetch planner took before
+    the model (issue 19): the same values within 1e-9, the same best actions."""
+    fmap = dataclasses.replace(fetch_map, move_success=move_success)
+    planner = planner_of(fmap, attributes=["x", "y"])
+    free = fmap.tensors()["free"]
+    old = value_iteration(fmap, HORIZON)                          # (H, W, d, h, a)
+    cells = old[free]                                             # (N, d, h, a), free-cell order
+    torch.testing.assert_close(planner.q, cells.reshape(-1, 8, 4).permute(2, 1, 0),
+                               rtol=0, atol=1e-9)
+    g = torch.Generator().manual_seed(0)
+    B = 500
+    bx = torch.rand(B, 13, generator=g).pow(4).softmax(-1)
+    by = torch.rand(B, 13, generator=g).pow(4).softmax(-1)
+    bx[:100] = torch.nn.functional.one_hot(torch.randint(13, (100,), generator=g), 13).float()
+    heading, holding = torch.randint(4, (B,), generator=g), torch.rand(B, generator=g) < 0.5
+    td = fetch_td(bx, by, heading, holding)
+    # the fetch planner's rule: b_x ⊗ b_y on the free cells, renormalized (uniform where 0)
+    b = bx.double().unsqueeze(-1) * by.double().unsqueeze(-2) * free
+    total = b.sum((-1, -2), keepdim=True)
+    b = torch.where(total > 0, b / total.clamp_min(1e-300), free / free.sum())
+    q_old = (b.flatten(-2) @ old.reshape(169, 32)).view(B, 4, 2, 4)[torch.arange(B), heading, holding.long()]
+    q_new = planner.q_values(td)
+    torch.testing.assert_close(q_new, q_old, rtol=0, atol=1e-9)
+    best_old = q_old >= q_old.amax(-1, keepdim=True) - 1e-9
+    best_new = q_new >= q_new.amax(-1, keepdim=True) - 1e-9
+    assert torch.equal(best_old, best_new)
+    action = planner.policy(td.clone())["action"]
+    assert best_old[torch.arange(B), action].all()
+
+
+def test_model_value_iteration_is_the_fetch_one(fetch_map):
+    q = model_value_iteration(fetch_map.model(), HORIZON)
+    old = value_iteration(fetch_map, HORIZON)[fetch_map.tensors()["free"]]
+    assert torch.equal(q, old.reshape(-1, 8, 4).permute(2, 1, 0))
+
+
+def test_one_hot_belief_follows_a_shortest_path(env_kwargs, fetch_map):
     env = FetchEnv(**{**env_kwargs, "start": [6, 6, 0]}, batch_size=[1], return_state=True, seed=0)
-    planner = QMDPPlanner(env_kwargs, SIZES, seed=0)
+    planner = planner_of(fetch_map, seed=0)
     td = env.reset()
     total, steps = 0.0, 0
     while True:
         s = td.get("state")
-        td.set("belief_x", torch.nn.functional.one_hot(s.get("x"), 13).float())
-        td.set("belief_y", torch.nn.functional.one_hot(s.get("y"), 13).float())
+        for a, M in SIZES.items():
+            td.set(f"belief_{a}", torch.nn.functional.one_hot(s.get(a), M).float())
         td = planner.policy(td)
         td = env.step(td).get("next")
         total += td.get("reward").item()
@@ -63,41 +124,112 @@ def test_one_hot_belief_follows_a_shortest_path(env_kwargs):
     assert (steps, total) == (33, 89.0)
 
 
-def test_cell_belief_renormalized_over_free_cells(env_kwargs):
-    planner = QMDPPlanner(env_kwargs, SIZES)
-    bx = torch.zeros(2, 13)
-    by = torch.zeros(2, 13)
-    bx[0, 5], by[0, 5], by[0, 6] = 1.0, 0.5, 0.5  # row 5: (5, 5) is a wall, (5, 6) is free
-    bx[1, 5], by[1, 0] = 1.0, 1.0                 # all mass on the wall (5, 0): uniform
-    td = TensorDict({"belief_x": bx, "belief_y": by}, [2])
-    b = planner.cell_belief(td)
-    assert b[0, 5, 6].item() == 1.0 and b[0].sum().item() == pytest.approx(1.0)
-    free = planner.free.bool()
-    assert torch.allclose(b[1][free], torch.full((149,), 1 / 149, dtype=torch.float64))
+def test_state_belief_is_the_product_of_the_marginals_on_the_hidden_states(fetch_map):
+    model = fetch_map.model()
+    planner = planner_of(fetch_map)
+    g = torch.Generator().manual_seed(3)
+    bx, by, bl = (torch.rand(4, M, generator=g).softmax(-1) for M in (13, 13, 4))
+    b = planner.state_belief(fetch_td(bx, by, [0] * 4, [False] * 4, bl=bl))
+    x, y, l = model.states.unbind(-1)
+    expected = bx.double()[:, x] * by.double()[:, y] * bl.double()[:, l]
+    torch.testing.assert_close(b, expected / expected.sum(-1, keepdim=True))
+    # x and y alone: row 5, (5, 5) is a wall and (5, 6) free; all mass on a wall: uniform
+    xy = planner_of(fetch_map, attributes=["x", "y"])
+    bx, by = torch.zeros(2, 13), torch.zeros(2, 13)
+    bx[0, 5], by[0, 5], by[0, 6] = 1.0, 0.5, 0.5
+    bx[1, 5], by[1, 0] = 1.0, 1.0
+    b = xy.state_belief(fetch_td(bx, by, [0, 0], [False, False]))
+    cell = fetch_map.cell_index()
+    assert b[0, cell[5, 6]].item() == 1.0 and b[0].sum().item() == pytest.approx(1.0)
+    assert torch.allclose(b[1], torch.full((149,), 1 / 149, dtype=torch.float64))
+    assert xy.policy.in_keys == ["belief_x", "belief_y", "context"]
 
 
-def test_mls_acts_on_the_most_likely_cell(env_kwargs):
-    qmdp = QMDPPlanner(env_kwargs, SIZES)
-    mls = QMDPPlanner(env_kwargs, SIZES, rule="mls")
+def test_joint_belief_is_read_as_it_is(fetch_map):
+    planner = planner_of(fetch_map, joint_key="belief_cell")
+    assert planner.policy.in_keys == ["belief_cell", "context"]
+    joint = torch.zeros(2, 149)
+    cell = fetch_map.cell_index()
+    joint[0, cell[6, 0]], joint[0, cell[6, 1]] = 0.6, 0.4
+    joint[1, cell[1, 0]] = 1.0
+    td = TensorDict({"belief_cell": joint, "context": torch.tensor([3 * 2, 0 * 2 + 1])}, [2])
+    q = planner.q_values(td)
+    n0, n1, n2 = cell[6, 0], cell[6, 1], cell[1, 0]
+    torch.testing.assert_close(q[0], 0.6 * planner.q[:, 6, n0] + 0.4 * planner.q[:, 6, n1])
+    assert torch.equal(q[1], planner.q[:, 1, n2])
+
+
+def test_mls_acts_on_the_most_likely_cell(fetch_map):
+    qmdp = planner_of(fetch_map, attributes=["x", "y"])
+    mls = planner_of(fetch_map, attributes=["x", "y"], rule="mls")
     # 60 % on (6, 0), 40 % on (6, 1), facing West: MLS reads Q at (6, 0) alone, QMDP the
     # 60/40 mixture of the two cells' Q (Move collides from (6, 0) only).
     bx, by = torch.zeros(1, 13), torch.zeros(1, 13)
     bx[0, 6], by[0, 0], by[0, 1] = 1.0, 0.6, 0.4
-    td = TensorDict({"belief_x": bx, "belief_y": by, "heading": torch.tensor([3]),
-                     "holding": torch.tensor([False])}, [1])
-    q = mls.q_values(td)[0]
-    assert torch.equal(q, mls.q[6, 0, 3, 0])
-    expected = 0.6 * qmdp.q[6, 0, 3, 0] + 0.4 * qmdp.q[6, 1, 3, 0]
-    assert torch.allclose(qmdp.q_values(td)[0], expected)
-    with pytest.raises(ValueError, match="rule"):
-        QMDPPlanner(env_kwargs, SIZES, rule="best")
+    td = fetch_td(bx, by, [3], [False])
+    old = value_iteration(fetch_map, HORIZON)
+    assert torch.equal(mls.q_values(td)[0], old[6, 0, 3, 0])
+    torch.testing.assert_close(qmdp.q_values(td)[0], 0.6 * old[6, 0, 3, 0] + 0.4 * old[6, 1, 3, 0])
 
 
-def test_planner_config_errors(env_kwargs):
+def test_true_state_reads_the_hidden_state_of_the_true_attributes(fetch_map):
+    planner = planner_of(fetch_map, rule="true_state")
+    assert planner.policy.in_keys == [("state", "x"), ("state", "y"), ("state", "l"), "context"]
+    state = TensorDict({"x": torch.tensor([6, 1]), "y": torch.tensor([0, 0]), "l": torch.tensor([3, 0])}, [2])
+    td = TensorDict({"state": state, "context": torch.tensor([6, 1])}, [2])
+    old = value_iteration(fetch_map, HORIZON)
+    assert torch.equal(planner.q_values(td), torch.stack([old[6, 0, 3, 0], old[1, 0, 0, 1]]))
+    with pytest.raises(ValueError, match="return_state"):
+        planner.q_values(td.exclude("state"))
+    state["l"] = torch.tensor([0, 0])  # (6, 0) is in the hall, not room 1: no such hidden state
+    with pytest.raises(ValueError, match="hidden states"):
+        planner.q_values(td)
+
+
+def test_planner_config_errors(fetch_map):
+    model = fetch_map.model()
     with pytest.raises(ValueError, match="sizes"):
-        QMDPPlanner(env_kwargs, {"x": 12, "y": 13, "l": 4})
-    with pytest.raises(ValueError, match="env"):
-        QMDPPlanner({"p": 0.3}, SIZES)
+        QMDPPlanner(model, {"x": 12, "y": 13, "l": 4}, horizon=HORIZON)
+    with pytest.raises(ValueError, match="n_actions"):
+        QMDPPlanner(model, n_actions=3, horizon=HORIZON)
+    with pytest.raises(ValueError, match="horizon"):
+        QMDPPlanner(model)
+    with pytest.raises(ValueError, match="horizon"):
+        QMDPPlanner(model, horizon=0)
+    with pytest.raises(ValueError, match="attributes"):
+        QMDPPlanner(model, horizon=HORIZON, attributes=["x", "z"])
+    with pytest.raises(ValueError, match="model"):
+        QMDPPlanner({"map": ["1#2"]}, horizon=HORIZON)
+    with pytest.raises(ValueError, match="rule must be one of"):
+        QMDPPlanner(model, horizon=HORIZON, rule="oracle")
+
+
+def test_make_learner_gives_the_env_model_horizon_and_joint_key():
+    cfg = make_cfg("learner=qmdp", "env.max_steps=50")
+    env = make_env(cfg, 2)
+    planner = make_learner(cfg, env, 0)
+    assert planner.model is env.base_env.model and planner.horizon == 50
+    assert planner.joint_key is None
+    cfg = make_cfg("learner=qmdp", "filter=exact", "method=normal", "learner.horizon=7")
+    planner = make_learner(cfg, make_env(cfg, 2), 0)
+    assert planner.joint_key == "belief_cell" and planner.horizon == 7
+
+
+@pytest.mark.parametrize("overrides", [[], ["filter=exact", "method=normal"], ["learner.rule=mls"],
+                                       ["learner.rule=true_state"]])
+def test_qmdp_on_the_corridor_model(overrides):
+    """The planner on a model no planner code was written for (examples/corridor_model.py,
+    ``env=model``): built by make_env and make_learner, evaluated greedily. Moving right is
+    best whatever the belief, so every episode ends at the right end."""
+    cfg = make_cfg("env=model", "learner=qmdp", *overrides)
+    env = make_env(cfg, 8, return_state="learner.rule=true_state" in overrides)
+    planner = make_learner(cfg, env, 0)
+    assert tuple(planner.q.shape) == (2, 1, 12)
+    metrics = evaluate(env, planner.policy, 16)
+    assert metrics["success_rate"] == 1.0
+    # from cell x of the left half (0..5) straight to the right end (11): -1 a step, +10 on
+    # arrival, a return of x
+    assert 0 <= metrics["mean_return"] <= 5
 
 
 def test_qmdp_through_the_loop_without_training(tmp_path):
@@ -110,11 +242,18 @@ def test_qmdp_through_the_loop_without_training(tmp_path):
     assert (tmp_path / "checkpoint.pt").is_file()
 
 
-def test_true_state_rule_is_the_fully_observable_optimum(tmp_path, env_kwargs):
+def test_true_state_rule_is_the_fully_observable_optimum(tmp_path):
     # Acting on the true cell with the MDP's Q never crashes and always delivers the object:
     # the bound every belief-based policy is measured against (the belief is deliberately wrong).
     metrics = train(tiny("learner=qmdp", "learner.rule=true_state", "method=normal",
                          "train.episodes=${learner.train_episodes}", tmp_path=tmp_path))
     assert metrics["success_rate"] == 1.0
-    with pytest.raises(ValueError, match="rule must be one of"):
-        QMDPPlanner(env_kwargs, SIZES, rule="oracle")
+
+
+def test_state_dict_round_trip(fetch_map):
+    a, b = planner_of(fetch_map, seed=1), planner_of(fetch_map, seed=2)
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.q, b.q) and torch.equal(a.rng.get_state(), b.rng.get_state())
+    other = QMDPPlanner(corridor(), horizon=10)
+    with pytest.raises(ValueError, match="shape"):
+        other.load_state_dict(a.state_dict())

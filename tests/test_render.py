@@ -20,7 +20,7 @@ from dbelief.domains.fetch.env import as_batch_size
 from dbelief.runtime.gym import FetchGymEnv, default_env_config
 from dbelief.rl.builders import make_env
 from dbelief.cli.train import train
-from dbelief.runtime.variants import Variant
+from dbelief.runtime.belief_specs import Variant
 
 from conftest import make_cfg, tiny
 

@@ -134,3 +134,22 @@ def test_tensorboard_logger_event_files_read_back(tmp_path):
     (final,) = events.Scalars("eval/success_rate")
     assert final.step == 60 and final.value == pytest.approx(record["success_rate"])
     assert record == json.loads((tmp_path / "eval.json").read_text())
+
+
+@pytest.mark.parametrize("command", ["train", "fit"])
+def test_removed_method_exact_is_refused_in_one_line(command, tmp_path):
+    """``method=exact`` (gone in 0.2: the exact filter is ``filter=exact method=normal``) gets
+    one line naming the replacement and exit status 1, before any run dir is made; it is no
+    option of the method group any more."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", f"dbelief.{command}", "method=exact", f"hydra.run.dir={tmp_path}/run"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error: method=exact is gone: the exact joint filter is the filter group's now, use filter=exact method=normal"]
+    assert not (tmp_path / "run").exists() and not (tmp_path / "outputs").exists()
+    from dbelief.runtime.confhelp import config_groups
+    from dbelief.runtime.paths import CONF_DIR
+    assert "exact" not in config_groups(CONF_DIR)["method"]

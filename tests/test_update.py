@@ -22,7 +22,8 @@ BELIEFS = [belief_key(a) for a in "xyl"]
 def test_reset_and_step_by_hand():
     """b^0 = revise(filter.init(o^0, b_init), b*), b^1 = revise(filter.step(b^0, ...), b*)."""
     m = FetchMap(**SMALL)
-    f, rev, kn = FactoredFilter.from_model(m.model()), JeffreyNormalization(0.5, 1.0, 0.1), Knowledge.from_model(m.model())
+    model = m.model()
+    f, rev, kn = FactoredFilter.from_model(model), JeffreyNormalization(0.5, 1.0, 0.1), Knowledge.from_model(model)
     u = BeliefUpdate(f, rev, bias=kn)
     bias = f.stack(kn.biases()).float()
     obs = torch.tensor([[1, 2, 3], [0, 4, 0]])
@@ -58,7 +59,8 @@ def test_batched_over_leading_dims_and_differentiable():
 
 def test_scan_is_the_step_recursion_with_resets():
     m = FetchMap(**SMALL)
-    u = BeliefUpdate(FactoredFilter.from_model(m.model()), JeffreyNormalization(0.5, 1.0, 0.1), bias=Knowledge.from_model(m.model()))
+    u = BeliefUpdate(FactoredFilter.from_model(m.model()), JeffreyNormalization(0.5, 1.0, 0.1),
+                     bias=Knowledge.from_model(m.model()))
     g = torch.Generator().manual_seed(1)
     B, T = 3, 6
     obs = torch.stack([torch.randint(M, (B, T), generator=g) for M in m.sizes], -1)

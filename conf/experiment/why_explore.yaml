@@ -17,6 +17,6 @@ hydra:
     subdir: ${hydra.job.num}_${method.name}_${learner.key}_a${learner.alpha_decay}_q${learner.q_init}_seed${seed}
   sweeper:
     params:
-      +tabkey: paper,true_state
+      +tabular_key: paper,true_state
       +alpha: paper,constant
       seed: 0,1,2

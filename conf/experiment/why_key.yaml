@@ -11,6 +11,6 @@ hydra:
     subdir: ${hydra.job.num}_${method.name}_${learner.key}_l${learner.levels}_seed${seed}
   sweeper:
     params:
-      +tabkey: paper,coarse02,coarse05,true_state,ml_cell
+      +tabular_key: paper,coarse02,coarse05,true_state,ml_cell
       method: normal,proposed
       seed: 0,1,2

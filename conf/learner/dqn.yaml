@@ -20,8 +20,9 @@ epsilon_start: 0.2       # EGreedyModule: linear from epsilon_start ...
 epsilon_end: 0.01        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 demo_episodes: 1000       # first training episodes played by the QMDP planner (DQfD-style buffer seed)
-demo_rule: qmdp          # the demonstrator: qmdp (belief-weighted Q) | mls (Q of the most likely cell) | true_state (acts on the true cell)
+demo_rule: qmdp          # the demonstrator: qmdp (belief-weighted Q) | mls (Q of the most likely hidden state) | true_state (acts on the true state)
 demo_ratio: 0.25         # least share of each batch drawn from the kept demonstrations
 demo_margin: 0.8         # DQfD large-margin loss on demonstrated transitions; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss
-env: ${env}              # the map, for the planner
+horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
+demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: fetch's planner before issue 19

@@ -142,8 +142,8 @@ def bench_bare(cfg, method, B, device, filter="factored"):
         obs = (torch.rand(B, len(sizes), generator=gen, device=dev) * sizes).long()
         a = torch.randint(4, (B,), generator=gen, device=dev)
         d = torch.randint(4, (B,), generator=gen, device=dev)
-        h = torch.randint(2, (B,), generator=gen, device=dev).bool()
-        state["b"] = update.step(state["b"], a, obs, d, h)
+        h = torch.randint(2, (B,), generator=gen, device=dev)
+        state["b"] = update.step(state["b"], a, obs, d * 2 + h)  # context: heading * 2 + holding
 
     return timed(step, B, cfg, device)
 

@@ -1,7 +1,7 @@
 """Pictures of beliefs: ``python -m dbelief.render [render.run=RUN_DIR] [render.methods=[...]]``.
 
 Rolls out one episode per belief variant (``render.methods``: ``"method"`` or
-``"filter/method"``, :mod:`dbelief.runtime.variants`), all on the same env seed, under one policy:
+``"filter/method"``, :mod:`dbelief.runtime.belief_specs`), all on the same env seed, under one policy:
 
 - ``run``: the learner of a run dir of ``python -m dbelief.train``, restored from its checkpoint
   (:class:`~dbelief.runtime.saved_run.SavedRun`), acting greedily;
@@ -36,7 +36,7 @@ from dbelief.rl.exact_transform import CELL_KEY
 from dbelief.runtime.saved_run import SavedRun
 from dbelief.rl.trajectories import ShortestPathPolicy
 from dbelief.rl.transforms import belief_key
-from dbelief.runtime.variants import variant_config
+from dbelief.runtime.belief_specs import variant_config
 from dbelief.runtime.budget import positive_int
 from dbelief._files import write_json
 from dbelief.runtime.paths import CONF_DIR

@@ -211,9 +211,12 @@ def _exact_transform(cfg: DictConfig, model: FactoredPOMDP, dtype, compile: bool
             f"filter=exact takes only method=normal (got method={method.name}): a revision of its "
             "marginals cannot be put back into the joint over hidden states"
         )
+    kw = _filter_kwargs(cfg.filter)
+    kw.setdefault("_target_", "dbelief.core.exact.ExactFilter")
+    exact = build(kw, "filter", model=model)
     try:
-        return ExactBeliefTransform.from_model(model, init=method.get("init", "uniform"), dtype=dtype,
-                                               compile=compile)
+        return ExactBeliefTransform(exact, init=method.get("init", "uniform"), dtype=dtype,
+                                    start=model.start_states(), compile=compile)
     except ValueError as e:
         raise ValueError(f"filter=exact: {e}") from None
 
@@ -239,8 +242,6 @@ def make_belief_transform(
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
     compile = bool(cfg.get("compile", False))
-    if method.get("removed"):
-        raise ValueError(f"method={method.name} is gone: {method.removed}")
     start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall") if "env" in cfg else "hall"
     model = model_of(domain, start)
     if filter_name(cfg) == "exact":
@@ -335,14 +336,39 @@ def make_env(
 
 
 def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
-    """Instantiate ``cfg.learner`` for ``env``."""
-    kw = OmegaConf.to_container(cfg.learner, resolve=True)
+    """Instantiate ``cfg.learner`` for ``env`` (a :func:`make_env` env).
+
+    Every learner gets the belief ``sizes``, ``n_actions``, ``total_episodes``, ``seed`` and
+    ``device``; and where its constructor takes them: ``model``, the base env's
+    :class:`~dbelief.core.model.FactoredPOMDP` (``env.base_env.model``); ``horizon``, the
+    env's ``max_steps`` (unless the learner config sets it); ``joint_key``, the key of the
+    filter's joint belief where it carries one (``filter=exact``: ``belief_cell``), else
+    ``None``.
+    """
+    node = cfg.learner
+    kw = OmegaConf.to_container(node, resolve=True)
     # Keys the loop reads, not constructor arguments: the name, and the learner's default
     # training budget (conf/config.yaml takes train.episodes from it).
     kw.pop("name", None)
     kw.pop("train_episodes", None)
     sizes = env.transform.filter.sizes() if hasattr(env.transform, "filter") else None
+    base = getattr(env, "base_env", env)
+    extra = {}
+    if _accepts(node, "model"):
+        model = getattr(base, "model", None)
+        if not isinstance(model, FactoredPOMDP):
+            raise ValueError(f"learner: {type(base).__name__} has no .model (a FactoredPOMDP) "
+                             "for the learner to read")
+        extra["model"] = model
+    if _accepts(node, "horizon") and kw.get("horizon") is None:
+        max_steps = getattr(base, "max_steps", None)
+        if max_steps is None:
+            raise ValueError(f"learner.horizon: {type(base).__name__} has no max_steps; set "
+                             "learner.horizon")
+        kw["horizon"] = int(max_steps)
+    if _accepts(node, "joint_key"):
+        extra["joint_key"] = getattr(env.transform, "state_key", None)
     return build(
         kw, "learner", sizes=sizes, n_actions=int(env.action_spec.space.n),
-        total_episodes=total_episodes, seed=int(cfg.seed), device=env.device,
+        total_episodes=total_episodes, seed=int(cfg.seed), device=env.device, **extra,
     )

@@ -2,7 +2,7 @@
 
 A thin adapter over :class:`~dbelief.domains.fetch.env.FetchEnv` with ``batch_size=[1]``, so the
 dynamics are the same code. Its default map is the one in ``conf/env/fetch.yaml``. With
-``belief="proposed"`` (any ``"[filter/]method"``, :mod:`dbelief.runtime.variants`) the observation also
+``belief="proposed"`` (any ``"[filter/]method"``, :mod:`dbelief.runtime.belief_specs`) the observation also
 holds that method's belief ``belief_x``, ``belief_y``, ``belief_l`` (model §3, §6), computed by
 the same :class:`~dbelief.rl.transforms.BeliefTransform` as in training, so other libraries can
 train on the belief. ``render_mode`` is ``"ansi"`` or ``"rgb_array"``
@@ -97,7 +97,7 @@ class FetchGymEnv(gym.Env):
         from torchrl.envs import TransformedEnv
 
         from dbelief.rl.builders import make_belief_transform
-        from dbelief.runtime.variants import compose_config, variant_config
+        from dbelief.runtime.belief_specs import compose_config, variant_config
 
         cfg = compose_config()
         with open_dict(cfg):

@@ -10,7 +10,26 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-__all__ = ["CONF_DIR", "find_conf_dir"]
+__all__ = ["CONF_DIR", "find_conf_dir", "refuse_removed_options", "REMOVED_OPTIONS"]
+
+#: Command-line options that are gone, with what replaces them: refused with that line for one
+#: release (0.2), and listed nowhere (not in ``--help``, not as a config file).
+REMOVED_OPTIONS = {
+    "method=exact": "method=exact is gone: the exact joint filter is the filter group's now, "
+                    "use filter=exact method=normal",
+}
+
+
+def refuse_removed_options(argv) -> None:
+    """Exit with status 1 and the one line of :data:`REMOVED_OPTIONS` where ``argv`` (the
+    command's overrides) names a removed option; do nothing otherwise."""
+    for arg in argv:
+        message = REMOVED_OPTIONS.get(str(arg).strip())
+        if message is not None:
+            import sys
+
+            print(f"error: {message}", file=sys.stderr)
+            raise SystemExit(1)
 
 
 def find_conf_dir() -> Path:

@@ -103,9 +103,10 @@ class Learner(abc.ABC):
     @property
     @abc.abstractmethod
     def policy(self) -> TensorDictModuleBase:
-        """The acting module (actor, then exploration): reads the belief keys, ``heading``
-        and ``holding`` and writes ``"action"`` ``(B,)`` int64, so ``env.rollout(policy=...)``
-        and TorchRL's collectors take it as it is."""
+        """The acting module (actor, then exploration): reads the belief keys and the
+        context (``"context"``, or the model's context attributes by their names) and writes
+        ``"action"`` ``(B,)`` int64, so ``env.rollout(policy=...)`` and TorchRL's collectors
+        take it as it is."""
 
     def update(self, transition: TensorDictBase) -> None:  # noqa: B027 -- planners don't learn
         """Learn from one batched transition."""

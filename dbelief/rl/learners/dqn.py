@@ -1,9 +1,10 @@
 """DQN on the continuous belief, assembled from TorchRL's parts.
 
 The paper's learner quantizes the belief to 0.1 so that a table can hold it (model §7); a
-Q-network reads it as it is. Input: ``belief_x, belief_y, belief_l`` (model §3, after the
-method's revision, model §6), the heading one-hot and the holding flag, as the transformed env
-writes them. Parts: an ``MLP`` in a ``QValueActor``, ``DQNLoss`` (double DQN as an option) with
+Q-network reads it as it is. Input: the beliefs ``belief_<attribute>`` (model §3, after the
+method's revision, model §6) as the transformed env writes them, and the features of the
+context (the model's ``context_features[context]``; fetch: the heading one-hot and the
+holding flag). Parts: an ``MLP`` in a ``QValueActor``, ``DQNLoss`` (double DQN as an option) with
 a TD(0) target, ``SoftUpdate`` or ``HardUpdate`` of the target network, a
 ``TensorDictReplayBuffer`` on ``LazyTensorStorage`` and an annealed ``EGreedyModule``.
 
@@ -34,15 +35,14 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, Valu
 
 from dbelief.rl.learners.base import Learner, exploring
 from dbelief.rl.learners.qmdp import QMDPPlanner
-from dbelief.rl.transforms import belief_key
+from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["BeliefQNet", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner"]
 
-N_HEADINGS = 4
-
 
 class BeliefQNet(nn.Module):
-    """``Q(b, d, h, ·)``: an MLP on ``[b_x, b_y, b_l, onehot(d), h]``.
+    """``Q(b, c, ·)``: an MLP on the beliefs followed by the context's features
+    ``[b_1, ..., b_k, context_features[c]]`` (fetch: ``[b_x, b_y, b_l, onehot(d), h]``).
 
     With ``outer=True`` the first two beliefs enter as their outer product
     ``b_x(x) · b_y(y)`` (the cell belief under the factored filter's independence, as QMDP
@@ -54,19 +54,29 @@ class BeliefQNet(nn.Module):
         n_actions: number of Q-values out.
         hidden: widths of the hidden layers (each >= 1).
         outer: the outer-product input above.
+        context_features: ``(C, F)``, how the network sees each context (a model's
+            ``context_features``); ``None``: the network reads the beliefs alone.
 
-    Shapes: each belief ``(B, M_i)``, heading ``(B,)`` int, holding ``(B,)`` bool → ``(B, A)``.
+    Shapes: each belief ``(B, M_i)``, then (with ``context_features``) the context ``(B,)``
+    int → ``(B, A)``.
     """
 
     def __init__(self, sizes: Mapping[str, int], n_actions: int, hidden: Sequence[int],
-                 outer: bool = False):
+                 outer: bool = False, context_features: torch.Tensor | None = None):
         super().__init__()
         m = list(sizes.values())
         if outer and len(m) < 2:
             raise ValueError(f"outer=True needs two belief attributes, got sizes {dict(sizes)}")
         self.outer = bool(outer)
         n_beliefs = m[0] * m[1] + sum(m[2:]) if outer else sum(m)
-        self.n_in = n_beliefs + N_HEADINGS + 1
+        # A plain tensor, not a buffer: the loss module's parameters (and the target network's)
+        # are the MLP's alone. The features are exact in any float dtype (fetch's are 0 / 1).
+        self.context_features = (None if context_features is None
+                                 else torch.as_tensor(context_features, dtype=torch.float32))
+        if self.context_features is not None and self.context_features.ndim != 2:
+            raise ValueError(f"context_features must be (C, F), got {tuple(self.context_features.shape)}")
+        n_context = 0 if self.context_features is None else self.context_features.shape[1]
+        self.n_in = n_beliefs + n_context
         self.mlp = MLP(in_features=self.n_in, out_features=n_actions, num_cells=list(hidden),
                        activation_class=nn.ReLU)
 
@@ -74,15 +84,20 @@ class BeliefQNet(nn.Module):
         return self.mlp(self.features(*inputs))
 
     def features(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """The MLP's input ``(B, n_in)`` from the beliefs, heading and holding."""
-        *beliefs, heading, holding = inputs
+        """The MLP's input ``(B, n_in)`` from the beliefs and (with ``context_features``) the
+        context."""
+        if self.context_features is None:
+            beliefs, context = list(inputs), None
+        else:
+            *beliefs, context = inputs
         dtype = beliefs[0].dtype
         if self.outer:
             bx, by, *rest = beliefs
             beliefs = [(bx.unsqueeze(-1) * by.unsqueeze(-2)).flatten(-2), *rest]
-        feats = [*beliefs, nn.functional.one_hot(heading.long(), N_HEADINGS).to(dtype),
-                 holding.to(dtype).unsqueeze(-1)]
-        return torch.cat(feats, dim=-1)
+        if context is not None:
+            table = self.context_features.to(device=context.device, dtype=dtype)
+            beliefs = [*beliefs, table[context.long()]]
+        return torch.cat(beliefs, dim=-1)
 
 
 class DemonstrationMixer(TensorDictModuleBase):
@@ -247,7 +262,7 @@ class DQNLearner(Learner):
         epsilon_start, epsilon_end, epsilon_fraction: ε annealed linearly by
             ``EGreedyModule`` over this fraction of the training episodes.
         demo_episodes: the first this many training episodes are played by the QMDP planner
-            (needs ``env``); 0 turns demonstrations off.
+            (needs ``model``); 0 turns demonstrations off.
         demo_rule: the planner's rule, ``"qmdp"``, ``"mls"`` or ``"true_state"`` (the fully
             observable optimal policy, to test whether the belief keeps the information)
             (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`).
@@ -256,19 +271,27 @@ class DQNLearner(Learner):
         demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,
             ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)``; 0 turns it off.
         demo_loss_weight: weight of that loss next to the TD loss.
-        env: the env config, for the planner (the learner config passes ``${env}``).
+        model: the :class:`~dbelief.core.model.FactoredPOMDP` (``make_learner`` passes the
+            env's): the belief sizes (where ``sizes`` is not given), the context's features
+            the network reads (``model.context_features``) and the planner's model. ``None``:
+            the network reads the beliefs alone, and there are no demonstrations.
+        horizon, joint_key: the planner's (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`;
+            ``make_learner`` passes the env's ``max_steps`` and the filter's joint key).
+        demo_attributes: the planner's ``attributes`` (default: all the model's).
 
     Examples:
-        >>> learner = DQNLearner({"x": 13, "y": 13, "l": 4}, n_actions=4, hidden=[32])
-        >>> learner.net.n_in
-        35
+        >>> from dbelief.domains.fetch import FetchMap
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> learner = DQNLearner(model=m.model(), hidden=[32])
+        >>> learner.net.n_in  # b_x (2) + b_y (3) + b_l (3) + heading one-hot (4) + holding (1)
+        13
     """
 
     name = "dqn"
 
     def __init__(
         self,
-        sizes: Mapping[str, int],
+        sizes: Mapping[str, int] | None = None,
         n_actions: int = 4,
         total_episodes: int = 1000,
         hidden: Sequence[int] = (128, 128),
@@ -293,9 +316,12 @@ class DQNLearner(Learner):
         demo_ratio: float = 0.25,
         demo_margin: float = 0.0,
         demo_loss_weight: float = 1.0,
-        env: Mapping | None = None,
         seed: int = 0,
         device=None,
+        model=None,
+        horizon: int | None = None,
+        joint_key: str | None = None,
+        demo_attributes: Sequence[str] | None = None,
     ):
         hidden = list(hidden)
         self.hidden = hidden
@@ -336,17 +362,24 @@ class DQNLearner(Learner):
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
-        if demo_episodes and env is None:
-            raise ValueError("demo_episodes > 0 needs env (the env config) for the QMDP planner")
+        if demo_episodes and model is None:
+            raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
+        if sizes is None:
+            if model is None:
+                raise ValueError("sizes or model is needed: the belief attributes and their sizes")
+            sizes = model.sizes
 
         self.device = torch.device(device or "cpu")
+        self.model = model
         self.attributes = tuple(sizes)
         self.n_actions = n_actions
-        self.in_keys = [belief_key(a) for a in self.attributes] + ["heading", "holding"]
+        self.in_keys = [belief_key(a) for a in self.attributes] + ([CONTEXT_KEY] if model is not None else [])
         # The network's initial weights come from the learner's seed, whatever the global RNG.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
-            self.net = BeliefQNet(sizes, n_actions, hidden, outer=outer_input).to(self.device)
+            self.net = BeliefQNet(sizes, n_actions, hidden, outer=outer_input,
+                                  context_features=None if model is None else model.context_features)
+            self.net.to(self.device)
         # Unbatched spec: the actor and ε-greedy apply to any batch of envs.
         spec = Categorical(n_actions, device=self.device)
         self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
@@ -379,8 +412,9 @@ class DQNLearner(Learner):
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.transitions_per_update = int(transitions_per_update)
         self._owed = 0  # transitions stored since the last gradient step
-        self.planner = (QMDPPlanner(env, sizes, n_actions, seed=seed, device=self.device,
-                                    rule=demo_rule)
+        self.planner = (QMDPPlanner(model, sizes, n_actions, seed=seed, device=self.device,
+                                    rule=demo_rule, horizon=horizon, joint_key=joint_key,
+                                    attributes=demo_attributes)
                         if demo_episodes else None)
         self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
                       if demo_episodes else None)

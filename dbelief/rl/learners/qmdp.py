@@ -3,51 +3,41 @@
 QMDP (Littman, Cassandra & Kaelbling 1995) assumes that all uncertainty disappears after one
 step, so it values an action under a belief as the belief-average of the MDP's Q-values. It
 needs no training: it shows what each method's beliefs (model §6) are worth to a policy that
-knows the map, and it is the demonstrator of the DQN learner (``dbelief.rl.learners.dqn``).
+knows the model, and it is the demonstrator of the DQN learner (``dbelief.rl.learners.dqn``).
+It plans on any :class:`~dbelief.core.model.FactoredPOMDP`
+(:func:`~dbelief.core.planning.value_iteration`).
 """
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from dbelief.domains.fetch import grid
+from dbelief.core.planning import value_iteration
 from dbelief.rl.learners.base import Learner, greedy
-from dbelief.domains.fetch.planning import value_iteration
-from dbelief.rl.transforms import belief_key
+from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["QMDPPlanner", "QMDPActor", "RULES"]
 
 #: How the planner reads the state: the belief-weighted Q (QMDP), the Q of the belief's most
-#: likely cell (MLS), or the Q of the true cell (the fully observable optimum).
+#: likely hidden state (MLS), or the Q of the true hidden state (the fully observable optimum).
 RULES = ("qmdp", "mls", "true_state")
-
-
-@functools.lru_cache(maxsize=8)
-def _mdp_q(fetch_map: grid.FetchMap, horizon: int) -> torch.Tensor:
-    # Value iteration takes seconds; a map is frozen and hashable (its move_success and collision
-    # rule included), so each (map, horizon) is solved once per process (the DQN learner's
-    # demonstrator builds a planner too).
-    return value_iteration(fetch_map, horizon)
 
 
 class QMDPActor(TensorDictModuleBase):
     """The planner's policy: the argmax of :meth:`QMDPPlanner.q_values`, ties broken at random
-    (the planner's generator). Reads ``belief_x``, ``belief_y``, ``heading``, ``holding``;
-    writes ``"action"`` and ``"action_value"`` ``(B, 4)`` float64. A planner has nothing to
-    explore for: it acts the same under every exploration type."""
+    (the planner's generator). Reads :attr:`QMDPPlanner.in_keys`; writes ``"action"`` and
+    ``"action_value"`` ``(B, A)`` float64. A planner has nothing to explore for: it acts the
+    same under every exploration type."""
 
     out_keys = ["action", "action_value"]
 
     def __init__(self, planner: QMDPPlanner):
         super().__init__()
-        cell = ([("state", "x"), ("state", "y")] if planner.rule == "true_state"
-                else [belief_key("x"), belief_key("y")])
-        self.in_keys = [*cell, "heading", "holding"]
+        self.in_keys = list(planner.in_keys)
         self.planner = planner
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -56,103 +46,160 @@ class QMDPActor(TensorDictModuleBase):
 
 
 class QMDPPlanner(Learner):
-    """Each step, the action maximizing ``Σ_cell b(cell) · Q(cell, d, h, a)``.
+    """Each step, the action maximizing ``Σ_n b(n) · Q(a, c, n)``.
 
-    ``Q`` is :func:`~dbelief.domains.fetch.planning.value_iteration` on the map of ``env`` (undiscounted,
-    horizon ``env.max_steps``, with its ``move_success`` and ``collision_ends_episode``);
-    ``b(cell) = b_x(x) · b_y(y)`` renormalized over the free cells (uniform over them where
-    the product puts no mass on any); ``d`` and ``h`` are observed exactly (model §2). The
-    belief over ``l`` is not used: a cell fixes its area. Ties are broken uniformly at random.
+    ``Q`` is :func:`~dbelief.core.planning.value_iteration` on the model (``horizon`` steps:
+    the env's ``max_steps``, which :func:`~dbelief.rl.builders.make_learner` passes); ``c`` is
+    the context (``"context"``, observed exactly) and ``b(n)`` the belief over the model's
+    hidden states: the joint under ``joint_key`` where the filter carries one (the exact
+    filter's ``"belief_cell"``), else the product of the marginals on each hidden state,
+    ``Π_i b_i(states[n, i])`` over the model's attributes (or those of ``attributes``),
+    renormalized (uniform over the hidden states where the product puts no mass on any).
+    Ties are broken uniformly at random.
 
     ``rule="mls"`` is the most-likely-state heuristic instead (Cassandra et al. 1996): the MDP's
-    best action in the single most probable cell. QMDP weighs every cell the belief allows, so
-    a belief that stays broad (the revision methods mix ``b*`` in at every step) makes any
-    Move look like a likely collision, and it turns in place; MLS commits to one cell.
+    best action in the single most probable hidden state. QMDP weighs every state the belief
+    allows, so a belief that stays broad (the revision methods mix ``b*`` in at every step)
+    makes any Move look like a likely collision, and it turns in place; MLS commits to one state.
 
     Args:
-        env: the env config (``conf/env/fetch.yaml``; the learner config passes ``${env}``).
-        rule: ``"qmdp"`` (belief-weighted Q), ``"mls"`` (Q of the most likely cell) or
-            ``"true_state"`` (Q of the true cell: the fully observable optimal policy, which reads
-            ``("state", "x" | "y")`` and so needs an env made with ``return_state=True``).
-        sizes: number of values of each attribute (must match the map's ``x`` and ``y``).
-        n_actions: size of the action space (4).
-        total_episodes, seed, device: as for every learner (the seed drives tie-breaking).
+        model: the :class:`~dbelief.core.model.FactoredPOMDP` to plan on.
+        sizes: number of values of each belief attribute (checked against the model's).
+        n_actions: size of the action space (checked against the model's).
+        total_episodes: unused (a planner does not train).
+        seed: seed of the tie-breaking generator.
+        device: torch device of the Q-values.
+        rule: ``"qmdp"`` (belief-weighted Q), ``"mls"`` (Q of the most likely hidden state) or
+            ``"true_state"`` (Q of the true hidden state: the fully observable optimal policy,
+            which reads ``("state", <attribute>)`` and so needs an env made with
+            ``return_state=True``).
+        horizon: the planning horizon (the env's ``max_steps``).
+        joint_key: the tensordict key of a joint belief ``(B, N)`` over the model's hidden
+            states, or ``None``: the product of the marginals.
+        attributes: the attributes whose marginals make that product (default: all the
+            model's). Fetch's planner before the model (issue 19) used ``["x", "y"]``: a cell
+            fixes its area, and ``b_l`` was left out.
 
     Examples:
-        >>> from omegaconf import OmegaConf
-        >>> from dbelief.runtime.paths import CONF_DIR
-        >>> env = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / "fetch.yaml"))
-        >>> planner = QMDPPlanner(env, sizes={"x": 13, "y": 13, "l": 4})
-        >>> planner.q.shape
-        torch.Size([13, 13, 4, 2, 4])
+        >>> from dbelief.domains.fetch import FetchMap
+        >>> m = FetchMap(map=["1#2", "hhh"], areas="12h", hall="h", target=[0, 0], object=[0, 2])
+        >>> planner = QMDPPlanner(m.model(), horizon=50)
+        >>> tuple(planner.q.shape)  # (actions, contexts, hidden states)
+        (4, 8, 5)
     """
 
     name = "qmdp"
 
     def __init__(
         self,
-        env: Mapping,
+        model,
         sizes: Mapping[str, int] | None = None,
-        n_actions: int = 4,
+        n_actions: int | None = None,
         total_episodes: int = 0,
         seed: int = 0,
         device=None,
         rule: str = "qmdp",
+        horizon: int | None = None,
+        joint_key: str | None = None,
+        attributes: Sequence[str] | None = None,
     ):
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
-        self.rule = rule
-        fetch_map = grid.fetch_map(env)
-        H, W = fetch_map.shape
-        if sizes is not None and (sizes.get("x"), sizes.get("y")) != (H, W):
-            raise ValueError(f"sizes {dict(sizes)} do not match the map's {H}x{W} grid")
-        if n_actions != 4:
-            raise ValueError(f"n_actions must be 4 for the fetch task, got {n_actions!r}")
-        horizon = env.get("max_steps", 200)
+        if not hasattr(model, "states") or not hasattr(model, "successor"):
+            raise ValueError(f"model must be a FactoredPOMDP, got {type(model).__name__}")
+        if sizes is not None and dict(sizes) != dict(model.sizes):
+            raise ValueError(f"sizes {dict(sizes)} do not match the model's {dict(model.sizes)}")
+        if n_actions is not None and n_actions != model.n_actions:
+            raise ValueError(f"n_actions must be the model's {model.n_actions}, got {n_actions!r}")
+        if horizon is None:
+            raise ValueError("horizon is needed: the env's max_steps (make_learner passes it)")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if attributes is None:
+            attributes = model.attributes
+        if isinstance(attributes, str) or not attributes or not set(attributes) <= set(model.attributes):
+            raise ValueError(f"attributes must be a non-empty list of the model's attributes "
+                             f"{list(model.attributes)}, got {attributes!r}")
+        self.attributes = tuple(attributes)
+        self.rule, self.model, self.joint_key = rule, model, joint_key
+        self.horizon = int(horizon)
         self.device = torch.device(device or "cpu")
-        q = _mdp_q(fetch_map, int(horizon))  # with the map's move_success and collision rule
-        self.q = q.to(self.device, copy=True)
-        free = fetch_map.tensors()["free"].to(self.device)
-        self.free = free.to(torch.float64)
-        # Q as a (cells, (d, h, a)) matrix, so one matmul gives every (d, h)'s belief average.
-        self._q_cells = self.q.reshape(H * W, -1)
+        A, C, N = model.n_actions, model.n_contexts, model.n_states
+        self.n_actions, self.n_contexts = A, C
+        self.q = value_iteration(model, self.horizon).to(self.device)  # (A, C, N)
+        self._bind_q()
+        self._states = model.states.to(self.device)
+        # The hidden state of each true state: the states' mixed-radix codes, sorted.
+        radix = torch.tensor([model.sizes[a] for a in model.attributes], dtype=torch.long)
+        self._place = torch.cat([torch.cumprod(radix.flip(0), 0).flip(0)[1:],
+                                 torch.ones(1, dtype=torch.long)]).to(self.device)
+        self._codes, self._order = (self._states * self._place).sum(-1).sort()
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self._policy = QMDPActor(self)
+
+    def _bind_q(self) -> None:
+        A, C, N = self.q.shape
+        # Q as an (N, C * A) matrix, so one matmul gives every context's belief average.
+        self._q_states = self.q.permute(2, 1, 0).reshape(N, C * A)
+
+    @property
+    def in_keys(self) -> list:
+        """What the policy reads: the belief (the joint, or every attribute's marginal) or,
+        for ``rule="true_state"``, the true state; and the context."""
+        if self.rule == "true_state":
+            state = [("state", a) for a in self.model.attributes]
+        elif self.joint_key is not None:
+            state = [self.joint_key]
+        else:
+            state = [belief_key(a) for a in self.attributes]
+        return [*state, CONTEXT_KEY]
 
     @property
     def policy(self) -> QMDPActor:
         return self._policy
 
-    def cell_belief(self, td: TensorDictBase) -> torch.Tensor:
-        """``b(cell)``, ``(B, H, W)`` float64: the product of the x and y beliefs on free cells."""
-        bx = td.get(belief_key("x")).to(torch.float64)
-        by = td.get(belief_key("y")).to(torch.float64)
-        b = bx.unsqueeze(-1) * by.unsqueeze(-2) * self.free
-        total = b.sum((-1, -2), keepdim=True)
-        uniform = self.free / self.free.sum()
+    def state_belief(self, td: TensorDictBase) -> torch.Tensor:
+        """``b(n)``, ``(B, N)`` float64: the joint belief, or the product of the marginals on
+        each hidden state; renormalized, uniform where it puts no mass on any state."""
+        if self.joint_key is not None:
+            b = td.get(self.joint_key).to(torch.float64)
+        else:
+            b = None
+            for a in self.attributes:
+                i = self.model.attributes.index(a)
+                m = td.get(belief_key(a)).to(torch.float64).index_select(-1, self._states[:, i])
+                b = m if b is None else b * m
+        total = b.sum(-1, keepdim=True)
+        uniform = torch.full_like(b, 1.0 / b.shape[-1])
         return torch.where(total > 0, b / total.clamp_min(1e-300), uniform)
 
+    def state_index(self, td: TensorDictBase) -> torch.Tensor:
+        """The hidden state ``n`` ``(B,)`` of the true state ``("state", <attribute>)``."""
+        state = td.get("state", None)
+        if state is None:
+            raise ValueError("rule=true_state needs the true state in the tensordict (an env "
+                             "made with return_state=True)")
+        values = torch.stack([state.get(a).long().reshape(-1) for a in self.model.attributes], -1)
+        code = (values * self._place).sum(-1)
+        at = torch.searchsorted(self._codes, code).clamp_max(self._codes.numel() - 1)
+        if not bool((self._codes[at] == code).all()):
+            raise ValueError("the true state is not one of the model's hidden states")
+        return self._order[at]
+
     def q_values(self, td: TensorDictBase) -> torch.Tensor:
-        """``Σ_cell b(cell) Q(cell, d, h, ·)`` (QMDP) or ``Q(argmax b, d, h, ·)`` (MLS),
-        ``(B, 4)`` float64."""
+        """``Σ_n b(n) Q(·, c, n)`` (QMDP), ``Q(·, c, argmax b)`` (MLS) or ``Q(·, c, n_true)``,
+        ``(B, A)`` float64."""
+        c = td.get(CONTEXT_KEY).long().reshape(-1)
         if self.rule == "true_state":
-            state = td.get("state", None)
-            if state is None:
-                raise ValueError("rule=true_state needs the true state in the tensordict (an env "
-                                 "made with return_state=True)")
-            x, y = (state.get(a).long().reshape(-1) for a in ("x", "y"))
-            d = td.get("heading").long().reshape(-1)
-            h = td.get("holding").long().reshape(-1)
-            return self.q[x, y, d, h]
-        b = self.cell_belief(td).flatten(-2)
+            n = self.state_index(td)
+            return self.q[:, c, n].t()
+        b = self.state_belief(td)
         if self.rule == "mls":
-            # One-hot on the most likely cell (the first on ties).
+            # One-hot on the most likely hidden state (the first on ties).
             b = torch.zeros_like(b).scatter_(-1, b.argmax(-1, keepdim=True), 1.0)
-        q_all = (b @ self._q_cells).view(-1, 4, 2, 4)  # (B, d, h, a)
-        d = td.get("heading").long().reshape(-1)
-        h = td.get("holding").long().reshape(-1)
-        return q_all[torch.arange(d.numel(), device=d.device), d, h]
+        q_all = (b @ self._q_states).view(-1, self.n_contexts, self.n_actions)  # (B, C, A)
+        return q_all[torch.arange(c.numel(), device=c.device), c]
 
     def state_dict(self) -> dict:
         return {"q": self.q.cpu(), "rng": self.rng.get_state()}
@@ -161,5 +208,5 @@ class QMDPPlanner(Learner):
         if tuple(state["q"].shape) != tuple(self.q.shape):
             raise ValueError(f"checkpoint Q has shape {tuple(state['q'].shape)}, expected {tuple(self.q.shape)}")
         self.q = state["q"].to(self.device)
-        self._q_cells = self.q.reshape(self.q.shape[0] * self.q.shape[1], -1)
+        self._bind_q()
         self.rng.set_state(state["rng"])

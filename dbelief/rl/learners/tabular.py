@@ -182,8 +182,8 @@ class TabularQLearner(Learner):
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
-        # The next-state rows of the last update, for the next step's lookup (see rows).
-        self._next_cache = None
+        # The last lookup (index, keys, rows, probe stops, index version): see lookup.
+        self._last = None
         # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
         # actions and the coins), in that order.
         self._policy = TensorDictSequential(
@@ -277,16 +277,22 @@ class TabularQLearner(Learner):
 
     def lookup(self, digits: torch.Tensor) -> tuple:
         """``(rows, stops, version)`` of ``digits`` as :meth:`_probe` answers them, reusing the
-        next-state lookup of the last :meth:`update` row by row where the key is the same
-        (after a step every env that was not reset has exactly that key). Keys are never
-        removed and ids never change, so a found row stays valid, and an unseen key's row and
-        probe stop stay valid while the index is at the version of that lookup (nothing was
-        added since); only the other rows are looked up again. The answer is checked against
-        the keys themselves, not against where they came from."""
-        cached = self._next_cache
-        if cached is None or cached[0] is not self.index or cached[1].shape != digits.shape:
+        learner's last lookup row by row where the key is the same: the next-state keys of
+        the last :meth:`update` (after a step every env that was not reset has exactly that
+        key), or the last call's (the update of a step looks up the keys its policy looked
+        up). Keys are never removed and ids never change, so a found row stays valid, and an
+        unseen key's row and probe stop stay valid while the index is at the version of that
+        lookup (nothing was added since); only the other rows are looked up again. What is
+        reused is checked against the keys themselves, not against where they came from."""
+        rows, stops, version = self._reuse(digits)
+        self._last = (self.index, digits.clone(), rows, stops, version)
+        return rows.clone(), stops, version
+
+    def _reuse(self, digits: torch.Tensor) -> tuple:
+        last = self._last
+        if last is None or last[0] is not self.index or last[1].shape != digits.shape:
             return self._probe(digits)
-        _, prev, rows, stops, version = cached
+        _, prev, rows, stops, version = last
         redo = (prev != digits).any(-1)
         if version is None or version != self.index.version:
             redo |= rows < 0
@@ -294,7 +300,7 @@ class TabularQLearner(Learner):
             stops = None if version is None else torch.full_like(rows, -1)
             version = None if version is None else self.index.version
         if not bool(redo.any()):
-            return rows.clone(), stops, version  # a copy: what a caller does with it is its own
+            return rows, stops, version
         idx = redo.nonzero().squeeze(-1)
         found, at, version = self._probe(digits.index_select(0, idx))
         rows = rows.index_copy(0, idx, found)
@@ -323,13 +329,12 @@ class TabularQLearner(Learner):
     def update(self, transition: TensorDictBase) -> None:
         nxt = transition.get("next")
         rows = self._add_rows(transition)
-        self._next_cache = None
         self._grow(len(self.index))
         target = nxt.get("reward").reshape(-1).to(self.q.dtype)
         if self.gamma > 0:
             next_digits = self.digits(nxt)
             next_rows, stops, version = self._probe(next_digits)
-            self._next_cache = (self.index, next_digits, next_rows, stops, version)
+            self._last = (self.index, next_digits, next_rows, stops, version)
             q_next = self.q_values(next_rows).amax(-1)
             alive = ~nxt.get("terminated").reshape(-1)
             target = target + self.gamma * q_next * alive
@@ -376,7 +381,7 @@ class TabularQLearner(Learner):
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
-        self._next_cache = None
+        self._last = None
         q = state["q"].to(self.device)
         self.q = self._new_table(max(1024, q.shape[0]), q.dtype)
         self.q[: q.shape[0]] = q

@@ -45,13 +45,11 @@ class Variant:
             raise ValueError(f"{where}: expected 'method' or 'filter/method', got {spec!r}")
         self.filter, self.method = (None, parts[0]) if len(parts) == 1 else parts
         self.label, self.where = spec, where
+        if spec == "exact":
+            # The exact joint filter takes no revision: "exact" alone is short for exact/normal.
+            self.filter, self.method = "exact", "normal"
         if self.method not in known("method"):
             raise ValueError(f"{where}: unknown method {self.method!r} in {spec!r} (known: {known('method')})")
-        if self.method == "exact":
-            # The exact joint filter takes no revision: "exact" alone names filter=exact, method=normal.
-            if self.filter not in (None, "exact"):
-                raise ValueError(f"{where}: {spec!r}: the exact filter is filter=exact with method=normal")
-            self.filter, self.method = "exact", "normal"
         if self.filter is not None and self.filter not in known("filter"):
             raise ValueError(f"{where}: unknown filter {self.filter!r} in {spec!r} (known: {known('filter')})")
 
