@@ -408,7 +408,6 @@ class DQNLearner(Learner):
         self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.in_keys, "action", "demo",
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
-        self._leaves: dict[str, tuple] = {}  # buffer role -> (buffer, storage, its leaf tensors)
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.transitions_per_update = int(transitions_per_update)
         self._owed = 0  # transitions stored since the last gradient step
@@ -503,14 +502,11 @@ class DQNLearner(Learner):
         return [leaf.index_select(0, index) for leaf in self._storage_leaves(role, buffer)]
 
     def _storage_leaves(self, role: str, buffer: TensorDictReplayBuffer) -> list[torch.Tensor]:
-        """The storage's preallocated ``(capacity, ...)`` tensors of :attr:`stored_keys`.
-        ``extend`` writes into them in place, so they are looked up once per storage."""
-        storage = buffer.storage._storage
-        cached = self._leaves.get(role)
-        if cached is None or cached[0] is not buffer or cached[1] is not storage:
-            cached = (buffer, storage, [storage.get(k) for k in self.stored_keys])
-            self._leaves[role] = cached
-        return cached[2]
+        """The stored transitions' tensors of :attr:`stored_keys`, ``(len(buffer), ...)``:
+        views of the storage's own (its ``get`` of the whole filled range), so gathering rows
+        from them copies only those rows."""
+        stored = buffer.storage.get(slice(None))
+        return [stored.get(k) for k in self.stored_keys]
 
     def _bind_target(self) -> None:
         """A copy of the network that computes with the loss module's target parameters
@@ -522,7 +518,7 @@ class DQNLearner(Learner):
         for name, tensor in zip(names, self._target_params, strict=True):
             owner, _, leaf = name.rpartition(".")
             module = self._target_net.get_submodule(owner)
-            del module._parameters[leaf]
+            delattr(module, leaf)  # the parameter, so that a buffer may take its name
             module.register_buffer(leaf, tensor, persistent=False)
 
     def td_loss(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
