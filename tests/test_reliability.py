@@ -281,6 +281,7 @@ def test_dqn_checkpoint_of_another_network_is_refused(reference, env_kwargs, tmp
     """A DQN checkpoint whose networks have other hidden sizes is refused: by the config check
     when the config says so, by the learner's load (wrapped by the loop) when only the state
     does."""
+    from dbelief.domains.fetch.grid import fetch_map
     from dbelief.rl.learners import DQNLearner
 
     out = tmp_path / "run"
@@ -291,7 +292,9 @@ def test_dqn_checkpoint_of_another_network_is_refused(reference, env_kwargs, tmp
         train(tiny(*cfg, "learner.hidden=[8]", tmp_path=out))
     assert snapshot(out) == before
     data = load_checkpoint(out / "checkpoint.pt")
-    other = DQNLearner({"x": 13, "y": 13, "l": 4}, hidden=[8], demo_episodes=45, env=env_kwargs)
+    model = fetch_map(env_kwargs).model(env_kwargs.get("start", "hall"))
+    other = DQNLearner({"x": 13, "y": 13, "l": 4}, hidden=[8], demo_episodes=45, model=model,
+                       horizon=int(env_kwargs["max_steps"]))
     data["learner"] = other.state_dict()
     save_checkpoint(out / "checkpoint.pt", {k: v for k, v in data.items() if k != "format"})
     before = snapshot(out)

@@ -12,4 +12,4 @@ epsilon_end: 0.05        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 levels: 10               # key: floor(levels * b + 0.5) per belief entry (0.1 steps; 5: 0.2, 2: 0.5)
 q_init: null             # Q of an unseen (key, action): null is 0 (the paper's); e.g. 100, optimistic, makes the learner try what it has not tried
-key: belief              # belief (the paper's) | true_state (x, y, d, h: the fully observable bound) | ml_cell (argmax b_x, argmax b_y, d, h)
+key: belief              # belief (the paper's: the quantized beliefs, then the context attributes) | true_state (x, y and the context: the fully observable bound) | ml_cell (argmax b_x, argmax b_y and the context); the last two need attributes x and y (the fetch grid's)

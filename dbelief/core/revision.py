@@ -151,9 +151,11 @@ def jeffrey(belief: torch.Tensor, bias: torch.Tensor, beta, r, threshold) -> tor
     rest = (belief * others).sum(-1, keepdim=True)
     certain = rest <= 0
     scale = (1 - new_i) / torch.where(certain, torch.ones_like(rest), rest)
-    rescaled = belief * scale
+    # The spread is added with a 0/1 factor rather than chosen: where b(i) = 1 the other entries
+    # are 0, so the sum is the spread, and the gradient in b keeps the rescaling's factor (as the
+    # fast path's does).
     spread = _spread(belief, bias, i) * (1 - new_i)
-    revised = torch.where(certain, spread, rescaled) * others + new_i * (1 - others)
+    revised = (belief * scale + spread * certain.to(belief.dtype)) * others + new_i * (1 - others)
     return torch.where(delta > threshold, revised, belief)
 
 
@@ -431,8 +433,12 @@ class JeffreyRevision(_PowerMeanRevision):
     def _jeffrey(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         if self._relaxed:
             return jeffrey_relaxed(belief, bias, self.beta, self.r, self.threshold, self.temperature)
-        if self._fixed is None or torch.compiler.is_compiling():
+        if self._fixed is None:
             return jeffrey(belief, bias, self.beta, self.r, self.threshold.to(belief))
+        if torch.compiler.is_compiling():
+            # The general path, traced whole (the fast path's host check would break the graph),
+            # with the fixed values as Python numbers so that no branch depends on a tensor.
+            return jeffrey(belief, bias, self.beta, self._fixed[1], self._threshold)
         return _jeffrey_fixed(belief, bias, self.beta, *self._fixed, self._threshold)
 
     def forward(self, belief: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

@@ -17,8 +17,9 @@ from dbelief.rl.transforms import belief_key
 
 __all__ = ["KeyIndex", "TabularActor", "TabularQLearner"]
 
-#: Where the actor leaves the quantized key ``(B, n_digits)`` and its table row ``(B,)`` (-1:
-#: unseen), so that :meth:`TabularQLearner.update` need not look the key up again.
+#: Where the actor leaves the quantized key ``(B, n_digits)`` it acted on and its table row
+#: ``(B,)`` (-1: unseen), for inspection: :meth:`TabularQLearner.update` computes the key of a
+#: transition from the transition itself, whatever these entries say.
 KEY, ROW = "table_key", "table_row"
 #: What the table is keyed by (``learner.key``): the paper's quantized belief, the true cell (the
 #: fully observable upper bound of this learner) or the belief's most likely cell.
@@ -53,8 +54,7 @@ class TabularActor(TensorDictModuleBase):
     Reads what the learner's key is made of (:attr:`TabularQLearner.key_in_keys`: the belief
     keys and the model's context attributes, by their names); writes ``"action"``,
     ``"action_value"`` ``(B, A)`` and the key and row it looked up (``"table_key"``,
-    ``"table_row"``), which :meth:`TabularQLearner.update` reuses where the transition's own
-    key is that one.
+    ``"table_row"``).
     """
 
     def __init__(self, learner: TabularQLearner):
@@ -182,7 +182,7 @@ class TabularQLearner(Learner):
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self.episodes = 0
-        # The last lookup (index, keys, rows, probe stops, index version): see lookup.
+        # The last lookup (index, keys, rows, probe stops, index version): see _lookup.
         self._last = None
         # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
         # actions and the coins), in that order.
@@ -275,7 +275,7 @@ class TabularQLearner(Learner):
             return self.index.lookup(digits), None, None
         return probe(digits)
 
-    def lookup(self, digits: torch.Tensor) -> tuple:
+    def _lookup(self, digits: torch.Tensor) -> tuple:
         """``(rows, stops, version)`` of ``digits`` as :meth:`_probe` answers them, reusing the
         learner's last lookup row by row where the key is the same: the next-state keys of
         the last :meth:`update` (after a step every env that was not reset has exactly that
@@ -308,16 +308,16 @@ class TabularQLearner(Learner):
         return rows, stops, version
 
     def rows(self, digits: torch.Tensor) -> torch.Tensor:
-        """Row ids of ``digits`` ``(B,)``, -1 where unseen (:meth:`lookup`)."""
-        return self.lookup(digits)[0]
+        """Row ids of ``digits`` ``(B,)``, -1 where unseen (:meth:`_lookup`)."""
+        return self._lookup(digits)[0]
 
     def _add_rows(self, transition: TensorDictBase) -> torch.Tensor:
         """Row ids of the transition's keys, adding the unseen ones. The keys are computed
-        from the transition itself and looked up as :meth:`lookup` does; the unseen ones are
+        from the transition itself and looked up as :meth:`_lookup` does; the unseen ones are
         added from where their probes stopped (the ids are those of adding them all: a key
         that was found has every part already in the index)."""
         digits = self.digits(transition)
-        rows, stops, version = self.lookup(digits)
+        rows, stops, version = self._lookup(digits)
         miss = rows < 0
         if not bool(miss.any()):
             return rows
