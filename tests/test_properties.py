@@ -128,13 +128,14 @@ FAST_TOL = {torch.float32: 1e-5, torch.float64: 1e-6}
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
 def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
-    """Every fast path (fixed r = 1, r = 0, any other r, the hard Jeffrey step) equals the
-    general path with the same values, within 1e-5 in float32 and 1e-6 in float64, on beliefs
+    """Every fixed operator (its fast path at r = 1 and for hard Jeffrey; at any other r the
+    general path's arithmetic with fixed numbers) equals the learnable general path with the
+    same values, within 1e-5 in float32 and 1e-6 in float64, on beliefs
     and biases with exact zeros and one-hots (model §5's zero rules)."""
     b, bias = pair
     for name, make in FAST.items():
         fast, general = make(beta, r, threshold, False), make(beta, r, threshold, True)
-        assert fast._fixed is not None and general._fixed is None, name
+        assert fast.fixed is not None and general.fixed is None, name
         with torch.no_grad():
             out, ref = fast(b, bias), general(b, bias)
         assert out.dtype == b.dtype, name

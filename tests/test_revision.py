@@ -186,20 +186,20 @@ def test_fast_path_is_chosen_once_and_follows_loaded_values():
     keep the general path."""
     b, bias = t([0.7, 0.2, 0.1]), t([0.2, 0.3, 0.5])
     n = Normalization(0.5, 1.0)
-    assert n._fixed == (0.5, 1.0) and Normalization(0.5, 1.0, learnable=True)._fixed is None
+    assert n.fixed == (0.5, 1.0) and Normalization(0.5, 1.0, learnable=True).fixed is None
     n.load_state_dict(Normalization(0.25, 0.0).state_dict())
-    assert n._fixed == (0.25, 0.0)
+    assert n.fixed == (0.25, 0.0)
     assert close(n(b, bias), Normalization(0.25, 0.0)(b, bias))
-    assert n.double()._fixed == pytest.approx((0.25, 0.0)) and n(b.double(), bias.double()).dtype == torch.float64
+    assert n.double().fixed == pytest.approx((0.25, 0.0)) and n(b.double(), bias.double()).dtype == torch.float64
     j = JeffreyRevision(0.5, 1.0, threshold=0.1)
-    assert not j.relaxed() and j._threshold == pytest.approx(0.1)
+    assert not j.relaxed() and j.fixed_threshold == pytest.approx(0.1)
     j.load_state_dict(JeffreyRevision(0.5, 1.0, threshold=0.6, temperature=0.05).state_dict())
-    assert j.relaxed() and j._threshold == pytest.approx(0.6)
+    assert j.relaxed() and j.fixed_threshold == pytest.approx(0.6)
     with torch.no_grad():
         n.r.fill_(1.0)  # an in-place write is only seen after refresh()
-    assert n._fixed[1] == 0.0
+    assert n.fixed[1] == 0.0
     n.refresh()
-    assert n._fixed[1] == 1.0
+    assert n.fixed[1] == 1.0
 
 
 def test_power_mean_float_r_shortcuts_equal_the_tensor_r_arithmetic():

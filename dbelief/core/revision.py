@@ -334,6 +334,12 @@ class _PowerMeanRevision(nn.Module):
         """Re-read fixed β and r into the fast path's constants (``None``: the general path)."""
         self._fixed = None if self.learnable else (float(self.beta), float(self.r))
 
+    @property
+    def fixed(self) -> tuple[float, float] | None:
+        """``(β, r)`` as the numbers the fast paths read, where they are fixed; ``None`` for a
+        learnable operator (the general path)."""
+        return self._fixed
+
     def _apply(self, fn, recurse=True):
         out = super()._apply(fn, recurse)
         self.refresh()
@@ -425,6 +431,11 @@ class JeffreyRevision(_PowerMeanRevision):
         t = self.log_temperature
         self._relaxed = isinstance(t, nn.Parameter) or bool(t > -math.inf)
         self._threshold = None if isinstance(self.threshold, nn.Parameter) else float(self.threshold)
+
+    @property
+    def fixed_threshold(self) -> float | None:
+        """The threshold as a number where it is fixed, else ``None`` (learnable, relaxed)."""
+        return self._threshold
 
     def relaxed(self) -> bool:
         """Whether the relaxed form :func:`jeffrey_relaxed` is used (τ > 0)."""
