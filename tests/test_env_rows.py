@@ -15,10 +15,16 @@ from conftest import make_cfg
 
 
 def assert_same(a, b, where):
+    """Equal entry for entry: integers and flags exactly, floats to 1e-6 (the two paths compute
+    the reset beliefs on different batch sizes, which a matrix kernel may round differently)."""
     assert set(a.keys(True, True)) == set(b.keys(True, True)), where
     for k in a.keys(True, True):
         x, y = a.get(k), b.get(k)
-        assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y), (where, k)
+        assert x.dtype == y.dtype and x.shape == y.shape, (where, k)
+        if x.is_floating_point():
+            torch.testing.assert_close(x, y, rtol=0, atol=1e-6, msg=lambda m: f"{where} {k}: {m}")
+        else:
+            assert torch.equal(x, y), (where, k)
 
 
 @pytest.mark.parametrize("overrides,return_state", [

@@ -179,3 +179,21 @@ def test_resolve_model_errors_name_env_model():
     with pytest.raises(ValueError, match="env.model must give a FactoredPOMDP, got int"):
         resolve_model(lambda: 3)
     assert resolve_model("examples.corridor_model.corridor", {"n": 6}).n_states == 6
+
+
+@pytest.mark.parametrize("learner", ["qmdp", "tabular"])
+def test_train_command_on_a_users_model(learner, tmp_path):
+    """``python -m dbelief.train env=model env.model=examples.corridor_model.corridor`` (the
+    command docs/extending.md gives) trains and evaluates on a model no dbelief code knows."""
+    import json
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, "-m", "dbelief.train", "env=model", "env.model=examples.corridor_model.corridor",
+         f"learner={learner}", "method=normal", "train.episodes=400", "train.num_envs=16",
+         "train.progress=false", "eval.episodes=100", "eval.num_envs=50", f"hydra.run.dir={tmp_path}"],
+        cwd=root, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = json.loads((tmp_path / "eval.json").read_text())
+    assert record["episodes"] == 100 and record["success_rate"] > 0.9

@@ -85,7 +85,8 @@ def test_scan_is_the_step_recursion_with_resets():
 @pytest.mark.parametrize("method", ["method=proposed", "filter=exact", "filter=projected"])
 def test_transform_forward_over_time_is_the_online_recursion(method):
     """A rollout's beliefs, recomputed offline by the transform's forward over the time dim
-    (episode starts marked by is_init), are the ones the env wrote online."""
+    (episode starts marked by is_init), are the ones the env wrote online (to 1e-6: offline the
+    steps run on other batch shapes, which a matrix kernel may round differently)."""
     over = [method] if method.startswith("method") else [method, "method=normal"]
     env = make_env(make_cfg(*over, "env.start=[6,0,3]", "env.max_steps=5"), 4)
     td = env.rollout(12, break_when_any_done=False)
@@ -95,7 +96,7 @@ def test_transform_forward_over_time_is_the_online_recursion(method):
     online = {k: td[k].clone() for k in BELIEFS}
     offline = env.transform(td.exclude(*BELIEFS))
     for k in BELIEFS:
-        torch.testing.assert_close(offline[k], online[k], rtol=0, atol=0)
+        torch.testing.assert_close(offline[k], online[k], rtol=0, atol=1e-6)
 
 
 def test_any_filter_with_the_interface_plugs_in():

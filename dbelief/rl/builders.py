@@ -315,7 +315,8 @@ def make_env(
         cfg: a config composed from ``conf/config.yaml``.
         batch_size: number of envs: ``B``, ``[B]`` or ``torch.Size([B])``.
         seed: seed of the env's generator (default ``cfg.seed``).
-        start: override of ``cfg.env.start`` (evaluation passes ``"hall"``).
+        start: override of ``cfg.env.start`` (evaluation passes ``"hall"``), for an env that
+            has that option.
         return_state: also write the true state under ``"state"``.
         device: default ``cfg.device``.
         fast_reset: a :class:`~dbelief.rl.belief_env.BeliefEnv` (auto-reset on the done envs'
@@ -327,7 +328,9 @@ def make_env(
     device = resolve_device(device or cfg.get("device", "cpu"))
     kw = OmegaConf.to_container(cfg.env, resolve=True)
     target = kw.pop("_target_", "dbelief.domains.fetch.env.FetchEnv")
-    if start is not None:
+    if start is not None and _accepts(OmegaConf.create({"_target_": target}), "start"):
+        # Evaluation starts from the task's evaluation start (fetch: the hall); an env without
+        # that option (ModelEnv) starts from its model's start distribution.
         kw["start"] = start
     base = build({"_target_": target, **kw}, "env", batch_size=batch_size, device=device,
                  return_state=return_state, seed=cfg.seed if seed is None else seed)
