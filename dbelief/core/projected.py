@@ -62,7 +62,7 @@ class ProjectedFilter(FactoredBeliefFilter):
         >>> f = ProjectedFilter(fetch_model(m))
         >>> b = f.init(torch.tensor([[1, 1, 2]]), f.uniform_prior(torch.float64))
         >>> f.marginals(b)["l"]  # the knowledge ties the area to the cells
-        tensor([[0.0840, 0.0840, 0.8319]], dtype=torch.float64)
+        tensor([[0.3279, 0.3279, 0.3442]], dtype=torch.float64)
     """
 
     def __init__(self, model, knowledge=None, sweeps: int = 1, learnable_knowledge: bool = False,

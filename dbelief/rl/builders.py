@@ -328,9 +328,9 @@ def make_env(
     device = resolve_device(device or cfg.get("device", "cpu"))
     kw = OmegaConf.to_container(cfg.env, resolve=True)
     target = kw.pop("_target_", "dbelief.domains.fetch.env.FetchEnv")
-    if start is not None and _accepts(OmegaConf.create({"_target_": target}), "start"):
-        # Evaluation starts from the task's evaluation start (fetch: the hall); an env without
-        # that option (ModelEnv) starts from its model's start distribution.
+    if start is not None and "start" in kw:
+        # Evaluation starts from the task's evaluation start (fetch: the hall); an env whose
+        # config has no start option (ModelEnv) starts from its model's start distribution.
         kw["start"] = start
     base = build({"_target_": target, **kw}, "env", batch_size=batch_size, device=device,
                  return_state=return_state, seed=cfg.seed if seed is None else seed)
