@@ -112,6 +112,7 @@ def test_prediction_fast_path_equals_the_general_path(fetch_map):
             T_all = ff.transitions()
             ref = (state.unsqueeze(-2) @ T_all[ff.condition(act, c).unsqueeze(-1) + ff.attr_offset]).squeeze(-2)
             assert ff.row_identity.any()
+            assert torch.allclose(ff.predict_all(state, act, c), ref, rtol=1e-6, atol=0)
             got = ff.predict(state, act, c)
             assert torch.allclose(got, ref, rtol=1e-5 if dtype == torch.float32 else 1e-12, atol=1e-7)
 
@@ -119,7 +120,7 @@ def test_prediction_fast_path_equals_the_general_path(fetch_map):
 def test_bayes_update_fast_path_equals_the_general_path():
     """Without a ruled-out row the update is ``post / Σ post`` (what adding the zero fallback
     gives); a ruled-out row still gets the normalized likelihood."""
-    from dbelief.core.factored import bayes_update
+    from dbelief.core.factored import bayes_update, bayes_update_general
 
     g = torch.Generator().manual_seed(0)
     prior = torch.rand(500, 3, 13, generator=g) * (torch.rand(500, 3, 13, generator=g) < 0.5)
@@ -127,7 +128,9 @@ def test_bayes_update_fast_path_equals_the_general_path():
     prior[:, :, 0] += 0.1
     post = lik * prior
     assert torch.allclose(bayes_update(prior, lik), post / post.sum(-1, keepdim=True), rtol=1e-6)
+    assert torch.allclose(bayes_update(prior, lik), bayes_update_general(prior, lik), rtol=1e-6)
     prior[7, 1] = 0
+    assert torch.allclose(bayes_update(prior, lik), bayes_update_general(prior, lik), rtol=1e-6)
     out = bayes_update(prior, lik)
     assert torch.allclose(out[7, 1], lik[7, 1] / lik[7, 1].sum())
     assert torch.allclose(out[8:], (post / post.sum(-1, keepdim=True))[8:], rtol=1e-6)

@@ -23,23 +23,31 @@ from torch import nn
 from dbelief.core._ops import take_rows
 from dbelief.core.filter import FactoredBeliefFilter
 
-__all__ = ["BayesFilter", "FactoredFilter", "bayes_update"]
+__all__ = ["BayesFilter", "FactoredFilter", "bayes_update", "bayes_update_general"]
 
 
 def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     """``prior · lik``, normalized over the last dim; where that is 0 everywhere (the
     observation is ruled out by the prediction) the normalized likelihood (docs/model.md §3).
 
-    General path: the fallback is added as ``lik · [Σ = 0]`` (exact zeros where the sum is not
-    0), with no ``torch.where`` over the whole belief. Fast path, eager on the CPU: where no row
-    is ruled out (nearly always) that addition is skipped, one host check instead of three
-    passes over the belief.
+    Chooses between :func:`bayes_update_general` and its fast path, eager on the CPU: where no
+    row is ruled out (nearly always) the fallback would add only zeros, so ``post / Σ post`` is
+    returned after one host check (docs/bench.md, "Fast paths", gives what it buys).
     """
+    if prior.device.type == "cpu" and not torch.compiler.is_compiling():
+        post = lik * prior
+        total = post.sum(-1, keepdim=True)
+        if not bool((total == 0).any()):
+            return post / total
+    return bayes_update_general(prior, lik)
+
+
+def bayes_update_general(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
+    """:func:`bayes_update` on any device and traced: the fallback is added as
+    ``lik · [Σ = 0]`` (exact zeros where the sum is not 0), with no ``torch.where`` over the
+    whole belief and no host synchronization."""
     post = lik * prior
-    total = post.sum(-1, keepdim=True)
-    ruled_out = total == 0
-    if post.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(ruled_out.any()):
-        return post / total
+    ruled_out = post.sum(-1, keepdim=True) == 0
     post = torch.addcmul(post, lik, ruled_out.to(post.dtype))
     return post / post.sum(-1, keepdim=True)
 
@@ -334,21 +342,28 @@ class FactoredFilter(FactoredBeliefFilter):
         """The prediction ``Σ_f T_i(f' | f, a, c) b_i(f)`` of every attribute (paper Eq. 1), on
         stacked beliefs ``(..., n_attr, M_max)``; ``action``, ``context`` ``(...)``.
 
-        General path: one batched matrix product over every (env, attribute). Fast path, eager
-        on the CPU where some condition's ``T`` is the identity: only the rows that move are
-        multiplied (fetch: three actions in four move nothing; docs/bench.md gives what it
-        buys). The subset has a data-dependent size, which would cost a GPU a host sync and
-        ``torch.compile`` a graph break, so there every row is predicted."""
+        Chooses between :meth:`predict_all` and its fast path, eager on the CPU where some
+        condition's ``T`` is the identity: only the (env, attribute) rows that move are
+        multiplied (fetch: three actions in four move nothing; docs/bench.md, "Fast paths",
+        gives what it buys). The subset has a data-dependent size, which would cost a GPU a
+        host sync and ``torch.compile`` a graph break, so there every row is predicted."""
+        if not (self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling()):
+            return self.predict_all(state, action, context)
         cond = self.condition(action, context)
         T_all = self.transitions().to(state.dtype)
-        if self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling():
-            M = state.shape[-1]
-            flat = state.reshape(-1, M)
-            t_rows = (cond.reshape(-1, 1) + self.attr_offset).reshape(-1)
-            idx = (~self.row_identity.index_select(0, t_rows)).nonzero().squeeze(-1)
-            moved = (flat.index_select(0, idx).unsqueeze(-2)
-                     @ T_all.index_select(0, t_rows.index_select(0, idx))).squeeze(-2)
-            return flat.index_copy(0, idx, moved).reshape(state.shape)
+        M = state.shape[-1]
+        flat = state.reshape(-1, M)
+        t_rows = (cond.reshape(-1, 1) + self.attr_offset).reshape(-1)
+        idx = (~self.row_identity.index_select(0, t_rows)).nonzero().squeeze(-1)
+        moved = (flat.index_select(0, idx).unsqueeze(-2)
+                 @ T_all.index_select(0, t_rows.index_select(0, idx))).squeeze(-2)
+        return flat.index_copy(0, idx, moved).reshape(state.shape)
+
+    def predict_all(self, state, action, context) -> torch.Tensor:
+        """:meth:`predict` on every row: one gather and one batched matrix product (any
+        device, traced, learnable ``T``)."""
+        cond = self.condition(action, context)
+        T_all = self.transitions().to(state.dtype)
         return (state.unsqueeze(-2) @ take_rows(T_all, cond.unsqueeze(-1) + self.attr_offset)).squeeze(-2)
 
     def log_normalizers(self, prior: torch.Tensor, obs: torch.Tensor, action=None, context=None) -> torch.Tensor:
