@@ -28,6 +28,7 @@ bench:
   dqn_overrides: []      # extra overrides of the DQN learner's config, e.g. [learner.batch_size=64]
   dqn_update_envs: 256   # envs of the dqn_train / dqn_plain / dqn_update rows timed together (train.num_envs)
   compile_sizes: [4096]  # make_env_compiled rows (compile=true beside eager, every method; not in quick mode)
+  fast_path_envs: 4096  # fast_path rows: each fast path beside its general path, interleaved (quick: 64)
   job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
   job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]
   warmup: 5

@@ -74,7 +74,7 @@ def test_row_reset_keeps_the_transition_next():
 def test_appended_transform_takes_the_generic_path():
     env = make_env(make_cfg("method=normal", "env.max_steps=3"), 8)
     env.append_transform(StepCounter())
-    assert env._belief_transform() is None
+    assert env.row_path_transform() is None
     td = env.reset()
     for _ in range(5):
         td["action"] = torch.zeros(8, dtype=torch.long)

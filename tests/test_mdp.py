@@ -125,7 +125,7 @@ def test_observation_sampler_is_the_inverse_cdf(env_kwargs):
     x, y = cells[c].unbind(-1)
     values = (x, y, m.tensors()["area"][x, y])
     u = us[j].unsqueeze(-1).expand(-1, 3)
-    got = env._sample_obs(m.mdp().state_index(x, y, 0, 0), u)
+    got = env.sample_observation(m.mdp().state_index(x, y, 0, 0), u)
     for k, (cdf, v) in enumerate(zip(cdfs, values)):
         expected = (cdf[v] < u[:, k : k + 1]).sum(-1).clamp_max(cdf.shape[-1] - 1)
         assert torch.equal(got[k], expected), "xyl"[k]

@@ -50,14 +50,14 @@ def test_learner_without_demonstrations_has_no_demo_columns(tmp_path):
 
 
 def test_progress_bar_shows_the_learners_own_success():
-    loop = TrainingLoop.__new__(TrainingLoop)  # only _postfix is exercised
+    loop = TrainingLoop.__new__(TrainingLoop)  # only postfix is exercised
     loop.learner = SimpleNamespace(demonstrates=True)
     st = LoopState(td=TensorDict({}, batch_size=[2]), ep_return=torch.zeros(2), demo_episodes=12)
-    assert loop._postfix(st) == {"success": "n/a", "demos": "12"}
+    assert loop.postfix(st) == {"success": "n/a", "demos": "12"}
     st.recent = torch.tensor([1.0, 0.0, 0.0, 1.0])
-    assert loop._postfix(st) == {"success": "0.500", "demos": "12"}
+    assert loop.postfix(st) == {"success": "0.500", "demos": "12"}
     loop.learner = SimpleNamespace(demonstrates=False)
-    assert loop._postfix(st) == {"success": "0.500"}
+    assert loop.postfix(st) == {"success": "0.500"}
 
 
 def test_loop_state_from_a_checkpoint_without_demo_fields():

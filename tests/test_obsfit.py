@@ -12,7 +12,7 @@ from dbelief.core.factored import BayesFilter, FactoredFilter, bayes_update
 from dbelief.domains.fetch.projected import GridProjectedFilter, map_knowledge
 from dbelief.domains.fetch.grid import FetchMap, fetch_map as make_map
 from dbelief.cli.fit import fit, record
-from dbelief.rl.fitting import _projected_step, projected_rollout
+from dbelief.rl.fitting import projected_rollout
 from dbelief.rl.trajectories import check_recording
 from dbelief.domains.fetch.viz import knowledge_rgb
 
@@ -161,7 +161,7 @@ def test_projected_rollout_steps_with_the_recorded_context():
         b, _ = f.reset_step(data["obs"][:, 0], dtype=torch.float64)
         for t in range(1, 8):
             ctx = data["heading"][:, t - 1] * 2 + data["holding"][:, t - 1].long()
-            b, want = _projected_step(f, b, data["obs"][:, t], data["action"][:, t - 1], ctx)
+            b, want = f.step_with_likelihood(b, data["obs"][:, t], data["action"][:, t - 1], ctx)
             b0, ll0 = f.reset_step(data["obs"][:, t], dtype=torch.float64)
             first = data["first"][:, t]
             b = {a: torch.where(first[:, None], b0[a], b[a]) for a in b}

@@ -40,6 +40,28 @@ def t(*v):
     return torch.tensor(v if len(v) > 1 else v[0])
 
 
+def joint_prediction(f, beliefs, action, context):
+    """The normalized predicted joint ``q'(x, y, l)`` of model §3b steps 1-2, formed on the
+    joint ``(..., M_x, M_y, M_l)``: the reference that the filter's factorized step (which never
+    forms it) is held to. Pushes mass along the front cells, where the step pulls it from the
+    predecessors."""
+    H, W, L = (f.sizes()[a] for a in "xyl")
+    tab = f.tables(beliefs["x"].dtype)
+    K = tab["K"].reshape(H, W, L)
+    b = [beliefs[a] for a in "xyl"]
+    if f.sweeps:
+        batch = b[0].shape[:-1]
+        b = [v.reshape(*batch, -1) for v in match_marginals(
+            *(v.reshape(-1, v.shape[-1]) for v in b), K, f.sweeps)]
+    q = K * b[0][..., :, None, None] * b[1][..., None, :, None] * b[2][..., None, None, :]
+    q = (q / q.sum((-3, -2, -1), keepdim=True)).reshape(*q.shape[:-3], H * W, L)
+    cond = f.condition(action, context)
+    moving = (tab["move"][cond].unsqueeze(-1) * q).sum(-1, keepdim=True)
+    mass = torch.zeros_like(moving).scatter_add(-2, f.front[cond].unsqueeze(-1), moving)
+    q2 = mass * tab["kappa"] + tab["stay"][cond].unsqueeze(-1) * q
+    return q2.reshape(*q2.shape[:-2], H, W, L)
+
+
 def random_beliefs(g, sizes, batch, dtype=D):
     return {a: torch.distributions.Dirichlet(torch.full((M,), 0.7, dtype=dtype)).sample(batch)
             for a, M in zip("xyl", sizes)}
@@ -66,7 +88,7 @@ def observe(g, truth_x, truth_y, truth_l, sizes):
 ])
 def test_point_mass_prediction(cell, heading, holding, action, expect):
     f = GridProjectedFilter.from_map(tiny_map())
-    q = f.joint_prediction(point(*cell, 2), t(action), t(heading * 2 + int(holding)))
+    q = joint_prediction(f, point(*cell, 2), t(action), t(heading * 2 + int(holding)))
     want = torch.zeros(2, 3, 3, dtype=D)
     want[expect] = 1.0
     assert torch.equal(q, want)
@@ -75,7 +97,7 @@ def test_point_mass_prediction(cell, heading, holding, action, expect):
 def test_move_success_and_a_hand_computed_update():
     f = GridProjectedFilter.from_map(tiny_map(move_success=0.75))
     b = point(1, 1, 2, batch=(1,))
-    q = f.joint_prediction(b, t([MOVE]), t([WEST * 2]))  # context heading * 2 + holding
+    q = joint_prediction(f, b, t([MOVE]), t([WEST * 2]))  # context heading * 2 + holding
     assert q[0, 1, 0, 2] == 0.75 and q[0, 1, 1, 2] == 0.25 and q.sum() == 1.0
     # o = (1, 0, 2); Eq. 8 with p = 0.3: Z_x(1 | 1) = 0.3 (window {0, 1}); Z_y(0 | 0) = 0.3,
     # Z_y(0 | 1) = 0.7 / 2 (window {0, 1, 2}); Z_l(2 | 2) = 0.3.
@@ -92,7 +114,7 @@ def test_soft_knowledge_moves_with_the_front_cells_probability():
     K = map_knowledge(m)
     K[1, 0] = torch.tensor([0.2, 0.0, 0.3], dtype=D)   # (1, 0): free with probability 0.5
     f = GridProjectedFilter.from_map(m, knowledge=K)
-    q = f.joint_prediction(point(1, 1, 2), t(MOVE), t(WEST * 2))
+    q = joint_prediction(f, point(1, 1, 2), t(MOVE), t(WEST * 2))
     assert torch.allclose(q[1, 0], torch.tensor([0.2, 0.0, 0.3], dtype=D))
     assert torch.allclose(q[1, 1], torch.tensor([0.0, 0.0, 0.5], dtype=D))
     assert torch.allclose(q.sum(), torch.tensor(1.0, dtype=D))
@@ -134,7 +156,7 @@ def test_moves_are_the_env_steps_for_every_cell(env_kwargs):
     area = torch.tensor([m.area_of(int(a), int(b)) for a, b in zip(x, y)])
     b = {"x": torch.nn.functional.one_hot(x, H).double(), "y": torch.nn.functional.one_hot(y, W).double(),
          "l": torch.nn.functional.one_hot(area, L).double()}
-    q = f.joint_prediction(b, torch.full((B,), MOVE), d * 2 + h)
+    q = joint_prediction(f, b, torch.full((B,), MOVE), d * 2 + h)
     cell = q.sum(-1).flatten(1).argmax(-1)
     assert torch.equal(q.flatten(1).max(-1).values, torch.ones(B, dtype=D))
     assert torch.equal(cell, nxt["state", "x"] * W + nxt["state", "y"])
@@ -157,7 +179,7 @@ def test_step_equals_its_joint(fetch_map, sweeps):
     a, c = (torch.randint(n, (B,), generator=g) for n in (4, 8))
     with torch.no_grad():
         post, log_lik = f.step_with_likelihood(b, obs, a, c)
-        q = f.joint_prediction(b, a, c)
+        q = joint_prediction(f, b, a, c)
     zx, zy, zl = f.likelihoods(obs)
     joint = q * zx[:, :, None, None] * zy[:, None, :, None] * zl[:, None, None, :]
     n = joint.sum((1, 2, 3))
@@ -204,7 +226,7 @@ def test_uniform_knowledge_without_walls_factorizes():
     b["l"] = torch.full((B, 3), 1 / 3, dtype=D)
     a, d = torch.randint(4, (B,), generator=g), torch.randint(4, (B,), generator=g)
     c = d * 2 + 1  # holding
-    q = f.joint_prediction(b, a, c)
+    q = joint_prediction(f, b, a, c)
     px, py = (fa.filters[k].predict(b[k], a, c) for k in "xy")
     want = px[:, :, None, None] * py[:, None, :, None] * b["l"][:, None, None, :]
     assert torch.allclose(q, want)

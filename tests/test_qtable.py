@@ -74,7 +74,7 @@ def test_new_keys_colliding_and_repeated_within_one_batch():
 def test_keys_sharing_one_home_slot():
     table = KeyTable(1, capacity=64, max_load=0.9)
     cand = torch.arange(200_000).unsqueeze(-1)
-    home = table._home(cand)
+    home = table.home(cand)
     same = cand[home == 5][:30]  # 30 keys whose probes all start at slot 5
     assert same.shape[0] == 30
     order = torch.randperm(30, generator=torch.Generator().manual_seed(0))

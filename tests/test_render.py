@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from PIL import Image
 
 import dbelief
-from dbelief import _gym_registration
+from dbelief.runtime.gym import ENV_ID
 from dbelief.cli.evaluate import main as evaluate_main
 from dbelief.cli.evaluate import reevaluate
 from dbelief.cli.render import render
@@ -79,7 +79,7 @@ def test_gym_render_modes():
     env = gym.make("dbelief/Fetch-v0", render_mode="ansi")
     env.reset(seed=3)
     text = env.render()
-    assert text == env.unwrapped._base.render("ansi")
+    assert text == env.unwrapped.base_env.render("ansi")
     assert len(text.splitlines()) == 13 and sum(text.count(c) for c in "^>v<") == 1
     env = gym.make("dbelief/Fetch-v0", render_mode="rgb_array")
     env.reset(seed=3)
@@ -92,7 +92,7 @@ def test_gym_render_modes():
 
 
 def test_registered_time_limit_agrees_with_the_env():
-    assert gym.spec(_gym_registration.ENV_ID).max_episode_steps == default_env_config()["max_steps"]
+    assert gym.spec(ENV_ID).max_episode_steps == default_env_config()["max_steps"]
     env = FetchGymEnv()  # without gymnasium's TimeLimit: the env's own truncation
     env.reset(seed=0)
     for t in range(1, 201):

@@ -204,20 +204,18 @@ def test_fast_path_is_chosen_once_and_follows_loaded_values():
 
 def test_power_mean_float_r_shortcuts_equal_the_tensor_r_arithmetic():
     """A float ``r`` (1: no products or quotient by r; any sign: the zero rule decided in
-    Python) gives the same mean as ``r`` as a tensor: the same zeros (``-inf`` logs) and the
-    other values within float32's 1e-5."""
-    from dbelief.core.revision import _general, _safe_log
-
+    Python) gives the same mean as a learnable tensor ``r`` (the general arithmetic): the same
+    zeros and the other values within float32's 1e-5."""
     g = torch.Generator().manual_seed(1)
     u = torch.rand(4000, generator=g) * (torch.rand(4000, generator=g) < 0.8)
     v = torch.rand(4000, generator=g) * (torch.rand(4000, generator=g) < 0.8)
-    (lu, pu), (lv, pv) = _safe_log(u), _safe_log(v)
     beta = torch.tensor(0.3)
-    log1mb, logb = torch.log1p(-beta), torch.log(beta)
     for r in (1.0, 2.5, -1.5):
-        got = _general(lu, lv, pu, pv, log1mb, logb, r)
-        ref = _general(lu, lv, pu, pv, log1mb, logb, torch.tensor(r))
+        got = power_mean(u, v, beta, r)
+        ref = power_mean(u, v, beta, torch.tensor(r, requires_grad=True)).detach()
         assert got.dtype == ref.dtype == torch.float32
-        assert torch.equal(torch.isneginf(got), torch.isneginf(ref)), r
-        torch.testing.assert_close(got, ref, rtol=0, atol=1e-5, msg=lambda m: f"r={r}: {m}")
-        assert bool(torch.isneginf(got).any()) and bool(torch.isfinite(got).any())
+        assert torch.equal(got == 0, ref == 0), r
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7, msg=lambda m: f"r={r}: {m}")
+        assert bool((got == 0).any()) and bool((got > 0).any())
+
+

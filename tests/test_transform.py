@@ -177,7 +177,7 @@ def _compare(eager, compiled, B: int, steps: int):
             torch.testing.assert_close(s_c["next", k], s_e["next", k], rtol=1e-5, atol=1e-6)
             torch.testing.assert_close(td_c[k], td_e[k], rtol=1e-5, atol=1e-6)
         td_c = td_e.clone()  # both continue from the same beliefs, so rounding cannot add up
-    assert compiled.transform._compiled is not None and eager.transform._compiled is None
+    assert compiled.transform.compiled and not eager.transform.compiled
     assert resets > 0
 
 

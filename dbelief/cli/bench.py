@@ -16,6 +16,9 @@ repeats):
   beside the learner's own update, with the share of each of its parts;
 - ``make_env_compiled``: ``make_env`` with ``compile=true``, timed in interleaved repeats with
   an eager env of the same size (the row keeps that figure and the ratio);
+- ``fast_path``: each remaining fast path beside the general path it stands in for, on the
+  same inputs, timed in interleaved repeats at ``bench.fast_path_envs`` (what each one buys,
+  docs/design.md "Fast paths");
 - ``train_job``: ``python -m dbelief.train`` end to end in a subprocess (wall time, env steps/s).
 
 Prints a markdown table and writes ``bench.json`` (one record per row: what, method, B,
@@ -397,6 +400,7 @@ def run(cfg: DictConfig) -> dict:
     add_dqn_update_rows(cfg, device, add,
                         train_row=int(cfg.bench.dqn_update_envs) in dqn_sizes)
     add_compile_rows(cfg, device, add, quick)
+    add_fast_path_rows(cfg, device, add, quick)
     if cfg.bench.job and not quick:
         _reset_peak()
         job = bench_train_job(cfg)
@@ -444,6 +448,79 @@ def add_compile_rows(cfg, device, add, quick) -> None:
             add("make_env_compiled", method, B, rates["compiled"] * B,
                 vs_eager=round(rates["compiled"] / rates["eager"], 2),
                 eager_steps_per_s=round(rates["eager"] * B, 1))
+
+
+def fast_path_pairs(B: int, device) -> dict[str, tuple]:
+    """``{name: (fast, general)}``: zero-argument calls of each fast path and of the general
+    path it stands in for, on the same random fetch inputs of ``B`` envs (float32, one step
+    each; the env pair steps a random policy)."""
+    from dbelief.core import factored, revision
+    from dbelief.core.projected import ProjectedFilter
+    from dbelief.core.update import BeliefUpdate
+    from dbelief.domains.fetch.projected import GridProjectedFilter
+
+    cfg = _method_cfg("normal", device)
+    env = make_env(cfg, 1)
+    fetch, model = env.base_env.map, env.base_env.model
+    ff = env.transform.update.filter
+    gen = torch.Generator(device=env.device).manual_seed(0)
+    dev = env.device
+    M = ff.max_size
+    b = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev)
+    b = b / b.sum(-1, keepdim=True)
+    lik = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev)
+    bias = torch.rand(len(ATTRIBUTES), M, generator=gen, device=dev)
+    bias = bias / bias.sum(-1, keepdim=True)
+    a = torch.randint(4, (B,), generator=gen, device=dev)
+    c = torch.randint(model.n_contexts, (B,), generator=gen, device=dev)
+    sizes = torch.tensor([ff.sizes()[k] for k in ATTRIBUTES], device=dev)
+    obs = (torch.rand(B, len(sizes), generator=gen, device=dev) * sizes).long()
+    beta = torch.tensor(0.5, device=dev)
+
+    def projected(f):
+        update = BeliefUpdate(f.to(dev))
+        state = update.reset(obs, context=c)
+        return lambda: update.step(state, a, obs, c)
+
+    def env_step(fast_reset: bool):
+        env = make_env(cfg, B, fast_reset=fast_reset)
+        return Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
+
+    return {
+        "bayes_update": (lambda: factored.bayes_update(b, lik),
+                         lambda: factored.bayes_update_general(b, lik)),
+        "predict": (lambda: ff.predict(b, a, c), lambda: ff.predict_all(b, a, c)),
+        "normalize r=1": (lambda: revision._normalize_fixed(b, bias, beta, 0.5),
+                          lambda: revision.normalize(b, bias, beta, 1.0)),
+        "jeffrey fixed": (lambda: revision._jeffrey_fixed(b, bias, beta, 0.5, 1.0, 0.1),
+                          lambda: revision.jeffrey(b, bias, beta, 1.0, 0.1)),
+        "grid projected": (projected(GridProjectedFilter.from_map(fetch)), projected(ProjectedFilter(model))),
+        "BeliefEnv": (env_step(True), env_step(False)),
+    }
+
+
+def add_fast_path_rows(cfg, device, add, quick) -> None:
+    """``fast_path`` rows: for each pair of :func:`fast_path_pairs`, the fast path's steps/s
+    (env rows per second), the general path's (``general_steps_per_s``) and ``speedup``, the
+    two timed in interleaved repeats at ``bench.fast_path_envs`` (``bench.quick``: 64)."""
+    B = 64 if quick else int(cfg.bench.get("fast_path_envs", 4096))
+    for name, (fast, general) in fast_path_pairs(B, device).items():
+        _reset_peak()
+        rates = timed_alternating({"fast": fast, "general": general}, cfg, device)
+        add("fast_path", name, B, rates["fast"] * B, filter="fetch",
+            general_steps_per_s=round(rates["general"] * B, 1),
+            speedup=round(rates["fast"] / rates["general"], 2))
+
+
+def fast_path_markdown(records: list[dict]) -> str:
+    """Each fast path beside its general path (the ``fast_path`` rows)."""
+    lines = ["| fast path | B | fast steps/s | general steps/s (interleaved) | × general |",
+             "|---|---|---|---|---|"]
+    for r in records:
+        if r["what"] == "fast_path":
+            lines.append(f"| {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
+                         f"{r['general_steps_per_s']:,.0f} | {r['speedup']:.2f} |")
+    return "\n".join(lines)
 
 
 def markdown(records: list[dict]) -> str:
@@ -512,6 +589,8 @@ def main(cfg: DictConfig) -> None:
         print(dqn_markdown(result["records"]))
     if any(r["what"] == "make_env_compiled" for r in result["records"]):
         print(compile_markdown(result["records"]))
+    if any(r["what"] == "fast_path" for r in result["records"]):
+        print(fast_path_markdown(result["records"]))
     print(f"bench.json written to {out / 'bench.json'}")
 
 

@@ -44,12 +44,9 @@ class Run:
 
     @property
     def filter(self) -> str:
-        """The run's filter (model §3-§3c); runs from before the ``filter`` group used the
-        factored filter, or the exact one under the old ``method=exact``."""
-        name = (self.config.get("filter") or {}).get("name")
-        if name is None:
-            name = "exact" if self.config.get("method", {}).get("name") == "exact" else "factored"
-        return str(name)
+        """The run's filter (model §3-§3c); the default, ``factored``, where its config names
+        none (a hand-written run config)."""
+        return str((self.config.get("filter") or {}).get("name", "factored"))
 
     @property
     def key(self) -> tuple[str, str, str]:

@@ -70,7 +70,7 @@ class BeliefEnv(TransformedEnv):
         transform: its belief transform.
     """
 
-    def _belief_transform(self) -> BeliefTransform | None:
+    def row_path_transform(self) -> BeliefTransform | None:
         """The one belief transform of the row path, or ``None`` where the generic path must run."""
         t = self.transform
         if isinstance(t, Compose):
@@ -84,7 +84,7 @@ class BeliefEnv(TransformedEnv):
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Reset the envs whose ``"done"`` is set (the output of ``step_mdp``) and return
         the tensordict with their first observations and reset beliefs in their rows."""
-        transform = self._belief_transform()
+        transform = self.row_path_transform()
         done = tensordict.get("done", None) if isinstance(tensordict, TensorDict) else None
         if (transform is None or done is None or list(self.reset_keys) != ["_reset"]
                 or tensordict.batch_size != self.batch_size or "_reset" in tensordict.keys()):

@@ -78,13 +78,6 @@ def context_of(data, t0: int = 0, t1: int | None = None) -> torch.Tensor:
     return data["heading"][:, t0:t1] * 2 + data["holding"][:, t0:t1].long()
 
 
-def _projected_step(pf, beliefs, obs, action, context):
-    """The projected filter's step with its predictive log-likelihood, ``(beliefs, (B,))``
-    (:meth:`~dbelief.domains.fetch.projected.GridProjectedFilter.step_with_likelihood`, on the
-    dicts of beliefs; the filter interface's ``step`` takes the stacked state instead)."""
-    return pf.step_with_likelihood(beliefs, obs, action, context)
-
-
 def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None = None, carry=None,
                       dtype=torch.float32):
     """The projected filter (model §3b) over steps ``t0 .. t1 - 1`` of a recording.
@@ -106,7 +99,7 @@ def projected_rollout(pf: GridProjectedFilter, data, t0: int = 0, t1: int | None
         if b is None:
             b, ll = pf.reset_step(o, dtype=dtype)
         else:
-            b, ll = _projected_step(pf, b, o, action[:, t - 1], context[:, t - 1])
+            b, ll = pf.step_with_likelihood(b, o, action[:, t - 1], context[:, t - 1])
             idx = first[:, t].nonzero().squeeze(-1)
             # Offline: the reset update only for the streams that start an episode here.
             if idx.numel():

@@ -104,7 +104,7 @@ class KeyTable:
         """Bytes held by the table's tensors (all slots, used or not)."""
         return self.slot_ids.nbytes + self.slot_keys.nbytes
 
-    def _home(self, words: torch.Tensor) -> torch.Tensor:
+    def home(self, words: torch.Tensor) -> torch.Tensor:
         """First probe slot of each key ``(B,)``: a multiply-xor hash of the words' 32-bit
         halves, its high product bits folded onto the low ones that the mask keeps."""
         p = (words & _LOW32) * self._mult_lo + (words >> 32) * self._mult_hi  # |p| < 2^62
@@ -136,7 +136,7 @@ class KeyTable:
         Round 1 reads each key's home slot, which settles most keys (4 in 5 at load 0.4);
         each later round reads the next run of slots of the keys left, at least twice as long
         as the last run and about ``_RUN_SLOTS`` slots in all."""
-        end = self._home(words)
+        end = self.home(words)
         # A probe stops at its key or at an empty slot; either way the slot's id is the
         # answer (-1 for empty).
         ids, k = self._gather(end)
@@ -220,7 +220,7 @@ class KeyTable:
         new = words.index_select(0, miss)
         if self.n + miss.numel() > self.max_load * self.capacity:  # (counting repeats)
             self._grow(self.n + miss.numel())
-            start = self._home(new)
+            start = self.home(new)
         else:
             start = end.index_select(0, miss)
         # A slot claimed in this call holds the tag -2 - (position in the batch) until the
@@ -250,7 +250,7 @@ class KeyTable:
         placed by probing, from slot 0 on."""
         self._allocate(capacity)
         self.n = keys.shape[0]
-        home = self._home(keys)
+        home = self.home(keys)
         order = torch.argsort(home, stable=True)
         rank = torch.arange(self.n, device=self.device)
         pos = rank + torch.cummax(home[order] - rank, 0).values

@@ -86,6 +86,12 @@ class BeliefTransform(Transform):
 
     # ------------------------------------------------------------------ the parts
     @property
+    def compiled(self) -> bool:
+        """Whether the step runs ``torch.compile``'d: ``compile=True`` and stepped at least once
+        (the compilation happens on the first step)."""
+        return self._compiled is not None
+
+    @property
     def attributes(self) -> tuple[str, ...]:
         return tuple(self.update.filter.attributes)
 

@@ -70,8 +70,8 @@ class FetchGymEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {render_mode!r}")
         self.render_mode = render_mode
         cfg = {**default_env_config(), **kwargs} if "map" not in kwargs else dict(kwargs)
-        self._base = FetchEnv(**cfg, batch_size=[1], seed=0)
-        M_x, M_y, M_l = self._base.map.sizes
+        self.base_env = FetchEnv(**cfg, batch_size=[1], seed=0)
+        M_x, M_y, M_l = self.base_env.map.sizes
         space = {
             "obs_x": spaces.Discrete(M_x),
             "obs_y": spaces.Discrete(M_y),
@@ -79,7 +79,7 @@ class FetchGymEnv(gym.Env):
             "heading": spaces.Discrete(4),
             "holding": spaces.Discrete(2),
         }
-        self._env, self._beliefs = self._base, ()
+        self._env, self._beliefs = self.base_env, ()
         if belief is not None:
             self._env = self._with_belief(cfg, belief)
             self._beliefs = tuple(f"belief_{a}" for a in ("x", "y", "l"))
@@ -103,7 +103,7 @@ class FetchGymEnv(gym.Env):
         with open_dict(cfg):
             cfg.env = OmegaConf.create(env_cfg)
         cfg = variant_config(cfg, belief, where="belief")
-        return TransformedEnv(self._base, make_belief_transform(cfg, self._base.map))
+        return TransformedEnv(self.base_env, make_belief_transform(cfg, self.base_env.map))
 
     def _obs(self, td) -> dict:
         out = {k: np.int64(td.get(k).reshape(()).item()) for k in self.observation_space.spaces
@@ -116,7 +116,7 @@ class FetchGymEnv(gym.Env):
         super().reset(seed=seed)
         # The torch generator is seeded from gymnasium's np_random, so reset(seed=s) is
         # reproducible and an unseeded reset continues the seeded stream.
-        self._base.set_seed(int(self.np_random.integers(2**62)))
+        self.base_env.set_seed(int(self.np_random.integers(2**62)))
         self._td = self._env.reset()
         return self._obs(self._td), {}
 
@@ -140,7 +140,7 @@ class FetchGymEnv(gym.Env):
             return None
         if self._td is None:
             raise RuntimeError("call reset() before render()")
-        return self._base.render(self.render_mode)
+        return self.base_env.render(self.render_mode)
 
 
 def register() -> None:

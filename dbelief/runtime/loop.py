@@ -215,7 +215,7 @@ class TrainingLoop:
                    updates_per_s=round((learner.updates - st.log_updates) / dt, 1))
         return row
 
-    def _postfix(self, st: LoopState) -> dict[str, str]:
+    def postfix(self, st: LoopState) -> dict[str, str]:
         """The progress bar's figures: the success rate of the learner's own recent episodes
         (``n/a`` while only demonstrations have ended), and the demonstrations so far."""
         success = f"{st.recent.mean().item():.3f}" if len(st.recent) else "n/a"
@@ -246,7 +246,7 @@ class TrainingLoop:
                 took = self._count(st, running, transition)
                 if took:
                     bar.update(took)
-                    bar.set_postfix(refresh=False, **self._postfix(st))
+                    bar.set_postfix(refresh=False, **self.postfix(st))
                 spent = budget.spent(st.episodes, st.steps)
                 if took and (st.episodes >= st.next_log or spent):
                     now = time.perf_counter()

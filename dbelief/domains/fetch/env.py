@@ -205,7 +205,7 @@ class FetchEnv(EnvBase):
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed())
 
     # ------------------------------------------------------------------ dynamics
-    def _sample_obs(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def sample_observation(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Eq. 8 observations ``(3, B)`` of states ``s`` by inverse CDF; ``u`` is ``(B, 3)``
         uniform, column k for attribute k."""
         below = self._thresholds.index_select(1, s) < u.t().unsqueeze(-1)
@@ -247,14 +247,14 @@ class FetchEnv(EnvBase):
         u = torch.rand(B, 3, generator=self.rng, device=self.device)
         if idx is None:
             s = torch.add(self._start_states.index_select(0, pick), d, alpha=2)
-            obs = self._sample_obs(s, u)
+            obs = self.sample_observation(s, u)
             self._s, self._t, self._obs = s, torch.zeros_like(self._t), obs
             # a copy, so that writing into the returned tensordict never alters the env
             obs = obs.clone()
         else:
             s = torch.add(self._start_states.index_select(0, pick.index_select(0, idx)),
                           d.index_select(0, idx), alpha=2)
-            obs = self._sample_obs(s, u.index_select(0, idx))
+            obs = self.sample_observation(s, u.index_select(0, idx))
             # out of place: a tensor that state() returned stays as it was
             self._s = self._s.index_copy(0, idx, s)
             self._t = self._t.index_fill(0, idx, 0)
@@ -287,7 +287,7 @@ class FetchEnv(EnvBase):
         reward, terminated, goal = (t.index_select(0, j) for t in (self._reward, self._terminated, self._goal))
         self._t = self._t + 1
         truncated = (self._t >= self.max_steps) & ~terminated
-        self._obs = self._sample_obs(self._s, u[:, :3])
+        self._obs = self.sample_observation(self._s, u[:, :3])
         done = {
             "reward": reward.unsqueeze(-1),
             "done": (terminated | truncated).unsqueeze(-1),

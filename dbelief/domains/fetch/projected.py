@@ -285,13 +285,6 @@ class GridProjectedFilter(FactoredBeliefFilter):
         >>> b = f.reset(torch.tensor([[1, 1, 2]]))  # dicts; init/step act on the stacked state
         >>> {a: tuple(v.shape) for a, v in b.items()}
         {'x': (1, 2), 'y': (1, 3), 'l': (1, 3)}
-        >>> at = {"x": torch.tensor([0., 1.]), "y": torch.tensor([0., 1., 0.]),
-        ...       "l": torch.tensor([0., 0., 1.])}  # hall cell (1, 1); (0, 1) is a wall
-        >>> move, north, west = torch.tensor(2), torch.tensor(0), torch.tensor(6)  # d * 2 + h
-        >>> f.joint_prediction(at, move, north)[1, 1, 2]  # stays
-        tensor(1.)
-        >>> f.joint_prediction(at, move, west)[1, 0, 2]  # moves
-        tensor(1.)
     """
 
     def __init__(
@@ -532,26 +525,3 @@ class GridProjectedFilter(FactoredBeliefFilter):
     def reset(self, obs, init=None, dtype=None) -> dict[str, torch.Tensor]:
         """The reset update (model §3b); the beliefs ``{a: (..., M_a)}``."""
         return self.reset_step(obs, init, dtype)[0]
-
-    def joint_prediction(self, beliefs, action, context) -> torch.Tensor:
-        """The normalized predicted joint ``q'(x, y, l)`` of steps 1-2, ``(..., M_x, M_y, M_l)``,
-        computed on the joint (a reference for tests and diagnostics; the step never forms it)."""
-        H, W, L = (self.sizes_[a] for a in ATTRS)
-        dtype = beliefs["x"].dtype
-        t = self.tables(dtype)
-        K = t["K"].reshape(H, W, L)
-        b = [beliefs[a] for a in ATTRS]
-        if self.sweeps:
-            batch = b[0].shape[:-1]
-            b = [f.reshape(*batch, -1) for f in match_marginals(
-                *(v.reshape(-1, v.shape[-1]) for v in b), K, self.sweeps)]
-        q = K * b[0][..., :, None, None] * b[1][..., None, :, None] * b[2][..., None, None, :]
-        q = q / q.sum((-3, -2, -1), keepdim=True)
-        q = q.reshape(*q.shape[:-3], H * W, L)
-        cond = self.condition(action, context)
-        # Pushed along the front cells (the step pulls from predecessors instead).
-        moving = (t["move"][cond].unsqueeze(-1) * q).sum(-1, keepdim=True)
-        front = self.front[cond].unsqueeze(-1)
-        mass = torch.zeros_like(moving).scatter_add(-2, front, moving)
-        q2 = mass * t["kappa"] + t["stay"][cond].unsqueeze(-1) * q
-        return q2.reshape(*q2.shape[:-2], H, W, L)
