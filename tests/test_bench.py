@@ -3,6 +3,7 @@
 import json
 
 import torch
+import pytest
 from hydra import compose, initialize_config_dir
 
 from dbelief.cli import bench
@@ -24,6 +25,7 @@ def test_numpy_baseline_does_the_same_work(tmp_path):
         assert bench.check_numpy_matches(quick_cfg(tmp_path), steps=150) < 1e-6
 
 
+@pytest.mark.slow
 def test_quick_bench_records(tmp_path):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = quick_cfg(tmp_path)
@@ -65,6 +67,7 @@ def test_plain_dqn_reference_computes_the_learners_td_loss(tmp_path):
     torch.testing.assert_close(plain.loss(rows), learner.td_loss(rows))
 
 
+@pytest.mark.slow
 def test_train_job_row_runs_the_training_command(tmp_path):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("bench", overrides=[f"bench.job_overrides={TINY!r}".replace("'", '"')])
@@ -90,3 +93,25 @@ def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
         # vs_eager is the ratio rounded to 2 decimals; eager_steps_per_s is rounded to 0.1
         assert abs(r["vs_eager"] - r["steps_per_s"] / r["eager_steps_per_s"]) <= 0.006
     assert bench.compile_markdown(records).count("\n") == len(records) + 1
+
+
+def test_fast_path_pairs_compute_what_their_general_paths_compute(tmp_path):
+    """Each ``fast_path`` row times a fast path beside the general path it stands in for; on
+    the row's inputs the two give the same values (the env pair: the same rollout), and the
+    quick bench writes one row per pair with its speed-up."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        pairs = bench.fast_path_pairs(16, torch.device("cpu"))
+        assert set(pairs) == {"bayes_update", "predict", "normalize r=1", "jeffrey fixed",
+                              "grid projected", "BeliefEnv"}
+        for name, (fast, general) in pairs.items():
+            got, ref = fast(), general()
+            if name == "BeliefEnv":
+                got, ref = got["next", "belief_x"], ref["next", "belief_x"]
+            torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6, msg=lambda m: f"{name}: {m}")
+        records = []
+        bench.add_fast_path_rows(quick_cfg(tmp_path), "cpu", lambda what, method, B, rate, **extra: records.append(
+            {"what": what, "method": method, "B": B, "steps_per_s": rate, **extra}), quick=True)
+    assert [r["method"] for r in records] == list(pairs) and {r["B"] for r in records} == {64}
+    for r in records:
+        assert abs(r["speedup"] - r["steps_per_s"] / r["general_steps_per_s"]) <= 0.006
+    assert bench.fast_path_markdown(records).count("\n") == len(records) + 1

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import yaml
+import pytest
 
 from dbelief.cli.train import train
 from dbelief.runtime.checkpoint import load_checkpoint
@@ -61,6 +62,7 @@ def metric_rows(path: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume(tmp_path):
     reference = tmp_path / "reference"
     train(make_cfg(*CRASH, f"output_dir={reference}"))

@@ -69,6 +69,7 @@ def test_move_success_and_collisions(fetch_map):
     assert west[0, idx[6, 0]] == 1.0
 
 
+@pytest.mark.slow
 def test_exact_method_in_rl(tmp_path):
     env = make_env(make_cfg("filter=exact", "method=normal"), batch_size=8)
     check_env_specs(env)

@@ -66,6 +66,7 @@ def test_sharpen_through_the_config(sharpen, tmp_path):
 
 
 # ---------------------------------------------------------------- a map of your own
+@pytest.mark.slow
 def test_custom_map_command_as_documented(tmp_path):
     """The command of examples/custom_map.py's docstring, quoting included, through a shell."""
     mod = _load("custom_map")
@@ -113,6 +114,7 @@ def test_corridor_env_revision_matters():
     assert not np.allclose(a["belief_x"], b["belief_x"])
 
 
+@pytest.mark.slow
 def test_corridor_env_script_runs():
     out = subprocess.run([sys.executable, str(EXAMPLES / "corridor_env.py")], cwd=ROOT, check=True,
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})

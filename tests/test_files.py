@@ -91,6 +91,7 @@ def run_dirs(cwd: Path) -> list[Path]:
     return sorted(runs.iterdir()) if runs.is_dir() else []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("override, says", [
     ("method.revision.beta=1.5", "beta must be in (0, 1), got 1.5"),
     ("device=cuda", "device='cuda'"),
@@ -107,6 +108,7 @@ def test_refused_config_leaves_no_run_dir(override, says, tmp_path):
     assert run_dirs(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_resume_logs_into_the_resumed_run(tmp_path):
     dbelief_train(tmp_path, *TINY, "train.episodes_per_session=20")
     (run,) = run_dirs(tmp_path)
@@ -119,6 +121,7 @@ def test_resume_logs_into_the_resumed_run(tmp_path):
     assert (run / "eval.json").is_file()
 
 
+@pytest.mark.slow
 def test_run_into_output_dir_logs_there(tmp_path):
     out = tmp_path / "mine"
     dbelief_train(tmp_path, *TINY, f"output_dir={out}")
@@ -127,6 +130,7 @@ def test_run_into_output_dir_logs_there(tmp_path):
     assert (out / ".hydra" / "overrides.yaml").is_file()
 
 
+@pytest.mark.slow
 def test_help_lists_every_config_group_and_option(tmp_path):
     proc = dbelief_train(tmp_path, "--help")
     text = proc.stdout

@@ -59,6 +59,7 @@ def test_learned_method_loads_the_params(fitted):
     assert torch.allclose(env.transform.biases()["x"], kn.bias("x").float(), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fit_resumes_from_params_and_any_method(fitted, tmp_path):
     out, _ = fitted
     r = fit(tiny_fit("method=bias_combine", "fit.learn.knowledge=false", "fit.max_epochs=1"), out=tmp_path / "a")
@@ -70,6 +71,7 @@ def test_fit_resumes_from_params_and_any_method(fitted, tmp_path):
         make_env(make_cfg("method=bias_combine", f"method.params={out / 'params.pt'}"), 2)
 
 
+@pytest.mark.slow
 def test_fit_transitions_and_counts(tmp_path):
     r = fit(tiny_fit("fit.learn.transitions=true", "fit.learn.knowledge=false", "fit.knowledge=counts",
                      "fit.max_epochs=1"), out=tmp_path)
@@ -90,6 +92,7 @@ def test_shortest_path_behaviour_succeeds():
     assert (data["first"][:, 1:].sum(1) >= 1).all()
 
 
+@pytest.mark.slow
 def test_checkpoint_behaviour(tmp_path):
     train(tiny("method=normal", tmp_path=tmp_path / "run"))
     cfg = tiny_fit("fit.behaviour.policy=checkpoint", f"fit.behaviour.checkpoint={tmp_path / 'run' / 'checkpoint.pt'}")

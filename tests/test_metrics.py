@@ -6,6 +6,7 @@ import math
 from types import SimpleNamespace
 
 import torch
+import pytest
 from tensordict import TensorDict
 
 from dbelief.runtime.loop import DEMO_FIELDS, METRIC_FIELDS, LoopState, TrainingLoop
@@ -23,6 +24,7 @@ def rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_dqn_metrics_keep_demonstrations_apart(tmp_path):
     train(tiny(*DQN, tmp_path=tmp_path))
     table = rows(tmp_path / "metrics.csv")

@@ -181,6 +181,7 @@ def test_resolve_model_errors_name_env_model():
     assert resolve_model("examples.corridor_model.corridor", {"n": 6}).n_states == 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner", ["qmdp", "tabular"])
 def test_train_command_on_a_users_model(learner, tmp_path):
     """``python -m dbelief.train env=model env.model=examples.corridor_model.corridor`` (the

@@ -118,6 +118,7 @@ def test_observation_fit_writes_knowledge_and_heldout(tmp_path):
     assert not (tmp_path / "params.pt").exists()
 
 
+@pytest.mark.slow
 def test_observation_loss_never_reads_the_state(tmp_path):
     cfg = tiny_fit(*OBS)
     data = record(cfg, 8, 30, seed=5, start="any").to_dict()

@@ -70,6 +70,7 @@ def test_import_contracts_hold():
     assert "0 broken" in done.stdout, done.stdout[-5000:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", [
     "import dbelief\nimport gymnasium",
     "import gymnasium\nimport dbelief",
@@ -116,6 +117,7 @@ def train_from(cwd: Path, pythonpath: Path, out: Path) -> bytes:
     return (out / "eval.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_wheel_runs_train_from_another_directory(tmp_path):
     wheel = build_wheel(tmp_path)
     names = set(zipfile.ZipFile(wheel).namelist())

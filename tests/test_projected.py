@@ -350,6 +350,7 @@ def test_batched_over_two_leading_dims(fetch_map):
     assert torch.equal(f.unstack(init)["y"], f.reset(obs, dtype=D)["y"])
 
 
+@pytest.mark.slow
 def test_compiled_equals_eager(fetch_map):
     f = GridProjectedFilter.from_map(fetch_map, sweeps=1)
     g = torch.Generator().manual_seed(7)

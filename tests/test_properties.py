@@ -103,6 +103,7 @@ OPERATORS = {
 }
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=R, threshold=THRESHOLD)
 def test_every_operator_returns_a_distribution(pair, beta, r, threshold):
@@ -125,6 +126,7 @@ FAST = {
 FAST_TOL = {torch.float32: 1e-5, torch.float64: 1e-6}
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
 def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
@@ -142,6 +144,7 @@ def test_fast_paths_equal_the_general_path(pair, beta, r, threshold):
         assert_close(out, ref, rtol=0, atol=FAST_TOL[b.dtype], where=f"{name} r={r} beta={beta}")
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=FAST_R, threshold=THRESHOLD)
 def test_compiled_jeffrey_form_equals_the_eager_one(pair, beta, r, threshold):
@@ -198,6 +201,7 @@ def test_compiled_jeffrey_form_on_batches(dtype, r):
         assert_close(z2.grad, z1.grad, rtol=0, atol=10 * tol, where=f"d/db* r={r}")
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(), beta=BETA, r=R, threshold=THRESHOLD)
 def test_jeffrey_keeps_the_ratios_of_the_other_entries(pair, beta, r, threshold):
@@ -238,6 +242,7 @@ def _limit(operand, other, r):
     return kept / kept.sum() if kept.sum() > 0 else None
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(floor_bias=1e-3), r=R_LIMIT)
 def test_normalization_with_beta_to_0_returns_the_belief(pair, r):
@@ -250,6 +255,7 @@ def test_normalization_with_beta_to_0_returns_the_belief(pair, r):
     assert_close(out, expected, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(pair=belief_and_bias(floor_belief=1e-3), r=R_LIMIT)
 def test_normalization_with_beta_to_1_returns_the_bias(pair, r):
@@ -291,6 +297,7 @@ def attribute_beliefs(draw):
 SAME = {torch.float32: dict(rtol=2e-4, atol=1e-5), torch.float64: dict(rtol=1e-9, atol=1e-12)}
 
 
+@pytest.mark.slow
 @EXAMPLES
 @given(beliefs=attribute_beliefs(), beta=BETA, r=R, threshold=THRESHOLD)
 def test_every_method_revision_returns_distributions(beliefs, beta, r, threshold):

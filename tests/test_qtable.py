@@ -33,6 +33,7 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_million_keys_match_a_dict(one_thread):
     g = torch.Generator().manual_seed(0)
     n = 1_000_000

@@ -90,6 +90,7 @@ def reference(tmp_path_factory):
     return get
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner", LEARNERS)
 def test_resume_in_sessions_is_the_same_run(learner, reference, tmp_path):
     """N + M episodes in one go == N, then resumed to N + M (by rerunning the same command)."""
@@ -107,6 +108,7 @@ class Crash(RuntimeError):
     pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner", LEARNERS)
 def test_resume_after_crash_is_the_same_run(learner, reference, tmp_path):
     """A run killed between checkpoints loses only the episodes since the last one: resuming
@@ -174,6 +176,7 @@ def _wait_for_first_row(proc, metrics: Path, timeout=120.0):
     pytest.fail("no metrics row within the timeout")
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_resumes(reference, tmp_path):
     """SIGTERM to a real ``python -m dbelief.train`` after its first metrics row (10 of 100
     episodes): it finishes its step, checkpoints, says how to resume and exits with 128 + 15;
@@ -192,6 +195,7 @@ def test_sigterm_checkpoints_and_resumes(reference, tmp_path):
     assert_runs_identical(reference("tabular"), out)
 
 
+@pytest.mark.slow
 def test_sigint_stops_after_the_step(reference, tmp_path):
     """Ctrl-C (SIGINT to this process, from inside the loop) takes the same path in-process:
     :class:`Interrupted` after the checkpoint, the previous handler back in place."""
@@ -277,6 +281,7 @@ def test_checkpoint_that_does_not_fit_the_learner(run_copy):
     assert snapshot(run_copy) == before
 
 
+@pytest.mark.slow
 def test_dqn_checkpoint_of_another_network_is_refused(reference, env_kwargs, tmp_path):
     """A DQN checkpoint whose networks have other hidden sizes is refused: by the config check
     when the config says so, by the learner's load (wrapped by the loop) when only the state
@@ -368,6 +373,7 @@ def test_held_bytes_counts_each_storage_once():
 
 
 # ---------------------------------------------------------------------------- determinism
+@pytest.mark.slow
 def test_same_config_and_seed_give_the_same_eval_json(reference, tmp_path):
     train(tiny(*REF, tmp_path=tmp_path))
     assert (tmp_path / "eval.json").read_bytes() == (reference("tabular") / "eval.json").read_bytes()

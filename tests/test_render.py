@@ -147,6 +147,7 @@ def _gif_frames(path):
         return im.n_frames, im.size
 
 
+@pytest.mark.slow
 def test_render_shortest_path_side_by_side(tmp_path):
     cfg = _render_cfg(tmp_path, "render.steps=5", "render.strip_frames=4",
                       "render.methods=[factored/normal,proposed,exact]")
@@ -201,6 +202,7 @@ def test_evaluate_equals_the_runs_eval_json(tiny_run, capsys):
     assert json.loads((tiny_run / "eval.json").read_text()) == saved  # left as it was
 
 
+@pytest.mark.slow
 def test_evaluate_a_run_keyed_by_the_true_state(tmp_path):
     """A learner that reads the true state (learner.key=true_state) is re-evaluated on an env
     that provides it, with the run's own result."""

@@ -211,6 +211,7 @@ def sweep(tmp_path: Path, launcher: str) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_joblib_and_submitit_local_sweeps_give_same_report(tmp_path):
     reports = {}
     for launcher in ("local", "slurm_local"):

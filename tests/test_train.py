@@ -83,6 +83,7 @@ def test_bad_sizes_before_training(tmp_path):
     assert not (tmp_path / "b" / "metrics.csv").exists()
 
 
+@pytest.mark.slow
 def test_torchrl_csv_logger_gets_train_and_eval_scalars(tmp_path):
     train(tiny("method=normal", tmp_path=tmp_path))
     scalars = tmp_path / "logs" / "normal_tabular_seed0" / "scalars"
@@ -116,6 +117,7 @@ def test_entry_points_do_not_import_one_another():
     assert set(offenders) - runs_another == set()
 
 
+@pytest.mark.slow
 def test_tensorboard_logger_event_files_read_back(tmp_path):
     """logger.backend=tensorboard: the event files hold every metrics.csv row's success rate
     at its episode count, and the evaluation's."""

@@ -181,6 +181,7 @@ def _compare(eager, compiled, B: int, steps: int):
     assert resets > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS + ["exact/normal", "projected/normal", "projected/proposed", "user"])
 def test_compiled_step_equals_eager(method, monkeypatch):
     """compile=true compiles the eager step itself, whole (``fullgraph``: no graph break), for
@@ -192,6 +193,7 @@ def test_compiled_step_equals_eager(method, monkeypatch):
     _compare(*_envs(method, 4), B=4, steps=12)
 
 
+@pytest.mark.slow
 def test_compiled_step_with_inductor():
     """The default backend (Inductor's generated code, tens of seconds to compile here) on the
     paper's method, to rounding."""

@@ -1,8 +1,6 @@
 """BeliefUpdate (paper Algorithm 2, lines 5-8): plain tensors, any filter, batched, differentiable,
 the same recursion online (the transform's step) and offline (its forward over a time dim)."""
 
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -144,18 +142,3 @@ def test_exact_filter_and_bad_arguments():
     with pytest.raises(ValueError, match="bias of 'x' has shape"):
         BeliefUpdate(f, JeffreyNormalization(), bias={"x": torch.ones(3) / 3, "y": torch.ones(5) / 5,
                                                       "l": torch.ones(4) / 4})
-
-
-def test_core_imports_torch_alone():
-    """The core, BeliefUpdate included, loads no TorchRL, tensordict, Hydra or gymnasium."""
-    code = (
-        "import sys, dbelief\n"
-        "for n in ('BeliefUpdate', 'BeliefFilter', 'FactoredFilter', 'ExactFilter', 'BayesFilter',\n"
-        "          'Knowledge', 'bias_belief', 'Normalization', 'JeffreyRevision', 'JeffreyNormalization'):\n"
-        "    getattr(dbelief, n)\n"
-        "import dbelief.core.update, dbelief.core.filter, dbelief.core.exact\n"
-        "heavy = {'torchrl', 'tensordict', 'hydra', 'omegaconf', 'gymnasium'}\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -466,14 +466,15 @@ def fast_path_pairs(B: int, device) -> dict[str, tuple]:
     gen = torch.Generator(device=env.device).manual_seed(0)
     dev = env.device
     M = ff.max_size
-    b = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev)
+    sizes = torch.tensor([ff.sizes()[k] for k in ATTRIBUTES], device=dev)
+    real = torch.arange(M, device=dev) < sizes.unsqueeze(-1)  # (n_attr, M): zero padding beyond M_a
+    b = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev) * real
     b = b / b.sum(-1, keepdim=True)
-    lik = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev)
-    bias = torch.rand(len(ATTRIBUTES), M, generator=gen, device=dev)
+    lik = torch.rand(B, len(ATTRIBUTES), M, generator=gen, device=dev) * real
+    bias = torch.rand(len(ATTRIBUTES), M, generator=gen, device=dev) * real
     bias = bias / bias.sum(-1, keepdim=True)
     a = torch.randint(4, (B,), generator=gen, device=dev)
     c = torch.randint(model.n_contexts, (B,), generator=gen, device=dev)
-    sizes = torch.tensor([ff.sizes()[k] for k in ATTRIBUTES], device=dev)
     obs = (torch.rand(B, len(sizes), generator=gen, device=dev) * sizes).long()
     beta = torch.tensor(0.5, device=dev)
 
