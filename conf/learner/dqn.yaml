@@ -25,4 +25,4 @@ demo_ratio: 0.25         # least share of each batch drawn from the kept demonst
 demo_margin: 0.8         # DQfD large-margin loss on demonstrated transitions; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss
 horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
-demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: fetch's planner before issue 19
+demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: dbelief 0.1's fetch planner

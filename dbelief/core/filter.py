@@ -84,12 +84,18 @@ class FactoredBeliefFilter(BeliefFilter):
         return max(self.sizes().values())
 
     def stack(self, beliefs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``{attr: (..., M_attr)}`` -> zero-padded ``(..., n_attr, M_max)``."""
-        M = self.max_size
-        sizes = self.sizes()
-        return torch.stack(
-            [nn.functional.pad(beliefs[a], (0, M - sizes[a])) for a in self.attributes], dim=-2,
-        )
+        """``{attr: (..., M_attr)}`` -> zero-padded ``(..., n_attr, M_max)``.
+
+        Each belief is copied once into its slot and only the padding is zeroed (the stack is
+        made on every transform step; padding and then stacking would copy it twice)."""
+        M, sizes, attrs = self.max_size, self.sizes(), self.attributes
+        first = beliefs[attrs[0]]
+        out = first.new_empty(*first.shape[:-1], len(attrs), M)
+        for k, a in enumerate(attrs):
+            out[..., k, : sizes[a]] = beliefs[a]
+            if sizes[a] < M:
+                out[..., k, sizes[a]:] = 0
+        return out
 
     def unstack(self, stacked: torch.Tensor) -> dict[str, torch.Tensor]:
         """Inverse of :meth:`stack` (views into ``stacked``)."""

@@ -77,7 +77,7 @@ class QMDPPlanner(Learner):
         joint_key: the tensordict key of a joint belief ``(B, N)`` over the model's hidden
             states, or ``None``: the product of the marginals.
         attributes: the attributes whose marginals make that product (default: all the
-            model's). Fetch's planner before the model (issue 19) used ``["x", "y"]``: a cell
+            model's). dbelief 0.1's fetch planner used ``["x", "y"]``: a cell
             fixes its area, and ``b_l`` was left out.
 
     Examples:
