@@ -38,3 +38,44 @@ def test_study_random_policy_script(capsys):
     assert ends["episodes"] == 300 and ends["start"] == "any"
     assert ends["success_rate"] + ends["crash_rate"] + ends["timeout_rate"] == pytest.approx(1.0)
     assert 1 <= ends["mean_length"] <= 200 and ends["crash_rate"] > 0.5
+
+
+def _readme_results() -> list[list[str]]:
+    """The cells of the README's "Results in one table", one list per row, markup removed."""
+    text = (ROOT / "README.md").read_text()
+    table = text.split("## Results in one table", 1)[1].split("\n\n| belief", 1)[1].split("\n\n", 1)[0]
+    rows = [line for line in ("| belief" + table).splitlines() if line.startswith("|")][2:]
+    return [[c.strip().replace("*", "").replace("−", "-") for c in r.strip("|").split("|")] for r in rows]
+
+
+def _report_row(path: Path, **match) -> dict:
+    import csv
+
+    rows = [r for r in csv.DictReader(path.open()) if all(r.get(k, v) == v for k, v in match.items())]
+    assert len(rows) == 1, (path, match, rows)
+    return rows[0]
+
+
+def _success_return(row: dict) -> str:
+    return f"{100 * float(row['success_rate']):.1f} %, {float(row['mean_return']):.2f}".replace(".0 %", " %")
+
+
+def test_readme_results_table_equals_its_data():
+    """The README's summary quotes the data files it came from: the NLL column
+    docs/belief_eval/belief_eval.json, the QMDP column docs/qmdp_table/report.csv, the DQN
+    column's factored rows docs/dqn_table/report.csv."""
+    import json
+
+    rows = _readme_results()
+    labels = ["factored/normal", "factored/proposed", "projected/normal", "projected/observation_fit",
+              "exact/normal"]
+    nll = json.loads((ROOT / "docs" / "belief_eval" / "belief_eval.json").read_text())
+    for row, label in zip(rows, labels):
+        assert row[1] == f"{nll[label]['nll']:.3f}", (label, row[1])
+    qmdp, dqn = ROOT / "docs" / "qmdp_table" / "report.csv", ROOT / "docs" / "dqn_table" / "report.csv"
+    for i, label in ((0, "factored/normal"), (1, "factored/proposed"), (2, "projected/normal"),
+                     (4, "exact/normal")):
+        filt, method = label.split("/")
+        assert rows[i][2].startswith(_success_return(_report_row(qmdp, filter=filt, method=method))), label
+    for i, method in ((0, "normal"), (1, "proposed")):
+        assert rows[i][3].startswith(_success_return(_report_row(dqn, method=method))), method
