@@ -41,7 +41,7 @@ _EXPORTS = {
     "BeliefUpdate": "dbelief.core.update",
     # domains
     "FetchMap": "dbelief.domains.fetch.grid",
-    "fetch_model": "dbelief.domains.fetch.model",
+    "fetch_model": "dbelief.domains.fetch.grid",
     "GridProjectedFilter": "dbelief.domains.fetch.projected",
     "fetch_map": "dbelief.domains.fetch.grid",
     "FetchMDP": "dbelief.domains.fetch.mdp",

@@ -513,15 +513,18 @@ def add_fast_path_rows(cfg, device, add, quick) -> None:
             speedup=round(rates["fast"] / rates["general"], 2))
 
 
+def _md_table(header: list[str], rows) -> str:
+    """A markdown table: ``header`` and one line per row of cells (strings)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in rows])
+
+
 def fast_path_markdown(records: list[dict]) -> str:
     """Each fast path beside its general path (the ``fast_path`` rows)."""
-    lines = ["| fast path | B | fast steps/s | general steps/s (interleaved) | × general |",
-             "|---|---|---|---|---|"]
-    for r in records:
-        if r["what"] == "fast_path":
-            lines.append(f"| {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
-                         f"{r['general_steps_per_s']:,.0f} | {r['speedup']:.2f} |")
-    return "\n".join(lines)
+    return _md_table(
+        ["fast path", "B", "fast steps/s", "general steps/s (interleaved)", "× general"],
+        ([r["method"], f"{r['B']:,}", f"{r['steps_per_s']:,.0f}", f"{r['general_steps_per_s']:,.0f}",
+          f"{r['speedup']:.2f}"] for r in records if r["what"] == "fast_path"))
 
 
 def markdown(records: list[dict]) -> str:
@@ -546,25 +549,20 @@ def markdown(records: list[dict]) -> str:
 
 def compile_markdown(records: list[dict]) -> str:
     """``compile=true`` beside eager (the ``make_env_compiled`` rows)."""
-    lines = ["| method | B | compiled steps/s | eager steps/s (interleaved) | ÷ eager |",
-             "|---|---|---|---|---|"]
-    for r in records:
-        if r["what"] == "make_env_compiled":
-            lines.append(f"| {r['method']} | {r['B']:,} | {r['steps_per_s']:,.0f} | "
-                         f"{r.get('eager_steps_per_s', float('nan')):,.0f} | "
-                         f"{r.get('vs_eager', float('nan')):.2f} |")
-    return "\n".join(lines)
+    return _md_table(
+        ["method", "B", "compiled steps/s", "eager steps/s (interleaved)", "÷ eager"],
+        ([r["method"], f"{r['B']:,}", f"{r['steps_per_s']:,.0f}",
+          f"{r.get('eager_steps_per_s', float('nan')):,.0f}", f"{r.get('vs_eager', float('nan')):.2f}"]
+         for r in records if r["what"] == "make_env_compiled"))
 
 
 def dqn_markdown(records: list[dict]) -> str:
     """The share of each part of the DQN update (the ``dqn_update`` rows)."""
-    lines = ["| B | updates/s | sample | loss | backward + step | target update |",
-             "|---|---|---|---|---|---|"]
-    for r in records:
-        if r["what"] == "dqn_update":
-            lines.append(f"| {r['B']:,} | {r['updates_per_s']:,.0f} | " + " | ".join(
-                f"{r[f'share_{k}']:.0%}" for k in ("sample", "loss", "backward_step", "target")) + " |")
-    return "\n".join(lines)
+    return _md_table(
+        ["B", "updates/s", "sample", "loss", "backward + step", "target update"],
+        ([f"{r['B']:,}", f"{r['updates_per_s']:,.0f}",
+          *(f"{r[f'share_{k}']:.0%}" for k in ("sample", "loss", "backward_step", "target"))]
+         for r in records if r["what"] == "dqn_update"))
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="bench")

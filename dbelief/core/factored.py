@@ -34,12 +34,11 @@ def bayes_update(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
     row is ruled out (nearly always) the fallback would add only zeros, so ``post / Σ post`` is
     returned after one host check (docs/bench.md, "Fast paths", gives what it buys).
     """
-    if prior.device.type == "cpu" and not torch.compiler.is_compiling():
-        post = lik * prior
-        total = post.sum(-1, keepdim=True)
-        if not bool((total == 0).any()):
-            return post / total
-    return bayes_update_general(prior, lik)
+    post = lik * prior
+    total = post.sum(-1, keepdim=True)
+    if prior.device.type == "cpu" and not torch.compiler.is_compiling() and not bool((total == 0).any()):
+        return post / total
+    return _normalize_or_fall_back(post, total, lik)
 
 
 def bayes_update_general(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
@@ -47,8 +46,12 @@ def bayes_update_general(prior: torch.Tensor, lik: torch.Tensor) -> torch.Tensor
     ``lik · [Σ = 0]`` (exact zeros where the sum is not 0), with no ``torch.where`` over the
     whole belief and no host synchronization."""
     post = lik * prior
-    ruled_out = post.sum(-1, keepdim=True) == 0
-    post = torch.addcmul(post, lik, ruled_out.to(post.dtype))
+    return _normalize_or_fall_back(post, post.sum(-1, keepdim=True), lik)
+
+
+def _normalize_or_fall_back(post: torch.Tensor, total: torch.Tensor, lik: torch.Tensor) -> torch.Tensor:
+    """``post`` normalized, its rows whose ``total`` is 0 replaced by the normalized ``lik``."""
+    post = torch.addcmul(post, lik, (total == 0).to(post.dtype))
     return post / post.sum(-1, keepdim=True)
 
 

@@ -1,1 +1,2 @@
-"""Run-time plumbing for the commands: checkpoints, fitted parameter files."""
+"""Run-time plumbing for the commands: the training loop, checkpoints and run dirs, fitted
+parameter files, loggers, the gymnasium wrapper."""

@@ -11,7 +11,7 @@ _EXPORTS = {
     "FetchMap": "dbelief.domains.fetch.grid",
     "fetch_map": "dbelief.domains.fetch.grid",
     "FetchMDP": "dbelief.domains.fetch.mdp",
-    "fetch_model": "dbelief.domains.fetch.model",
+    "fetch_model": "dbelief.domains.fetch.grid",
     "ACTIONS": "dbelief.domains.fetch.grid",
     "ATTRIBUTES": "dbelief.domains.fetch.grid",
     "HEADINGS": "dbelief.domains.fetch.grid",

@@ -25,7 +25,7 @@ class FetchEnv(EnvBase):
     The robot's true state is ``(x, y, l, d, h)``; it observes ``obs_x, obs_y, obs_l`` through
     Eq. 8 and ``heading``, ``holding`` exactly (and, as every env of a
     :class:`~dbelief.core.model.FactoredPOMDP`, the context ``context = heading * 2 + holding``).
-    :attr:`model` is the task's model (:func:`~dbelief.domains.fetch.model.fetch_model`): this
+    :attr:`model` is the task's model (:func:`~dbelief.domains.fetch.grid.fetch_model`): this
     env is its fast sampler, one gather per step from the MDP table. Rewards, collisions and termination follow
     model §1: a step is a gather from the map's :class:`~dbelief.domains.fetch.mdp.FetchMDP` table, an
     observation an inverse-CDF lookup, with no host synchronisation. Episodes that finish are
