@@ -5,6 +5,7 @@ K fitted from uniform knowledge, its outputs, and the bad-input errors."""
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,7 +15,7 @@ from dbelief.domains.fetch.grid import FetchMap, fetch_map as make_map
 from dbelief.cli.fit import fit, record
 from dbelief.rl.fitting import projected_rollout
 from dbelief.rl.trajectories import check_recording
-from dbelief.domains.fetch.viz import knowledge_rgb
+from dbelief.domains.fetch.viz import area_tints, knowledge_rgb
 
 from conftest import make_cfg
 
@@ -172,12 +173,22 @@ def test_projected_rollout_steps_with_the_recorded_context():
 
 def test_knowledge_picture_of_the_map():
     m = small_map()
-    img = knowledge_rgb(map_knowledge(m))
-    from dbelief.domains.fetch.viz import _AREA_RGB, _WALL_RGB
+    tints = area_tints(m)
+    wall = np.array([0.25, 0.25, 0.25])
+    img = knowledge_rgb(map_knowledge(m), tints)
     assert img.shape == (2, 3, 3)
-    assert tuple(img[0, 1]) == _WALL_RGB and tuple(img[0, 0]) == _AREA_RGB[0] and tuple(img[1, 1]) == _AREA_RGB[2]
-    half = knowledge_rgb(0.5 * map_knowledge(m))  # P(wall) = 1/2 on every free cell
-    assert torch.allclose(torch.as_tensor(half[0, 2]), (torch.tensor(_AREA_RGB[1], dtype=torch.float64) + torch.tensor(_WALL_RGB, dtype=torch.float64)) / 2)
+    assert np.allclose(img[0, 1], wall)  # the wall cell
+    assert np.allclose(img[0, 0], tints[m.area_of(0, 0)]) and np.allclose(img[1, 1], tints[m.area_of(1, 1)])
+    half = knowledge_rgb(0.5 * map_knowledge(m), tints)  # P(wall) = 1/2 on every free cell
+    assert np.allclose(half[0, 2], (tints[m.area_of(0, 2)] + wall) / 2)
+
+
+def test_area_tints_tell_hall_corridor_and_rooms_apart():
+    from dbelief.domains.fetch import FetchMap, generate_map
+
+    tints = area_tints(FetchMap(**generate_map(25, 8, 0)))  # areas 0..7, c, h
+    assert len({tuple(t) for t in tints[:8]} & {tuple(tints[8]), tuple(tints[9])}) == 0
+    assert all(not np.allclose(tints[i], tints[i + 1]) for i in range(7))  # neighbouring rooms differ
 
 
 @pytest.mark.parametrize("overrides, match", [

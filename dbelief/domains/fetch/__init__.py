@@ -8,6 +8,8 @@ from dbelief._lazy import lazy_exports
 
 _EXPORTS = {
     "FetchEnv": "dbelief.domains.fetch.env",
+    "GeneratedFetchEnv": "dbelief.domains.fetch.env",
+    "generate_map": "dbelief.domains.fetch.grid",
     "FetchMap": "dbelief.domains.fetch.grid",
     "fetch_map": "dbelief.domains.fetch.grid",
     "FetchMDP": "dbelief.domains.fetch.mdp",

@@ -9,11 +9,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap, default_max_steps, generate_map
 from dbelief.domains.model_env import as_batch_size
 from dbelief.domains.fetch.mdp import REWARD_STEP
 
-__all__ = ["FetchEnv", "as_batch_size", "RENDER_MODES"]
+__all__ = ["FetchEnv", "GeneratedFetchEnv", "as_batch_size", "RENDER_MODES"]
 
 #: What :meth:`FetchEnv.render` draws: the map as text, or as an RGB image.
 RENDER_MODES = ("ansi", "rgb_array")
@@ -343,3 +343,26 @@ class FetchEnv(EnvBase):
         self._t = state["t"].to(self.device)
         self._obs = torch.stack([state[f"obs_{a}"].to(self.device) for a in ATTRIBUTES])
         self.rng.set_state(state["rng"])
+
+
+class GeneratedFetchEnv(FetchEnv):
+    """:class:`FetchEnv` on a generated map (:func:`~dbelief.domains.fetch.grid.generate_map`):
+    ``size``, ``rooms`` and ``map_seed`` make the map, ``max_steps`` defaults to
+    :func:`~dbelief.domains.fetch.grid.default_max_steps`; every other argument is the fetch env's.
+
+    Examples:
+        >>> env = GeneratedFetchEnv(size=25, rooms=4, map_seed=1, batch_size=2, seed=0)
+        >>> env.map.shape, env.map.sizes, env.max_steps
+        ((25, 25), (25, 25, 6), 200)
+    """
+
+    def __init__(self, size: int = 25, rooms: int = 4, map_seed: int = 0, max_steps: int | None = None,
+                 **kwargs):
+        for key in ("map", "areas", "hall", "target", "object"):
+            if key in kwargs:
+                raise ValueError(f"env.{key}: a generated map makes its own {key}; use env=fetch "
+                                 "to give a map")
+        layout = generate_map(size, rooms, map_seed)
+        self.size, self.rooms, self.map_seed = size, rooms, map_seed
+        super().__init__(**layout, max_steps=default_max_steps(size) if max_steps is None else max_steps,
+                         **kwargs)

@@ -9,6 +9,7 @@ map and its MDP as a :class:`~dbelief.core.model.FactoredPOMDP` (below).
 
 from __future__ import annotations
 
+import random
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
@@ -19,7 +20,8 @@ from dbelief.domains.fetch.mdp import (  # noqa: F401  (the action names are re-
     ACTIONS, DX, DY, GRAB, HEADINGS, MOVE, REWARD_STEP, TURN_LEFT, TURN_RIGHT, FetchMDP,
 )
 
-__all__ = ["FetchMap", "fetch_map", "fetch_model", "start_distribution", "ACTIONS", "HEADINGS", "ATTRIBUTES"]
+__all__ = ["FetchMap", "fetch_map", "fetch_model", "start_distribution", "generate_map",
+           "default_max_steps", "ACTIONS", "HEADINGS", "ATTRIBUTES", "ROOM_AREAS"]
 
 #: The partially observable attributes, in the order used everywhere.
 ATTRIBUTES = ("x", "y", "l")
@@ -333,9 +335,99 @@ class FetchMap:
 _MAP_FIELDS = tuple(f.name for f in fields(FetchMap) if f.init)
 
 
+# ------------------------------------------------------------------ generated maps
+# docs/model.md, "Generated maps" (env=generated env.size=N env.rooms=R env.map_seed=S). The
+# layout, top to bottom: one band of R rectangular rooms side by side, 1-cell walls between them;
+# a wall row with one door per room (a corridor cell, area c) at a column drawn from map_seed;
+# the hall (area h) below, where episodes start. The rooms' widths differ by at most one cell
+# (their order drawn from map_seed), so their sizes differ by a factor of at most 1.5. The
+# target is the top-left corner of the leftmost room and the object the top-right corner of the
+# rightmost one, the two corners furthest apart in different rooms. Areas are numbered rooms
+# first (left to right), then c, then h, so neighbouring area numbers are neighbouring rooms.
+# The draws use Python's own Mersenne Twister (random.Random, seeded by a string), so the same
+# size, rooms and map_seed give the same map on any machine and torch build.
+
+#: The area characters of rooms 0..15 (``c`` and ``h`` are the corridor and the hall).
+ROOM_AREAS = "0123456789abdefg"
+
+#: The smallest grid.
+MIN_SIZE = 9
+
+
+def _check_int(name: str, value, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"env.{name} must be an integer {bound}, got {value!r}")
+    return value
+
+
+def min_size(rooms: int) -> int:
+    """The smallest ``N`` that holds ``rooms`` rooms of width >= 2 with walls between them."""
+    return max(MIN_SIZE, 3 * rooms - 1)
+
+
+def default_max_steps(size: int) -> int:
+    """``max(200, 8 N)``: the episode limit of a generated map unless ``max_steps`` is set."""
+    return max(200, 8 * size)
+
+
+def generate_map(size: int, rooms: int, map_seed: int = 0) -> dict:
+    """The map keys of a generated fetch map (the layout above; docs/model.md, "Generated maps"): ``map`` (``N`` row strings),
+    ``areas``, ``hall``, ``target`` and ``object``, as :class:`~dbelief.domains.fetch.grid.FetchMap`
+    takes them.
+
+    Raises:
+        ValueError: naming ``env.size``, ``env.rooms`` or ``env.map_seed`` where one is not an
+            integer in range, or where ``size`` is too small for ``rooms`` rooms.
+
+    Examples:
+        >>> m = generate_map(9, 2, map_seed=0)
+        >>> print("\\n".join(m["map"]))
+        0000#1111
+        0000#1111
+        0000#1111
+        0000#1111
+        c#####c##
+        hhhhhhhhh
+        hhhhhhhhh
+        hhhhhhhhh
+        hhhhhhhhh
+        >>> m["areas"], m["target"], m["object"]
+        ('01ch', [0, 0], [0, 8])
+    """
+    _check_int("size", size, MIN_SIZE)
+    _check_int("rooms", rooms, 2, len(ROOM_AREAS))
+    _check_int("map_seed", map_seed, 0)
+    if size < min_size(rooms):
+        raise ValueError(f"env.size={size} is too small for env.rooms={rooms}: {rooms} rooms side by "
+                         f"side, each at least 2 cells wide with walls between, need env.size >= {min_size(rooms)}")
+    rng = random.Random(f"dbelief-generated-{size}-{rooms}-{map_seed}")
+    inner = size - (rooms - 1)  # the columns that rooms fill, walls between them taken out
+    widths = [inner // rooms + 1] * (inner % rooms) + [inner // rooms] * (rooms - inner % rooms)
+    rng.shuffle(widths)
+    height = max(2, round(0.4 * size))  # the default map's 5 rows of 13
+    row = []
+    doors = []
+    col = 0
+    for i, w in enumerate(widths):
+        row.extend(ROOM_AREAS[i] * w)
+        doors.append(col + rng.randrange(w))
+        col += w
+        if i < rooms - 1:
+            row.append(WALL)
+            col += 1
+    wall = [WALL] * size
+    for d in doors:
+        wall[d] = "c"
+    grid = ["".join(row)] * height + ["".join(wall)] + ["h" * size] * (size - height - 1)
+    return {"map": grid, "areas": ROOM_AREAS[:rooms] + "ch", "hall": "h",
+            "target": [0, 0], "object": [0, size - 1]}
+
+
 def fetch_map(env: Mapping) -> FetchMap:
     """The :class:`FetchMap` of an env config (``conf/env/fetch.yaml``, as a config node or any
-    mapping): its map keys (``map``, ``areas``, ..., ``move_success``,
+    mapping; ``conf/env/generated.yaml``'s ``size``, ``rooms``, ``map_seed`` make the map with
+    :func:`generate_map`): its map keys (``map``, ``areas``, ..., ``move_success``,
     ``collision_ends_episode``); the env's other keys (``max_steps``, ``start``) are ignored.
     The same map as ``FetchEnv(**env).map``.
 
@@ -347,8 +439,12 @@ def fetch_map(env: Mapping) -> FetchMap:
         ...            "object": [0, 2], "max_steps": 50}).n_free
         5
     """
+    if isinstance(env, Mapping) and "map" not in env and "size" in env:
+        layout = generate_map(env["size"], env.get("rooms", 4), env.get("map_seed", 0))
+        env = {**{k: env[k] for k in env if k not in ("size", "rooms", "map_seed")}, **layout}
     if not isinstance(env, Mapping) or "map" not in env:
-        raise ValueError(f"env must be the env config (a mapping with a 'map' key), got {env!r}")
+        raise ValueError(f"env must be the env config (a mapping with a 'map' key, or size, rooms "
+                         f"and map_seed for a generated map), got {env!r}")
     kw = {k: env[k] for k in _MAP_FIELDS if k in env}
     # Config nodes give ListConfig rows and cells; FetchMap wants plain sequences.
     for k in ("map", "target", "object"):

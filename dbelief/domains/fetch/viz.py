@@ -23,11 +23,30 @@ import torch
 from dbelief.domains.fetch.grid import ACTIONS, ATTRIBUTES, FetchMap
 
 __all__ = ["Frame", "cell_belief", "joint_on_grid", "draw_frames", "save_strip", "save_gif", "ansi",
-           "map_image", "knowledge_rgb", "save_knowledge_png"]
+           "map_image", "knowledge_rgb", "save_knowledge_png", "area_tints"]
 
-# Area tints in index order (room1, corridor, room2, hall), then walls.
-_AREA_RGB = ((0.98, 0.85, 0.90), (0.80, 0.88, 0.98), (0.99, 0.95, 0.75), (0.85, 0.95, 0.85))
+# Area tints: rooms in turn, the corridor (area "c"), the hall; then walls.
+_ROOM_RGB = ((0.98, 0.85, 0.90), (0.99, 0.95, 0.75), (0.90, 0.85, 0.98), (0.99, 0.88, 0.78),
+             (0.80, 0.95, 0.95))
+_CORRIDOR_RGB = (0.80, 0.88, 0.98)
+_HALL_RGB = (0.85, 0.95, 0.85)
 _WALL_RGB = (0.25, 0.25, 0.25)
+
+
+def area_tints(fetch_map: FetchMap) -> np.ndarray:
+    """``(n_areas, 3)``: the tint of each area, in index order: the hall and the corridor (area
+    ``c``) their own, the rooms the room tints in turn (the default map: pink room1, blue
+    corridor, yellow room2, green hall)."""
+    out, rooms = [], 0
+    for a in fetch_map.areas:
+        if a == fetch_map.hall:
+            out.append(_HALL_RGB)
+        elif a == "c":
+            out.append(_CORRIDOR_RGB)
+        else:
+            out.append(_ROOM_RGB[rooms % len(_ROOM_RGB)])
+            rooms += 1
+    return np.asarray(out)
 _ARROW = ("^", ">", "v", "<")
 
 
@@ -87,9 +106,10 @@ def joint_on_grid(fetch_map: FetchMap, joint) -> np.ndarray:
 def _map_rgb(fetch_map: FetchMap) -> np.ndarray:
     rows, cols = fetch_map.shape
     img = np.empty((rows, cols, 3))
+    tints = area_tints(fetch_map)
     for x in range(rows):
         for y in range(cols):
-            img[x, y] = _AREA_RGB[fetch_map.area_of(x, y) % 4] if fetch_map.is_free(x, y) else _WALL_RGB
+            img[x, y] = tints[fetch_map.area_of(x, y)] if fetch_map.is_free(x, y) else _WALL_RGB
     return img
 
 
@@ -176,13 +196,14 @@ def save_gif(images: Sequence[np.ndarray], path, ms_per_frame: int = 300) -> Pat
     return path
 
 
-def knowledge_rgb(K) -> np.ndarray:
+def knowledge_rgb(K, tints: np.ndarray) -> np.ndarray:
     """A knowledge ``K(x, y, l)`` ``(M_x, M_y, M_l)`` (model §3b) as an image ``(M_x, M_y, 3)``:
-    each cell in the tint of its most likely area, faded toward the wall colour by
-    ``P(wall) = 1 - Σ_l K`` (clipped to [0, 1]; the map's ``K`` gives its own picture)."""
+    each cell in the tint (``tints``, ``(M_l, 3)``, e.g. :func:`area_tints`) of its most likely
+    area, faded toward the wall colour by ``P(wall) = 1 - Σ_l K`` (clipped to [0, 1]; the map's
+    ``K`` gives its own picture)."""
     K = _np(K)
     wall = np.clip(1.0 - K.sum(-1), 0.0, 1.0)[..., None]
-    area = np.asarray(_AREA_RGB)[K.argmax(-1) % len(_AREA_RGB)]
+    area = np.asarray(tints)[K.argmax(-1)]
     return (1.0 - wall) * area + wall * np.asarray(_WALL_RGB)
 
 
@@ -198,12 +219,12 @@ def save_knowledge_png(path, fetch_map: FetchMap, K, title: str = "learned K") -
 
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 4.0))
     for ax, k, name in zip(axes, (map_knowledge(fetch_map), K), ("the map's K", title)):
-        ax.imshow(knowledge_rgb(k), interpolation="nearest")
+        ax.imshow(knowledge_rgb(k, area_tints(fetch_map)), interpolation="nearest")
         ax.set_title(name, fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     names = [fetch_map.areas[i] if i < len(fetch_map.areas) else str(i) for i in range(fetch_map.sizes[2])]
-    handles = [Patch(color=_AREA_RGB[i % len(_AREA_RGB)], label=f"area {n}") for i, n in enumerate(names)]
+    handles = [Patch(color=area_tints(fetch_map)[i], label=f"area {n}") for i, n in enumerate(names)]
     handles.append(Patch(color=_WALL_RGB, label="wall (P = 1)"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))
