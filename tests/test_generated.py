@@ -143,3 +143,28 @@ def test_render_draws_a_generated_map(tmp_path):
                    "render.methods=[normal]", config="render")
     summaries = render(cfg, tmp_path)
     assert set(summaries) == {"normal"} and (tmp_path / "render.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("u", [0.0, 0.5, float(torch.nextafter(torch.tensor(1.0), torch.tensor(0.0)))])
+def test_observations_stay_in_the_window_at_the_ends_of_u(u):
+    """A uniform of exactly 0 (``torch.rand`` can return it) or just below 1 draws an observation
+    of nonzero probability (Eq. 8) in every state: it once drew value 0 at u = 0, outside the
+    window, which the exact filter (rightly) found impossible."""
+    env = GeneratedFetchEnv(size=25, rooms=4, batch_size=1, seed=0)
+    mdp = env.map.mdp()
+    cells = torch.tensor(env.map.free_cells)
+    s = mdp.state_index(cells[:, 0], cells[:, 1], 1, 1)
+    obs = env.sample_observation(s, torch.full((len(s), 3), u))
+    for k, a in enumerate(("x", "y", "l")):
+        Z = env.map.observation_matrix(a)
+        truth = env.map.model().states[:, k]
+        assert bool((Z[truth, obs[k]] > 0).all()), a
+
+
+def test_model_env_draw_skips_values_of_probability_zero():
+    from dbelief.domains.model_env import ModelEnv
+
+    cdf = torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.0, 1.0]])
+    assert ModelEnv._draw(cdf, torch.zeros(2)).tolist() == [1, 2]
+    assert ModelEnv._draw(cdf, torch.tensor([0.49, 0.99])).tolist() == [1, 2]
+    assert ModelEnv._draw(cdf, torch.tensor([0.5, 0.0])).tolist() == [2, 2]

@@ -112,8 +112,9 @@ def test_env_step_is_the_table(env_kwargs, collision_ends_episode, move_success)
 
 
 def test_observation_sampler_is_the_inverse_cdf(env_kwargs):
-    """The env's compact sampler equals the plain inverse CDF of Eq. 8, ``#{j: F_v(j) < u}``
-    clamped to M - 1 on float32 rows, for every state and at the edges u = 0 and u = F."""
+    """The env's compact sampler equals the plain inverse CDF of Eq. 8, ``#{j: F_v(j) <= u}``
+    (the first j with u < F_v(j)) clamped to M - 1 on float32 rows, for every state and at the
+    edges u = 0 and u = F."""
     env = FetchEnv(**env_kwargs, batch_size=[1], seed=0)
     m = env.map
     cdfs = [m.observation_matrix(a).cumsum(-1).float() for a in "xyl"]
@@ -127,7 +128,7 @@ def test_observation_sampler_is_the_inverse_cdf(env_kwargs):
     u = us[j].unsqueeze(-1).expand(-1, 3)
     got = env.sample_observation(m.mdp().state_index(x, y, 0, 0), u)
     for k, (cdf, v) in enumerate(zip(cdfs, values)):
-        expected = (cdf[v] < u[:, k : k + 1]).sum(-1).clamp_max(cdf.shape[-1] - 1)
+        expected = (cdf[v] <= u[:, k : k + 1]).sum(-1).clamp_max(cdf.shape[-1] - 1)
         assert torch.equal(got[k], expected), "xyl"[k]
     assert got.dtype == torch.long
 

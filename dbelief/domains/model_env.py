@@ -150,8 +150,11 @@ class ModelEnv(EnvBase):
     # ------------------------------------------------------------------ sampling
     @staticmethod
     def _draw(cdf_rows: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Inverse-CDF draws: ``cdf_rows (n, K)``, ``u (n,)`` -> ``(n,)`` in ``0 .. K - 1``."""
-        return (cdf_rows < u.unsqueeze(-1)).sum(-1).clamp_max(cdf_rows.shape[-1] - 1)
+        """Inverse-CDF draws: ``cdf_rows (n, K)``, ``u (n,)`` in ``[0, 1)`` -> ``(n,)`` in
+        ``0 .. K - 1``: the first ``k`` with ``u < cdf[k]``, i.e. the number of entries ``<= u``
+        (so a ``u`` of exactly 0, which ``torch.rand`` can return, never draws a value of
+        probability 0 at the row's start)."""
+        return (cdf_rows <= u.unsqueeze(-1)).sum(-1).clamp_max(cdf_rows.shape[-1] - 1)
 
     def _observe(self, n, a, c, first: bool) -> torch.Tensor:
         """``(k, B')`` observations of hidden states ``n`` after action ``a`` from context ``c``."""

@@ -131,10 +131,10 @@ class FetchEnv(EnvBase):
         self._context = (d * 2 + h).to(dev)
         self._xyl = torch.stack([x, y, area]).to(dev)
         # Inverse CDF of Eq. 8 per state and attribute: the observation is the number of
-        # entries of the value's CDF row (float32) that lie below a uniform u, clamped to M - 1.
+        # entries of the value's CDF row (float32) that are <= a uniform u, clamped to M - 1.
         # Stored compactly and exactly as distinct thresholds with their multiplicities,
         # (3, S, m): the clamp drops the row's last entry (the row is sorted), and a threshold
-        # that no float32 u in [0, 1) lies above is dropped; padding is +inf with weight 0.
+        # that no float32 u in [0, 1) reaches is dropped; padding is +inf with weight 0.
         rows = [self._threshold_rows(a) for a in ATTRIBUTES]
         m = max(t.shape[1] for t, _ in rows)
         thresholds = torch.full((3, x.numel(), m), float("inf"))
@@ -151,7 +151,7 @@ class FetchEnv(EnvBase):
         out = []
         for row in cdf:
             t, w = torch.unique_consecutive(row, return_counts=True)
-            keep = t < below_one
+            keep = t <= below_one
             out.append((t[keep], w[keep]))
         m = max(len(t) for t, _ in out)
         pad = lambda v, fill: torch.cat([v, v.new_full((m - len(v),), fill)])  # noqa: E731
@@ -207,8 +207,10 @@ class FetchEnv(EnvBase):
     # ------------------------------------------------------------------ dynamics
     def sample_observation(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Eq. 8 observations ``(3, B)`` of states ``s`` by inverse CDF; ``u`` is ``(B, 3)``
-        uniform, column k for attribute k."""
-        below = self._thresholds.index_select(1, s) < u.t().unsqueeze(-1)
+        uniform in ``[0, 1)``, column k for attribute k: the number of CDF entries ``<= u`` (a
+        ``u`` of exactly 0, which ``torch.rand`` can return, draws the first value of nonzero
+        probability, never one outside the window)."""
+        below = self._thresholds.index_select(1, s) <= u.t().unsqueeze(-1)
         return (below.view(torch.uint8) * self._weights.index_select(1, s)).sum(-1)  # int64
 
     def _observation(self, s: torch.Tensor, obs: torch.Tensor, success: torch.Tensor,
