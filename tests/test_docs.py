@@ -79,3 +79,17 @@ def test_readme_results_table_equals_its_data():
         assert rows[i][2].startswith(_success_return(_report_row(qmdp, filter=filt, method=method))), label
     for i, method in ((0, "normal"), (1, "proposed")):
         assert rows[i][3].startswith(_success_return(_report_row(dqn, method=method))), method
+
+
+def test_scale_table_equals_its_data():
+    """docs/results_scale.md's table is the one docs/results_scale/scale_study.py prints from the
+    record it wrote (docs/results_scale/scale.json)."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("scale_study", ROOT / "docs" / "results_scale" / "scale_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    results = json.loads((ROOT / "docs" / "results_scale" / "scale.json").read_text())
+    assert study.table(results) in (ROOT / "docs" / "results_scale.md").read_text()
+    assert [r["free_cells"] for r in results.values()] == sorted(r["free_cells"] for r in results.values())
