@@ -29,6 +29,8 @@ bench:
   dqn_update_envs: 256   # envs of the dqn_train / dqn_plain / dqn_update rows timed together (train.num_envs)
   compile_sizes: [4096]  # make_env_compiled rows (compile=true beside eager, every method; not in quick mode)
   fast_path_envs: 4096  # fast_path rows: each fast path beside its general path, interleaved (quick: 64)
+  generated: [[13, 2], [25, 4], [49, 8], [97, 16]]  # make_env_generated rows: env=generated env.size env.rooms (factored + proposed; not in quick mode)
+  generated_envs: 4096
   job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
   job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]
   warmup: 5

@@ -115,3 +115,16 @@ def test_fast_path_pairs_compute_what_their_general_paths_compute(tmp_path):
     for r in records:
         assert abs(r["speedup"] - r["steps_per_s"] / r["general_steps_per_s"]) <= 0.006
     assert bench.fast_path_markdown(records).count("\n") == len(records) + 1
+
+
+def test_generated_map_rows_step_the_generated_env(tmp_path, monkeypatch):
+    """A ``make_env_generated`` row times the env that ``env=generated`` builds at that size."""
+    built = []
+    make = bench.make_env
+    monkeypatch.setattr(bench, "make_env", lambda cfg, B: built.append(make(cfg, B)) or built[-1])
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        rate = bench.bench_generated(quick_cfg(tmp_path), 13, 2, 8, "cpu")
+    assert rate > 0
+    (env,) = built
+    assert env.base_env.map.shape == (13, 13) and env.base_env.map.sizes[2] == 4
+    assert env.batch_size == torch.Size([8])

@@ -131,6 +131,16 @@ def bench_make_env(cfg, method, B, device, filter="factored", compile: bool | No
     return timed(_make_env_step(method, B, device, filter, compile), B, cfg, device)
 
 
+def bench_generated(cfg, size: int, rooms: int, B: int, device, method: str = "proposed",
+                    filter: str = "factored") -> float:
+    """Env steps/s of ``make_env`` on a generated ``size x size`` map with ``rooms`` rooms
+    (docs/model.md §1b, map_seed 0) under a random policy: how the step's cost grows with the map."""
+    env = make_env(_method_cfg(method, device, False, f"filter={filter}", "env=generated",
+                               f"env.size={int(size)}", f"env.rooms={int(rooms)}"), B)
+    step = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
+    return timed(step, B, cfg, device)
+
+
 def bench_bare(cfg, method, B, device, filter="factored"):
     """Filter step + revision on stacked tensors: the operator pipeline with no framework."""
     env = make_env(_method_cfg(method, device, False, f"filter={filter}"), 1)
@@ -385,6 +395,12 @@ def run(cfg: DictConfig) -> dict:
             for what, fn in (("make_env", bench_make_env), ("bare", bench_bare)):
                 _reset_peak()
                 add(what, method, B, fn(cfg, method, B, device, filter="projected"), filter="projected")
+    # The factored filter + proposed on generated maps (docs/model.md §1b), one row per map.
+    for size, rooms in ([] if quick else [tuple(v) for v in cfg.bench.get("generated", [])]):
+        B = int(cfg.bench.generated_envs)
+        _reset_peak()
+        add("make_env_generated", f"proposed, N={size} R={rooms}", B,
+            bench_generated(cfg, size, rooms, B, device), size=int(size), rooms=int(rooms))
     for B in list(cfg.bench.quick_train_sizes if quick else cfg.bench.train_sizes):
         _reset_peak()
         rate, learner = bench_tabular(cfg, B, device)
