@@ -120,9 +120,10 @@ def _method_cfg(method: str, device, compile: bool = False, *extra: str) -> Dict
                                         f"compile={bool(compile)}", *extra])
 
 
-def _make_env_step(method, B, device, filter="factored", compile: bool = False):
-    """One rollout step of ``make_env`` under a random policy."""
-    env = make_env(_method_cfg(method, device, compile, f"filter={filter}"), B)
+def _make_env_step(method, B, device, filter="factored", compile: bool = False, *overrides: str):
+    """One rollout step of ``make_env`` under a random policy (``overrides``: more config
+    overrides, e.g. the env's)."""
+    env = make_env(_method_cfg(method, device, compile, f"filter={filter}", *overrides), B)
     return Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
 
 
@@ -135,9 +136,8 @@ def bench_generated(cfg, size: int, rooms: int, B: int, device, method: str = "p
                     filter: str = "factored") -> float:
     """Env steps/s of ``make_env`` on a generated ``size x size`` map with ``rooms`` rooms
     (docs/model.md §1b, map_seed 0) under a random policy: how the step's cost grows with the map."""
-    env = make_env(_method_cfg(method, device, False, f"filter={filter}", "env=generated",
-                               f"env.size={int(size)}", f"env.rooms={int(rooms)}"), B)
-    step = Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
+    step = _make_env_step(method, B, device, filter, False, "env=generated", f"env.size={int(size)}",
+                          f"env.rooms={int(rooms)}")
     return timed(step, B, cfg, device)
 
 

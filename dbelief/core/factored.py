@@ -227,8 +227,6 @@ class FactoredFilter(FactoredBeliefFilter):
         self._n_cond = K
         # Which conditions leave a belief unchanged (refresh): the prediction's fast path.
         self.register_buffer("row_identity", torch.zeros(n * K, dtype=torch.bool), persistent=False)
-        # T_stack with the row index first, (M_max, n_attr * K, M_max): the fast prediction's.
-        self.register_buffer("T_values_first", torch.zeros(0), persistent=False)
         self._any_identity = False
         self.refresh()
         self.register_load_state_dict_post_hook(lambda module, keys: module.refresh())
@@ -245,9 +243,8 @@ class FactoredFilter(FactoredBeliefFilter):
     def refresh(self) -> None:
         """Re-derive :attr:`row_identity` from the fixed transitions: ``row_identity[i * K + c]``
         says that condition ``c``'s ``T`` is the identity on attribute ``i``'s values (fetch:
-        every action but Move; a Move along a row leaves the row's belief as it is), and the
-        fast prediction's copy of ``T`` with the row index first. Called on construction, by
-        :meth:`set_transitions` and after ``load_state_dict``."""
+        every action but Move; a Move along a row leaves the row's belief as it is). Called on
+        construction, by :meth:`set_transitions` and after ``load_state_dict``."""
         if self.learnable_transitions:
             return
         n, K, M = len(self.filters), self._n_cond, self.max_size
@@ -257,7 +254,6 @@ class FactoredFilter(FactoredBeliefFilter):
         rows = (self.T_stack.view(n, K, M, M) == eye.unsqueeze(1)).flatten(-2).all(-1)
         self.row_identity = rows.reshape(-1).to(self.row_identity.device)
         self._any_identity = bool(rows.any())
-        self.T_values_first = self.T_stack.permute(1, 0, 2).contiguous()
 
     def transitions(self) -> torch.Tensor:
         """The stacked ``T``, ``(n_attr * A * C, M_max, M_max)``; zero rows on padded values."""
@@ -352,9 +348,9 @@ class FactoredFilter(FactoredBeliefFilter):
         Chooses between :meth:`predict_all` and its fast path, eager on the CPU where some
         condition's ``T`` is the identity: only the (env, attribute) rows that move are
         predicted (fetch: three actions in four move nothing), each product ``b T`` as ``M``
-        multiply-adds over all those rows at once with ``T`` laid out row index first (made in
-        :meth:`refresh`), which at thousands of rows runs faster than a batched product of so
-        many small matrices. docs/bench.md, "Fast paths", gives what it buys. The subset has a
+        multiply-adds over all those rows at once (``T``'s rows taken as ``(M, rows, M)``
+        slices), which at thousands of rows runs faster than a batched product of so many
+        small matrices. docs/bench.md, "Fast paths", gives what it buys. The subset has a
         data-dependent size, which would cost a GPU a host sync and ``torch.compile`` a graph
         break, so there every row is predicted."""
         if not (self._any_identity and state.device.type == "cpu" and not torch.compiler.is_compiling()):
@@ -364,7 +360,7 @@ class FactoredFilter(FactoredBeliefFilter):
         flat = state.reshape(-1, M)
         t_rows = (cond.reshape(-1, 1) + self.attr_offset).reshape(-1)
         idx = (~self.row_identity.index_select(0, t_rows)).nonzero().squeeze(-1)
-        T = self.T_values_first.index_select(1, t_rows.index_select(0, idx)).to(state.dtype)  # (M, rows, M)
+        T = self.transitions().index_select(0, t_rows.index_select(0, idx)).to(state.dtype).transpose(0, 1)  # (M, rows, M)
         b = flat.index_select(0, idx).t()  # (M, rows)
         moved = T[0] * b[0].unsqueeze(-1)
         for k in range(1, M):

@@ -217,14 +217,15 @@ def save_knowledge_png(path, fetch_map: FetchMap, K, title: str = "learned K") -
 
     from dbelief.domains.fetch.projected import map_knowledge
 
+    tints = area_tints(fetch_map)
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 4.0))
     for ax, k, name in zip(axes, (map_knowledge(fetch_map), K), ("the map's K", title)):
-        ax.imshow(knowledge_rgb(k, area_tints(fetch_map)), interpolation="nearest")
+        ax.imshow(knowledge_rgb(k, tints), interpolation="nearest")
         ax.set_title(name, fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     names = [fetch_map.areas[i] if i < len(fetch_map.areas) else str(i) for i in range(fetch_map.sizes[2])]
-    handles = [Patch(color=area_tints(fetch_map)[i], label=f"area {n}") for i, n in enumerate(names)]
+    handles = [Patch(color=tints[i], label=f"area {n}") for i, n in enumerate(names)]
     handles.append(Patch(color=_WALL_RGB, label="wall (P = 1)"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))
