@@ -113,7 +113,8 @@ def test_resume_logs_into_the_resumed_run(tmp_path):
     dbelief_train(tmp_path, *TINY, "train.episodes_per_session=20")
     (run,) = run_dirs(tmp_path)
     assert not (run / "eval.json").exists()
-    dbelief_train(tmp_path, *TINY, f"train.resume={run}")
+    # the run's own config, with its sessions of 20 episodes lifted so that it finishes
+    dbelief_train(tmp_path, f"train.resume={run}", "train.episodes_per_session=null")
     assert run_dirs(tmp_path) == [run]  # no dated dir for the resuming command
     log = (run / "train.log").read_text()
     assert "stopped at episode 20" in log and "resuming" in log and "eval over 20 episodes" in log

@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import hydra
@@ -40,7 +40,10 @@ from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
 from dbelief.runtime.loop import TrainingLoop, metric_fields
 from dbelief.runtime.metrics import MetricsCSV
 from dbelief.runtime.paths import CONF_DIR
-from dbelief.runtime.rundir import CHECKPOINT, hydra_dir, log_into, remove_if_stray, resume_command, run_dir
+from dbelief.runtime.rundir import (
+    CHECKPOINT, hydra_dir, log_into, remove_if_stray, resume_command, resumes, run_dir,
+)
+from dbelief.runtime.saved_run import RESUMABLE_KEYS, resumed_config
 from dbelief.runtime.signals import Interrupted, StopOnSignal
 
 __all__ = ["main", "train", "RESUMABLE_KEYS", "OUTPUTS"]
@@ -48,21 +51,22 @@ __all__ = ["main", "train", "RESUMABLE_KEYS", "OUTPUTS"]
 log = logging.getLogger("dbelief.train")
 
 OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
-# Config keys that may change when a run is resumed: they steer where output goes, how often it
-# is written and how the final evaluation is run, never what the training computes.
-RESUMABLE_KEYS = (
-    "output_dir", "num_threads", "eval", "train.resume", "train.episodes_per_session",
-    "train.progress", "train.log_interval", "train.checkpoint_interval", "logger",
-)
 
 
-def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None) -> dict | None:
+def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
+          overrides: Sequence[str] | None = None) -> dict | None:
     """Train, evaluate and write the run's outputs.
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
         on_log: called as ``on_log(row, learner)`` after each metrics row is written (e.g. by
             ``dbelief.soak``, to measure memory).
+        overrides: the command line's Hydra overrides that composed ``cfg`` (the command
+            passes them). Where they are given and the run resumes (``train.resume``, or a run
+            dir that holds a checkpoint), the run's own saved config is used, with these on top
+            where they may change (:func:`~dbelief.runtime.saved_run.resumed_config`); where
+            they are not, ``cfg`` must equal the saved config outside
+            :data:`RESUMABLE_KEYS`.
 
     Returns:
         The evaluation record (what ``eval.json`` holds: ``success_rate``, ``mean_return``,
@@ -73,6 +77,10 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None)
         Interrupted: on SIGINT/SIGTERM, after the checkpoint is written.
         CheckpointError: where the run dir's checkpoint is damaged, foreign or incompatible.
     """
+    if overrides is not None:
+        source = resumes(cfg)
+        if source is not None:
+            cfg = resumed_config(cfg, source, overrides, CONF_DIR)
     budget = Budget.from_cfg(cfg)
     seed = integer("seed", cfg.seed)
     logger_backend(cfg)
@@ -180,8 +188,10 @@ def _write_text(path: Path, text: str) -> None:
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+
     try:
-        metrics = train(cfg)
+        metrics = train(cfg, overrides=list(HydraConfig.get().overrides.task))
     except Interrupted as e:
         sys.exit(128 + e.signum)  # the shell's convention for "ended by this signal"
     finally:

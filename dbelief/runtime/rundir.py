@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from dbelief.runtime.checkpoint import CheckpointError
 
-__all__ = ["CHECKPOINT", "run_dir", "resume_command", "hydra_dir", "log_into", "remove_if_stray"]
+__all__ = ["CHECKPOINT", "run_dir", "run_path", "resumes", "resume_command", "hydra_dir", "log_into", "remove_if_stray"]
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -26,6 +26,21 @@ def run_dir(cfg: DictConfig) -> Path:
     """The run's output folder, created: ``train.resume`` (the run being continued, which must
     hold a checkpoint), else ``cfg.output_dir``, else Hydra's run dir (never the working
     directory)."""
+    path = run_path(cfg)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def resumes(cfg: DictConfig) -> Path | None:
+    """The run dir that ``cfg`` continues (:func:`run_path`, where it holds a checkpoint:
+    ``train.resume``, or an ``output_dir`` / Hydra run dir that a run wrote before), else
+    ``None`` (a fresh run)."""
+    path = run_path(cfg)
+    return path if (path / CHECKPOINT).is_file() else None
+
+
+def run_path(cfg: DictConfig) -> Path:
+    """Where the run writes (:func:`run_dir`), not created; checks ``train.resume``."""
     resume = cfg.train.get("resume")
     if resume:
         path = Path(str(resume)).expanduser()
@@ -46,20 +61,17 @@ def run_dir(cfg: DictConfig) -> Path:
         if not HydraConfig.initialized():
             raise ValueError("output_dir must be set when a run starts outside @hydra.main")
         path = Path(HydraConfig.get().runtime.output_dir)
-    path.mkdir(parents=True, exist_ok=True)
     return path
 
 
 def resume_command(out: Path, command: str = "python -m dbelief.train") -> str:
-    """The command line that continues the run in ``out``: ``command`` with the same Hydra
-    overrides and ``train.resume=<out>``."""
+    """The command line that continues the run in ``out``: ``command train.resume=<out>`` (the
+    command takes the run's own saved config, :func:`dbelief.runtime.saved_run.resumed_config`)."""
     from hydra.core.hydra_config import HydraConfig
 
     if not HydraConfig.initialized():
         return f"train(cfg) with this run's config and train.resume={out}"
-    overrides = [o for o in HydraConfig.get().overrides.task
-                 if not o.lstrip("+~").startswith("train.resume=")]
-    return " ".join([command, *map(shlex.quote, overrides), shlex.quote(f"train.resume={out}")])
+    return " ".join([command, shlex.quote(f"train.resume={out}")])
 
 
 def hydra_dir() -> Path | None:
