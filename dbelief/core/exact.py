@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from dbelief.core.factored import bayes_update
+from dbelief.core._ops import table_index
 from dbelief.core.filter import BeliefFilter
 
 __all__ = ["ExactFilter"]
@@ -44,7 +45,9 @@ class ExactFilter(BeliefFilter):
         N, S = model.n_states, model.n_successors
         self.register_buffer("successor", model.successor.reshape(-1, N, S).clone())
         self.register_buffer("prob", model.prob.reshape(-1, N, S).clone())
+        # Each table keeps its own (A|1, C|1) layout: a broadcast dim is never copied.
         self.succ_broadcast = tuple(model.successor.shape[:2])
+        self.prob_broadcast = tuple(model.prob.shape[:2])
         self.register_buffer("cell_values", model.states.clone())
         for k, a in enumerate(self._attributes):
             v = model.states[:, k]
@@ -100,12 +103,8 @@ class ExactFilter(BeliefFilter):
 
     def predict(self, belief, action, context) -> torch.Tensor:
         """``Σ_{n, s} prob[a, c, n, s] b(n)`` pushed onto ``successor[a, c, n, s]``, ``(..., N)``."""
-        A1, C1 = self.succ_broadcast
-        a = action.long() if A1 > 1 else torch.zeros_like(action, dtype=torch.long)
-        c = context.long() if C1 > 1 else torch.zeros_like(action, dtype=torch.long)
-        k = a * C1 + c
-        idx = self.successor[k]                                   # (..., N, S)
-        p = self.prob.to(belief.dtype)[k]
+        idx = self.successor[table_index(self.succ_broadcast, action, context)]   # (..., N, S)
+        p = self.prob.to(belief.dtype)[table_index(self.prob_broadcast, action, context)]
         mass = (belief.unsqueeze(-1) * p).flatten(-2)
         return torch.zeros_like(belief).scatter_add(-1, idx.flatten(-2), mass)
 

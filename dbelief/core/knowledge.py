@@ -13,7 +13,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
-__all__ = ["bias_belief", "check_conditional", "Knowledge", "knowledge_from_counts", "row_total_variation"]
+__all__ = ["bias_belief", "check_conditional", "Knowledge", "knowledge_from_counts", "pairwise_lift",
+           "row_total_variation"]
 
 _ROW_TOL = 1e-6
 
@@ -280,6 +281,46 @@ def knowledge_from_counts(values: torch.Tensor, sizes: Mapping[str, int], weight
         rows = N.sum(-1, keepdim=True)
         cond[(a, b)] = torch.where(rows > 0, N / rows.clamp_min(1), torch.full_like(N, 1 / Mb))
     return Knowledge(cond, attrs)
+
+
+def pairwise_lift(knowledge: Knowledge, states: torch.Tensor) -> torch.Tensor:
+    """The joint that pairwise knowledge defines on a model's hidden states, up to a constant:
+    ``K(n) = Π_{i<j} P(f_j(n) | f_i(n)) / b*_j(f_j(n))`` (docs/model.md, "The lift of pairwise
+    knowledge"), ``b*`` the bias beliefs (paper Eq. 6).
+
+    Each factor is the pair's joint ``b*_i(f_i) P(f_j | f_i)`` over the product of its
+    marginals, so ``K · Π_i b*_i`` is the pairwise Markov random field whose pair potentials
+    are those joints' dependence: the exact joint where the pairs form a tree of dependence
+    (e.g. groups of two) and independence elsewhere (a pair whose matrix has identical rows
+    gives the factor 1). Entries where ``b*_j`` is 0 give 0. Cost ``O(N k^2)``.
+
+    Args:
+        knowledge: the pairwise matrices.
+        states: ``(N, k)`` int64, each hidden state's values in ``knowledge.attributes`` order.
+
+    Returns:
+        ``(N,)`` float64, non-negative, its maximum 1.
+
+    Examples:
+        >>> P = torch.tensor([[0.9, 0.1], [0.1, 0.9]], dtype=torch.float64)
+        >>> kn = Knowledge({("a", "b"): P, ("b", "a"): P}, ("a", "b"))
+        >>> pairwise_lift(kn, torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1]]))
+        tensor([1.0000, 0.1111, 0.1111, 1.0000], dtype=torch.float64)
+    """
+    states = torch.as_tensor(states).long()
+    attrs = knowledge.attributes
+    if states.ndim != 2 or states.shape[1] != len(attrs):
+        raise ValueError(f"states must have shape (N, {len(attrs)}), got {tuple(states.shape)}")
+    bias = {a: b.detach().double() for a, b in knowledge.biases().items()}
+    K = torch.ones(states.shape[0], dtype=torch.float64)
+    for (i, a), (j, b) in itertools.combinations(enumerate(attrs), 2):
+        P = knowledge.conditional(a, b).detach().double()
+        bj = bias[b][states[:, j]]
+        pij = P[states[:, i], states[:, j]]
+        K = K * torch.where(bj > 0, pij / torch.where(bj > 0, bj, torch.ones_like(bj)), torch.zeros_like(bj))
+    if not bool((K > 0).any()):
+        raise ValueError("the knowledge rules out every hidden state")
+    return K / K.max()
 
 
 def row_total_variation(P: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dbelief.core._ops import table_index
 from dbelief.core.filter import FactoredBeliefFilter
 
 __all__ = ["ProjectedFilter", "safe_div"]
@@ -85,7 +86,9 @@ class ProjectedFilter(FactoredBeliefFilter):
         self._attributes = tuple(model.attributes)
         self.sizes_ = dict(model.sizes)
         self.n_contexts = model.n_contexts
+        # Each table keeps its own (A|1, C|1) layout: a broadcast dim is never copied.
         self.succ_broadcast = tuple(model.successor.shape[:2])
+        self.prob_broadcast = tuple(model.prob.shape[:2])
         self.register_buffer("successor", model.successor.reshape(-1, N, S).clone())
         self.register_buffer("prob", model.prob.reshape(-1, N, S).clone())
         self.register_buffer("values", model.states.clone())
@@ -144,12 +147,9 @@ class ProjectedFilter(FactoredBeliefFilter):
         return q / q.sum(-1, keepdim=True)
 
     def _predict(self, q, action, context) -> torch.Tensor:
-        A1, C1 = self.succ_broadcast
-        a = action.long() if A1 > 1 else torch.zeros_like(action, dtype=torch.long)
-        c = context.long() if C1 > 1 else torch.zeros_like(action, dtype=torch.long)
-        k = a * C1 + c
-        mass = (q.unsqueeze(-1) * self.prob.to(q.dtype)[k]).flatten(-2)
-        return torch.zeros_like(q).scatter_add(-1, self.successor[k].flatten(-2), mass)
+        p = self.prob.to(q.dtype)[table_index(self.prob_broadcast, action, context)]
+        succ = self.successor[table_index(self.succ_broadcast, action, context)]
+        return torch.zeros_like(q).scatter_add(-1, succ.flatten(-2), (q.unsqueeze(-1) * p).flatten(-2))
 
     def _likelihoods(self, obs, action, context, first: bool) -> torch.Tensor:
         """``(B, k, M_max)``: each attribute's ``Z_i(o_i | ·)``, zero-padded."""

@@ -39,7 +39,10 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
 
     Besides :func:`summarize`'s figures, how the counted episodes ended (model §1): ``crash_rate``
     (terminated without success: a collision, with ``collision_ends_episode``), ``timeout_rate``
-    (truncated at the step limit) and ``mean_length`` (steps per episode).
+    (truncated at the step limit) and ``mean_length`` (steps per episode). Where the base env
+    has a ``discount`` below 1 (RockSample's 0.95, docs/model.md "RockSample"), also
+    ``mean_discounted_return`` ``Σ_t γ^t r_t`` and its standard error ``discounted_return_sem``
+    (the published metric there).
     """
     if episodes < 1:
         raise ValueError(f"eval.episodes must be >= 1, got {episodes}")
@@ -49,12 +52,19 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     count = torch.zeros(B, dtype=torch.long, device=device)
     running = EpisodeReturns(batch_size=B, device=device)
     length = torch.zeros(B, dtype=torch.long, device=device)
-    returns, successes, crashes, timeouts, lengths = [], [], [], [], []
+    discount = float(getattr(getattr(env, "base_env", env), "discount", 1.0))
+    discounted = torch.zeros(B, dtype=torch.float64, device=device)
+    returns, successes, crashes, timeouts, lengths, disc = [], [], [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = Rollout(env, policy)
         while bool((count < quota).any()):
             transition = rollout.step()
             done, ret, success = running.add(transition)
+            if discount < 1.0:
+                reward = transition.get(("next", "reward")).reshape(B).double()
+                discounted = discounted + discount ** length.double() * reward
+                disc.append(discounted[done & (count < quota)])
+                discounted = discounted.masked_fill(done, 0.0)
             length += 1
             record = done & (count < quota)
             returns.append(ret[record])
@@ -68,4 +78,7 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     out = summarize(torch.cat(returns).cpu(), torch.cat(successes).cpu())
     for key, parts in (("crash_rate", crashes), ("timeout_rate", timeouts), ("mean_length", lengths)):
         out[key] = float(torch.cat(parts).double().mean()) if out["episodes"] else float("nan")
+    if discount < 1.0:
+        d = summarize(torch.cat(disc).cpu(), torch.zeros(0))
+        out["mean_discounted_return"], out["discounted_return_sem"] = d["mean_return"], d["return_sem"]
     return out
