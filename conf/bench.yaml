@@ -31,6 +31,9 @@ bench:
   fast_path_envs: 4096  # fast_path rows: each fast path beside its general path, interleaved (quick: 64)
   generated: [[13, 2], [25, 4], [49, 8], [97, 16]]  # make_env_generated rows: env=generated env.size env.rooms (factored + proposed; not in quick mode)
   generated_envs: 4096
+  rocksample: ["7_8", "11_11", "15_15"]  # make_env_rocksample rows: env=rocksample, the factored filter + proposed (not in quick mode)
+  rocksample_envs: 4096
+  rocksample_exact: [["7_8", 4096], ["11_11", 4096], ["15_15", 256]]  # the exact filter (instance, B): its joint is B x 2^k
   job: true              # train_job row: `python -m dbelief.train` end to end in a subprocess (not in quick mode)
   job_overrides: []      # its overrides, e.g. [learner=dqn,method=normal]
   warmup: 5

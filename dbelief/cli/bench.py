@@ -43,6 +43,8 @@ import torch
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
+from dbelief.runtime.budget import positive_int
+from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.domains.fetch.reference import NumpyFetchBelief
 from dbelief.rl.builders import make_env, make_learner, resolve_device
@@ -124,7 +126,8 @@ def _make_env_step(method, B, device, filter="factored", compile: bool = False, 
     """One rollout step of ``make_env`` under a random policy (``overrides``: more config
     overrides, e.g. the env's)."""
     env = make_env(_method_cfg(method, device, compile, f"filter={filter}", *overrides), B)
-    return Rollout(env, RandomPolicy(4, torch.Generator(device=env.device).manual_seed(0))).step
+    n_actions = int(env.action_spec.space.n)
+    return Rollout(env, RandomPolicy(n_actions, torch.Generator(device=env.device).manual_seed(0))).step
 
 
 def bench_make_env(cfg, method, B, device, filter="factored", compile: bool | None = None):
@@ -138,6 +141,15 @@ def bench_generated(cfg, size: int, rooms: int, B: int, device, method: str = "p
     (docs/model.md §1b, map_seed 0) under a random policy: how the step's cost grows with the map."""
     step = _make_env_step(method, B, device, filter, False, "env=generated", f"env.size={int(size)}",
                           f"env.rooms={int(rooms)}")
+    return timed(step, B, cfg, device)
+
+
+def bench_rocksample(cfg, instance: str, B: int, device, method: str = "proposed",
+                     filter: str = "factored") -> float:
+    """Env steps/s of ``make_env`` on RockSample (docs/model.md §9) under a random policy; the
+    exact filter from the model's start distribution (``method.init=start``)."""
+    extra = ["method.init=start"] if filter == "exact" else []
+    step = _make_env_step(method, B, device, filter, False, "env=rocksample", f"env.instance={instance}", *extra)
     return timed(step, B, cfg, device)
 
 
@@ -361,7 +373,7 @@ def bench_train_job(cfg) -> dict:
 def run(cfg: DictConfig) -> dict:
     device = resolve_device(cfg.device)
     if cfg.bench.get("num_threads"):
-        torch.set_num_threads(int(cfg.bench.num_threads))
+        torch.set_num_threads(positive_int("bench.num_threads", cfg.bench.num_threads))
     quick = bool(cfg.bench.quick)
     sizes = list(cfg.bench.quick_sizes if quick else cfg.bench.sizes)
     if device.type == "cuda" and not quick:
@@ -401,6 +413,18 @@ def run(cfg: DictConfig) -> dict:
         _reset_peak()
         add("make_env_generated", f"proposed, N={size} R={rooms}", B,
             bench_generated(cfg, size, rooms, B, device), size=int(size), rooms=int(rooms))
+    # RockSample (docs/model.md §9): the factored filter + proposed per instance, and the exact
+    # filter, whose joint over 2^k rock configurations is what grows with k.
+    for instance in ([] if quick else [str(v) for v in cfg.bench.get("rocksample", [])]):
+        B = int(cfg.bench.rocksample_envs)
+        _reset_peak()
+        add("make_env_rocksample", f"proposed, RS({instance.replace('_', ',')})", B,
+            bench_rocksample(cfg, instance, B, device), instance=instance)
+    for instance, B in ([] if quick else [(str(i), int(b)) for i, b in cfg.bench.get("rocksample_exact", [])]):
+        _reset_peak()
+        add("make_env_rocksample", f"normal, RS({instance.replace('_', ',')})", B,
+            bench_rocksample(cfg, instance, B, device, method="normal", filter="exact"), filter="exact",
+            instance=instance)
     for B in list(cfg.bench.quick_train_sizes if quick else cfg.bench.train_sizes):
         _reset_peak()
         rate, learner = bench_tabular(cfg, B, device)
@@ -581,8 +605,14 @@ def dqn_markdown(records: list[dict]) -> str:
          for r in records if r["what"] == "dqn_update"))
 
 
+def main() -> None:
+    """``python -m dbelief.bench``: a user's mistake is one line on stderr and exit status 1."""
+    return run_command(_main, "dbelief.bench")
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="bench")
-def main(cfg: DictConfig) -> None:
+@job
+def _main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     out = Path(cfg.output_dir) if cfg.get("output_dir") else Path(HydraConfig.get().runtime.output_dir)

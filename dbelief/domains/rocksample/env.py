@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -14,6 +15,15 @@ from dbelief.domains.model_env import as_batch_size
 from dbelief.domains.rocksample.rules import BAD, GOOD, NONE, RockSample, rocksample
 
 __all__ = ["RockSampleEnv"]
+
+
+@functools.lru_cache(maxsize=2)
+def _model(rules_key: tuple) -> FactoredPOMDP:
+    """The model of the rules with this key, built once per process: training and evaluation
+    envs of one run share it (RS(15,15)'s takes about a minute and 5 GB to build)."""
+    n, rocks, start, correlation, groups, d0, discount = rules_key
+    return RockSample(n, rocks, start, correlation=correlation, groups=groups, d0=d0,
+                      discount=discount).model()
 
 
 class RockSampleEnv(EnvBase):
@@ -87,7 +97,8 @@ class RockSampleEnv(EnvBase):
         """The instance's :class:`~dbelief.core.model.FactoredPOMDP` (built once, on first use;
         :meth:`~dbelief.domains.rocksample.rules.RockSample.model`)."""
         if self._model is None:
-            self._model = self.rules.model()
+            rs = self.rules
+            self._model = _model((rs.n, rs.rocks, rs.start, rs.correlation, rs.groups, rs.d0, rs.discount))
         return self._model
 
     def _make_specs(self):

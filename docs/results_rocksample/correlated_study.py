@@ -1,0 +1,88 @@
+"""The correlated-rocks study of docs/results_rocksample.md: on RS(7,8) with correlation
+``c`` = 0.5, 0.75, 0.9, 1.0 (docs/model.md, "Correlated rocks"), the NLL of the true rocks
+under the factored filter with each of the paper's five methods, the projected filter with the
+lift of the pairwise knowledge (IPF sweeps 1 and 20) and the exact mixture filter.
+
+All beliefs are scored on the same streams: ``--envs`` RockSample envs stepped ``--steps``
+times by uniformly random actions (the policy's own generator, seed 0; the env's seed 1,000,003,
+so every filter sees the same actions, observations and rocks; episodes that end restart).
+NLL: the mean over steps of ``Σ_i -log b_i(r_i)``, nats per step summed over the 8 rocks, in
+float64 (a belief of 0 on the true value is clamped at 1e-12). The exact filter starts from
+the mixture prior (``method.init=start``), the others from 1/2 per rock.
+
+Run from the repository root: ``python docs/results_rocksample/correlated_study.py``; writes
+``docs/results_rocksample/correlated_nll.json`` (``--out`` to change) and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+from dbelief.rl.builders import make_env
+from dbelief.rl.rollout import RandomPolicy
+from dbelief.runtime.paths import CONF_DIR
+
+CORRELATIONS = (0.5, 0.75, 0.9, 1.0)
+METHODS = ("normal", "bias_init", "bias_combine", "jeffrey", "proposed")
+#: name -> overrides of each belief scored.
+BELIEFS = {
+    **{f"factored/{m}": ["filter=factored", f"method={m}"] for m in METHODS},
+    "projected/normal (1 sweep)": ["filter=projected", "method=normal", "filter.sweeps=1"],
+    "projected/normal": ["filter=projected", "method=normal", "filter.sweeps=20"],
+    "exact/normal": ["filter=exact", "method=normal", "method.init=start"],
+}
+
+
+def compose_cfg(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=["env=rocksample", "env.instance=7_8", "dtype=float64", *overrides])
+
+
+def nll(c: float, overrides: list[str], envs: int, steps: int) -> tuple[float, float]:
+    """The mean NLL per step of the true rocks, and the step's cost in µs per env-step."""
+    cfg = compose_cfg(f"env.correlation={c}", *overrides)
+    env = make_env(cfg, envs, seed=1_000_003, return_state=True)
+    k = env.base_env.rules.k
+    policy = RandomPolicy(env.action_spec.space.n, torch.Generator().manual_seed(0))
+    t0 = time.perf_counter()
+    td = env.rollout(steps, policy, break_when_any_done=False)
+    us = (time.perf_counter() - t0) / (steps * envs) * 1e6
+    nxt = td["next"]
+    total = torch.zeros(envs, steps, dtype=torch.float64)
+    for i in range(k):
+        b = nxt[f"belief_r{i}"].double()
+        truth = nxt["state", f"r{i}"].long()
+        total -= b.gather(-1, truth.unsqueeze(-1)).squeeze(-1).clamp_min(1e-12).log()
+    return float(total.mean()), us
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", type=int, default=500)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--out", type=Path, default=Path(__file__).with_name("correlated_nll.json"))
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    results = {}
+    for c in CORRELATIONS:
+        row = {}
+        for name, overrides in BELIEFS.items():
+            row[name] = dict(zip(("nll", "us_per_env_step"), nll(c, overrides, args.envs, args.steps)))
+        gap = row["factored/normal"]["nll"] - row["exact/normal"]["nll"]
+        for r in row.values():
+            r["gap_closed"] = (row["factored/normal"]["nll"] - r["nll"]) / gap if gap > 1e-9 else None
+        results[str(c)] = row
+        print(c, {k: round(v["nll"], 4) for k, v in row.items()}, flush=True)
+    record = {"instance": "7_8", "envs": args.envs, "steps": args.steps, "policy": "uniform random",
+              "env_seed": 1_000_003, "results": results}
+    args.out.write_text(json.dumps(record, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

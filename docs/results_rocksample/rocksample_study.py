@@ -1,0 +1,145 @@
+"""The RockSample table of docs/results_rocksample.md: random, QMDP and the env's throughput on
+RS(7,8), RS(11,11) and RS(15,15) (docs/model.md §9), beside the published values.
+
+For each instance:
+
+- random: uniformly random actions, 1,000 episodes for each of the seeds 0, 1, 2 (the env's
+  seed 1,000,003 + seed, as evaluation seeds are);
+- QMDP: ``python -m dbelief.train env=rocksample env.instance=I learner=qmdp filter=factored
+  method=normal seed=S`` for S = 0, 1, 2 (1,000 greedy episodes each; the factored belief is the
+  exact one here, docs/model.md §9);
+- env-steps/s at B = 4,096, one thread: the env, the factored filter and random actions, as
+  ``python -m dbelief.bench`` times a step (median of 5 repeats of 20 steps after 5 warm-up steps).
+
+DQN on the belief is run by its own commands (docs/results_rocksample.md lists them) and its
+``eval.json`` files are read from ``--dqn DIR`` where given.
+
+Run from the repository root: ``python docs/results_rocksample/rocksample_study.py``; writes
+``docs/results_rocksample/rocksample.json`` (``--out``) and prints the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+from dbelief.rl.builders import make_env
+from dbelief.rl.evaluate import evaluate
+from dbelief.rl.rollout import RandomPolicy
+from dbelief.runtime.paths import CONF_DIR
+
+INSTANCES = ("7_8", "11_11", "15_15")
+SEEDS = (0, 1, 2)
+#: Discounted returns as published (Silver and Veness, "Monte-Carlo planning in large POMDPs",
+#: NeurIPS 2010, Table 1; SARSOP offline, the online planners 1 s a step).
+PUBLISHED = {
+    "7_8": {"SARSOP": (21.39, 0.01), "HSVI-BFS": (21.46, 0.22), "AEMS2": (21.37, 0.22),
+            "POMCP": (20.71, 0.21), "rollout": (9.46, None)},
+    "11_11": {"SARSOP": (21.56, 0.11), "POMCP": (20.01, 0.23), "rollout": (8.70, None)},
+    "15_15": {"POMCP": (15.32, 0.28), "rollout": (7.56, None)},
+}
+
+
+def cfg_for(instance: str, *overrides: str):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides=["env=rocksample", f"env.instance={instance}", "method=normal",
+                                            *overrides])
+
+
+def mean_sem(values):
+    m = statistics.fmean(values)
+    return m, (statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0)
+
+
+def random_policy(instance: str) -> dict:
+    runs = []
+    for s in SEEDS:
+        env = make_env(cfg_for(instance), 1000, seed=1_000_003 + s)
+        runs.append(evaluate(env, RandomPolicy(env.action_spec.space.n, torch.Generator().manual_seed(s)), 1000))
+    return summary(runs)
+
+
+def summary(runs: list[dict]) -> dict:
+    d, sd = mean_sem([r["mean_discounted_return"] for r in runs])
+    u, su = mean_sem([r["mean_return"] for r in runs])
+    return {"discounted": d, "discounted_sem": sd, "undiscounted": u, "undiscounted_sem": su,
+            "per_seed": [r["mean_discounted_return"] for r in runs],
+            "mean_length": statistics.fmean(r["mean_length"] for r in runs)}
+
+
+def qmdp(instance: str, out: Path) -> dict:
+    runs, wall = [], []
+    for s in SEEDS:
+        d = out / f"qmdp_{instance}_s{s}"
+        if not (d / "eval.json").is_file():
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "dbelief.train", "env=rocksample", f"env.instance={instance}",
+                            "learner=qmdp", "method=normal", "filter=factored", f"seed={s}", f"output_dir={d}",
+                            "train.progress=false"], check=True, stdout=subprocess.DEVNULL)
+            wall.append(time.perf_counter() - t0)
+        runs.append(json.loads((d / "eval.json").read_text()))
+    return {**summary(runs), "wall_s": wall}
+
+
+def throughput(instance: str, B: int = 4096) -> float:
+    env = make_env(cfg_for(instance), B, seed=0)
+    policy = RandomPolicy(env.action_spec.space.n, torch.Generator().manual_seed(0))
+    td = env.reset()
+
+    def run(steps):
+        nonlocal td
+        for _ in range(steps):
+            td = env.step_and_maybe_reset(policy(td))[1]
+
+    run(5)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        run(20)
+        times.append(time.perf_counter() - t0)
+    return 20 * B / statistics.median(times)
+
+
+def dqn_runs(root: Path | None, instance: str) -> dict | None:
+    if root is None:
+        return None
+    runs = [json.loads(p.read_text()) for p in sorted(root.glob(f"dqn_{instance}_s*/eval.json"))]
+    return summary(runs) if runs else None
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path(__file__).with_name("rocksample.json"))
+    p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
+    p.add_argument("--dqn", type=Path, default=None, help="a dir of dqn_<instance>_s<seed>/eval.json runs")
+    p.add_argument("--instances", nargs="*", default=list(INSTANCES))
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    old = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    rows = old.get("rows", {})
+    for inst in args.instances:
+        row = {"random": random_policy(inst), "env_steps_per_s_B4096": throughput(inst),
+               "published": {k: list(v) for k, v in PUBLISHED[inst].items()}}
+        try:
+            row["qmdp"] = qmdp(inst, args.runs)
+        except subprocess.CalledProcessError as e:
+            row["qmdp"] = {"error": f"exit {e.returncode}"}
+        dqn = dqn_runs(args.dqn, inst)
+        if dqn is not None:
+            row["dqn"] = dqn
+        rows[inst] = row
+        print(inst, json.dumps(row), flush=True)
+    args.out.write_text(json.dumps({"machine": "2-core CPU, torch 2.13.0+cpu, one thread", "rows": rows},
+                                   indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
