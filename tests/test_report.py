@@ -66,7 +66,7 @@ def test_episode_ends_and_reevaluations(tmp_path):
 
 
 def test_no_runs_is_a_clear_message(tmp_path):
-    with pytest.raises(SystemExit, match="no complete runs"):
+    with pytest.raises(ValueError, match="no complete runs"):
         write_report([tmp_path])
 
 
@@ -180,7 +180,7 @@ def test_against_a_config_key(tmp_path):
     rows = (tmp_path / "against_method.revision.beta.csv").read_text().splitlines()
     assert rows[0] == "measure,line,method.revision.beta,seeds,mean,sem" and len(rows) == 1 + 2 * 5
     assert (tmp_path / "against_method.revision.beta.png").stat().st_size > 1000
-    with pytest.raises(SystemExit, match="config key 'method.revision.betta'"):
+    with pytest.raises(ValueError, match="config key 'method.revision.betta'"):
         write_against([tmp_path], "method.revision.betta")
 
 

@@ -25,6 +25,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.rl.builders import make_belief_transform
 from dbelief.cli.fit import fit, record
@@ -212,8 +213,14 @@ def belief_eval(cfg: DictConfig, out: Path | None = None) -> dict:
     return summary
 
 
+def main() -> float:
+    """``python -m dbelief.belief_eval``: a user's mistake is one line on stderr and exit status 1."""
+    return run_command(_main, "dbelief.belief_eval")
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="belief_eval")
-def main(cfg: DictConfig) -> float:
+@job
+def _main(cfg: DictConfig) -> float:
     summary = belief_eval(cfg)
     return min(r["nll"] for r in summary.values())
 

@@ -11,7 +11,6 @@ prints it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
@@ -23,6 +22,7 @@ from dbelief.runtime.saved_run import SavedRun
 from dbelief.runtime.budget import Budget, positive_int
 from dbelief.runtime.checkpoint import set_rng_state
 from dbelief._files import write_json
+from dbelief.runtime.errors import ArgumentParser, run_command
 
 __all__ = ["reevaluate", "main"]
 
@@ -64,7 +64,13 @@ def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
+    """``python -m dbelief.evaluate RUN_DIR [key=value ...]``: prints the record and returns 0; a
+    user's mistake is one line on stderr and exit status 1."""
+    return run_command(lambda: _main(argv), "dbelief.evaluate")
+
+
+def _main(argv) -> int:
+    parser = ArgumentParser(
         prog="python -m dbelief.evaluate",
         description="Re-evaluate a run of `python -m dbelief.train` from its checkpoint "
                     "(writes RUN_DIR/reeval.json, prints it).")
@@ -73,11 +79,7 @@ def main(argv=None) -> int:
                         help="changes to the run's config, e.g. eval.episodes=5000")
     parser.add_argument("--out", default="reeval.json", help="file name in the run dir (default reeval.json)")
     args = parser.parse_args(argv)
-    try:
-        record = reevaluate(args.run_dir, args.overrides, out=args.out)
-    except ValueError as e:  # CheckpointError is one
-        print(f"dbelief.evaluate: error: {e}", file=sys.stderr)
-        return 2
+    record = reevaluate(args.run_dir, args.overrides, out=args.out)
     print(json.dumps(record, indent=2))
     return 0
 

@@ -60,6 +60,7 @@ from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, check_rec
 from dbelief.rl.transforms import BeliefTransform
 from dbelief.runtime.budget import positive_int
 from dbelief.runtime.checkpoint import load_checkpoint
+from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.runtime.rundir import run_dir
 
@@ -369,8 +370,14 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     return result
 
 
+def main() -> float:
+    """``python -m dbelief.fit``: a user's mistake is one line on stderr and exit status 1."""
+    return run_command(_main, "dbelief.fit")
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="fit")
-def main(cfg: DictConfig) -> float:
+@job
+def _main(cfg: DictConfig) -> float:
     return fit(cfg)["val_nll"]
 
 

@@ -22,7 +22,6 @@ success) into the run dir, and logs their paths.
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 
 import hydra
@@ -39,6 +38,7 @@ from dbelief.rl.transforms import belief_key
 from dbelief.runtime.belief_specs import variant_config
 from dbelief.runtime.budget import positive_int
 from dbelief._files import write_json
+from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.paths import CONF_DIR
 
 __all__ = ["render", "rollout_frames", "main", "POLICIES"]
@@ -149,13 +149,15 @@ def _out_dir(cfg: DictConfig) -> Path:
     return Path(HydraConfig.get().runtime.output_dir)
 
 
+def main() -> None:
+    """``python -m dbelief.render``: a user's mistake is one line on stderr and exit status 1."""
+    return run_command(_main, "dbelief.render")
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="render")
-def main(cfg: DictConfig) -> None:
-    try:
-        render(cfg, _out_dir(cfg))
-    except ValueError as e:  # bad settings (CheckpointError is one): the message names the key
-        print(f"dbelief.render: error: {e}", file=sys.stderr)
-        sys.exit(2)
+@job
+def _main(cfg: DictConfig) -> None:
+    render(cfg, _out_dir(cfg))
 
 
 if __name__ == "__main__":

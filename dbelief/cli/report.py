@@ -17,7 +17,6 @@ episodes only: a learner's demonstration episodes (DQN's ``demo_*`` columns) are
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -28,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from dbelief.runtime.errors import ArgumentParser, UsageError, run_command
 
 __all__ = ["Run", "collect_runs", "summarize_groups", "write_report", "write_against", "main"]
 
@@ -358,8 +359,8 @@ def write_report(paths, out_dir=None, eval_file: str = "eval.json") -> dict:
     rows, sound, mixed = summarize_groups(runs)
     problems += mixed
     if not rows:
-        raise SystemExit(
-            "dbelief.cli.report: no complete runs under " + ", ".join(map(str, paths))
+        raise UsageError(
+            "no complete runs under " + ", ".join(map(str, paths))
             + ("\n  " + "\n  ".join(problems) if problems else "")
         )
     out = Path(out_dir) if out_dir else paths[0]
@@ -455,7 +456,7 @@ def write_against(paths, key: str, out_dir=None, eval_file: str = "eval.json") -
             beliefs, key, lambda r: {k: float(v["nll"]) for k, v in r.eval.items()})
     panels = {k: v for k, v in panels.items() if v}
     if not panels:
-        raise SystemExit(f"dbelief.cli.report: no complete run under {', '.join(map(str, paths))} "
+        raise UsageError(f"no complete run under {', '.join(map(str, paths))} "
                          f"has the config key {key!r}")
     out = Path(out_dir) if out_dir else paths[0]
     out.mkdir(parents=True, exist_ok=True)
@@ -502,7 +503,13 @@ def write_against(paths, key: str, out_dir=None, eval_file: str = "eval.json") -
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dbelief.report", description=__doc__.splitlines()[0])
+    """``python -m dbelief.report PATH ...``: returns 0; a user's mistake is one line on stderr
+    and exit status 1."""
+    return run_command(lambda: _main(argv), "dbelief.report")
+
+
+def _main(argv) -> int:
+    parser = ArgumentParser(prog="python -m dbelief.report", description=__doc__.splitlines()[0])
     parser.add_argument("paths", nargs="+", help="sweep or run dirs (searched recursively)")
     parser.add_argument("--out", default=None, help="where to write the report (default: the first path)")
     parser.add_argument("--against", default=None, metavar="KEY",

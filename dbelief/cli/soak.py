@@ -123,6 +123,14 @@ def soak(overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """``python -m dbelief.soak [overrides]``: prints the summary; a user's mistake is one line
+    on stderr and exit status 1."""
+    from dbelief.runtime.errors import run_command
+
+    run_command(lambda: _main(argv), "dbelief.soak")
+
+
+def _main(argv) -> None:
     summary = soak(list(sys.argv[1:] if argv is None else argv))
     print(json.dumps({k: v for k, v in summary.items() if k != "samples"}, indent=2))
 

@@ -36,6 +36,7 @@ from dbelief._files import atomic_write, remove_temporaries, write_json
 from dbelief.rl.builders import filter_name, make_env, make_learner, reads_true_state
 from dbelief.rl.evaluate import evaluate
 from dbelief.runtime.budget import Budget, integer, positive_int
+from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
 from dbelief.runtime.loop import TrainingLoop, metric_fields
 from dbelief.runtime.metrics import MetricsCSV
@@ -186,8 +187,15 @@ def _write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
+def main() -> float | None:
+    """``python -m dbelief.train``: a user's mistake is one line on stderr and exit status 1
+    (:func:`~dbelief.runtime.errors.run_command`)."""
+    return run_command(_main, "dbelief.train")
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
-def main(cfg: DictConfig) -> float | None:
+@job
+def _main(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
 
     try:
