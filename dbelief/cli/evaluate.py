@@ -66,14 +66,16 @@ def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
 def main(argv=None) -> int:
     """``python -m dbelief.evaluate RUN_DIR [key=value ...]``: prints the record and returns 0; a
     user's mistake is one line on stderr and exit status 1."""
-    return run_command(lambda: _main(argv), "dbelief.evaluate")
+    return run_command(_main, "dbelief.evaluate", list(sys.argv[1:] if argv is None else argv))
 
 
 def _main(argv) -> int:
     parser = ArgumentParser(
         prog="python -m dbelief.evaluate",
         description="Re-evaluate a run of `python -m dbelief.train` from its checkpoint "
-                    "(writes RUN_DIR/reeval.json, prints it).")
+                    "(writes RUN_DIR/reeval.json, prints it). The run's config is built only "
+                    "from dbelief's own parts; trust=[mypkg] (anywhere among the arguments) "
+                    "also allows the callables of mypkg that it names.")
     parser.add_argument("run_dir", help="a run dir written by python -m dbelief.train")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="changes to the run's config, e.g. eval.episodes=5000")

@@ -169,16 +169,23 @@ def _hydra_raises():
             os.environ["HYDRA_FULL_ERROR"] = old
 
 
-def run_command(func: Callable[[], object], prog: str):
-    """Run a command's entry point ``func`` (a ``@hydra.main`` function called with no
-    arguments, or any other); a user's mistake (:func:`user_error_message`) prints
-    ``<prog>: error: <message>`` on stderr and exits with status 1. Other exceptions (bugs),
-    and every exception where ``HYDRA_FULL_ERROR=1``, propagate with their traceback."""
+def run_command(func: Callable, prog: str, argv: list[str] | None = None):
+    """Run a command's entry point: ``func()`` (a ``@hydra.main`` function, which reads
+    ``sys.argv``) where ``argv`` is None, else ``func(argv)``. The ``trust=[...]`` arguments
+    are taken out of ``sys.argv`` (or ``argv``) first (:func:`dbelief.runtime.trust.take_trust`).
+    A user's mistake (:func:`user_error_message`) prints ``<prog>: error: <message>`` on stderr
+    and exits with status 1. Other exceptions (bugs), and every exception where
+    ``HYDRA_FULL_ERROR=1``, propagate with their traceback."""
+    from dbelief.runtime.trust import take_trust
+
     full = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ[_FULL_BY_USER] = "1" if full else "0"
     try:
         with _hydra_raises():
-            return func()
+            if argv is None:
+                sys.argv[1:] = take_trust(sys.argv[1:])
+                return func()
+            return func(take_trust(argv))
     except _Refused as r:
         e = r.exc
         message = user_error_message(e)

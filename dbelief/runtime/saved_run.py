@@ -16,6 +16,7 @@ from dbelief.rl.builders import make_learner
 from dbelief.runtime.budget import Budget
 from dbelief.runtime.checkpoint import CheckpointError, config_differences, load_checkpoint
 from dbelief.runtime.rundir import CHECKPOINT
+from dbelief.runtime.trust import check_saved_config
 
 __all__ = ["SavedRun", "RESUMABLE_KEYS", "saved_config", "resumed_config"]
 
@@ -30,6 +31,8 @@ class SavedRun:
 
     Raises:
         CheckpointError: no ``config.yaml`` or no readable checkpoint in ``path``.
+        UntrustedTarget: its config names a callable that is not dbelief's own
+            (:mod:`dbelief.runtime.trust`), checked before anything is loaded or built.
         ValueError: an override that is not ``key=value`` or names an unknown key.
     """
 
@@ -40,6 +43,7 @@ class SavedRun:
         if not config.is_file():
             raise CheckpointError(f"{self.path} is not a run dir of dbelief.train: no config.yaml")
         cfg = OmegaConf.load(config)
+        check_saved_config(OmegaConf.to_container(cfg, resolve=False), config)
         bad = [o for o in overrides if "=" not in o or o.startswith("=")]
         if bad:
             raise ValueError(f"overrides must be key=value, got {bad}")
@@ -192,10 +196,13 @@ def resumed_config(cfg: DictConfig, path, overrides: Sequence[str], conf_dir: Pa
     Raises:
         CheckpointError: listing each override that would change what the run trains, with
             the run's value and the new one.
+        UntrustedTarget: the saved config names a callable that is not dbelief's own
+            (:mod:`dbelief.runtime.trust`).
     """
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     saved = saved_config(path)
+    check_saved_config(saved, Path(path) / "config.yaml")
     current = OmegaConf.to_container(cfg, resolve=True)
     merged = copy.deepcopy(saved)
     missing = object()
