@@ -22,6 +22,7 @@ value), leaves no Hydra run dir behind.
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -113,7 +114,10 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
                         OmegaConf.to_container(cfg, resolve=True), on_row=on_row,
                         progress=cfg.train.get("progress", True),
                         desc=f"{filter_name(cfg)}/{cfg.method.name}/{cfg.learner.name}")
-    st, metrics = _open_run(cfg, loop, out)
+    opened = _open_run(cfg, loop, out, budget)
+    if isinstance(opened, dict):
+        return opened
+    st, metrics = opened
     logger = make_logger(cfg, out)
     log.info("run dir %s: filter=%s method=%s learner=%s seed=%s, %d episodes on %d envs",
              out, filter_name(cfg), cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
@@ -154,9 +158,11 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     return record
 
 
-def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
+def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path, budget: Budget):
     """The loop state and metrics file of a fresh or a resumed run; nothing is written before
-    the checkpoint (if any) has been loaded and checked.
+    the checkpoint (if any) has been loaded and checked. A finished run (its budget spent and
+    its ``eval.json`` written) is left as it is: the record of its ``eval.json`` comes back
+    instead, and the log says so.
 
     A fresh run writes its checkpoint first, then ``config.yaml``: a run killed in between
     (SIGKILL, power loss) resumes from that checkpoint and writes the missing ``config.yaml``
@@ -165,6 +171,11 @@ def _open_run(cfg: DictConfig, loop: TrainingLoop, out: Path):
     config = OmegaConf.to_yaml(cfg, resolve=True)
     if loop.checkpoint.exists():
         st = loop.resume(ignore=RESUMABLE_KEYS)
+        if budget.spent(st.episodes, st.steps) and (out / "eval.json").is_file():
+            log.info("%s is a finished run (%d episodes, %d env steps; eval.json written): "
+                     "nothing to do, and nothing in it changed. A new evaluation: "
+                     "python -m dbelief.evaluate %s", out, st.episodes, st.steps, out)
+            return json.loads((out / "eval.json").read_text())
         log.info("resuming %s from episode %d (%d env steps)", out, st.episodes, st.steps)
         remove_temporaries(out)
         if not (out / "config.yaml").exists():

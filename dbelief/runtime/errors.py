@@ -126,9 +126,11 @@ class _Refused(BaseException):
 
 
 def job(func: Callable) -> Callable:
-    """Decorate a ``@hydra.main`` task function: a user's mistake that it raises reaches
-    :func:`run_command` as it is, without Hydra's "Error executing job" line; in a multirun
-    Hydra's line stays (it names the job's overrides). Use it under ``@hydra.main``."""
+    """Decorate a ``@hydra.main`` task function: a user's mistake that it raises removes the
+    job's Hydra dir where that holds only Hydra's files and the log
+    (:func:`~dbelief.runtime.rundir.remove_if_stray`), and reaches :func:`run_command` as it
+    is, without Hydra's "Error executing job" line; in a multirun Hydra's line stays (it
+    names the job's overrides). Use it under ``@hydra.main``."""
     import functools
 
     @functools.wraps(func)
@@ -136,6 +138,12 @@ def job(func: Callable) -> Callable:
         try:
             return func(cfg)
         except Exception as e:
+            if user_error_message(e) is not None:
+                # A refused job leaves nothing: its Hydra dir, if it holds only Hydra's files
+                # and the log, goes.
+                from dbelief.runtime.rundir import hydra_dir, remove_if_stray
+
+                remove_if_stray(hydra_dir(), logged=True)
             if os.environ.get(_FULL_BY_USER) == "1" or user_error_message(e) is None or _multirun():
                 raise
             raise _Refused(e) from None

@@ -34,12 +34,20 @@ def make_logger(cfg: DictConfig, out: Path):
     if backend == "wandb":
         kwargs["wandb_kwargs"] = {"project": spec.get("project", "dbelief"), "mode": spec.get("mode", "online")}
     try:
-        return get_logger(backend, logger_name=str(out / "logs"), experiment_name=name, **kwargs)
+        logger = get_logger(backend, logger_name=str(out / "logs"), experiment_name=name, **kwargs)
     except ImportError as e:
         raise ValueError(
             f"logger.backend={backend} needs its package ({e}); install it with "
             f"pip install -e '.[{backend}]'"
         ) from None
+    # TorchRL's CSV logger makes videos/ and texts/ up front; a run logs scalars only, so
+    # they would stay empty. (It makes them again if something logs a video or a text.)
+    log_dir = getattr(getattr(logger, "experiment", None), "log_dir", None)
+    for sub in ("videos", "texts"):
+        path = Path(str(log_dir)) / sub if log_dir else None
+        if path is not None and path.is_dir() and not any(path.iterdir()):
+            path.rmdir()
+    return logger
 
 
 def log_scalars(logger, prefix: str, row: dict, step: int) -> None:

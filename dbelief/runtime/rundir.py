@@ -105,16 +105,24 @@ def log_into(out: Path) -> None:
         shutil.move(str(hdir / ".hydra"), str(Path(out) / ".hydra"))
 
 
-def remove_if_stray(path: Path | None) -> bool:
+def remove_if_stray(path: Path | None, logged: bool = False) -> bool:
     """Remove ``path`` if it holds only what ``@hydra.main`` writes when a job starts (``.hydra/``
-    and empty ``*.log`` files) or nothing at all: a run that was refused before it wrote
-    anything, or one that wrote into another dir. Returns whether it was removed."""
+    and empty ``*.log`` files; with ``logged``, ``*.log`` files of any size) or nothing at all:
+    a run that was refused (``logged``: whatever it logged before it was refused went to the
+    terminal too), or one that wrote into another dir. The folders above it that Hydra made
+    for it (``outputs/render/``) go too where that leaves them empty, up to the working
+    directory. Returns whether it was removed."""
     if path is None or not path.is_dir():
         return False
     for p in path.iterdir():
         stray = (p.name == ".hydra" and p.is_dir()) or (
-            p.suffix == ".log" and p.is_file() and p.stat().st_size == 0)
+            p.suffix == ".log" and p.is_file() and (logged or p.stat().st_size == 0))
         if not stray:
             return False
     shutil.rmtree(path)
+    cwd = Path.cwd().resolve()
+    parent = path.resolve().parent
+    while parent != cwd and cwd in parent.parents and not any(parent.iterdir()):
+        parent.rmdir()
+        parent = parent.parent
     return True
