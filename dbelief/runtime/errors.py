@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import os
+import re
 import sys
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -111,7 +112,8 @@ def user_error_message(exc: BaseException) -> str | None:
         lines = _lines(str(exc))
         return lines[0] if lines else str(exc)
     if isinstance(exc, ValueError) and _raised_in_dbelief(exc):
-        return str(exc)
+        # "env: env.map ..." (a builder's prefix on a message that names its key) reads once.
+        return re.sub(r"^([\w.]+): \1\.", r"\1.", str(exc))
     return None
 
 

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap, default_max_steps, generate_map
+from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap, default_max_steps, generate_map, map_rows
 from dbelief.domains.model_env import as_batch_size
 from dbelief.domains.fetch.mdp import REWARD_STEP
 
@@ -44,6 +44,8 @@ class FetchEnv(EnvBase):
             (``None``: pass the mode to :meth:`render`).
         device: torch device of all tensors.
         seed: seed of the env's own ``torch.Generator``.
+        map_file: a text file of map rows (:func:`~dbelief.domains.fetch.grid.read_map_file`)
+            that replaces ``map``, read when the env is built.
 
     Examples:
         >>> from omegaconf import OmegaConf
@@ -57,7 +59,7 @@ class FetchEnv(EnvBase):
 
     def __init__(
         self,
-        map: Sequence[str],
+        map: Sequence[str] | None = None,
         areas: str = "1c2h",
         hall: str = "h",
         target: Sequence[int] = (0, 0),
@@ -73,9 +75,10 @@ class FetchEnv(EnvBase):
         device=None,
         seed: int | None = None,
         render_mode: str | None = None,
+        map_file: str | None = None,
     ):
         self.map = FetchMap(
-            map=list(map), areas=areas, hall=hall, target=list(target), object=list(object),
+            map=map_rows(map, map_file), areas=areas, hall=hall, target=list(target), object=list(object),
             p=p, obs_radius=obs_radius, move_success=move_success,
             collision_ends_episode=collision_ends_episode,
         )
@@ -360,7 +363,7 @@ class GeneratedFetchEnv(FetchEnv):
 
     def __init__(self, size: int = 25, rooms: int = 4, map_seed: int = 0, max_steps: int | None = None,
                  **kwargs):
-        for key in ("map", "areas", "hall", "target", "object"):
+        for key in ("map", "map_file", "areas", "hall", "target", "object"):
             if key in kwargs:
                 raise ValueError(f"env.{key}: a generated map makes its own {key}; use env=fetch "
                                  "to give a map")

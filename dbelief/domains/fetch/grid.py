@@ -21,6 +21,7 @@ from dbelief.domains.fetch.mdp import (  # noqa: F401  (the action names are re-
 )
 
 __all__ = ["FetchMap", "fetch_map", "fetch_model", "start_distribution", "generate_map",
+           "read_map_file", "map_rows",
            "default_max_steps", "ACTIONS", "HEADINGS", "ATTRIBUTES", "ROOM_AREAS"]
 
 #: The partially observable attributes, in the order used everywhere.
@@ -424,6 +425,48 @@ def generate_map(size: int, rooms: int, map_seed: int = 0) -> dict:
             "target": [0, 0], "object": [0, size - 1]}
 
 
+def read_map_file(path) -> list[str]:
+    """The rows of a map file (``env.map_file``): one row a line, as in ``conf/env/fetch.yaml``'s
+    ``map``; blank lines and comments are skipped. A comment is a line that starts with ``#``
+    and a space, or is ``#`` alone: map rows hold no spaces, and a row may start with a wall
+    (``######c######``), so ``#`` then a map character is a row.
+
+    Raises:
+        ValueError: naming ``env.map_file`` where the file does not exist, is not text or
+            holds no row.
+    """
+    from pathlib import Path
+
+    p = Path(str(path)).expanduser()
+    if not p.is_file():
+        raise ValueError(f"env.map_file: no file at {str(path)!r}")
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"env.map_file: {str(path)!r} is not a readable text file ({type(e).__name__})") from None
+    rows = [line.strip() for line in lines]
+    rows = [r for r in rows if r and r != WALL and not r.startswith(WALL + " ") and not r.startswith(WALL + "\t")]
+    if not rows:
+        raise ValueError(f"env.map_file: {str(path)!r} holds no map rows")
+    return rows
+
+
+def map_rows(map, map_file=None) -> list[str]:
+    """The map's rows: those of ``map_file`` (:func:`read_map_file`) where it is set, else
+    ``map``, which must be a list of rows.
+
+    Raises:
+        ValueError: naming ``env.map`` where it is a string (a path, or one row): it takes a
+            list of rows, or use ``env.map_file``.
+    """
+    if map_file is not None:
+        return read_map_file(map_file)
+    if isinstance(map, str):
+        raise ValueError(f"env.map takes a list of rows such as ['11#22', 'hhhhh'], got the string "
+                         f"{map!r}; for a map in a text file use env.map_file=PATH")
+    return list(map)
+
+
 def fetch_map(env: Mapping) -> FetchMap:
     """The :class:`FetchMap` of an env config (``conf/env/fetch.yaml``, as a config node or any
     mapping; ``conf/env/generated.yaml``'s ``size``, ``rooms``, ``map_seed`` make the map with
@@ -442,10 +485,13 @@ def fetch_map(env: Mapping) -> FetchMap:
     if isinstance(env, Mapping) and "map" not in env and "size" in env:
         layout = generate_map(env["size"], env.get("rooms", 4), env.get("map_seed", 0))
         env = {**{k: env[k] for k in env if k not in ("size", "rooms", "map_seed")}, **layout}
+    if isinstance(env, Mapping) and "map" not in env and env.get("map_file") is not None:
+        env = {**env, "map": None}
     if not isinstance(env, Mapping) or "map" not in env:
         raise ValueError(f"env must be the env config (a mapping with a 'map' key, or size, rooms "
                          f"and map_seed for a generated map), got {env!r}")
     kw = {k: env[k] for k in _MAP_FIELDS if k in env}
+    kw["map"] = map_rows(env["map"], env.get("map_file"))
     # Config nodes give ListConfig rows and cells; FetchMap wants plain sequences.
     for k in ("map", "target", "object"):
         if k in kw and not isinstance(kw[k], str):
