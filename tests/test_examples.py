@@ -68,15 +68,24 @@ def test_sharpen_through_the_config(sharpen, tmp_path):
 # ---------------------------------------------------------------- a map of your own
 @pytest.mark.slow
 def test_custom_map_command_as_documented(tmp_path):
-    """The command of examples/custom_map.py's docstring, quoting included, through a shell."""
+    """The command of examples/custom_map.py's docstring, quoting included, through a shell.
+    The shell starts this interpreter (``sys.executable``), not whichever ``python`` is on
+    PATH: ``/path/to/venv/bin/python -m pytest`` works without that venv on PATH (here PATH
+    holds no Python at all)."""
+    import shlex
+
     mod = _load("custom_map")
-    command = ("python -m dbelief.train learner=qmdp method=normal "
-               "\"env.map=['aa#bb','aa#bb','a###b','hhhhh','hhhhh']\" env.areas=abh "
-               "env.target=[0,0] env.object=[0,4] eval.episodes=40 eval.num_envs=40 "
-               f"train.progress=false output_dir={tmp_path}")
-    assert command.split()[5].strip('"') == mod.OVERRIDES[0]  # the docstring's map is the module's
-    subprocess.run(command, shell=True, cwd=ROOT, check=True, capture_output=True,
-                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+    overrides = ("learner=qmdp method=normal "
+                 "\"env.map=['aa#bb','aa#bb','a###b','hhhhh','hhhhh']\" env.areas=abh "
+                 "env.target=[0,0] env.object=[0,4] eval.episodes=40 eval.num_envs=40 "
+                 f"train.progress=false output_dir={tmp_path}")
+    assert overrides.split()[2].strip('"') == mod.OVERRIDES[0]  # the docstring's map is the module's
+    command = f"{shlex.quote(sys.executable)} -m dbelief.train {overrides}"
+    no_python = tmp_path / "bin"
+    no_python.mkdir()
+    done = subprocess.run(command, shell=True, cwd=ROOT, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "PATH": str(no_python)})
+    assert done.returncode == 0, done.stderr[-2000:]
     record = json.loads((tmp_path / "eval.json").read_text())
     assert record["episodes"] == 40 and record["success_rate"] > 0.9
     config = (tmp_path / "config.yaml").read_text()
