@@ -38,9 +38,9 @@ eval:
 
 hydra:
   run:
-    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${filter.name}_${method.name}_${learner.name}_seed${seed}
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${filter.name}_${method.name}_${learner.name}${dbelief_run_tag:}_seed${seed}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${filter.name}_${method.name}_${learner.name}_seed${seed}
+    subdir: ${hydra.job.num}_${filter.name}_${method.name}_${learner.name}${dbelief_run_tag:}_seed${seed}
   job:
     chdir: false

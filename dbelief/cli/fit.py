@@ -358,7 +358,7 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
     if knowledge_report is not None:
         write_json(out / "knowledge.json", knowledge_report)
     log.info("best val NLL %.4f at epoch %d (from %.4f); fitted %s; outputs in %s",
-             best["val_nll"], best["epoch"], initial_val, result["fitted"], out)
+             best["val_nll"], best["epoch"], initial_val, fitted_line(result), out)
     if heldout is not None:
         log.info("held-out: true-state NLL %.4f, observation NLL %.4f per step", result["heldout_state_nll"],
                  result["heldout_obs_nll"])
@@ -373,6 +373,17 @@ def fit(cfg: DictConfig, out: Path | None = None) -> dict:
 def main() -> float:
     """``python -m dbelief.fit``: a user's mistake is one line on stderr and exit status 1."""
     return run_command(_main, "dbelief.fit")
+
+
+def fitted_line(result: dict) -> str:
+    """What a fit fitted, for its log line: the revision's values (``beta=0.31, r=1.2``), or,
+    for the projected filter (whose revision is not fitted), its knowledge ``K``."""
+    if result.get("filter") == "projected":
+        return "the projected filter's knowledge K (knowledge.pt)"
+    values = result.get("fitted") or {}
+    if not values:
+        return "no revision values (the knowledge only)"
+    return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="fit")

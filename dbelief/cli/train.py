@@ -152,9 +152,9 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         "eval_time_s": round(eval_time, 3),
         "sessions": st.sessions,
     })
-    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %d sessions)",
+    log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %d session%s)",
              result["episodes"], result["mean_return"], result["return_sem"],
-             result["success_rate"], st.train_time_s, st.sessions)
+             result["success_rate"], st.train_time_s, st.sessions, "" if st.sessions == 1 else "s")
     return record
 
 

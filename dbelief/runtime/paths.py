@@ -71,3 +71,44 @@ def _register_help() -> None:
 
 
 _register_help()  # for the --help template of conf/hydra/help/dbelief.yaml
+
+#: The OmegaConf resolver behind the run dir names of conf/config.yaml (``${dbelief_run_tag:}``).
+RUN_TAG_RESOLVER = "dbelief_run_tag"
+
+
+def run_tag(learner) -> str:
+    """The part of a run dir's name that tells a tabular run's learner apart where it differs
+    from ``conf/learner/tabular.yaml``: ``_<key>`` (``_true_state``), ``_q<q_init>``
+    (``_q100``) and the α schedule (``_alpha-constant``, ``_alpha-decay40`` for
+    ``alpha_decay_count``, else ``_alpha<α>x<decay>per<every>``); ``""`` for the defaults and
+    for other learners."""
+    if learner is None or learner.get("name") != "tabular":
+        return ""
+    from omegaconf import OmegaConf
+
+    default = OmegaConf.load(CONF_DIR / "learner" / "tabular.yaml")
+    parts = []
+    if learner.get("key", default.key) != default.key:
+        parts.append(str(learner.get("key")))
+    if learner.get("q_init") is not None:
+        parts.append(f"q{learner.q_init:g}" if isinstance(learner.q_init, (int, float)) else f"q{learner.q_init}")
+    schedule = [learner.get(k, default.get(k)) for k in ("alpha", "alpha_decay", "alpha_decay_every", "alpha_decay_count")]
+    if schedule != [default.get(k) for k in ("alpha", "alpha_decay", "alpha_decay_every", "alpha_decay_count")]:
+        alpha, decay, every, count = schedule
+        if decay == 1.0:
+            parts.append("alpha-constant" if alpha == default.alpha else f"alpha{alpha:g}-constant")
+        elif count is not None:
+            parts.append(f"alpha-decay{count}")
+        else:
+            parts.append(f"alpha{alpha:g}x{decay:g}per{every}")
+    return "".join(f"_{p}" for p in parts)
+
+
+def _register_run_tag() -> None:
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver(RUN_TAG_RESOLVER):
+        OmegaConf.register_new_resolver(RUN_TAG_RESOLVER, lambda *, _root_: run_tag(_root_.get("learner")))
+
+
+_register_run_tag()  # before Hydra composes: conf/config.yaml's run dir names call it
