@@ -1,4 +1,4 @@
-# Pictures of beliefs: `python -m dbelief.render` (a PNG strip and an animated GIF of one episode).
+# Pictures of beliefs: `python -m dbelief.render` (a PNG grid and an animated GIF of one episode).
 # Every key of conf/config.yaml applies (env.*, learner=..., knowledge, ...); with render.run the
 # run's own config.yaml is used instead, and only render.* (and hydra.*) come from here.
 defaults:
@@ -11,9 +11,9 @@ render:
   methods: null          # beliefs side by side, each "method" or "filter/method"; null: the run's method, or [normal, proposed]
   seed: null             # env seed of the episode; null: seed + eval.seed_offset (an evaluation seed)
   steps: 80              # at most this many steps (the episode may end before)
-  strip_frames: 12       # frames in the PNG strip (the GIF has them all)
+  strip_frames: 8        # steps in the PNG grid, spread over the episode (one row a step; the GIF has them all)
   ms_per_frame: 300      # GIF frame duration
-  dpi: 80                # resolution of each frame
+  dpi: 100               # resolution of each frame: 440 px a method, at most 1,600 px wide
   out_dir: null          # null: Hydra's run dir (outputs/render/...)
 
 hydra:

@@ -159,7 +159,7 @@ def test_render_shortest_path_side_by_side(tmp_path):
     n, (w, h) = _gif_frames(tmp_path / "render.gif")
     assert n == 6  # the reset and five steps
     with Image.open(tmp_path / "render.png") as strip:
-        assert strip.size == (4 * w, h)
+        assert strip.size == (w, 4 * h)  # a grid: one row a step, the methods side by side
     assert (tmp_path / "render.gif").stat().st_size > 1000
     rec = json.loads((tmp_path / "render.json").read_text())
     assert rec["policy"] == "shortest_path" and rec["frames"] == 6

@@ -14,8 +14,9 @@ Rolls out one episode per belief variant (``render.methods``: ``"method"`` or
 Each step is drawn by :func:`dbelief.domains.fetch.viz.draw_frames` (the map with the true cell and heading,
 the belief over cells -- ``b_x ⊗ b_y`` on free cells for factored beliefs, the joint for the
 exact filter (model §3c) --, the three marginals with the true value in orange, the action and the
-reward), the variants side by side. Writes ``render.png`` (the first ``render.strip_frames``
-steps), ``render.gif`` (all of them) and ``render.json`` (per variant: actions, rewards, return,
+reward), the variants side by side under a legend, each titled ``filter/method``. Writes
+``render.png`` (a grid: one row a step, ``render.strip_frames`` steps spread over the episode,
+the variants side by side), ``render.gif`` (all the steps) and ``render.json`` (per variant: actions, rewards, return,
 success) into the run dir, and logs their paths.
 """
 
@@ -30,7 +31,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from dbelief.domains.fetch import viz
-from dbelief.rl.builders import make_env, make_learner
+from dbelief.rl.builders import filter_name, make_env, make_learner
 from dbelief.rl.exact_transform import CELL_KEY
 from dbelief.runtime.saved_run import SavedRun
 from dbelief.rl.trajectories import ShortestPathPolicy
@@ -124,7 +125,9 @@ def render(cfg: DictConfig, out: Path) -> dict:
             policy = make_learner(vcfg, env, 0).policy
         else:
             policy = ShortestPathPolicy(env.base_env.map, device=env.device)
-        frames, summary = rollout_frames(env, policy, steps, label)
+        # The title names the filter too: "normal" alone does not say which filter it revises.
+        title = f"{filter_name(vcfg)}/{vcfg.method.name}"
+        frames, summary = rollout_frames(env, policy, steps, title)
         columns.append(frames)
         summaries[label] = summary
         log.info("%s: %d steps, return %.1f, success %s", label, summary["steps"], summary["return"],

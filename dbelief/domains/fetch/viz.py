@@ -4,7 +4,8 @@ A *frame* is one step of one episode: the true cell and heading, whether the obj
 belief (the three marginals of §3/§3b, and the joint over free cells for the exact filter of
 §3c), the action that led there and its reward. :func:`draw_frames` turns a list of frames into
 RGB arrays; several lists (methods or filters run on the same seed) are drawn side by side.
-:func:`save_strip` writes a PNG strip, :func:`save_gif` an animated GIF.
+:func:`save_strip` writes a PNG grid (a row a step, the methods side by side), :func:`save_gif`
+an animated GIF.
 
 The belief over cells shown for a factored belief is ``b_x ⊗ b_y`` restricted to the free cells
 and renormalized, which is what a policy that trusts the factored belief would believe about
@@ -22,7 +23,7 @@ import torch
 
 from dbelief.domains.fetch.grid import ACTIONS, ATTRIBUTES, FetchMap
 
-__all__ = ["Frame", "cell_belief", "joint_on_grid", "draw_frames", "save_strip", "save_gif", "ansi",
+__all__ = ["Frame", "cell_belief", "joint_on_grid", "draw_frames", "save_strip", "save_gif", "strip_steps", "ansi",
            "map_image", "knowledge_rgb", "save_knowledge_png", "area_tints"]
 
 # Area tints: rooms in turn, the corridor (area "c"), the hall; then walls.
@@ -113,10 +114,44 @@ def _map_rgb(fetch_map: FetchMap) -> np.ndarray:
     return img
 
 
-def _draw_one(fig, gs_col, fetch_map: FetchMap, fr: Frame) -> None:
-    import matplotlib.colors as mcolors
+#: The figure width per method (inches) and the width a frame may reach (inches at the
+#: render's dpi): a frame of several methods side by side stays readable at 1,600 px.
+PANEL_WIDTH_IN = 4.4
+MAX_WIDTH_IN = 16.0
 
-    ax = fig.add_subplot(gs_col[0])
+
+def _legend_handles(fetch_map: FetchMap):
+    """The legend's entries: the belief, the marginals' true value, the target, the object, the
+    robot, and the area tints by name."""
+    import matplotlib.colors as mcolors
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    names = {fetch_map.hall: "hall", "c": "corridor"}
+    handles = [
+        Patch(color=mcolors.to_rgb("tab:purple"), alpha=0.7, label="belief over cells"),
+        Patch(color="tab:orange", label="true value (bars)"),
+        Patch(color="tab:gray", label="other values (bars)"),
+        Line2D([], [], marker="s", ls="", ms=8, mfc="none", mec="red", mew=2, label="target"),
+        Line2D([], [], marker="o", ls="", ms=7, color="blue", label="object"),
+        Line2D([], [], marker=">", ls="", ms=8, color="black", label="robot (heading)"),
+    ]
+    for a, tint in zip(fetch_map.areas, area_tints(fetch_map)):
+        handles.append(Patch(facecolor=tint, edgecolor="0.5", label=f"area {a}" + (
+            f" ({names[a]})" if a in names else "")))
+    handles.append(Patch(facecolor=_WALL_RGB, label="wall"))
+    return handles
+
+
+def _draw_one(fig, gs_cell, fetch_map: FetchMap, fr: Frame) -> None:
+    """One method at one step: the map with the belief over cells (left), the three marginals
+    as bars with labelled axes (right)."""
+    import matplotlib.colors as mcolors
+    from matplotlib.gridspec import GridSpecFromSubplotSpec
+
+    cell = GridSpecFromSubplotSpec(3, 2, subplot_spec=gs_cell, width_ratios=[1.15, 1.0],
+                                   wspace=0.35, hspace=0.9)
+    ax = fig.add_subplot(cell[:, 0])
     ax.imshow(_map_rgb(fetch_map), interpolation="nearest")
     joint = fr.joint if fr.joint is not None else cell_belief(fetch_map, fr.belief["x"], fr.belief["y"])
     joint = _np(joint)
@@ -126,68 +161,106 @@ def _draw_one(fig, gs_col, fetch_map: FetchMap, fr: Frame) -> None:
     overlay[..., 3] = 0.85 * joint / peak
     ax.imshow(overlay, interpolation="nearest")
     tx, ty = fetch_map.target
-    ax.plot(ty, tx, marker="s", ms=9, mfc="none", mec="red", mew=2)
+    ax.plot(ty, tx, marker="s", ms=8, mfc="none", mec="red", mew=2)
     if not fr.holding:
         ox, oy = fetch_map.object
-        ax.plot(oy, ox, marker="o", ms=8, color="blue")
+        ax.plot(oy, ox, marker="o", ms=7, color="blue")
     x, y = fr.cell
-    ax.plot(y, x, marker=_ARROW[fr.heading], ms=9, color="black" if not fr.holding else "blue")
-    ax.set_xticks([])
-    ax.set_yticks([])
+    ax.plot(y, x, marker=_ARROW[fr.heading], ms=8, color="black" if not fr.holding else "blue")
+    rows, cols = fetch_map.shape
+    ax.set_xticks(range(0, cols, max(1, cols // 4)))
+    ax.set_yticks(range(0, rows, max(1, rows // 4)))
+    ax.tick_params(labelsize=6, length=2)
+    ax.set_xlabel("y", fontsize=7, labelpad=1)
+    ax.set_ylabel("x", fontsize=7, labelpad=1)
     act = "reset" if fr.action is None else ACTIONS[fr.action]
-    ax.set_title(f"{fr.label}\n{act}  r={fr.reward:+g}", fontsize=8)
+    ax.set_title(f"{fr.label}\n{act}, r = {fr.reward:+g}", fontsize=8)
     truth = {"x": fr.cell[0], "y": fr.cell[1], "l": fetch_map.area_of(*fr.cell)}
     for k, a in enumerate(ATTRIBUTES):
-        bx = fig.add_subplot(gs_col[1 + k])
+        bx = fig.add_subplot(cell[k, 1])
         b = _np(fr.belief[a])
         colors = ["tab:orange" if i == truth[a] else "tab:gray" for i in range(len(b))]
         bx.bar(range(len(b)), b, color=colors, width=0.85)
         bx.set_ylim(0, 1)
-        bx.set_yticks([])
-        bx.set_xticks([])
-        bx.set_ylabel(f"b_{a}", fontsize=7, rotation=0, labelpad=8)
+        bx.set_yticks([0, 0.5, 1])
+        bx.set_yticklabels(["0", ".5", "1"])
+        if a == "l":
+            bx.set_xticks(range(len(b)))
+            bx.set_xticklabels(list(fetch_map.areas)[:len(b)])
+        else:
+            bx.set_xticks(range(0, len(b), max(1, len(b) // 4)))
+        bx.tick_params(labelsize=6, length=2, pad=1)
+        bx.set_ylabel(f"b_{a}", fontsize=7, labelpad=1)
+        bx.set_xlabel({"x": "x (row)", "y": "y (column)", "l": "l (area)"}[a], fontsize=6, labelpad=0)
 
 
-def draw_frames(fetch_map: FetchMap, columns: Sequence[Sequence[Frame]], dpi: int = 80) -> list[np.ndarray]:
+def _step_figure(fetch_map: FetchMap, frames: Sequence[Frame], step: int, dpi: int):
+    """The figure of one step: the methods side by side under one legend."""
+    import matplotlib.pyplot as plt
+    from matplotlib.gridspec import GridSpec
+
+    n = len(frames)
+    width = min(PANEL_WIDTH_IN * n, MAX_WIDTH_IN)
+    fig = plt.figure(figsize=(width, 3.3), dpi=dpi)
+    outer = GridSpec(1, n, figure=fig, left=0.05, right=0.98, top=0.72, bottom=0.12, wspace=0.25)
+    for k, fr in enumerate(frames):
+        _draw_one(fig, outer[k], fetch_map, fr)
+    handles = _legend_handles(fetch_map)
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), max(4, int(width * 1.1))),
+               fontsize=6.5, frameon=False, bbox_to_anchor=(0.5, 1.0), handlelength=1.2, columnspacing=1.0)
+    fig.text(0.005, 0.02, f"step {step}", fontsize=8)
+    return fig
+
+
+def draw_frames(fetch_map: FetchMap, columns: Sequence[Sequence[Frame]], dpi: int = 100) -> list[np.ndarray]:
     """One RGB image ``(H, W, 3)`` uint8 per step; ``columns[k]`` is one episode (a method or a
-    filter), drawn side by side. Shorter episodes repeat their last frame."""
+    filter), drawn side by side, each titled with its frame's label (``filter/method``), under
+    a legend (the belief, the true value, the target, the object, the robot, the area tints);
+    the map and the marginals have labelled axes. The figure is :data:`PANEL_WIDTH_IN` inches
+    a method, at most :data:`MAX_WIDTH_IN` (1,600 px at dpi 100). Shorter episodes repeat
+    their last frame."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
-    from matplotlib.gridspec import GridSpec, GridSpecFromSubplotSpec
 
     if not columns or any(len(c) == 0 for c in columns):
         raise ValueError("draw_frames needs at least one non-empty episode")
     steps = max(len(c) for c in columns)
     images = []
     for t in range(steps):
-        fig = plt.figure(figsize=(2.4 * len(columns), 3.6), dpi=dpi)
-        outer = GridSpec(1, len(columns), figure=fig, wspace=0.15)
-        for k, col in enumerate(columns):
-            fr = col[min(t, len(col) - 1)]
-            inner = GridSpecFromSubplotSpec(4, 1, subplot_spec=outer[k], height_ratios=[4, 1, 1, 1], hspace=0.25)
-            _draw_one(fig, inner, fetch_map, fr)
-        fig.text(0.01, 0.01, f"step {t}", fontsize=8)
+        fig = _step_figure(fetch_map, [col[min(t, len(col) - 1)] for col in columns], t, dpi)
         fig.canvas.draw()
         images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
         plt.close(fig)
     return images
 
 
+def strip_steps(n_images: int, max_frames: int) -> list[int]:
+    """The steps that the PNG shows: ``max_frames`` of them spread evenly over the episode,
+    the first (the reset) and the last included; all of them for a shorter episode."""
+    if n_images <= max_frames:
+        return list(range(n_images))
+    if max_frames == 1:
+        return [0]
+    return sorted({round(i * (n_images - 1) / (max_frames - 1)) for i in range(max_frames)})
+
+
 def save_strip(images: Sequence[np.ndarray], path, max_frames: int = 12) -> Path:
-    """The first ``max_frames`` images side by side as one PNG."""
+    """A PNG grid: one row a step (:func:`strip_steps`: ``max_frames`` steps spread over the
+    episode), the methods side by side in each row, as :func:`draw_frames` drew them (each
+    row has its legend and its step number), so it is as wide as one frame."""
     from PIL import Image
 
-    chosen = list(images[:max_frames])
-    strip = np.concatenate(chosen, axis=1)
+    chosen = [images[i] for i in strip_steps(len(images), max_frames)]
+    grid = np.concatenate(chosen, axis=0)
     path = Path(path)
-    Image.fromarray(strip).save(path)
+    Image.fromarray(grid).save(path)
     return path
 
 
 def save_gif(images: Sequence[np.ndarray], path, ms_per_frame: int = 300) -> Path:
-    """An animated GIF, one image per step, looping."""
+    """An animated GIF, one image per step (with the PNG's legend and titles), looping."""
     from PIL import Image
 
     frames = [Image.fromarray(im) for im in images]
