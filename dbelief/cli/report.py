@@ -4,7 +4,8 @@ Collects every run's ``eval.json`` and ``metrics.csv`` under the given dirs and 
 first one: ``report.md`` and ``report.csv`` (filter × method × learner: mean return ± SEM over seeds,
 success rate ± SEM, episodes to reach half of the final training success rate) and
 ``learning_curves.png`` (success rate and return against training episodes, mean and a ±SEM
-band over seeds, one line per row). With ``--against KEY`` (a dotted config key such as
+band over seeds, one line per row, each with a marker of its own at staggered points; none
+where no row trained, a planner sweep: ``report.md`` names the planners instead). With ``--against KEY`` (a dotted config key such as
 ``method.revision.beta``) it also writes ``against_<KEY>.csv`` and ``.png``: the final success
 rate and return (training runs) or the belief NLL of each ``belief_eval.json`` entry
 (``python -m dbelief.belief_eval`` sweeps) against the key's value, one line per setting of the
@@ -304,6 +305,9 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
 def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
     """Draw the learning curves of each row's runs into ``path``; returns the y limits of the
     two panels."""
@@ -321,7 +325,10 @@ def plot_curves(sound: dict, path: Path) -> dict[str, tuple[float, float]]:
     for i, ((filt, method, learner, label), members) in enumerate(rows):
         # A planner (train.episodes=0) has no training curve: it has nothing to plot.
         curves = [r.curve for r in members if r.curve and len(r.curve["episodes"])]
-        style = {"color": cmap(i % cmap.N), "linestyle": ("-", "--", ":")[(i // cmap.N) % 3]}
+        # A marker of its own, at points staggered from the other lines' (markevery's start),
+        # so that two rows with the same curve still show both.
+        style = {"color": cmap(i % cmap.N), "linestyle": ("-", "--", ":")[(i // cmap.N) % 3],
+                 "marker": _MARKERS[i % len(_MARKERS)], "ms": 4, "markevery": (i % 6 * 2, 12)}
         end = min(c["episodes"][-1] for c in curves)
         grid = np.linspace(min(c["episodes"][0] for c in curves), end, 60)
         for ax, k in zip(axes, ("success_rate", "mean_return")):
@@ -374,10 +381,24 @@ def write_report(paths, out_dir=None, eval_file: str = "eval.json") -> dict:
           markdown_table(rows), ""]
     if problems:
         md += ["## Problems", ""] + [f"- {p}" for p in problems] + [""]
-    md += ["![learning curves](learning_curves.png)", ""]
+    trained = {key for key, members in sound.items() if any(_has_curve(r) for r in members)}
+    untrained = sorted("/".join(key[:3]) + (f" [{key[3]}]" if key[3] else "")
+                       for key in sound if key not in trained)
+    limits = None
+    if trained:
+        md += ["![learning curves](learning_curves.png)", ""]
+        limits = plot_curves(sound, out / "learning_curves.png")
+    else:
+        # A picture with empty axes says nothing; the report says why there is none.
+        (out / "learning_curves.png").unlink(missing_ok=True)
+    if untrained:
+        md += [f"No training curves: planners (no training, train.episodes=0): {', '.join(untrained)}.", ""]
     (out / "report.md").write_text("\n".join(md))
-    limits = plot_curves(sound, out / "learning_curves.png")
     return {"dir": out, "rows": rows, "problems": problems, "limits": limits}
+
+
+def _has_curve(run: Run) -> bool:
+    return bool(run.curve) and len(run.curve.get("episodes", ())) > 0
 
 
 def _value(flat: dict[str, str], key: str):
@@ -483,12 +504,17 @@ def write_against(paths, key: str, out_dir=None, eval_file: str = "eval.json") -
             same[(name.split(" [")[0], tuple((p[key], p["mean"]) for p in pts))].append(name)
         lines = {(names[0] if len(names) == 1 else base): lines[names[0]]
                  for (base, _), names in same.items()}
-        for name, pts in lines.items():
+        from matplotlib.transforms import offset_copy
+
+        for j, (name, pts) in enumerate(lines.items()):
             xs = [p[key] for p in pts]
             numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs)
             pos = xs if numeric else [str(x) for x in xs]
+            # Lines at the same values would hide each other: each is shifted a few points
+            # sideways (whatever the axis scale) and has a marker of its own.
+            shift = offset_copy(ax.transData, fig=fig, x=3.0 * (j - (len(lines) - 1) / 2), units="points")
             ax.errorbar(pos, [p["mean"] for p in pts], yerr=[0 if math.isnan(p["sem"]) else p["sem"] for p in pts],
-                        marker="o", ms=4, capsize=3, label=name)
+                        marker=_MARKERS[j % len(_MARKERS)], ms=4, capsize=3, label=name, transform=shift)
         ax.set_xlabel(key)
         ax.set_title(measure)
         ax.grid(alpha=0.3)
