@@ -401,6 +401,87 @@ def _has_curve(run: Run) -> bool:
     return bool(run.curve) and len(run.curve.get("episodes", ())) > 0
 
 
+def _data_uri(path: Path, mime: str) -> str:
+    import base64
+
+    return f"data:{mime};base64,{base64.b64encode(Path(path).read_bytes()).decode()}"
+
+
+def best_runs(paths, eval_file: str = "eval.json") -> dict[tuple, Run]:
+    """The best run of each row (config) of the report: the highest success rate, then the
+    highest mean return, then the lowest seed."""
+    runs, _ = collect_runs([Path(p) for p in paths], eval_file)
+    _, sound, _ = summarize_groups(runs)
+    return {key: max(members, key=lambda r: (r.eval["success_rate"], r.eval["mean_return"],
+                                             -(r.seed if isinstance(r.seed, int) else 0)))
+            for key, members in sound.items()}
+
+
+def render_gif(run: Path, out: Path, steps: int = 60) -> Path:
+    """``python -m dbelief.render render.run=RUN`` (the run's own policy and belief) into
+    ``out``, in a subprocess (the report imports no other command); returns its GIF."""
+    import subprocess
+
+    done = subprocess.run([sys.executable, "-m", "dbelief.render", f"render.run={run}",
+                           f"render.out_dir={out}", f"render.steps={steps}", "render.dpi=70",
+                           f"hydra.run.dir={out}"], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise UsageError(f"--html: rendering {run} failed: {done.stderr.strip().splitlines()[-1:]}")
+    return out / "render.gif"
+
+
+def write_html(result: dict, paths, eval_file: str = "eval.json", steps: int = 60) -> Path:
+    """``report.html`` beside ``report.md``: one self-contained page (no file beside it is
+    read) with the table, the learning curves and, for each row, the belief GIF of its best
+    run (:func:`best_runs`, rendered by :func:`render_gif`), embedded as data URIs."""
+    import html
+    import tempfile
+
+    out = result["dir"]
+    head = ["filter", "method", "learner", "config", "seeds", "mean return ± SEM", "success rate ± SEM",
+            "crash / time-out", "mean length"]
+    body = []
+    for r in result["rows"]:
+        cells = [r["filter"], r["method"], r["learner"], r["config"] or "", r["seeds"],
+                 f"{_fmt(r['mean_return'])} ± {_fmt(r['return_sem'])}",
+                 f"{_fmt(100 * r['success_rate'], 1)} % ± {_fmt(100 * r['success_sem'], 1)}",
+                 f"{_fmt(100 * r['crash_rate'], 1)} % / {_fmt(100 * r['timeout_rate'], 1)} %",
+                 _fmt(r["mean_length"], 1)]
+        body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+    parts = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'><title>dbelief report</title>",
+             "<style>body{font-family:sans-serif;margin:2em;max-width:1700px}table{border-collapse:collapse}"
+             "td,th{border:1px solid #bbb;padding:3px 8px;font-size:13px}img{max-width:100%}</style>",
+             "</head><body>", "<h1>dbelief report</h1>",
+             "<p>Sources: " + ", ".join(f"<code>{html.escape(str(p))}</code>" for p in paths) + "</p>",
+             "<table id='results'><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>", *body, "</table>"]
+    if result["problems"]:
+        parts += ["<h2>Problems</h2><ul>"] + [f"<li>{html.escape(p)}</li>" for p in result["problems"]] + ["</ul>"]
+    curves = out / "learning_curves.png"
+    parts.append("<h2>Learning curves</h2>")
+    if curves.is_file():
+        parts.append(f"<img id='curves' alt='learning curves' src='{_data_uri(curves, 'image/png')}'>")
+    else:
+        parts.append("<p>No training curves: planners (no training).</p>")
+    parts.append("<h2>Beliefs along an episode: the best run of each row</h2>")
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (key, run) in enumerate(sorted(best_runs(paths, eval_file).items())):
+            name = "/".join(key[:3]) + (f" [{key[3]}]" if key[3] else "")
+            if not (run.path / "checkpoint.pt").is_file():
+                parts.append(f"<p>{html.escape(name)}: {html.escape(str(run.path))} has no checkpoint to render</p>")
+                continue
+            gif = render_gif(run.path, Path(tmp) / str(i), steps)
+            parts += [f"<h3>{html.escape(name)}: <code>{html.escape(run.path.name)}</code> "
+                      f"(seed {run.seed}, success {100 * run.eval['success_rate']:.1f} %)</h3>",
+                      f"<img class='belief' alt='beliefs of {html.escape(name)}' src='{_data_uri(gif, 'image/gif')}'>"]
+    # Lets a headless browser report how many pictures decoded (the tests read it back).
+    parts.append("<script>window.addEventListener('load',()=>{document.body.dataset.imagesLoaded="
+                 "[...document.images].filter(i=>i.complete&&i.naturalWidth>0).length;});</script>")
+    parts.append("</body></html>")
+    path = out / "report.html"
+    path.write_text("\n".join(parts))
+    return path
+
+
 def _value(flat: dict[str, str], key: str):
     raw = flat.get(key)
     return None if raw is None else json.loads(raw)
@@ -542,6 +623,9 @@ def _main(argv) -> int:
                         help="also plot the results against this dotted config key (e.g. method.revision.beta)")
     parser.add_argument("--eval-file", default="eval.json", metavar="NAME",
                         help="the evaluation file of each run (reeval.json: from python -m dbelief.evaluate)")
+    parser.add_argument("--html", action="store_true",
+                        help="also write report.html: one self-contained page with the table, the curves "
+                             "and the belief GIF of each row's best run (rendered, embedded)")
     args = parser.parse_args(argv)
     if "/" in args.eval_file or not args.eval_file.endswith(".json"):
         parser.error(f"--eval-file must be a .json file name in each run dir, got {args.eval_file!r}")
@@ -555,6 +639,8 @@ def _main(argv) -> int:
     for p in result["problems"]:
         print(f"warning: {p}", file=sys.stderr)
     print(f"report written to {result['dir'] / 'report.md'}")
+    if args.html:
+        print(f"html report written to {write_html(result, args.paths, args.eval_file)}")
     return 0
 
 
