@@ -132,3 +132,12 @@ def test_trusted_module_is_built(clean_run, tmp_path, monkeypatch, capsys):
     take_trust([])
     assert main([str(run), "trust=[sharpen]", "eval.episodes=5", "eval.num_envs=5"]) == 0
     assert (run / "reeval.json").is_file()
+
+
+def test_a_target_typed_again_on_the_resuming_command_is_the_users(tmp_path):
+    """Rerunning one's own command (``method.revision._target_=sharpen.Sharpen``) into its run
+    dir resumes it without trust=: the command line names the same callable at the same key."""
+    cfg = {"method": {"revision": {"_target_": "sharpen.Sharpen"}}}
+    check_saved_config(cfg, "run", trusted=(), typed=cfg)
+    with pytest.raises(UntrustedTarget):
+        check_saved_config(cfg, "run", trusted=(), typed={"method": {"revision": {"_target_": "x.Y"}}})

@@ -202,8 +202,8 @@ def resumed_config(cfg: DictConfig, path, overrides: Sequence[str], conf_dir: Pa
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     saved = saved_config(path)
-    check_saved_config(saved, Path(path) / "config.yaml")
     current = OmegaConf.to_container(cfg, resolve=True)
+    check_saved_config(saved, Path(path) / "config.yaml", typed=current)
     merged = copy.deepcopy(saved)
     missing = object()
     diff: list[str] = []

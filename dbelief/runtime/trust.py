@@ -128,16 +128,20 @@ def _callables(node, prefix: str = ""):
             yield from _callables(v, f"{prefix}[{i}]")
 
 
-def check_saved_config(config: dict, source, trusted: Iterable[str] | None = None) -> None:
+def check_saved_config(config: dict, source, trusted: Iterable[str] | None = None,
+                       typed: dict | None = None) -> None:
     """Refuse a saved config (a plain dict, read from ``source``) that names a callable that
-    :func:`allowed` does not allow, before anything is instantiated.
+    :func:`allowed` does not allow, before anything is instantiated. ``typed``: the config that
+    the command line composed (a resuming command's); a callable that it names at the same key
+    is the user's own choice, and allowed.
 
     Raises:
         UntrustedTarget: naming the key, the target and the ``trust=`` that would allow it.
     """
     trusted = tuple(trusted_modules() if trusted is None else trusted)
+    chosen = set(_callables(typed)) if typed is not None else set()
     for key, path in _callables(config):
-        if not allowed(path, trusted):
+        if (key, path) not in chosen and not allowed(path, trusted):
             top = path.split(".")[0]
             raise UntrustedTarget(
                 f"{source}: {key}={path!r} is not one of dbelief's own parts, and a saved run's "
