@@ -128,3 +128,18 @@ def test_generated_map_rows_step_the_generated_env(tmp_path, monkeypatch):
     (env,) = built
     assert env.base_env.map.shape == (13, 13) and env.base_env.map.sizes[2] == 4
     assert env.batch_size == torch.Size([8])
+
+
+@pytest.mark.parametrize("filter, method", [("factored", "proposed"), ("exact", "normal")])
+def test_rocksample_rows_step_the_rocksample_env(tmp_path, monkeypatch, filter, method):
+    """A ``make_env_rocksample`` row times the env of ``env=rocksample`` on that instance, with the
+    random policy over its 5 + k actions; the exact filter from the model's start distribution."""
+    built = []
+    make = bench.make_env
+    monkeypatch.setattr(bench, "make_env", lambda cfg, B: built.append(make(cfg, B)) or built[-1])
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        rate = bench.bench_rocksample(quick_cfg(tmp_path), "7_8", 8, "cpu", method=method, filter=filter)
+    assert rate > 0
+    (env,) = built
+    assert env.base_env.rules.name == "7_8" and env.action_spec.space.n == 13
+    assert ("belief_cell" in env.reset().keys()) == (filter == "exact")

@@ -15,6 +15,7 @@ map:
   - "hhhhhhhhhhhhh"
   - "hhhhhhhhhhhhh"
   - "hhhhhhhhhhhhh"
+map_file: null         # a text file of map rows (lines "# ..." are comments); set, it replaces map
 areas: "1c2h"          # l = 0 room1, 1 corridor, 2 room2, 3 hall
 hall: h                # the area that start=hall draws from
 target: [0, 0]         # red

@@ -1,4 +1,4 @@
-# DQN on the continuous belief from TorchRL's parts; see dbelief/learners/dqn.py.
+# DQN on the continuous belief from TorchRL's parts; see dbelief/rl/learners/dqn.py.
 _target_: dbelief.rl.learners.DQNLearner
 name: dqn
 train_episodes: 6000     # default of train.episodes for this learner

@@ -25,6 +25,8 @@ The fetch domain keeps a faster form of this step on its grid
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -132,16 +134,22 @@ class ProjectedFilter(FactoredBeliefFilter):
 
     def _joint(self, b: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """Step 1: ``q (B, N)``, normalized; ``b`` ``(B, k, M_max)``."""
-        g = b
+        onehot = self.onehot.to(b.dtype)                               # (k, N, M_max)
+        # Each factor g_i on the hidden states, g_i(f_i(n)), as its own (B, N) tensor (a
+        # product with the one-hot is the gather, exactly, and far cheaper than index_select).
+        at = [b[:, i] @ onehot[i].mT for i in range(b.shape[1])]
+        q = K * math.prod(at)
         for _ in range(self.sweeps):
-            for i in range(g.shape[1]):
-                at = self._gather(g)                                  # (B, k, N)
-                others = K * torch.cat([at[:, :i], at[:, i + 1:]], 1).prod(1)
-                marg = others @ self.onehot[i].to(b.dtype)             # (B, M_max)
-                gi = safe_div(b[:, i], marg)
+            for i in range(len(at)):
+                # K Π_{j≠i} g_j is q over g_i: O(N) per attribute instead of a k-fold product. A
+                # g_i that is 0 is 0 exactly where b_i is, and there the new g_i is 0 whatever
+                # this quotient says.
+                others = safe_div(q, at[i])
+                gi = safe_div(b[:, i], others @ onehot[i])            # (B, M_max)
                 gi = safe_div(gi, gi.sum(-1, keepdim=True))
-                g = torch.cat([g[:, :i], gi.unsqueeze(1), g[:, i + 1:]], 1)
-        q = K * self._gather(g).prod(1)
+                at[i] = gi @ onehot[i].mT
+                q = others * at[i]
+            q = K * math.prod(at)   # once a sweep from the factors: rounding cannot build up
         z = q.sum(-1, keepdim=True)
         q = torch.where(z > 0, q, K.expand_as(q))
         return q / q.sum(-1, keepdim=True)

@@ -10,14 +10,21 @@ NLL: the mean over steps of ``Σ_i -log b_i(r_i)``, nats per step summed over th
 float64 (a belief of 0 on the true value is clamped at 1e-12). The exact filter starts from
 the mixture prior (``method.init=start``), the others from 1/2 per rock.
 
-Run from the repository root: ``python docs/results_rocksample/correlated_study.py``; writes
-``docs/results_rocksample/correlated_nll.json`` (``--out`` to change) and prints the table.
+QMDP's discounted return (1,000 greedy episodes, seed 0) on the factored belief with ``normal``
+and ``proposed``, the projected and the exact filter at each ``c`` asks whether a better belief
+raises the return (``--returns``).
+
+Run from the repository root: ``python docs/results_rocksample/correlated_study.py`` (the NLL;
+``--envs 100`` for the published table) and ``... --returns``; they write
+``correlated_nll.json`` and ``correlated_qmdp.json`` beside this script and print the rows.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -62,13 +69,61 @@ def nll(c: float, overrides: list[str], envs: int, steps: int) -> tuple[float, f
     return float(total.mean()), us
 
 
+#: The beliefs whose QMDP return is measured at every c (--returns).
+RETURN_BELIEFS = ("factored/normal", "factored/proposed", "projected/normal", "exact/normal")
+
+
+def qmdp_return(c: float, name: str, out: Path) -> dict:
+    """QMDP's discounted return on the belief ``name`` (1,000 greedy episodes, seed 0):
+    ``python -m dbelief.train env=rocksample env.correlation=c learner=qmdp <belief's overrides>``."""
+    d = out / f"qmdp_c{c}_{name.replace('/', '_').replace(' ', '_')}"
+    if not (d / "eval.json").is_file():
+        subprocess.run([sys.executable, "-m", "dbelief.train", "env=rocksample", "env.instance=7_8",
+                        f"env.correlation={c}", "learner=qmdp", *BELIEFS[name], f"output_dir={d}",
+                        "train.progress=false"], check=True, stdout=subprocess.DEVNULL)
+    r = json.loads((d / "eval.json").read_text())
+    return {"discounted": r["mean_discounted_return"], "discounted_sem": r["discounted_return_sem"]}
+
+
+def table(record: dict) -> str:
+    """The NLL table of docs/results_rocksample.md from ``correlated_nll.json``."""
+    names = list(BELIEFS)
+    head = "| c | " + " | ".join(names) + " | gap closed by projected |"
+    lines = [head, "|" + "---|" * (len(names) + 2)]
+    for c, row in record["results"].items():
+        closed = row["projected/normal"]["gap_closed"]
+        cells = [f"{row[n]['nll']:.4f}" for n in names]
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {'—' if closed is None else f'{100 * closed:.1f} %'} |")
+    return "\n".join(lines)
+
+
+def qmdp_table(returns: dict) -> str:
+    """QMDP's returns on each belief, from ``correlated_qmdp.json``."""
+    lines = ["| c | QMDP discounted return on: " + " | ".join(RETURN_BELIEFS) + " |",
+             "|" + "---|" * (len(RETURN_BELIEFS) + 1)]
+    for c, row in returns.items():
+        lines.append(f"| {c} | " + " | ".join(
+            f"{row[n]['discounted']:.2f} ± {row[n]['discounted_sem']:.2f}" for n in RETURN_BELIEFS) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", type=int, default=500)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--out", type=Path, default=Path(__file__).with_name("correlated_nll.json"))
+    p.add_argument("--returns", action="store_true",
+                   help="measure QMDP's return on RETURN_BELIEFS instead (correlated_qmdp.json beside --out)")
+    p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"))
     args = p.parse_args()
     torch.set_num_threads(1)
+    if args.returns:
+        returns = {}
+        for c in CORRELATIONS:
+            returns[str(c)] = {n: qmdp_return(c, n, args.runs) for n in RETURN_BELIEFS}
+            print(c, returns[str(c)], flush=True)
+        args.out.with_name("correlated_qmdp.json").write_text(json.dumps(returns, indent=1) + "\n")
+        return
     results = {}
     for c in CORRELATIONS:
         row = {}
@@ -82,6 +137,7 @@ def main() -> None:
     record = {"instance": "7_8", "envs": args.envs, "steps": args.steps, "policy": "uniform random",
               "env_seed": 1_000_003, "results": results}
     args.out.write_text(json.dumps(record, indent=1) + "\n")
+    print(table(record))
 
 
 if __name__ == "__main__":

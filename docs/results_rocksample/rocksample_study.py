@@ -108,11 +108,61 @@ def throughput(instance: str, B: int = 4096) -> float:
     return 20 * B / statistics.median(times)
 
 
+def load_peers(folder: Path = Path(__file__).with_name("peer")) -> dict:
+    """pomdp_py's records (docs/results_rocksample/peer/pomdp_py_<instance>.json), by instance."""
+    return {p.stem.removeprefix("pomdp_py_"): json.loads(p.read_text())
+            for p in sorted(folder.glob("pomdp_py_*.json"))}
+
+
+def peer_rules_table(peers: dict) -> str:
+    """How pomdp_py's RockSample differs from docs/model.md §9 and what was done about it, from
+    its RS(7,8) record (the same list for every instance)."""
+    rows = next(iter(peers.values()))["rule_differences"]
+    cell = lambda t: str(t).replace("|", "/").replace("\n", " ")  # noqa: E731
+    lines = ["| rule | pomdp_py | here |", "|---|---|---|"]
+    lines += [f"| {cell(r['rule'])} | {cell(r['pomdp_py'])} | {cell(r['handling'])} |" for r in rows]
+    return "\n".join(lines)
+
+
 def dqn_runs(root: Path | None, instance: str) -> dict | None:
     if root is None:
         return None
     runs = [json.loads(p.read_text()) for p in sorted(root.glob(f"dqn_{instance}_s*/eval.json"))]
     return summary(runs) if runs else None
+
+
+def _pm(row: dict | None, key: str = "discounted") -> str:
+    if not row or key not in row:
+        return "—"
+    n = len(row.get("per_seed", []))
+    return f"{row[key]:.2f} ± {row[key + '_sem']:.2f}" + (f" ({n} seeds)" if n > 1 else "")
+
+
+def _published(row: dict, name: str) -> str:
+    v = row["published"].get(name)
+    if v is None:
+        return "—"
+    return f"{v[0]:.2f}" + ("" if v[1] is None else f" ± {v[1]:.2f}")
+
+
+def table(record: dict, peers: dict | None = None) -> str:
+    """The table of docs/results_rocksample.md from this script's record and pomdp_py's runs
+    (``peers``: instance -> its record, docs/results_rocksample/peer/)."""
+    lines = ["| instance | random | QMDP | DQN on the belief | SARSOP | POMCP (published) | "
+             "POMCP, pomdp_py here | dbelief env-steps/s at B = 4,096 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for inst, row in record["rows"].items():
+        peer = (peers or {}).get(inst)
+        peer_cell = "—"
+        if peer:
+            se = peer["se_discounted_return"]
+            peer_cell = (f"{peer['mean_discounted_return']:.2f}" + ("" if se != se else f" ± {se:.2f}")
+                         + f" ({peer['episodes']} episodes, {peer['mean_seconds_per_decision']:.1f} s a step)")
+        rate = row.get("env_steps_per_s_B4096")
+        lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
+                     f"{_pm(row.get('dqn'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
+                     f"{peer_cell} | {'—' if rate is None else f'{rate:,.0f}'} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -121,24 +171,32 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
     p.add_argument("--dqn", type=Path, default=None, help="a dir of dqn_<instance>_s<seed>/eval.json runs")
     p.add_argument("--instances", nargs="*", default=list(INSTANCES))
+    p.add_argument("--parts", nargs="*", default=["random", "qmdp", "throughput"],
+                   help="which columns to (re)measure; the others are kept from --out")
     args = p.parse_args()
     torch.set_num_threads(1)
     old = json.loads(args.out.read_text()) if args.out.is_file() else {}
     rows = old.get("rows", {})
     for inst in args.instances:
-        row = {"random": random_policy(inst), "env_steps_per_s_B4096": throughput(inst),
-               "published": {k: list(v) for k, v in PUBLISHED[inst].items()}}
-        try:
-            row["qmdp"] = qmdp(inst, args.runs)
-        except subprocess.CalledProcessError as e:
-            row["qmdp"] = {"error": f"exit {e.returncode}"}
+        row = rows.get(inst, {})
+        row["published"] = {k: list(v) for k, v in PUBLISHED[inst].items()}
+        if "random" in args.parts:
+            row["random"] = random_policy(inst)
+        if "throughput" in args.parts:
+            row["env_steps_per_s_B4096"] = throughput(inst)
+        if "qmdp" in args.parts:
+            try:
+                row["qmdp"] = qmdp(inst, args.runs)
+            except subprocess.CalledProcessError as e:
+                row["qmdp"] = {"error": f"exit {e.returncode}"}
         dqn = dqn_runs(args.dqn, inst)
         if dqn is not None:
             row["dqn"] = dqn
         rows[inst] = row
         print(inst, json.dumps(row), flush=True)
-    args.out.write_text(json.dumps({"machine": "2-core CPU, torch 2.13.0+cpu, one thread", "rows": rows},
-                                   indent=1) + "\n")
+        args.out.write_text(json.dumps({"machine": "2-core CPU, torch 2.13.0+cpu, one thread",
+                                        "rows": rows}, indent=1) + "\n")
+    print(table({"rows": rows}, load_peers()))
 
 
 if __name__ == "__main__":
