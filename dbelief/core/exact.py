@@ -50,11 +50,11 @@ class ExactFilter(BeliefFilter):
         self.prob_broadcast = tuple(model.prob.shape[:2])
         self.register_buffer("cell_values", model.states.clone())
         for k, a in enumerate(self._attributes):
-            v = model.states[:, k]
-            # Z_t[a', c', o, n] = P(o | value of a at hidden state n)
-            Z = model.observation[a][..., v, :].transpose(-1, -2).contiguous()
-            self.register_buffer(f"Z_{a}", Z)
-            self.register_buffer(f"Z0_{a}", model.observation0[a][..., v, :].transpose(-1, -2).contiguous())
+            # Z_t[a', c', o, f] = P(o | f, a', c'), per value f, not per hidden state: an
+            # (A, C, O, N) table per attribute would take A·C·N·O entries (3.5 GB for each rock
+            # of RS(15,15)); the step gathers its row onto the hidden states instead.
+            self.register_buffer(f"Z_{a}", model.observation[a].transpose(-1, -2).contiguous())
+            self.register_buffer(f"Z0_{a}", model.observation0[a].transpose(-1, -2).contiguous())
             self.register_buffer(f"onehot_{a}", model.value_onehot(a))
 
     @property
@@ -75,6 +75,7 @@ class ExactFilter(BeliefFilter):
 
     @staticmethod
     def _pick(Z, action, context, obs):
+        """``Z_t[a, c, o]``, ``(..., M)``: the likelihood of ``obs`` for each value."""
         A1, C1 = Z.shape[0] > 1, Z.shape[1] > 1
         if not (A1 or C1):
             return Z[0, 0][obs]
@@ -82,12 +83,17 @@ class ExactFilter(BeliefFilter):
         c = context.long() if C1 else torch.zeros_like(obs)
         return Z[a, c, obs]
 
+    def _on_states(self, a: str, z: torch.Tensor) -> torch.Tensor:
+        """Per-value likelihoods ``(..., M)`` on the hidden states ``(..., N)``: a product with
+        the one-hot, which is the gather exactly."""
+        return z @ getattr(self, f"onehot_{a}").to(z.dtype).t()
+
     def likelihood(self, obs: torch.Tensor, action=None, context=None) -> torch.Tensor:
         """``Π_i Z_i(o_i | f_i(n), a, c)`` for every hidden state, ``(..., N)``; ``obs``
         ``(..., n_attr)``."""
         lik = None
         for k, a in enumerate(self._attributes):
-            z = self._pick(getattr(self, f"Z_{a}"), action, context, obs[..., k])
+            z = self._on_states(a, self._pick(getattr(self, f"Z_{a}"), action, context, obs[..., k]))
             lik = z if lik is None else lik * z
         return lik
 
@@ -97,7 +103,7 @@ class ExactFilter(BeliefFilter):
         for k, a in enumerate(self._attributes):
             Z0 = getattr(self, f"Z0_{a}")
             o = obs[..., k]
-            z = Z0[0][o] if Z0.shape[0] == 1 else Z0[context.long(), o]
+            z = self._on_states(a, Z0[0][o] if Z0.shape[0] == 1 else Z0[context.long(), o])
             lik = z if lik is None else lik * z
         return lik
 
