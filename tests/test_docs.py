@@ -1,5 +1,7 @@
 """The documentation's Python examples run as written, and its links point at files that exist."""
 
+import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -93,3 +95,25 @@ def test_scale_table_equals_its_data():
     results = json.loads((ROOT / "docs" / "results_scale" / "scale.json").read_text())
     assert study.table(results) in (ROOT / "docs" / "results_scale.md").read_text()
     assert [r["free_cells"] for r in results.values()] == sorted(r["free_cells"] for r in results.values())
+
+
+def _study(path: str):
+    spec = importlib.util.spec_from_file_location(Path(path).stem, ROOT / path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rocksample_tables_equal_their_data():
+    """docs/results_rocksample.md's tables are the ones its two study scripts print from the
+    records beside them (rocksample.json, the pomdp_py records, correlated_nll.json,
+    correlated_qmdp.json)."""
+    folder = ROOT / "docs" / "results_rocksample"
+    doc = (ROOT / "docs" / "results_rocksample.md").read_text()
+    study = _study("docs/results_rocksample/rocksample_study.py")
+    peers = study.load_peers()
+    assert study.table(json.loads((folder / "rocksample.json").read_text()), peers) in doc
+    assert study.peer_rules_table(peers) in doc
+    corr = _study("docs/results_rocksample/correlated_study.py")
+    assert corr.table(json.loads((folder / "correlated_nll.json").read_text())) in doc
+    assert corr.qmdp_table(json.loads((folder / "correlated_qmdp.json").read_text())) in doc

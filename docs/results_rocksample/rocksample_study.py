@@ -135,7 +135,7 @@ def _pm(row: dict | None, key: str = "discounted") -> str:
     if not row or key not in row:
         return "—"
     n = len(row.get("per_seed", []))
-    return f"{row[key]:.2f} ± {row[key + '_sem']:.2f}" + (f" ({n} seeds)" if n > 1 else "")
+    return f"{row[key]:.2f} ± {row[key + '_sem']:.2f}" + (f" ({n} seeds)" if n > 1 else " (1 seed)")
 
 
 def _published(row: dict, name: str) -> str:
@@ -157,7 +157,8 @@ def table(record: dict, peers: dict | None = None) -> str:
         if peer:
             se = peer["se_discounted_return"]
             peer_cell = (f"{peer['mean_discounted_return']:.2f}" + ("" if se != se else f" ± {se:.2f}")
-                         + f" ({peer['episodes']} episodes, {peer['mean_seconds_per_decision']:.1f} s a step)")
+                         + f" ({peer['episodes']} episode{'s' if peer['episodes'] != 1 else ''}, "
+                         f"{peer['mean_seconds_per_decision']:.1f} s a step)")
         rate = row.get("env_steps_per_s_B4096")
         lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
                      f"{_pm(row.get('dqn'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
