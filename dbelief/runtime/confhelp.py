@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-__all__ = ["config_groups", "describe", "groups_help", "help_if_asked", "RESOLVER", "HELP_FLAGS"]
+__all__ = ["config_groups", "describe", "groups_help", "RESOLVER", "HELP_FLAGS"]
 
 RESOLVER = "dbelief_groups"
 # Groups of Hydra's own that dbelief sets, listed after dbelief's.
@@ -77,22 +77,3 @@ def register(conf_dir: Path) -> None:
 
 
 HELP_FLAGS = ("--help", "-h", "--hydra-help")
-
-
-def help_if_asked(argv, config_name: str, command: str) -> None:
-    """Where ``argv`` asks for Hydra's help (``--help``, ``-h``, ``--hydra-help``), print it
-    from the config ``config_name`` for the command module ``command`` (``dbelief.cli.train``:
-    Hydra names the job after it) and exit, having imported Hydra and nothing of torch (a
-    command's own module imports torch and TorchRL, seconds before the help could print)."""
-    if not any(a in HELP_FLAGS for a in argv):
-        return
-    import hydra
-
-    from dbelief.runtime.paths import CONF_DIR
-
-    def _help(cfg) -> None:  # never runs: Hydra prints the help and returns before the job
-        raise AssertionError("help_if_asked ran a job")
-
-    _help.__module__ = command  # Hydra names the job (hydra.job.name) after this module
-    hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(_help)()
-    raise SystemExit(0)

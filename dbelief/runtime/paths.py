@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-__all__ = ["CONF_DIR", "find_conf_dir", "refuse_removed_options", "REMOVED_OPTIONS"]
+__all__ = ["CONF_DIR", "find_conf_dir", "help_if_asked", "refuse_removed_options", "REMOVED_OPTIONS"]
 
 #: Command-line options that are gone, with what replaces them: refused with that line for one
 #: release (0.2), and listed nowhere (not in ``--help``, not as a config file).
@@ -112,3 +112,22 @@ def _register_run_tag() -> None:
 
 
 _register_run_tag()  # before Hydra composes: conf/config.yaml's run dir names call it
+
+
+def help_if_asked(argv, config_name: str, command: str) -> None:
+    """Where ``argv`` asks for Hydra's help (``--help``, ``-h``, ``--hydra-help``), print it
+    from the config ``config_name`` for the command module ``command`` (``dbelief.cli.train``:
+    Hydra names the job after it) and exit, having imported Hydra and nothing of torch (a
+    command's own module imports torch and TorchRL, seconds before the help could print)."""
+    from dbelief.runtime.confhelp import HELP_FLAGS
+
+    if not any(a in HELP_FLAGS for a in argv):
+        return
+    import hydra
+
+    def _help(cfg) -> None:  # never runs: Hydra prints the help and returns before the job
+        raise AssertionError("help_if_asked ran a job")
+
+    _help.__module__ = command  # Hydra names the job (hydra.job.name) after this module
+    hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name=config_name)(_help)()
+    raise SystemExit(0)
