@@ -48,7 +48,7 @@ MISTAKES = [
     ("report", ["nowhere"], ["dbelief.report: error: no complete runs under nowhere", "  nowhere: not a directory"]),
     ("report", ["--against"], ["dbelief.report: error: argument --against: expected one argument",
                                "hint: usage: python -m dbelief.report [-h] [--out OUT] [--against KEY]"
-                               " [--eval-file NAME] paths [paths ...]"]),
+                               " [--eval-file NAME] [--html] paths [paths ...]"]),
 ]
 
 
