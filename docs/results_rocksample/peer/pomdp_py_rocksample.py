@@ -12,7 +12,7 @@ episode, so a run that is stopped early still leaves its finished episodes on di
 
 What it does
 ------------
-* Builds the RockSample instance of our rules ("SPEC", see RULE_DIFFERENCES below) out
+* Builds the RockSample instance of our rules (docs/model.md §9, see RULE_DIFFERENCES below) out
   of pomdp_py's own rocksample classes (pomdp_py.problems.rocksample.rocksample_problem,
   the pure-Python module): its state, action, observation and transition classes are
   used as they are; the reward model and the rollout/policy model are subclassed here
@@ -29,7 +29,7 @@ What it does
 * Runs whole episodes, one after the other in this one process, while the time left in
   --minutes is at least the mean length of the episodes so far; every started episode
   is kept.  An episode ends when the robot exits East or after 200 steps.
-* Discounted return = sum_t 0.95^t r_t with the SPEC rewards.  Seconds per decision =
+* Discounted return = sum_t 0.95^t r_t with the dbelief rewards.  Seconds per decision =
   POMCP's plan() plus its belief/tree update for that step.
 """
 
@@ -64,7 +64,7 @@ GAMMA = 0.95
 MAX_STEPS = 200
 HALF_EFFICIENCY_DIST = 20
 
-# SPEC instances: grid size n, start cell, rock cells in rock-id order, (x, y) with
+# dbelief instances: grid size n, start cell, rock cells in rock-id order, (x, y) with
 # x growing East and y growing North.
 INSTANCES = {
     "7_8": dict(n=7, start=(0, 3),
@@ -92,13 +92,13 @@ def move_with_motion(motion):
     raise ValueError(motion)
 
 
-# SPEC's moves: North is y+1, South is y-1.
-SPEC_NORTH = move_with_motion((0, 1))   # pomdp_py's "move-SOUTH"
-SPEC_EAST = move_with_motion((1, 0))
-SPEC_SOUTH = move_with_motion((0, -1))  # pomdp_py's "move-NORTH"
-SPEC_WEST = move_with_motion((-1, 0))
-SPEC_NAMES = {SPEC_NORTH.name: "North", SPEC_EAST.name: "East",
-              SPEC_SOUTH.name: "South", SPEC_WEST.name: "West"}
+# dbelief's moves: North is y+1, South is y-1.
+OURS_NORTH = move_with_motion((0, 1))   # pomdp_py's "move-SOUTH"
+OURS_EAST = move_with_motion((1, 0))
+OURS_SOUTH = move_with_motion((0, -1))  # pomdp_py's "move-NORTH"
+OURS_WEST = move_with_motion((-1, 0))
+OURS_NAMES = {OURS_NORTH.name: "North", OURS_EAST.name: "East",
+              OURS_SOUTH.name: "South", OURS_WEST.name: "West"}
 
 
 def off_grid(n, position, motion):
@@ -110,7 +110,7 @@ def off_grid(n, position, motion):
 
 
 class SpecRewardModel(rs.RSRewardModel):
-    """pomdp_py's RockSample rewards plus the two SPEC penalties it lacks:
+    """pomdp_py's RockSample rewards plus the two dbelief penalties it lacks:
     -100 for a move off the grid North, South or West, -100 for Sample on a cell
     without a rock.  Everything else (+-10 for Sample on a rock, +10 for the exit,
     0 once terminal) is left to pomdp_py's model."""
@@ -134,7 +134,7 @@ class OrderedPolicyModel(rs.RSPolicyModel):
     """pomdp_py's RockSample policy/rollout model with a fixed action order.
 
     pomdp_py lists its actions from a Python set, so their order (which only breaks ties
-    in UCB and argmax) depends on the hash seed; here it is SPEC's order North, East,
+    in UCB and argmax) depends on the hash seed; here it is dbelief's order North, East,
     South, West, Sample, Check_0..Check_k-1.  As in pomdp_py, when a state is given the
     moves that leave the grid (not the East exit) are left out, unless prune=False.
     The rollout draws uniformly from that list, as pomdp_py's does."""
@@ -144,7 +144,7 @@ class OrderedPolicyModel(rs.RSPolicyModel):
         self._n_grid = n
         self._prune = prune
         self._legal = {}
-        self._ordered = ([SPEC_NORTH, SPEC_EAST, SPEC_SOUTH, SPEC_WEST, rs.SampleAction()]
+        self._ordered = ([OURS_NORTH, OURS_EAST, OURS_SOUTH, OURS_WEST, rs.SampleAction()]
                          + [rs.CheckAction(i) for i in range(k)])
 
     def get_all_actions(self, **kwargs):
@@ -272,7 +272,7 @@ def run_episode(seed, inst, args):
             sampled.add(rock_locs[s.position])
         if isinstance(action, rs.CheckAction):
             counts["checks"] += 1
-        actions.append(SPEC_NAMES.get(action.name, action.name))
+        actions.append(OURS_NAMES.get(action.name, action.name))
         ret_spec += disc * r_spec
         ret_native += disc * r_native
         undisc += r_spec
@@ -304,8 +304,8 @@ RULE_DIFFERENCES = [
          pomdp_py="pure-Python module: the action named NORTH moves (0,-1) and SOUTH (0,+1) "
                   "(screen coordinates, print_state draws y=0 at the top); its cythonized "
                   "module uses the opposite signs",
-         handling="actions picked by displacement: SPEC North (y+1) is pomdp_py's move-SOUTH, "
-                  "SPEC South is move-NORTH; (x, y) cells used unchanged, so rocks and start "
+         handling="actions picked by displacement: dbelief North (y+1) is pomdp_py's move-SOUTH, "
+                  "dbelief South is move-NORTH; (x, y) cells used unchanged, so rocks and start "
                   "are the same cells; no effect on returns"),
     dict(rule="move off the grid North/South/West",
          pomdp_py="robot stays (position clamped), reward 0; its policy model leaves these "
@@ -313,7 +313,7 @@ RULE_DIFFERENCES = [
          handling="transition already the same (robot stays); reward model subclass gives "
                   "-100; pomdp_py's pruning of these moves kept (its documented rollout "
                   "policy/action set). Effect: none on the environment; the planner is spared "
-                  "learning to avoid a -100 action (a SPEC agent would too, quickly), so about "
+                  "learning to avoid a -100 action (a dbelief agent would too, quickly), so about "
                   "0; counted as penalties_100 if ever taken"),
     dict(rule="Sample on a cell without a rock",
          pomdp_py="reward 0, nothing changes (comment: 'problem didn't specify penalty')",
@@ -321,11 +321,11 @@ RULE_DIFFERENCES = [
                   "left out of the action list without changing pomdp_py's rollout policy, so "
                   "random rollouts draw it (about 1 step in 5+k away from rocks) and now see "
                   "-100: this changes what the documented planner estimates; --rules native "
-                  "plans with pomdp_py's own 0 and still scores the run with SPEC rewards"),
+                  "plans with pomdp_py's own 0 and still scores the run with dbelief rewards"),
     dict(rule="sensor",
          pomdp_py="probability of a correct reading (1 + 2^(-d/20))/2 (its variable named eta is "
                   "already this probability), half_efficiency_dist=20, Euclidean d",
-         handling="the same as SPEC; used unchanged"),
+         handling="the same as dbelief; used unchanged"),
     dict(rule="Sample on a rock, rock becomes bad; exit East +10 and terminal; 0 reward "
               "after terminal; observation 'none' (None) for non-Check actions",
          pomdp_py="the same", handling="used unchanged"),
@@ -346,7 +346,7 @@ RULE_DIFFERENCES = [
     dict(rule="instance",
          pomdp_py="example draws a random instance (generate_instance); its main() calls an "
                   "undefined debug_instance() (NameError)",
-         handling="built here with SPEC's rock cells (same rock ids) and start; true rock types "
+         handling="built here with dbelief's rock cells (same rock ids) and start; true rock types "
                   "drawn good/bad with probability 1/2 each after random.seed(episode)"),
     dict(rule="action order",
          pomdp_py="actions listed from a Python set (order depends on the hash seed)",
@@ -398,7 +398,7 @@ def main():
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--init-belief", choices=["exact", "200"], default="exact")
     p.add_argument("--rules", choices=["spec", "native"], default="spec",
-                   help="reward model the planner uses (the run is always scored with SPEC)")
+                   help="reward model the planner uses (the run is always scored with dbelief)")
     p.add_argument("--no-prune", dest="prune", action="store_false",
                    help="let POMCP consider moves off the grid (pomdp_py prunes them)")
     p.add_argument("--num-sims", type=int, default=POMCP_SETTINGS["num_sims"],
@@ -455,7 +455,7 @@ def write(out, args, inst, episodes, start, load_before, loads, final):
                       rollout_policy="agent policy model: uniform random over the listed "
                                      "actions (moves off the grid left out)" if args.prune
                       else "agent policy model: uniform random over all actions",
-                      planner_reward_model="SPEC (pomdp_py's + the two -100 penalties)"
+                      planner_reward_model="dbelief (pomdp_py's + the two -100 penalties)"
                       if args.rules == "spec" else "pomdp_py's own (no -100 penalties)",
                       init_belief="exact uniform prior, one particle per rock configuration"
                       if args.init_belief == "exact" else "200 particles from the uniform "
