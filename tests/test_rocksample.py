@@ -208,6 +208,7 @@ def test_bad_input_names_the_key(overrides, message):
         make_env(make_cfg("env=rocksample", *overrides), 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner, extra", [
     ("qmdp", ["filter=exact", "method=normal", "method.init=start"]),
     ("tabular", ["method=proposed", "learner.gamma=0.95"]),

@@ -55,6 +55,7 @@ def test_a_projected_fit_says_what_it_fitted():
     assert "{}" not in fitted_line({"filter": "factored", "fitted": {}})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["train", "render"])
 def test_help_imports_no_torch(command):
     code = ("import runpy, sys\nsys.argv = ['x', '--help']\n"

@@ -10,6 +10,7 @@ from conftest import tiny
 from test_ux_errors import MISTAKES, run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command, args, says", MISTAKES, ids=[f"{c}:{a[0]}" for c, a, _ in MISTAKES])
 def test_a_refused_command_leaves_nothing(command, args, says, monkeypatch, tmp_path):
     work = tmp_path / "work"
@@ -25,6 +26,7 @@ def test_a_refused_render_after_its_log_started_leaves_nothing(monkeypatch, tmp_
     assert not (tmp_path / "outputs").exists()
 
 
+@pytest.mark.slow
 def test_a_run_holds_no_empty_folders(tmp_path):
     train(tiny("method=normal", "train.episodes=20", tmp_path=tmp_path))
     empty = [str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_dir() and not any(p.iterdir())]
@@ -32,6 +34,7 @@ def test_a_run_holds_no_empty_folders(tmp_path):
     assert list((tmp_path / "logs").rglob("*.csv"))  # the logger's scalars are there
 
 
+@pytest.mark.slow
 def test_rerunning_into_a_finished_run_changes_nothing(monkeypatch, tmp_path):
     run_dir = tmp_path / "run"
     overrides = [f"hydra.run.dir={run_dir}", "method=normal", "train.episodes=20", "train.num_envs=8",

@@ -27,6 +27,7 @@ def sweep(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_best_run_of_each_row(sweep):
     best = report_cli.best_runs([sweep])
     assert sorted(k[2] for k in best) == ["qmdp", "tabular"]

@@ -11,6 +11,7 @@ from dbelief.domains.fetch import viz
 from conftest import make_cfg
 
 
+@pytest.mark.slow
 def test_grid_titles_and_size(tmp_path, monkeypatch):
     drawn = {}
     draw = viz.draw_frames

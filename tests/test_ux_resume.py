@@ -37,6 +37,7 @@ def stopped(tmp_path):
     return out
 
 
+@pytest.mark.slow
 def test_resume_from_the_run_dir_alone_is_the_same_run(stopped, uninterrupted):
     assert command(f"train.resume={stopped}") is None  # the run's own 20 episodes per session
     assert 40 <= load_checkpoint(stopped / "checkpoint.pt")["episodes"] < 60
@@ -48,12 +49,14 @@ def test_resume_from_the_run_dir_alone_is_the_same_run(stopped, uninterrupted):
         uninterrupted / "metrics.csv").read_text().count("\n")
 
 
+@pytest.mark.slow
 def test_rerunning_the_first_command_resumes_too(stopped):
     """The first command line, rerun: the learner=dqn it names is the option the run has."""
     assert command(*TINY, *DQN, "train.episodes_per_session=20", f"output_dir={stopped}") is None
     assert load_checkpoint(stopped / "checkpoint.pt")["episodes"] >= 40
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("override, says", [
     ("learner.gamma=0.5", "learner.gamma: 0.99 in the checkpoint, now 0.5"),
     ("learner=tabular", "learner.name: 'dqn' in the checkpoint, now 'tabular'"),

@@ -62,6 +62,7 @@ def run_main(monkeypatch, tmp_path, command, *args):
     return e.value.code
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("make", [savetxt, torch_save], ids=["numpy.savetxt", "torch.save"])
 @pytest.mark.parametrize("command", ["evaluate", "render", "train"])
 def test_a_foreign_target_writes_nothing(make, command, clean_run, tmp_path, monkeypatch, capsys):
