@@ -14,6 +14,7 @@ TINY = ["fit.num_envs=8", "fit.steps=20", "fit.window=10", "fit.max_epochs=2", "
         "belief_eval.num_envs=10", "belief_eval.steps=30"]
 
 
+@pytest.mark.slow
 def test_every_filter_and_method_on_the_same_recording(tmp_path):
     summary = belief_eval(make_cfg(*TINY, config="belief_eval"), out=tmp_path)
     revisions = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed", "learned"]

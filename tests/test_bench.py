@@ -76,6 +76,7 @@ def test_train_job_row_runs_the_training_command(tmp_path):
     assert job["command"].startswith("python -m dbelief.train train.progress=false")
 
 
+@pytest.mark.slow
 def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
     """``make_env_compiled`` rows carry the eager figure they were interleaved with and the
     ratio of the two (traced with the ``aot_eager`` backend here: seconds, the same graph)."""

@@ -67,6 +67,7 @@ def test_cuda_without_gpu_fails_before_training(tmp_path):
     assert not (tmp_path / "metrics.csv").exists()
 
 
+@pytest.mark.slow
 def test_short_dqn_run_through_the_loop(tmp_path):
     metrics = train(tiny(*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8",
                          "method=normal", tmp_path=tmp_path))

@@ -53,6 +53,7 @@ def test_sharpen_values(sharpen):
         sharpen.Sharpen(weight=2.0)
 
 
+@pytest.mark.slow
 def test_sharpen_through_the_config(sharpen, tmp_path):
     env = make_env(make_cfg(*SHARPEN), 4)
     assert isinstance(env.transform.update.revision, sharpen.Sharpen)

@@ -126,6 +126,7 @@ def test_filters_step_on_a_generated_map(filter, method):
     assert td.get(("next", "belief_l")).shape[-1] == 4  # 2 rooms, the corridor, the hall
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner, extra", [("tabular", []), ("qmdp", ["method=normal", "filter=projected"]),
                                             ("dqn", ["method=normal", "learner.demo_episodes=8",
                                                      "learner.hidden=[16]", "learner.batch_size=16"])])
@@ -138,6 +139,7 @@ def test_learners_train_on_a_generated_map(learner, extra, tmp_path):
         assert record["success_rate"] > 0.5  # the planner knows the map
 
 
+@pytest.mark.slow
 def test_render_draws_a_generated_map(tmp_path):
     cfg = make_cfg("env=generated", "env.size=13", "env.rooms=2", "render.steps=5",
                    "render.methods=[normal]", config="render")

@@ -233,6 +233,7 @@ def _rerun(out, *overrides):
     return train(tiny("method=normal", "train.episodes=30", *overrides, tmp_path=out))
 
 
+@pytest.mark.slow
 def test_truncated_checkpoint_is_refused_and_outputs_kept(run_copy):
     ckpt = run_copy / "checkpoint.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
@@ -329,6 +330,7 @@ def test_finished_run_resumes_to_the_same_evaluation(run_copy):
     assert (run_copy / "eval.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_max_env_steps_ends_training(tmp_path):
     train(tiny("train.max_env_steps=200", tmp_path=tmp_path))
     record = json.loads((tmp_path / "eval.json").read_text())
@@ -342,6 +344,7 @@ def test_bad_budget_is_rejected_before_any_output(key, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_soak_samples_memory_at_every_metrics_row(tmp_path):
     from dbelief.cli.soak import soak
 

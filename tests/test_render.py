@@ -165,6 +165,7 @@ def test_render_shortest_path_side_by_side(tmp_path):
     assert rec["policy"] == "shortest_path" and rec["frames"] == 6
 
 
+@pytest.mark.slow
 def test_render_planner_and_defaults(tmp_path):
     cfg = _render_cfg(tmp_path, "learner=qmdp", "render.steps=3")
     summaries = render(cfg, tmp_path)
@@ -191,6 +192,7 @@ def tiny_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_evaluate_equals_the_runs_eval_json(tiny_run, capsys):
     saved = json.loads((tiny_run / "eval.json").read_text())
     assert evaluate_main([str(tiny_run)]) == 0
@@ -223,6 +225,7 @@ def test_evaluate_with_overrides(tiny_run):
         reevaluate(tiny_run / "nowhere", out=None)
 
 
+@pytest.mark.slow
 def test_render_a_run_from_its_checkpoint(tiny_run, tmp_path):
     cfg = _render_cfg(tmp_path, f"render.run={tiny_run}", "render.steps=4")
     summaries = render(cfg, tmp_path)

@@ -16,6 +16,7 @@ from conftest import make_cfg, tiny
 METHODS = ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS)
 def test_short_run_every_method(method, tmp_path):
     cfg = tiny(f"method={method}", tmp_path=tmp_path)
