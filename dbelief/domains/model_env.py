@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase
 
 from dbelief.core.model import FactoredPOMDP
 
-__all__ = ["ModelEnv", "resolve_model", "as_batch_size"]
+__all__ = ["ModelEnv", "resolve_model", "as_batch_size", "step_specs"]
 
 
 def as_batch_size(batch_size, name: str = "batch_size") -> torch.Size:
@@ -42,6 +42,16 @@ def as_batch_size(batch_size, name: str = "batch_size") -> torch.Size:
     if len(dims) != 1 or dims[0] < 1:
         raise ValueError(f"{name} must be [B] with B >= 1, got {dims}")
     return torch.Size(dims)
+
+
+def step_specs(batch_size: torch.Size, n_actions: int) -> tuple[Categorical, Unbounded, Composite]:
+    """The action, reward and done specs that every dbelief env shares: one integer action in
+    ``0 .. n_actions - 1``, a float32 reward ``(B, 1)`` and bool ``done``, ``terminated``,
+    ``truncated`` ``(B, 1)``."""
+    B = batch_size
+    done = Categorical(2, shape=(*B, 1), dtype=torch.bool)
+    return (Categorical(n_actions, shape=B, dtype=torch.long), Unbounded(shape=(*B, 1), dtype=torch.float32),
+            Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=B))
 
 
 def resolve_model(model, model_args: Mapping | None = None) -> FactoredPOMDP:
@@ -139,10 +149,7 @@ class ModelEnv(EnvBase):
             obs["state"] = Composite({a: Categorical(M, shape=B, dtype=torch.long) for a, M in m.sizes.items()},
                                      shape=B)
         self.observation_spec = Composite(obs, shape=B)
-        self.action_spec = Categorical(m.n_actions, shape=B, dtype=torch.long)
-        self.reward_spec = Unbounded(shape=(*B, 1), dtype=torch.float32)
-        done = Categorical(2, shape=(*B, 1), dtype=torch.bool)
-        self.full_done_spec = Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=B)
+        self.action_spec, self.reward_spec, self.full_done_spec = step_specs(B, m.n_actions)
 
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed())

@@ -6,11 +6,11 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite
 from torchrl.envs import EnvBase
 
 from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap, default_max_steps, generate_map, map_rows
-from dbelief.domains.model_env import as_batch_size
+from dbelief.domains.model_env import as_batch_size, step_specs
 from dbelief.domains.fetch.mdp import REWARD_STEP
 
 __all__ = ["FetchEnv", "GeneratedFetchEnv", "as_batch_size", "RENDER_MODES"]
@@ -197,12 +197,7 @@ class FetchEnv(EnvBase):
                 shape=B,
             )
         self.observation_spec = Composite(obs, shape=B)
-        self.action_spec = Categorical(4, shape=B, dtype=torch.long)
-        self.reward_spec = Unbounded(shape=(*B, 1), dtype=torch.float32)
-        done = Categorical(2, shape=(*B, 1), dtype=torch.bool)
-        self.full_done_spec = Composite(
-            done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=B
-        )
+        self.action_spec, self.reward_spec, self.full_done_spec = step_specs(B, 4)
 
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed())

@@ -7,11 +7,11 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite
 from torchrl.envs import EnvBase
 
 from dbelief.core.model import FactoredPOMDP
-from dbelief.domains.model_env import as_batch_size
+from dbelief.domains.model_env import as_batch_size, step_specs
 from dbelief.domains.rocksample.rules import BAD, GOOD, NONE, RockSample, rocksample
 
 __all__ = ["RockSampleEnv"]
@@ -112,10 +112,7 @@ class RockSampleEnv(EnvBase):
             obs["state"] = Composite({a: Categorical(2, shape=B, dtype=torch.long) for a in rs.attributes},
                                      shape=B)
         self.observation_spec = Composite(obs, shape=B)
-        self.action_spec = Categorical(rs.n_actions, shape=B, dtype=torch.long)
-        self.reward_spec = Unbounded(shape=(*B, 1), dtype=torch.float32)
-        done = Categorical(2, shape=(*B, 1), dtype=torch.bool)
-        self.full_done_spec = Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(), shape=B)
+        self.action_spec, self.reward_spec, self.full_done_spec = step_specs(B, rs.n_actions)
 
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed())
