@@ -34,7 +34,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from dbelief._files import atomic_write, remove_temporaries, write_json
-from dbelief.rl.builders import filter_name, make_env, make_learner, reads_true_state
+from dbelief.rl.builders import (
+    add_env_transforms, filter_name, make_env, make_learner, reads_true_state,
+)
 from dbelief.rl.evaluate import evaluate
 from dbelief.runtime.budget import Budget, integer, positive_int
 from dbelief.runtime.errors import job, run_command
@@ -99,6 +101,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     eval_seed = seed + integer("eval.seed_offset", cfg.eval.seed_offset)
     eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall", return_state=state)
     learner = make_learner(cfg, env, budget.episodes)
+    add_env_transforms(eval_env, learner)  # e.g. a recurrent learner's InitTracker and primer
     out = run_dir(cfg)
     log_into(out)
     metrics: MetricsCSV | None = None

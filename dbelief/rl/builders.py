@@ -6,7 +6,9 @@ import torch
 from hydra.errors import InstantiationException
 from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import TransformedEnv
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite
+from torchrl.envs import Transform, TransformedEnv
 
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
@@ -17,10 +19,11 @@ from dbelief.domains.fetch.projected import GridProjectedFilter, knowledge_suppo
 from dbelief.rl.params import ParamsError, apply_revision_params, load_params
 from dbelief.rl.belief_env import BeliefEnv
 from dbelief.rl.exact_transform import ExactBeliefTransform
-from dbelief.rl.transforms import BeliefTransform
+from dbelief.rl.transforms import INIT_KEY, BeliefTransform, obs_key
 
 __all__ = ["make_env", "make_belief_transform", "make_filter", "make_learner", "resolve_device",
-           "filter_name", "FILTERS"]
+           "filter_name", "FILTERS", "NO_FILTER", "ObservationTransform", "OBSERVATION_KEY",
+           "add_env_transforms", "check_no_filter"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -110,15 +113,105 @@ def _accepts(node, name: str) -> bool:
 
 #: The filters of the ``filter`` config group (conf/filter/<name>.yaml; model §3, §3b, §3c).
 FILTERS = ("factored", "projected", "exact")
+#: ``filter=none`` (model §7c): no belief; the learner reads the raw observations.
+NO_FILTER = "none"
+#: Where :class:`ObservationTransform` writes the raw observation's features.
+OBSERVATION_KEY = "observation"
 
 
 def filter_name(cfg: DictConfig) -> str:
     """``cfg.filter.name`` (``factored`` where a config has no ``filter`` group), checked."""
     node = cfg.get("filter")
     name = "factored" if node is None else node.get("name")
-    if name not in FILTERS:
-        raise ValueError(f"filter.name must be one of {', '.join(FILTERS)}, got {name!r}")
+    if name not in (*FILTERS, NO_FILTER):
+        raise ValueError(f"filter.name must be one of {', '.join((*FILTERS, NO_FILTER))}, got {name!r}")
     return name
+
+
+class ObservationTransform(Transform):
+    """``filter=none`` (model §7c): no belief, the observation passed through as features.
+
+    Writes ``observation`` ``(B, Σ_i M_i + A)`` float: the one-hot observation of each
+    attribute (``obs_<attribute>``, ``M_i`` values) and the one-hot action taken before it
+    (zeros at an episode's first step), so that a learner with memory (a recurrent network,
+    ``learner=drqn``) sees the whole stream of observations and actions; the context (fetch:
+    heading and holding) stays under ``context``, as for every filter.
+
+    Args:
+        sizes: number of values of each observed attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
+        n_actions: size of the action space.
+        dtype: dtype of the features.
+    """
+
+    def __init__(self, sizes: dict[str, int], n_actions: int, dtype=torch.float32):
+        self.sizes, self.n_actions, self.dtype = dict(sizes), int(n_actions), dtype
+        super().__init__(in_keys=[obs_key(a) for a in self.sizes] + ["action"],
+                         out_keys=[OBSERVATION_KEY])
+
+    @classmethod
+    def from_env(cls, env, dtype=torch.float32) -> "ObservationTransform":
+        """The transform of a domain's env: its observed attributes (``env.model.attributes``)
+        with the sizes of their observation specs, and its action space."""
+        attributes = model_of(env).attributes
+        sizes = {a: int(env.observation_spec[obs_key(a)].space.n) for a in attributes}
+        return cls(sizes, int(env.action_spec.space.n), dtype)
+
+    @property
+    def size(self) -> int:
+        """The width of the features, ``Σ_i M_i + A``."""
+        return sum(self.sizes.values()) + self.n_actions
+
+    def features(self, td: TensorDictBase, prev_action: torch.Tensor | None) -> torch.Tensor:
+        """The features ``(*batch, size)`` of ``td``'s observations after ``prev_action``
+        (``(*batch,)`` int; ``None``: an episode's first step)."""
+        parts = [torch.nn.functional.one_hot(td.get(obs_key(a)).long(), n).to(self.dtype)
+                 for a, n in self.sizes.items()]
+        if prev_action is None:
+            parts.append(torch.zeros(*parts[0].shape[:-1], self.n_actions, dtype=self.dtype,
+                                     device=parts[0].device))
+        else:
+            parts.append(torch.nn.functional.one_hot(prev_action.long(), self.n_actions).to(self.dtype))
+        return torch.cat(parts, -1)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # Every row: TorchRL keeps the rows of the envs that are not reset from the running one.
+        return tensordict_reset.set(OBSERVATION_KEY, self.features(tensordict_reset, None))
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict.set(OBSERVATION_KEY, self.features(next_tensordict, tensordict.get("action")))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The features at every step of a tensordict whose last batch dim is time (a
+        recording), the previous action zeroed where ``is_init`` marks an episode's start."""
+        action = tensordict.get("action").long()
+        prev = torch.cat([torch.zeros_like(action[..., :1]), action[..., :-1]], -1)
+        feats = self.features(tensordict, prev)
+        first = tensordict.get(INIT_KEY, None)
+        first = (torch.zeros_like(action, dtype=torch.bool) if first is None
+                 else first.reshape(action.shape).clone())
+        first[..., 0] = True
+        feats[..., -self.n_actions:] *= (~first).unsqueeze(-1).to(self.dtype)
+        return tensordict.set(OBSERVATION_KEY, feats)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[OBSERVATION_KEY] = Bounded(0.0, 1.0, shape=(*observation_spec.shape, self.size),
+                                                    dtype=self.dtype, device=observation_spec.device)
+        return observation_spec
+
+
+def check_no_filter(cfg: DictConfig) -> None:
+    """Raise where ``filter=none`` meets a learner that needs a belief: only a learner class
+    with ``reads_observations`` (``learner=drqn``) reads the raw observations."""
+    node = cfg.get("learner")
+    target = None if node is None else node.get("_target_")
+    try:
+        cls = get_object(target) if target else None
+    except Exception:  # an unknown target is instantiate's error to report, later
+        cls = None
+    if not getattr(cls, "reads_observations", False):
+        name = None if node is None else node.get("name")
+        raise ValueError(f"filter=none: learner={name} reads a belief, and filter=none has none (only "
+                         "the raw observations); use learner=drqn, or filter=factored|projected|exact")
 
 
 def load_knowledge_K(path, shape) -> torch.Tensor:
@@ -241,6 +334,8 @@ def make_belief_transform(
     dtype = _DTYPES.get(cfg.get("dtype", "float32"))
     if dtype is None:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
+    if filter_name(cfg) == NO_FILTER:
+        raise ValueError("filter=none has no belief to compute; use filter=factored, projected or exact")
     compile = bool(cfg.get("compile", False))
     start = OmegaConf.to_container(cfg.env, resolve=True).get("start", "hall") if "env" in cfg else "hall"
     model = model_of(domain, start)
@@ -294,6 +389,9 @@ def reads_true_state(cfg: DictConfig) -> bool:
     ``return_state=True``): a tabular learner keyed by it (``learner.key``), a planner or a
     demonstrator acting on it (``learner.rule``, ``learner.demo_rule``)."""
     lc = cfg.learner
+    if (lc.get("demo_rule") == "auto" and (lc.get("demo_episodes") or 0) > 0
+            and filter_name(cfg) == NO_FILTER):
+        return True  # with no belief to plan on, the demonstrator acts on the true state
     return "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
 
 
@@ -334,7 +432,12 @@ def make_env(
         kw["start"] = start
     base = build({"_target_": target, **kw}, "env", batch_size=batch_size, device=device,
                  return_state=return_state, seed=cfg.seed if seed is None else seed)
-    transform = make_belief_transform(cfg, base).to(device)
+    if filter_name(cfg) == NO_FILTER:
+        check_no_filter(cfg)
+        dtype = _DTYPES.get(cfg.get("dtype", "float32"), torch.float32)
+        transform = ObservationTransform.from_env(base, dtype)
+    else:
+        transform = make_belief_transform(cfg, base).to(device)
     return BeliefEnv(base, transform) if fast_reset else TransformedEnv(base, transform)
 
 
@@ -346,7 +449,10 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
     :class:`~dbelief.core.model.FactoredPOMDP` (``env.base_env.model``); ``horizon``, the
     env's ``max_steps`` (unless the learner config sets it); ``joint_key``, the key of the
     filter's joint belief where it carries one (``filter=exact``: ``belief_cell``), else
-    ``None``.
+    ``None``; ``observation_key`` and ``observation_size`` with ``filter=none``
+    (:class:`ObservationTransform`'s). Then the learner's
+    :meth:`~dbelief.rl.learners.base.Learner.env_transforms` are appended to ``env``
+    (:func:`add_env_transforms`).
     """
     node = cfg.learner
     kw = OmegaConf.to_container(node, resolve=True)
@@ -371,7 +477,22 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
         kw["horizon"] = int(max_steps)
     if _accepts(node, "joint_key"):
         extra["joint_key"] = getattr(env.transform, "state_key", None)
-    return build(
+    if isinstance(env.transform, ObservationTransform) and _accepts(node, "observation_size"):
+        extra.update(observation_key=OBSERVATION_KEY, observation_size=env.transform.size)
+    learner = build(
         kw, "learner", sizes=sizes, n_actions=int(env.action_spec.space.n),
         total_episodes=total_episodes, seed=int(cfg.seed), device=env.device, **extra,
     )
+    add_env_transforms(env, learner)
+    return learner
+
+
+def add_env_transforms(env: TransformedEnv, learner) -> TransformedEnv:
+    """Append the transforms that ``learner`` needs on its envs (its ``env_transforms()``: for
+    a recurrent learner ``InitTracker`` and its hidden state's primer) to ``env`` and return
+    it: the training env gets them from :func:`make_learner`, another env of the same run
+    (the evaluation's) from here."""
+    extra = getattr(learner, "env_transforms", None)
+    for t in (extra() if extra is not None else []):
+        env.append_transform(t)
+    return env

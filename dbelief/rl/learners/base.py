@@ -108,6 +108,17 @@ class Learner(abc.ABC):
         ``"action"`` ``(B,)`` int64, so ``env.rollout(policy=...)`` and TorchRL's collectors
         take it as it is."""
 
+    #: Whether the learner can read the raw observations (``filter=none``, model §7c) instead
+    #: of a belief; :func:`~dbelief.rl.builders.make_env` refuses ``filter=none`` otherwise.
+    reads_observations: bool = False
+
+    def env_transforms(self) -> list:
+        """Transforms the learner needs on every env it acts on (training and evaluation),
+        new instances at each call: :func:`~dbelief.rl.builders.make_learner` appends them to
+        the env it is given, :func:`~dbelief.rl.builders.add_env_transforms` to another. A
+        recurrent learner's ``InitTracker`` and hidden-state primer; none by default."""
+        return []
+
     def update(self, transition: TensorDictBase) -> None:  # noqa: B027 -- planners don't learn
         """Learn from one batched transition."""
 

@@ -1,0 +1,34 @@
+# DRQN: a recurrent Q-network on sequences, from TorchRL's parts; see dbelief/rl/learners/drqn.py
+# and docs/model.md §7c. Its input is the filter's belief, or with filter=none the raw observations.
+_target_: dbelief.rl.learners.DRQNLearner
+name: drqn
+train_episodes: 3000     # default of train.episodes for this learner
+cell: gru                # gru (GRUModule) | lstm (LSTMModule)
+hidden_size: 64          # the recurrent state's width
+input_hidden: [64]       # MLP widths between the input features and the cell ([]: none)
+head_hidden: [64]        # MLP widths from the cell's output to the Q-values
+seq_len: 16              # steps of each sampled slice that the loss is taken on
+burn_in: 0               # steps before them that only refresh the stored hidden state (< seq_len)
+batch_size: 32           # slices per update (of burn_in + seq_len steps each)
+buffer_size: 100000      # replay capacity (transitions)
+learning_starts: 2000    # transitions stored before the first update
+transitions_per_update: 64  # one gradient step per 64 stored transitions (one per step of 64 envs)
+lr: 1.0e-3               # Adam learning rate
+gamma: 0.99              # TD discount
+double_dqn: true         # online net picks the target's action
+loss_function: smooth_l1 # l2 | l1 | smooth_l1
+tau: 0.005               # SoftUpdate of the target network, per update
+grad_clip: 10.0          # max gradient norm; null: none
+epsilon_start: 0.2       # ε-greedy (the learner's own generator): linear from epsilon_start ...
+epsilon_end: 0.01        # ... to epsilon_end ...
+epsilon_fraction: 0.5    # ... over this fraction of the training episodes
+demo_episodes: 1000      # first training episodes played by the QMDP planner (DQfD-style, kept in their own buffer)
+# The demonstrator: auto = qmdp on a filter's belief; with filter=none (no belief to plan on)
+# true_state, the fully observable optimal policy acting on the true state (the env then
+# writes the state for it; the network never reads it) | qmdp | mls | true_state.
+demo_rule: auto
+demo_ratio: 0.25         # least share of each batch's slices drawn from the demonstrations
+demo_margin: 0.8         # DQfD large-margin loss on demonstrated steps; 0: off
+demo_loss_weight: 1.0    # its weight next to the TD loss
+horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
+demo_attributes: null    # the demonstrator's belief product; null: all the model's
