@@ -26,8 +26,8 @@ train:
   max_env_steps: null    # end training after this many env steps (all envs together); null: train.episodes alone decides
   progress: true         # tqdm bar over episodes
 
-logger:                  # TorchRL's logger (torchrl.record.loggers), besides metrics.csv
-  backend: csv           # csv | tensorboard | wandb | null
+logger:                  # metrics.csv is every run's record; TorchRL's logger (torchrl.record.loggers) only mirrors it into <run dir>/logs
+  backend: null          # null: metrics.csv alone | tensorboard | wandb (csv: the same as null, metrics.csv itself)
   project: dbelief       # wandb project
   mode: online           # wandb mode: online | offline
 

@@ -21,7 +21,7 @@ from torch import nn
 
 from dbelief import BeliefUpdate, FactoredFilter, JeffreyNormalization, Knowledge
 from dbelief.domains.fetch import FetchEnv
-from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect
+from dbelief.rl.trajectories import BehaviourPolicy, ShortestPathPolicy, collect
 from dbelief.runtime.paths import CONF_DIR
 
 
@@ -62,7 +62,7 @@ def main(envs: int = 32, steps: int = 40, iters: int = 30, seed: int = 0) -> dic
     env_cfg = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / "fetch.yaml"), resolve=True)
     env = FetchEnv(**env_cfg, batch_size=[envs], seed=seed, return_state=True)
     shortest = ShortestPathPolicy(env.map)
-    data = collect(env, EpsilonPolicy(shortest, 0.2, 4, torch.Generator().manual_seed(seed)), steps)
+    data = collect(env, BehaviourPolicy(shortest, 0.2, 4, torch.Generator().manual_seed(seed)), steps)
     target = shortest.table[  # the expert's own action, without the noise
         data["state"][..., 0], data["state"][..., 1], data["heading"], data["holding"].long()]
     net = RevisingQNet(env.map)

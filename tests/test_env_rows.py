@@ -4,7 +4,7 @@ FetchEnv.reset_envs against a full reset."""
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import StepCounter, TransformedEnv
+from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 
 from dbelief.domains.fetch.env import FetchEnv
 from dbelief.rl.builders import make_env, make_learner
@@ -40,7 +40,8 @@ def test_row_reset_equals_torchrl_generic_path(overrides, return_state):
     cfg = make_cfg(*overrides)
     fast = make_env(cfg, 24, return_state=return_state)
     ref = make_env(cfg, 24, return_state=return_state)
-    generic = TransformedEnv(ref.base_env, ref.transform.clone())
+    # TorchRL's plain form of the same env: the domain's env under Compose(RewardSum, belief)
+    generic = TransformedEnv(ref.base_env.base_env, Compose(RewardSum(), ref.transform.clone()))
     assert isinstance(fast, BeliefEnv) and not isinstance(generic, BeliefEnv)
     learners = [make_learner(cfg, e, 1000) for e in (fast, generic)]
     rf, rg = Rollout(fast, learners[0].policy), Rollout(generic, learners[1].policy)

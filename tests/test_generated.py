@@ -92,7 +92,7 @@ def test_same_keys_same_map_and_seeds_differ():
 def test_env_config_and_fetch_map_agree():
     cfg = make_cfg("env=generated", "env.size=25", "env.rooms=4", "env.map_seed=2")
     env = make_env(cfg, 2)
-    assert isinstance(env.base_env, GeneratedFetchEnv)
+    assert isinstance(env.base_env.base_env, GeneratedFetchEnv)  # under RewardSum (make_env)
     assert env.base_env.map == fetch_map(cfg.env)
     assert env.base_env.map.sizes == (25, 25, 6)
     assert env.base_env.max_steps == default_max_steps(25) == 200

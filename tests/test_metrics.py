@@ -54,7 +54,7 @@ def test_learner_without_demonstrations_has_no_demo_columns(tmp_path):
 def test_progress_bar_shows_the_learners_own_success():
     loop = TrainingLoop.__new__(TrainingLoop)  # only postfix is exercised
     loop.learner = SimpleNamespace(demonstrates=True)
-    st = LoopState(td=TensorDict({}, batch_size=[2]), ep_return=torch.zeros(2), demo_episodes=12)
+    st = LoopState(td=TensorDict({}, batch_size=[2]), demo_episodes=12)
     assert loop.postfix(st) == {"success": "n/a", "demos": "12"}
     st.recent = torch.tensor([1.0, 0.0, 0.0, 1.0])
     assert loop.postfix(st) == {"success": "0.500", "demos": "12"}
@@ -64,10 +64,22 @@ def test_progress_bar_shows_the_learners_own_success():
 
 def test_loop_state_from_a_checkpoint_without_demo_fields():
     """A checkpoint written before the demonstration bookkeeping resumes with none counted."""
-    st = LoopState(td=TensorDict({"x": torch.zeros(2)}, batch_size=[2]), ep_return=torch.zeros(2),
+    st = LoopState(td=TensorDict({"x": torch.zeros(2)}, batch_size=[2]),
                    window_returns=torch.tensor([1.0, 2.0]),
                    window_success=torch.tensor([True, False]))
     old = st.to_dict()
     del old["window_demo"], old["demo_episodes"]
     back = LoopState.from_dict(old, 2, "cpu")
     assert back.demo_episodes == 0 and back.window_demo.tolist() == [False, False]
+
+
+def test_loop_state_from_a_checkpoint_with_its_returns_beside_the_tensordict():
+    """A checkpoint from before the env counted returns (TorchRL's RewardSum) kept them as
+    "ep_return" (B,): they become the tensordict's "episode_reward" (B, 1), where the env
+    continues them."""
+    st = LoopState(td=TensorDict({"x": torch.zeros(2)}, batch_size=[2]))
+    old = {**st.to_dict(), "ep_return": torch.tensor([-3.0, -12.0])}
+    back = LoopState.from_dict(old, 2, "cpu")
+    assert back.td["episode_reward"].tolist() == [[-3.0], [-12.0]]
+    new = LoopState.from_dict(back.to_dict(), 2, "cpu")
+    assert torch.equal(new.td["episode_reward"], back.td["episode_reward"]) and "ep_return" not in back.to_dict()

@@ -10,7 +10,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.learners.tabular import TabularQLearner
-from dbelief.rl.rollout import EpisodeReturns, RandomPolicy, Rollout
+from dbelief.rl.rollout import RETURN_KEY, RandomPolicy, Rollout, episode_ends
 
 from conftest import make_cfg
 
@@ -160,6 +160,8 @@ def test_key_index_can_be_swapped():
 
 
 def test_episode_returns_over_a_rollout():
+    """TorchRL's RewardSum on make_env's env: ("next", "episode_reward") at the end of each
+    episode is its return, and the running one restarts from 0."""
     # From (6, 0) facing West every Move is a collision (-10, the episode ends); Turn costs -1.
     env = make_env(make_cfg("env.start=[6,0,3]", "env.max_steps=3"), 2, start=[6, 0, 3])
 
@@ -167,15 +169,44 @@ def test_episode_returns_over_a_rollout():
         def forward(self, td):
             return td.set("action", torch.tensor([2, 0]))  # env 0: Move, env 1: turn left
 
-    rollout, running = Rollout(env, Fixed(4, torch.Generator())), EpisodeReturns(batch_size=2)
+    rollout = Rollout(env, Fixed(4, torch.Generator()))
     ended = []
     for _ in range(3):
-        done, returns, success = running.add(rollout.step())
+        done, returns, success = episode_ends(rollout.step())
         ended += [(i, float(returns[i])) for i in done.nonzero().flatten().tolist()]
         assert not success.any()
     # env 0 crashes at every step; env 1 is truncated after its third turn
     assert ended == [(0, -10.0), (0, -10.0), (0, -10.0), (1, -3.0)]
-    assert running.returns.tolist() == [0.0, 0.0]
+    assert rollout.td[RETURN_KEY].flatten().tolist() == [0.0, 0.0]
+
+
+def test_the_loop_counts_hand_summed_returns():
+    """The training loop's counted returns (read from RewardSum's entry) equal the rewards
+    summed by hand over each episode, on a random rollout with many resets (both env paths)."""
+    from types import SimpleNamespace
+
+    from tensordict import TensorDict
+
+    from dbelief.runtime.loop import LoopState, TrainingLoop
+
+    for fast in (True, False):
+        B = 6
+        env = make_env(make_cfg("method=normal", "env.max_steps=7"), B, seed=3, fast_reset=fast)
+        loop = TrainingLoop.__new__(TrainingLoop)  # only the counting is exercised
+        loop.budget = SimpleNamespace(episodes=10**6)
+        loop.learner = SimpleNamespace(set_progress=lambda episodes: None)
+        st = LoopState(td=TensorDict({}, batch_size=[B]))
+        rollout = Rollout(env, RandomPolicy(4, torch.Generator().manual_seed(0)))
+        running, expected = torch.zeros(B, dtype=torch.float64), []
+        for _ in range(40):
+            transition = rollout.step()
+            running += transition["next", "reward"].reshape(B).double()
+            done = transition["next", "done"].reshape(B)
+            expected += running[done].tolist()
+            running[done] = 0.0
+            loop._count(st, transition)
+        assert st.episodes == len(expected) > 20
+        assert st.window_returns.double().tolist() == pytest.approx(expected, abs=1e-4)
 
 
 def test_dqn_buffers_round_trip_through_weights_only_checkpoints():

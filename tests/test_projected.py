@@ -13,7 +13,7 @@ from dbelief.domains.fetch.projected import (
     STAY, knowledge_support, map_knowledge, match_marginals, move_tables, projected_step,
 )
 from dbelief.domains.fetch import FetchMap
-from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, collect, nll_per_step
+from dbelief.rl.trajectories import BehaviourPolicy, ShortestPathPolicy, collect, nll_per_step
 
 D = torch.float64
 MOVE, TURN_LEFT, GRAB = 2, 0, 3
@@ -394,7 +394,7 @@ def test_generic_projected_filter_equals_the_grid_one_along_a_rollout(env_kwargs
 
     env = FetchEnv(**env_kwargs, batch_size=[24], seed=12, return_state=True)
     m = env.map
-    policy = EpsilonPolicy(ShortestPathPolicy(m), 0.5, 4, torch.Generator().manual_seed(1))
+    policy = BehaviourPolicy(ShortestPathPolicy(m), 0.5, 4, torch.Generator().manual_seed(1))
     data = collect(env, policy, 40)
     assert data["first"][:, 1:].any()   # episodes end and restart inside the rollout
     obs, act, first = data["obs"], data["action"], data["first"]
@@ -418,7 +418,7 @@ def test_generic_projected_filter_equals_the_grid_one_along_a_rollout(env_kwargs
 
 def test_rollout_nll_far_below_the_factored_filter(env_kwargs):
     env = FetchEnv(**env_kwargs, batch_size=[48], seed=11, return_state=True)
-    policy = EpsilonPolicy(ShortestPathPolicy(env.map), 0.2, 4, torch.Generator().manual_seed(0))
+    policy = BehaviourPolicy(ShortestPathPolicy(env.map), 0.2, 4, torch.Generator().manual_seed(0))
     data = collect(env, policy, 80)
     pf, fa = GridProjectedFilter.from_map(env.map), FactoredFilter.from_model(env.map.model())
     nll = {"projected": 0.0, "factored": 0.0}

@@ -136,7 +136,9 @@ def test_checkpoint_holds_everything_the_loop_carries(tmp_path):
     assert {"x", "y", "d", "h", "t", "rng"} <= ckpt["env"].keys()
     loop = ckpt["loop"]
     assert {"belief_x", "belief_y", "belief_l"} <= loop["td"].keys()
-    assert loop["ep_return"].shape == (8,) and loop["episodes"] == ckpt["episodes"] >= 30
+    # the running returns are the env's (TorchRL's RewardSum), in the tensordict
+    assert loop["td"]["episode_reward"].shape == (8, 1) and "ep_return" not in loop
+    assert loop["episodes"] == ckpt["episodes"] >= 30
     assert ckpt["rng"]["torch"].dtype == torch.uint8
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 

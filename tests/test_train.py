@@ -85,11 +85,42 @@ def test_bad_sizes_before_training(tmp_path):
 
 
 @pytest.mark.slow
-def test_torchrl_csv_logger_gets_train_and_eval_scalars(tmp_path):
-    train(tiny("method=normal", tmp_path=tmp_path))
-    scalars = tmp_path / "logs" / "normal_tabular_seed0" / "scalars"
-    for name in ("train/success_rate", "train/mean_return", "train/env_steps", "eval/success_rate"):
-        assert (scalars / f"{name}.csv").stat().st_size > 0, name
+@pytest.mark.parametrize("backend", [None, "csv"])
+def test_metrics_go_to_one_file_by_default(backend, tmp_path):
+    """metrics.csv is the one metrics file: no TorchRL logger's logs/ (the default null, and
+    csv, which means metrics.csv itself)."""
+    extra = [] if backend is None else [f"logger.backend={backend}"]
+    train(tiny("method=normal", *extra, tmp_path=tmp_path))
+    assert not (tmp_path / "logs").exists()
+    assert sorted(p.name for p in tmp_path.rglob("*.csv")) == ["metrics.csv"]
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert int(rows[-1]["episodes"]) == 60
+
+
+def test_metrics_sink_writes_the_row_and_mirrors_it(tmp_path):
+    """One place for a row: metrics.csv gets it, and the logger (where there is one) the same
+    numbers as train/<column> at the row's episodes; the evaluation goes to the logger only."""
+    from dbelief.runtime.metrics import MetricsCSV, MetricsSink
+
+    class Recorder:
+        def __init__(self):
+            self.calls = []
+
+        def log_scalar(self, name, value, step):
+            self.calls.append((name, value, step))
+
+    fields = ["episodes", "mean_return"]
+    logger = Recorder()
+    sink = MetricsSink(MetricsCSV(tmp_path / "metrics.csv", fields), logger)
+    sink.write({"episodes": 20, "mean_return": -3.5, "note": "not a number"})
+    sink.evaluation({"success_rate": 0.25}, step=20)
+    assert list(csv.DictReader(open(tmp_path / "metrics.csv"))) == [{"episodes": "20", "mean_return": "-3.5"}]
+    assert logger.calls == [("train/episodes", 20.0, 20), ("train/mean_return", -3.5, 20),
+                            ("eval/success_rate", 0.25, 20)]
+    quiet = MetricsSink(MetricsCSV(tmp_path / "b.csv", fields))  # no logger: the CSV alone
+    quiet.write({"episodes": 5, "mean_return": 1.0})
+    quiet.evaluation({"success_rate": 1.0}, step=5)
+    assert len(list(csv.DictReader(open(tmp_path / "b.csv")))) == 1
 
 
 def test_logger_backend_is_validated(tmp_path):

@@ -31,7 +31,7 @@ def test_a_run_holds_no_empty_folders(tmp_path):
     train(tiny("method=normal", "train.episodes=20", tmp_path=tmp_path))
     empty = [str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_dir() and not any(p.iterdir())]
     assert empty == []
-    assert list((tmp_path / "logs").rglob("*.csv"))  # the logger's scalars are there
+    assert not (tmp_path / "logs").exists()  # metrics.csv is the one metrics file
 
 
 @pytest.mark.slow

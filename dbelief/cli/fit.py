@@ -56,7 +56,7 @@ from dbelief.rl.fitting import (
     compare_knowledge, evaluate, evaluate_nll, revision_values, rollout_fn, train_epoch, uniform_knowledge,
 )
 from dbelief.rl.params import save_params
-from dbelief.rl.trajectories import EpsilonPolicy, ShortestPathPolicy, check_recording, collect, split_streams
+from dbelief.rl.trajectories import BehaviourPolicy, ShortestPathPolicy, check_recording, collect, split_streams
 from dbelief.rl.transforms import BeliefTransform
 from dbelief.runtime.budget import positive_int
 from dbelief.runtime.checkpoint import load_checkpoint
@@ -78,7 +78,7 @@ def behaviour_env_and_policy(cfg: DictConfig, num_envs: int, seed: int, start):
     ``policy=shortest_path``: the shortest path on the true state; ``policy=checkpoint``: the
     greedy policy of a learner saved by ``dbelief.train`` (its env carries that run's method,
     whose belief the learner reads). Either way with ``epsilon`` random actions
-    (:class:`~dbelief.rl.trajectories.EpsilonPolicy`).
+    (:class:`~dbelief.rl.trajectories.BehaviourPolicy`).
     """
     beh = cfg.fit.behaviour
     gen = torch.Generator().manual_seed(int(seed) + 7919)
@@ -98,7 +98,7 @@ def behaviour_env_and_policy(cfg: DictConfig, num_envs: int, seed: int, start):
         base = learner.policy
     else:
         raise ValueError(f"fit.behaviour.policy must be shortest_path or checkpoint, got {beh.policy!r}")
-    return env, EpsilonPolicy(base, beh.epsilon, int(env.action_spec.space.n), gen)
+    return env, BehaviourPolicy(base, beh.epsilon, int(env.action_spec.space.n), gen)
 
 
 def record(cfg: DictConfig, num_envs: int, steps: int, seed: int, start="hall"):

@@ -40,9 +40,9 @@ from dbelief.rl.builders import (
 from dbelief.rl.evaluate import evaluate
 from dbelief.runtime.budget import Budget, integer, positive_int
 from dbelief.runtime.errors import job, run_command
-from dbelief.runtime.loggers import log_scalars, logger_backend, make_logger
+from dbelief.runtime.loggers import logger_backend, make_logger
 from dbelief.runtime.loop import TrainingLoop, metric_fields
-from dbelief.runtime.metrics import MetricsCSV
+from dbelief.runtime.metrics import MetricsCSV, MetricsSink
 from dbelief.runtime.paths import CONF_DIR
 from dbelief.runtime.rundir import (
     CHECKPOINT, hydra_dir, log_into, remove_if_stray, resume_command, resumes, run_dir,
@@ -104,12 +104,10 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     add_env_transforms(eval_env, learner)  # e.g. a recurrent learner's InitTracker and primer
     out = run_dir(cfg)
     log_into(out)
-    metrics: MetricsCSV | None = None
-    logger = None
+    sink: MetricsSink | None = None  # metrics.csv (and the logger's mirror), once the run is open
 
     def on_row(row: dict) -> None:
-        metrics.write(row)
-        log_scalars(logger, "train", row, row["episodes"])
+        sink.write(row)
         if on_log is not None:
             on_log(row, learner)
 
@@ -121,7 +119,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     if isinstance(opened, dict):
         return opened
     st, metrics = opened
-    logger = make_logger(cfg, out)
+    sink = MetricsSink(metrics, make_logger(cfg, out))
     log.info("run dir %s: filter=%s method=%s learner=%s seed=%s, %d episodes on %d envs",
              out, filter_name(cfg), cfg.method.name, cfg.learner.name, cfg.seed, budget.episodes, budget.num_envs)
     with StopOnSignal() as stop:
@@ -146,7 +144,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
     }
     write_json(out / "eval.json", record)
-    log_scalars(logger, "eval", result, st.episodes)
+    sink.evaluation(result, st.episodes)
     train_s = max(st.train_time_s, 1e-9)
     write_json(out / "timing.json", {
         "train_time_s": round(st.train_time_s, 3),

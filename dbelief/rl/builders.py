@@ -8,7 +8,7 @@ from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
-from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs import RewardSum, Transform, TransformedEnv
 
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
@@ -407,7 +407,12 @@ def make_env(
     """The transformed env: the domain's env (``cfg.env._target_``; the fetch task's
     :class:`~dbelief.domains.fetch.env.FetchEnv` by default, or any model's
     :class:`~dbelief.domains.model_env.ModelEnv`) + ``BeliefTransform`` from a composed config,
-    as a :class:`~dbelief.rl.belief_env.BeliefEnv`.
+    as a :class:`~dbelief.rl.belief_env.BeliefEnv`. Each episode's return so far is
+    ``"episode_reward"`` ``(B, 1)`` (TorchRL's ``RewardSum`` on the domain's env, so
+    ``env.base_env`` is ``TransformedEnv(domain env, RewardSum())``, which offers the domain
+    env's attributes; the domain env itself is ``env.base_env.base_env``); a transition's
+    ``("next", "episode_reward")`` is the return including its step, and it restarts from 0
+    where an env is reset.
 
     Args:
         cfg: a config composed from ``conf/config.yaml``.
@@ -438,7 +443,15 @@ def make_env(
         transform = ObservationTransform.from_env(base, dtype)
     else:
         transform = make_belief_transform(cfg, base).to(device)
-    return BeliefEnv(base, transform) if fast_reset else TransformedEnv(base, transform)
+    # TorchRL's RewardSum counts each episode's return, ("next", "episode_reward") (B, 1),
+    # on the domain's env, below the belief: the env's transform stays the belief transform
+    # alone (BeliefEnv's row path needs exactly one), and the row path's reset writes 0 into
+    # the reset rows of an entry the reset rows lack, which is RewardSum's own reset. Not
+    # unwrapped into one Compose, for the same reason. The domain env's attributes (map,
+    # model, max_steps, reset_envs, state, ...) are read through it as TorchRL forwards them.
+    base = TransformedEnv(base, RewardSum(), auto_unwrap=False)
+    cls = BeliefEnv if fast_reset else TransformedEnv
+    return cls(base, transform, auto_unwrap=False)
 
 
 def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):

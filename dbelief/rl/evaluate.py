@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 
 import torch
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from dbelief.rl.rollout import EpisodeReturns, Rollout
+from dbelief.rl.rollout import RETURN_KEY, Rollout, episode_ends
 
 __all__ = ["evaluate", "summarize"]
 
@@ -30,7 +30,10 @@ def summarize(returns: torch.Tensor, success: torch.Tensor) -> dict[str, float]:
 def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     """Run ``episodes`` episodes of ``policy`` (a learner's :attr:`policy`) on the batched
     ``env`` (its envs start from the hall), with exploration off
-    (``ExplorationType.DETERMINISTIC``: the greedy policy).
+    (``ExplorationType.DETERMINISTIC``: the greedy policy). An episode's return is the env's
+    ``("next", "episode_reward")`` where it ends: TorchRL's ``RewardSum``, which every
+    :func:`~dbelief.rl.builders.make_env` env has and which is appended to any other env (a
+    bare domain env, say) for the evaluation.
 
     Episode ``k`` runs in env ``k mod B``: env ``j`` has a quota of its first
     ``ceil((episodes - j) / B)`` episodes and later ones are not counted. Which episodes count is
@@ -50,16 +53,17 @@ def evaluate(env: EnvBase, policy, episodes: int) -> dict[str, float]:
     device = env.device
     quota = (episodes - torch.arange(B, device=device) + B - 1).clamp_min(0) // B
     count = torch.zeros(B, dtype=torch.long, device=device)
-    running = EpisodeReturns(batch_size=B, device=device)
     length = torch.zeros(B, dtype=torch.long, device=device)
     discount = float(getattr(getattr(env, "base_env", env), "discount", 1.0))
+    if RETURN_KEY not in env.full_observation_spec.keys():
+        env = TransformedEnv(env, RewardSum(), auto_unwrap=False)
     discounted = torch.zeros(B, dtype=torch.float64, device=device)
     returns, successes, crashes, timeouts, lengths, disc = [], [], [], [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = Rollout(env, policy)
         while bool((count < quota).any()):
             transition = rollout.step()
-            done, ret, success = running.add(transition)
+            done, ret, success = episode_ends(transition)
             if discount < 1.0:
                 reward = transition.get(("next", "reward")).reshape(B).double()
                 discounted = discounted + discount ** length.double() * reward

@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-__all__ = ["Rollout", "EpisodeReturns", "RandomPolicy"]
+__all__ = ["Rollout", "RandomPolicy", "RETURN_KEY", "episode_ends"]
 
 
 class Rollout:
@@ -53,31 +53,29 @@ class Rollout:
         return transition
 
 
-class EpisodeReturns:
-    """The running return of each env's episode, ``(B,)``, over the transitions of a
-    :class:`Rollout`.
+#: Where TorchRL's ``RewardSum`` (on every :func:`~dbelief.rl.builders.make_env` env) keeps each
+#: env's return so far, ``(B, 1)``: at the root, the running episode's; under ``"next"`` of a
+#: transition, including that step's reward.
+RETURN_KEY = "episode_reward"
 
-    Args:
-        returns: the returns so far (a resumed run's), or ``None`` for zeros.
-        batch_size, device: used where ``returns`` is ``None``.
+
+def episode_ends(transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(done, returns, success)`` of a :class:`Rollout` transition, each ``(B,)``: which
+    episodes ended at this step, every env's return including this step (``("next",
+    "episode_reward")``, TorchRL's ``RewardSum``; index it where ``done``) and whether the
+    ended ones succeeded.
+
+    Raises:
+        ValueError: where the env counts no returns (it was not built by ``make_env``: append
+            ``torchrl.envs.RewardSum()`` to it).
     """
-
-    def __init__(self, returns: torch.Tensor | None = None, batch_size: int = 1, device=None):
-        self.returns = torch.zeros(batch_size, device=device) if returns is None else returns
-
-    def add(self, transition: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Add the step's rewards. Returns ``(done, returns, success)``, each ``(B,)``: which
-        episodes ended at this step, every env's return including this step (index it where
-        ``done`` before the next :meth:`add`), and whether the ended ones succeeded. Ended
-        episodes restart from 0."""
-        nxt = transition.get("next")
-        B = self.returns.shape[0]
-        self.returns += nxt.get("reward").reshape(B)
-        done = nxt.get("done").reshape(B)
-        returns = self.returns
-        if bool(done.any()):
-            self.returns = torch.where(done, torch.zeros_like(returns), returns)
-        return done, returns, nxt.get("success").reshape(B)
+    nxt = transition.get("next")
+    returns = nxt.get(RETURN_KEY, None)
+    if returns is None:
+        raise ValueError(f"the env writes no {RETURN_KEY!r}: build it with dbelief.rl.builders.make_env, "
+                         "or append torchrl.envs.RewardSum() to it")
+    B = returns.shape[0]
+    return nxt.get("done").reshape(B), returns.reshape(B), nxt.get("success").reshape(B)
 
 
 class RandomPolicy(TensorDictModuleBase):

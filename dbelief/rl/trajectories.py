@@ -16,16 +16,18 @@ import functools
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Categorical
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dbelief.domains.fetch.grid import ATTRIBUTES, FetchMap
 from dbelief.domains.fetch.planning import shortest_path_actions
+from dbelief.rl.learners.base import SeededEGreedy
 from dbelief.rl.rollout import Rollout
 from dbelief.rl.transforms import CONTEXT_KEY, INIT_KEY, belief_key, obs_key
 
 __all__ = [
-    "ShortestPathPolicy", "EpsilonPolicy", "collect", "check_recording", "split_streams",
+    "ShortestPathPolicy", "BehaviourPolicy", "collect", "check_recording", "split_streams",
     "as_rollout", "belief_rollout", "nll_per_step", "belief_metrics",
 ]
 
@@ -59,17 +61,20 @@ class ShortestPathPolicy(TensorDictModuleBase):
                                            td.get("holding").long()])
 
 
-class EpsilonPolicy(TensorDictModuleBase):
-    """The behaviour policy of a recording: with probability ``epsilon`` a uniformly random
-    action, else ``policy``'s greedy one (``policy`` runs with exploration off). The random
-    actions are part of the behaviour, so they are drawn whatever the exploration type.
+class BehaviourPolicy(TensorDictModuleBase):
+    """The behaviour policy of a recording: ``policy``'s greedy action (``policy`` runs with
+    exploration off), then with probability ``epsilon`` a uniformly random action instead
+    (:class:`~dbelief.rl.learners.base.SeededEGreedy`, drawing from ``generator``: first the
+    coins ``(B,)``, then the random actions ``(B,)``). The random actions are part of the
+    behaviour, so they are drawn whatever the exploration type (the ε-greedy step runs under
+    ``ExplorationType.RANDOM``).
 
     The default behaviour of ``dbelief.fit`` is the shortest-path policy with ``epsilon = 0.2``:
     a uniformly random policy crashes into a wall within a few steps and never leaves the hall.
 
     Args:
         policy: a policy module (a learner's :attr:`policy`, :class:`ShortestPathPolicy`).
-        epsilon: probability of a random action.
+        epsilon: probability of a random action, in ``[0, 1]``.
         n_actions: size of the action space.
         generator: the source of the coins and random actions.
     """
@@ -81,16 +86,15 @@ class EpsilonPolicy(TensorDictModuleBase):
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
         super().__init__()
         self.in_keys = list(policy.in_keys)
-        self.policy, self.epsilon, self.n_actions, self.rng = policy, float(epsilon), n_actions, generator
+        self.policy = policy
+        self.explore = SeededEGreedy(Categorical(int(n_actions), device=generator.device),
+                                     float(epsilon), generator=generator)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             td = self.policy(td)
-        a = td.get("action")
-        dev = a.device
-        u = torch.rand(a.shape, generator=self.rng, device=dev)
-        rand = torch.randint(self.n_actions, a.shape, generator=self.rng, device=dev)
-        return td.set("action", torch.where(u < self.epsilon, rand, a))
+        with set_exploration_type(ExplorationType.RANDOM):
+            return self.explore(td)
 
 
 @torch.no_grad()

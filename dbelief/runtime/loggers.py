@@ -1,4 +1,5 @@
-"""TorchRL's experiment loggers (``logger.backend``), beside the run's own ``metrics.csv``."""
+"""TorchRL's experiment loggers (``logger.backend``: ``tensorboard``, ``wandb``), mirrors of the
+run's ``metrics.csv`` (the record, which every run writes: :class:`~dbelief.runtime.metrics.MetricsSink`)."""
 
 from __future__ import annotations
 
@@ -8,20 +9,32 @@ from omegaconf import DictConfig
 
 __all__ = ["LOGGER_BACKENDS", "logger_backend", "make_logger", "log_scalars"]
 
-LOGGER_BACKENDS = ("csv", "tensorboard", "wandb")
+#: TorchRL's loggers a run can mirror its metrics to. ``csv`` is accepted too and means
+#: ``metrics.csv`` itself (no mirror, as ``null``): a run's CSV is its own file, so TorchRL's CSV
+#: logger would only write the same rows a second time (and runs saved with the old default
+#: ``logger.backend: csv`` still resume).
+LOGGER_BACKENDS = ("tensorboard", "wandb")
 
 
 def logger_backend(cfg: DictConfig) -> str | None:
-    """The validated ``logger.backend`` (``None``: no logger)."""
+    """The validated ``logger.backend``: ``tensorboard`` or ``wandb``, or ``None`` for no mirror
+    (``null``, the default, and ``csv``: metrics.csv alone).
+
+    Raises:
+        ValueError: naming ``logger.backend`` and the choices.
+    """
     backend = (cfg.get("logger") or {}).get("backend")
-    if backend and backend not in LOGGER_BACKENDS:
-        raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS} or null, got {backend!r}")
-    return backend or None
+    if backend in (None, "", "csv"):
+        return None
+    if backend not in LOGGER_BACKENDS:
+        raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS}, csv (metrics.csv alone) "
+                         f"or null, got {backend!r}")
+    return backend
 
 
 def make_logger(cfg: DictConfig, out: Path):
-    """TorchRL's logger for ``logger.backend`` (``csv``, ``tensorboard``, ``wandb``, or null for
-    none), writing under ``<run dir>/logs`` into an experiment named
+    """TorchRL's logger for ``logger.backend`` (``tensorboard``, ``wandb``; ``None`` for
+    ``null``/``csv``), writing under ``<run dir>/logs`` into an experiment named
     ``<method>_<learner>_seed<seed>``."""
     from torchrl.record.loggers import get_logger
 
@@ -34,20 +47,12 @@ def make_logger(cfg: DictConfig, out: Path):
     if backend == "wandb":
         kwargs["wandb_kwargs"] = {"project": spec.get("project", "dbelief"), "mode": spec.get("mode", "online")}
     try:
-        logger = get_logger(backend, logger_name=str(out / "logs"), experiment_name=name, **kwargs)
+        return get_logger(backend, logger_name=str(out / "logs"), experiment_name=name, **kwargs)
     except ImportError as e:
         raise ValueError(
             f"logger.backend={backend} needs its package ({e}); install it with "
             f"pip install -e '.[{backend}]'"
         ) from None
-    # TorchRL's CSV logger makes videos/ and texts/ up front; a run logs scalars only, so
-    # they would stay empty. (It makes them again if something logs a video or a text.)
-    log_dir = getattr(getattr(logger, "experiment", None), "log_dir", None)
-    for sub in ("videos", "texts"):
-        path = Path(str(log_dir)) / sub if log_dir else None
-        if path is not None and path.is_dir() and not any(path.iterdir()):
-            path.rmdir()
-    return logger
 
 
 def log_scalars(logger, prefix: str, row: dict, step: int) -> None:

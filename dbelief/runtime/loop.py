@@ -8,8 +8,9 @@ The loop needs three things of the env: a TorchRL ``EnvBase`` to step (through
 the generator); the beliefs are in the tensordict, which the checkpoint holds.
 
 A checkpoint holds everything the loop carries (learner, env state, the current tensordict
-with its beliefs, running returns, counters, RNG states), so a resumed run takes exactly the
-step that the stopped run would have taken next.
+with its beliefs and running returns, counters, RNG states), so a resumed run takes exactly the
+step that the stopped run would have taken next. The returns are counted by the env (TorchRL's
+``RewardSum``, ``"episode_reward"``); the loop reads a finished episode's from its transition.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from tqdm.auto import tqdm
 
 from dbelief.rl.evaluate import summarize
 from dbelief.rl.learners.base import Learner
-from dbelief.rl.rollout import EpisodeReturns, Rollout
+from dbelief.rl.rollout import RETURN_KEY, Rollout, episode_ends
 from dbelief.runtime.budget import Budget
 from dbelief.runtime.checkpoint import (
     CheckpointError, check_config, load_checkpoint, rng_state, save_checkpoint, set_rng_state,
@@ -72,8 +73,9 @@ class LoopState:
     """Everything the loop carries from one step to the next. A checkpoint stores all of it, so
     a resumed run takes exactly the step that the stopped run would have taken next."""
 
-    td: TensorDictBase  # observations and beliefs of the current step (the filter's state)
-    ep_return: torch.Tensor  # (B,) return so far of each env's running episode
+    # observations, beliefs (the filter's state) and "episode_reward" (B, 1), each env's return
+    # so far (TorchRL's RewardSum), of the current step
+    td: TensorDictBase
     episodes: int = 0
     steps: int = 0
     next_log: int = 0
@@ -88,7 +90,7 @@ class LoopState:
     recent: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
     demo_episodes: int = 0  # of ``episodes``, those a demonstrator played
 
-    _TENSORS = ("ep_return", "window_returns", "window_success", "window_demo", "recent")
+    _TENSORS = ("window_returns", "window_success", "window_demo", "recent")
     _NUMBERS = ("episodes", "steps", "next_log", "next_ckpt", "log_steps", "log_updates",
                 "train_time_s", "sessions", "demo_episodes")
     # Fields that checkpoints from before they existed lack (read as no demonstrations).
@@ -102,9 +104,12 @@ class LoopState:
     def from_dict(cls, d: dict, batch_size: int, device) -> LoopState:
         td = TensorDict(d["td"], batch_size=[batch_size], device=device)
         d = {**{k: f(d) for k, f in cls._OPTIONAL.items() if k not in d}, **d}
+        if RETURN_KEY not in td.keys() and "ep_return" in d:
+            # A checkpoint from before the env counted returns kept them beside the tensordict
+            # as "ep_return" (B,): the same numbers, where RewardSum reads them now.
+            td.set(RETURN_KEY, d["ep_return"].reshape(batch_size, 1).to(device))
         st = cls(td=td, **{k: d[k] for k in cls._NUMBERS if k != "sessions"},
                  **{k: d[k] for k in cls._TENSORS})
-        st.ep_return = st.ep_return.to(device)
         st.sessions = int(d["sessions"]) + 1
         return st
 
@@ -137,9 +142,7 @@ class TrainingLoop:
     def start_state(self) -> LoopState:
         """A fresh run's state (the env is reset). Save it at once, so that a run killed
         before its first interval resumes too."""
-        return LoopState(td=self.env.reset(),
-                         ep_return=torch.zeros(self.budget.num_envs, device=self.env.device),
-                         next_log=self.budget.log_every, next_ckpt=self.budget.ckpt_every)
+        return LoopState(td=self.env.reset(), next_log=self.budget.log_every, next_ckpt=self.budget.ckpt_every)
 
     def save(self, st: LoopState, train_time_s: float = 0.0) -> None:
         """Checkpoint ``st``; ``train_time_s`` is the training wall time of all sessions."""
@@ -178,10 +181,10 @@ class TrainingLoop:
         return st
 
     # ------------------------------------------------------------------ the loop
-    def _count(self, st: LoopState, running: EpisodeReturns, transition) -> int:
-        """Count the episodes the transition ended (up to the budget); return how many."""
-        done, returns, success = running.add(transition)
-        st.ep_return = running.returns
+    def _count(self, st: LoopState, transition) -> int:
+        """Count the episodes the transition ended (up to the budget), with their returns
+        (the env's ``("next", "episode_reward")``); return how many."""
+        done, returns, success = episode_ends(transition)
         if not bool(done.any()):
             return 0
         take = min(int(done.sum()), self.budget.episodes - st.episodes)
@@ -228,7 +231,6 @@ class TrainingLoop:
         is then this state's; ``st.train_time_s`` becomes the total training time."""
         budget, learner = self.budget, self.learner
         rollout = Rollout(self.env, learner.policy, td=st.td)
-        running = EpisodeReturns(st.ep_return)
         session_t0 = last_t = time.perf_counter()
         base_time, session_start = st.train_time_s, st.episodes
 
@@ -243,12 +245,15 @@ class TrainingLoop:
                 learner.update(transition)
                 st.td = rollout.td
                 st.steps += budget.num_envs
-                took = self._count(st, running, transition)
+                took = self._count(st, transition)
                 if took:
                     bar.update(took)
                     bar.set_postfix(refresh=False, **self.postfix(st))
                 spent = budget.spent(st.episodes, st.steps)
-                if took and (st.episodes >= st.next_log or spent):
+                # The last row comes when the budget is spent, also where train.max_env_steps
+                # ends it at a step that ended no episode: the episodes since the last row are
+                # in it (with none, there is nothing to summarize).
+                if (took and st.episodes >= st.next_log) or (spent and len(st.window_returns)):
                     now = time.perf_counter()
                     row = self._row(st, base_time + now - session_t0, now - last_t)
                     if self.on_row is not None:

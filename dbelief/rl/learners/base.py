@@ -1,17 +1,17 @@
 """The interface every learner offers to the one training loop (:mod:`dbelief.runtime.loop`), and
-the exploration parts the learners share."""
+the exploration parts the learners share: ε schedules and the one ε-greedy module
+(:class:`SeededEGreedy`, TorchRL's ``EGreedyModule`` on a learner's own generator)."""
 
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import EGreedyModule
 
-__all__ = ["Learner", "EpsilonSchedule", "EpsilonGreedy", "greedy", "exploring"]
+__all__ = ["Learner", "EpsilonSchedule", "SeededEGreedy", "greedy", "exploring"]
 
 
 def exploring() -> bool:
@@ -46,36 +46,68 @@ class EpsilonSchedule:
         return self.start + frac * (self.end - self.start)
 
 
-class EpsilonGreedy(TensorDictModuleBase):
-    """ε-greedy exploration as a policy's last module: with probability ``epsilon()`` the
-    ``"action"`` ``(B,)`` becomes a uniformly random one, drawn from ``generator`` (first the
-    random actions, then the coins). Acts only while :func:`exploring`.
+class SeededEGreedy(EGreedyModule):
+    """TorchRL's ``EGreedyModule`` with every random draw taken from ``generator``: the one
+    ε-greedy of the project (the tabular learner's policy, the fit's behaviour policy, DQN's).
 
-    TorchRL's ``EGreedyModule`` does the same from the global generator; this one keeps every
-    draw of a learner on the learner's own generator, so a run is determined by its seed
-    whatever else draws from the global one.
+    With probability ε the ``action_key`` entry (``(B,)`` for a batch of ``B`` envs, or any
+    batch shape) becomes a uniformly random sample of ``spec``; TorchRL's own ``forward`` does
+    that (first the coins, ``(B,)``, then the random actions), and only while exploring
+    (:func:`exploring`: off under ``ExplorationType.DETERMINISTIC``, the evaluation).
+
+    TorchRL's module draws from the global generator; this one runs that forward inside
+    ``torch.random.fork_rng`` with the global state set from ``generator`` and writes the
+    advanced state back into ``generator``, so its draws follow ``generator`` alone (the
+    project's one generator per part: a run is determined by its seed whatever else draws from
+    the global generator) and the global generator is left as it was.
+
+    ε is the ``eps`` buffer (float32): it starts at ``eps_init``; :meth:`step` anneals it
+    linearly to ``eps_end`` over ``annealing_num_steps`` calls (TorchRL's schedule, per call);
+    :meth:`set_eps` sets it directly (the tabular learner's schedule, linear over training
+    episodes, :class:`EpsilonSchedule`). ``eps_end=None`` is a constant ε.
 
     Args:
-        n_actions: size of the action space.
-        epsilon: called at each step for the current ε (a schedule of training progress).
-        generator: the source of the draws.
+        spec: the action spec the random actions are drawn from (e.g. ``Categorical(4)``).
+        eps_init, eps_end, annealing_num_steps: ε and its schedule, as in ``EGreedyModule``;
+            both values in ``[0, 1]``.
+        generator: the source of the draws; the module runs on its device.
+        action_key: where the action is.
     """
 
-    in_keys = ["action"]
-    out_keys = ["action"]
+    def __init__(self, spec, eps_init: float = 1.0, eps_end: float | None = None,
+                 annealing_num_steps: int = 1000, *, generator: torch.Generator,
+                 action_key="action"):
+        eps_end = eps_init if eps_end is None else eps_end
+        for name, v in (("eps_init", eps_init), ("eps_end", eps_end)):
+            if not 0.0 <= float(v) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        super().__init__(spec, float(eps_init), float(eps_end), int(annealing_num_steps),
+                         action_key=action_key, device=generator.device)
+        self.generator = generator
 
-    def __init__(self, n_actions: int, epsilon: Callable[[], float], generator: torch.Generator):
-        super().__init__()
-        self.n_actions, self.epsilon, self.rng = int(n_actions), epsilon, generator
+    def set_eps(self, eps: float) -> None:
+        """Set ε (the ``eps`` buffer) to ``eps`` in ``[0, 1]``."""
+        if not 0.0 <= float(eps) <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {eps!r}")
+        self.eps.fill_(float(eps))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if not exploring():
-            return tensordict
-        action = tensordict.get("action")
-        B, dev = action.shape[0], action.device
-        rand = torch.randint(self.n_actions, (B,), generator=self.rng, device=dev)
-        coin = torch.rand(B, generator=self.rng, device=dev) < self.epsilon()
-        return tensordict.set("action", torch.where(coin, rand, action))
+        device = self.generator.device
+        cpu = device.type == "cpu"
+        # fork_rng always forks the CPU generator; an accelerator's only where asked for.
+        devices = [] if cpu else [device.index if device.index is not None
+                                  else torch.get_device_module(device.type).current_device()]
+        with torch.random.fork_rng(devices=devices, device_type="cuda" if cpu else device.type):
+            if cpu:
+                torch.set_rng_state(self.generator.get_state())
+            else:
+                torch.get_device_module(device.type).set_rng_state(self.generator.get_state(), devices[0])
+            out = super().forward(tensordict)
+            self.generator.set_state(torch.get_rng_state() if cpu else
+                                     torch.get_device_module(device.type).get_rng_state(devices[0]))
+        return out
 
 
 class Learner(abc.ABC):

@@ -10,8 +10,9 @@ from typing import Protocol
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.data import Categorical
 
-from dbelief.rl.learners.base import EpsilonGreedy, EpsilonSchedule, Learner, greedy
+from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy, greedy
 from dbelief.rl.qtable import DigitKeyTable
 from dbelief.rl.transforms import belief_key
 
@@ -86,8 +87,10 @@ class TabularQLearner(Learner):
     entry moves by α times their mean TD error (one update toward the mean target), so a batch
     never overshoots the way a sum of B updates would.
 
-    :attr:`policy` is ``TensorDictSequential(TabularActor, EpsilonGreedy)``: greedy on the
-    table with random tie-breaking, then ε-greedy while exploring.
+    :attr:`policy` is ``TensorDictSequential(TabularActor, SeededEGreedy)``: greedy on the
+    table with random tie-breaking, then ε-greedy while exploring (TorchRL's
+    ``EGreedyModule`` on the learner's generator, its ε set from the schedule whenever the
+    episode count changes: :meth:`set_progress`, :meth:`load_state_dict`).
 
     Args:
         sizes: number of values of each belief attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``
@@ -184,10 +187,12 @@ class TabularQLearner(Learner):
         self.episodes = 0
         # The last lookup (index, keys, rows, probe stops, index version): see _lookup.
         self._last = None
-        # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the random
-        # actions and the coins), in that order.
-        self._policy = TensorDictSequential(
-            TabularActor(self), EpsilonGreedy(n_actions, lambda: self.eps, self.rng))
+        # Actor, then ε-greedy: both draw from self.rng (tie-breaking noise, then the coins and
+        # the random actions), in that order, so the checkpoint's "rng" is all the policy's
+        # randomness.
+        self.explore = SeededEGreedy(Categorical(n_actions, device=self.device), self.eps,
+                                     generator=self.rng)
+        self._policy = TensorDictSequential(TabularActor(self), self.explore)
 
     def make_index(self, n_digits: int, base: int) -> KeyIndex:
         """The key → row map (:class:`KeyIndex`) of keys of ``n_digits`` base-``base`` digits."""
@@ -208,6 +213,7 @@ class TabularQLearner(Learner):
 
     def set_progress(self, episodes: int) -> None:
         self.episodes = int(episodes)
+        self.explore.set_eps(self.eps)
 
     # ------------------------------------------------------------------ keys
     @property
@@ -386,5 +392,5 @@ class TabularQLearner(Learner):
         self.q = self._new_table(max(1024, q.shape[0]), q.dtype)
         self.q[: q.shape[0]] = q
         self.rng.set_state(state["rng"])
-        self.episodes = int(state["episodes"])
+        self.set_progress(int(state["episodes"]))
         self.updates = int(state.get("updates", 0))
