@@ -26,6 +26,9 @@ train:
   max_env_steps: null    # end training after this many env steps (all envs together); null: train.episodes alone decides
   progress: true         # tqdm bar over episodes
 
+checkpoint:
+  replay: true           # DQN/DRQN: keep the agent's replay buffer (at its filled length) in checkpoint.pt, so a resume is the uninterrupted run; false: a small checkpoint, and a resumed run refills the buffer before it learns again
+
 logger:                  # metrics.csv is every run's record; TorchRL's logger (torchrl.record.loggers) only mirrors it into <run dir>/logs
   backend: null          # null: metrics.csv alone | tensorboard | wandb (csv: the same as null, metrics.csv itself)
   project: dbelief       # wandb project

@@ -58,13 +58,15 @@ def test_quick_bench_records(tmp_path):
 def test_plain_dqn_reference_computes_the_learners_td_loss(tmp_path):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         learner = bench._dqn_learner(quick_cfg(tmp_path), "cpu")
+    target = list(learner.loss.target_value_network_params.values(True, True))
     with torch.no_grad():
-        learner._target_params[0].mul_(0.5)  # a target that differs from the online network
+        target[0].mul_(0.5)  # a target that differs from the online network
     plain = bench.PlainDoubleDQN(learner)
     plain.net.load_state_dict(learner.net.mlp.state_dict())  # the same layers, indices 0, 2, 4
-    plain.target_net.load_state_dict(dict(zip(plain.target_net.state_dict(), learner._target_params)))
-    rows = learner._draw()
-    torch.testing.assert_close(plain.loss(rows), learner.td_loss(rows))
+    plain.target_net.load_state_dict(dict(zip(plain.target_net.state_dict(), target)))
+    batch = learner._sample()
+    rows = [batch.get(k) for k in learner.stored_keys]
+    torch.testing.assert_close(plain.loss(rows), learner.loss_of(batch))
 
 
 @pytest.mark.slow

@@ -208,60 +208,109 @@ def filled_learner(model, **kwargs):
     return learner
 
 
-def grads_of(learner, loss):
-    learner.optim.zero_grad(set_to_none=True)
-    loss.backward()
-    return [p.grad.clone() for p in learner._params]
+def params_of(learner):
+    return [p.detach().clone() for p in learner._params]
+
+
+def targets_of(learner):
+    return [p.detach().clone() for p in learner.loss.target_value_network_params.values(True, True)]
+
+
+def perturb_target(learner):
+    """A target network that differs from the online one (as after some updates)."""
+    with torch.no_grad():
+        for p in learner.loss.target_value_network_params.values(True, True):
+            p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+
+
+def hand_td_loss(learner, batch, gamma, double_dqn, distance):
+    """The (double) DQN TD(0) loss written out: ``y = r + γ (1 − terminated) ·
+    Q_target(s', argmax_a Q(s', a))`` (``max_a Q_target(s', a)`` without double DQN)."""
+    obs = [batch.get(k) for k in learner.in_keys]
+    nxt = [batch.get(("next", k)) for k in learner.in_keys]
+    target = learner.net.__class__(learner.model.sizes, learner.n_actions, learner.hidden,
+                                   context_features=learner.model.context_features)
+    target.mlp.load_state_dict(dict(zip(target.mlp.state_dict(), targets_of(learner))))
+    with torch.no_grad():
+        q_next_target = target(*nxt)
+        if double_dqn:
+            a = learner.net(*nxt).argmax(-1, keepdim=True)
+            v = q_next_target.gather(-1, a).squeeze(-1)
+        else:
+            v = q_next_target.max(-1).values
+        done = batch.get(("next", "terminated")).squeeze(-1).float()
+        y = batch.get(("next", "reward")).squeeze(-1) + gamma * (1 - done) * v
+    q = learner.net(*obs).gather(-1, batch.get("action").unsqueeze(-1)).squeeze(-1)
+    return distance(q, y)
 
 
 @pytest.mark.parametrize("double_dqn", [True, False])
 @pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
-def test_td_loss_is_torchrls_dqn_loss_bit_for_bit(double_dqn, loss_function, model):
-    learner = filled_learner(model, double_dqn=double_dqn, loss_function=loss_function)
-    for p in learner._target_params:  # a target that differs from the online network
-        p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+def test_update_is_dqn_loss_with_its_settings(double_dqn, loss_function, model):
+    learner = filled_learner(model, double_dqn=double_dqn, loss_function=loss_function, gamma=0.9)
+    perturb_target(learner)
     batch = learner._sample()
-    ours = learner.td_loss([batch.get(k) for k in learner.stored_keys])
-    theirs = learner.loss(batch.clone())["loss"]
-    assert torch.equal(ours, theirs)
-    assert all(torch.equal(a, b) for a, b in zip(grads_of(learner, ours), grads_of(learner, theirs)))
+    distance = (torch.nn.functional.smooth_l1_loss if loss_function == "smooth_l1"
+                else torch.nn.functional.mse_loss)
+    expected = hand_td_loss(learner, batch, 0.9, double_dqn, distance)
+    torch.testing.assert_close(learner.loss_of(batch), expected, rtol=1e-5, atol=1e-6)
 
 
-def test_td_loss_with_margin_matches_the_margin_loss_module(model):
+def test_changing_dqn_loss_settings_changes_the_update(model):
+    """The update is DQNLoss's: its settings, changed on the live module, change the loss and
+    the parameters after one step (a learner that bypassed the module would ignore them)."""
+    a, b = filled_learner(model), filled_learner(model)
+    perturb_target(a), perturb_target(b)
+    batch = a._sample()
+    assert torch.equal(a.loss_of(batch), b.loss_of(batch.clone()))
+    b.loss.make_value_estimator(gamma=0.5)
+    assert not torch.equal(a.loss_of(batch), b.loss_of(batch.clone()))
+    expected = hand_td_loss(b, batch, 0.5, True, torch.nn.functional.smooth_l1_loss)
+    torch.testing.assert_close(b.loss_of(batch.clone()), expected, rtol=1e-5, atol=1e-6)
+    b.loss.double_dqn = False
+    expected = hand_td_loss(b, batch, 0.5, False, torch.nn.functional.smooth_l1_loss)
+    torch.testing.assert_close(b.loss_of(batch.clone()), expected, rtol=1e-5, atol=1e-6)
+    a._gradient_step(batch), b._gradient_step(batch.clone())
+    assert any(not torch.equal(x, y) for x, y in zip(params_of(a), params_of(b)))
+
+
+def test_loss_with_margin_adds_the_margin_loss_module(model):
     learner = filled_learner(model, demo_episodes=1, demo_margin=0.8, demo_loss_weight=0.5, horizon=HORIZON)
     batch = learner._sample()
     assert 0 < int(batch["demo"].sum()) < 32  # both buffers in the batch
-    ours = learner.td_loss([batch.get(k) for k in learner.stored_keys])
-    theirs = learner.loss(batch.clone())["loss"] + learner.margin_loss(batch)["loss_margin"]
-    torch.testing.assert_close(ours, theirs, rtol=1e-6, atol=1e-7)
-    for a, b in zip(grads_of(learner, ours), grads_of(learner, theirs)):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    td = learner.loss(batch.clone())["loss"]
+    margin = learner.margin_loss(batch)["loss_margin"]
+    assert margin > 0
+    torch.testing.assert_close(learner.loss_of(batch), td + margin)
 
 
-def test_draws_are_the_replay_buffers_own(model):
-    learner = filled_learner(model)
-    torch.manual_seed(11)
-    theirs = learner.buffer.sample(batch_size=32)
-    torch.manual_seed(11)
-    ours = learner._rows("agent", 32)
-    for key, value in zip(learner.stored_keys, ours):
-        assert torch.equal(value, theirs.get(key)), key
+def test_batches_come_from_the_learners_generator(model):
+    """The replay buffers draw from the learner's own generator: the same seed gives the
+    same batch, and the global generator is neither read nor advanced."""
+    a, b = filled_learner(model), filled_learner(model)
+    state = torch.get_rng_state()
+    x = a._sample()
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(123)  # whatever the global generator holds
+    y = b._sample()
+    assert torch.equal(x["action"], y["action"]) and torch.equal(x["belief_x"], y["belief_x"])
+    assert not torch.equal(a._sample()["belief_x"], x["belief_x"])  # it advances
 
 
-def test_soft_target_update_is_torchrls(model):
-    learner = filled_learner(model, tau=0.1)
-    other = filled_learner(model, tau=0.1)
-    for a, b in zip(learner._params, other._params):  # online != target, the same in both
-        with torch.no_grad():
-            a.mul_(2.0), b.mul_(2.0)
-    learner._update_target()
-    other.target.step()
-    assert all(torch.equal(a, b) for a, b in zip(learner._target_params, other._target_params))
-    assert not torch.equal(learner._target_params[0], learner._params[0])
-    x = [belief_td(3, torch.Generator().manual_seed(0))[k] for k in learner.in_keys]
-    with learner.loss.target_value_network_params.to_module(learner.actor):
-        q = learner.net(*x)
-    assert torch.equal(learner._target_net(*x), q)  # the target module reads those tensors
+@pytest.mark.parametrize("kind", ["soft", "hard"])
+def test_target_update_is_torchrls(kind, model):
+    learner = filled_learner(model, target_update=kind, tau=0.1, hard_update_interval=2)
+    perturb_target(learner)
+    old = targets_of(learner)
+    learner._gradient_step(learner._sample())
+    online = params_of(learner)
+    if kind == "soft":  # Polyak: target <- (1 - tau) target + tau online, after the step
+        for t, o, new in zip(old, online, targets_of(learner)):
+            torch.testing.assert_close(new, 0.9 * t + 0.1 * o)
+    else:  # HardUpdate: unchanged after one update, a copy after the second
+        assert all(torch.equal(t, new) for t, new in zip(old, targets_of(learner)))
+        learner._gradient_step(learner._sample())
+        assert all(torch.equal(o, new) for o, new in zip(params_of(learner), targets_of(learner)))
 
 
 def test_dqn_on_the_corridor_model():
@@ -277,3 +326,83 @@ def test_dqn_on_the_corridor_model():
         learner.update(rollout.step())
     assert learner.demo_started >= 4 and learner.updates > 0
     assert evaluate(make_env(cfg, 4, seed=1), learner.policy, 4)["episodes"] == 4
+
+
+def saved_bytes(state) -> int:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return len(buf.getvalue())
+
+
+def test_checkpoint_holds_the_buffer_at_its_filled_length(model):
+    """A checkpoint grows with the transitions stored, not with ``buffer_size``; with
+    ``keep_replay`` off (``checkpoint.replay=false``) it holds none of the agent's."""
+    small = filled_learner(model, buffer_size=1000)
+    large = filled_learner(model, buffer_size=10**6)  # would be ~270 MB preallocated
+    assert len(small.buffer) == len(large.buffer) == 40
+    a, b = saved_bytes(small.state_dict()), saved_bytes(large.state_dict())
+    assert b < 200_000 and abs(a - b) < 2_000
+    large.keep_replay = False
+    state = large.state_dict()
+    assert state["buffer"]["transitions"] is None and saved_bytes(state) < b
+    other = filled_learner(model, buffer_size=10**6)
+    other.load_state_dict(state)  # resumes with an empty buffer, to be refilled
+    assert len(other.buffer) == 0 and other.updates == large.updates
+
+
+def test_checkpointed_buffer_wraps_where_the_saved_one_would(model):
+    learner = filled_learner(model, buffer_size=50)  # 40 stored
+    g = torch.Generator().manual_seed(9)
+
+    def batch(n):
+        tr = belief_td(n, g)
+        tr["action"], tr["demo"] = torch.randint(4, (n,), generator=g), torch.zeros(n, dtype=torch.bool)
+        nxt = belief_td(n, g)
+        nxt["reward"], nxt["terminated"] = torch.randn(n, 1, generator=g), torch.zeros(n, 1, dtype=torch.bool)
+        nxt["done"] = nxt["terminated"].clone()
+        tr["next"] = nxt
+        return tr.select(*learner.stored_keys)
+
+    learner.buffer.extend(batch(30))  # wraps: 70 written into 50
+    other = filled_learner(model, buffer_size=50)
+    other.load_state_dict(learner.state_dict())
+    more = batch(7)
+    learner.buffer.extend(more), other.buffer.extend(more.clone())
+    assert torch.equal(learner.buffer[:]["belief_x"], other.buffer[:]["belief_x"])
+    assert torch.equal(learner._sample()["action"], other._sample()["action"])
+
+
+@pytest.mark.parametrize("corrupt, match", [
+    (lambda s: s["buffer"].pop("writer"), "replay buffer"),
+    (lambda s: s["buffer"]["transitions"].pop("action"), "lacks"),
+    (lambda s: s["buffer"]["transitions"].update(action=torch.zeros(3, dtype=torch.long)), "inconsistent"),
+])
+def test_a_damaged_buffer_in_a_checkpoint_is_refused_before_anything_changes(corrupt, match, model):
+    learner = filled_learner(model)
+    state = learner.state_dict()
+    state = {**state, "buffer": {**state["buffer"], "transitions": dict(state["buffer"]["transitions"])}}
+    corrupt(state)
+    other = DQNLearner(model=model, hidden=[16, 8], batch_size=32, seed=2)
+    before = params_of(other)
+    with pytest.raises(ValueError, match=match):
+        other.load_state_dict(state)
+    assert all(torch.equal(x, y) for x, y in zip(before, params_of(other)))
+
+
+@pytest.mark.parametrize("where", ["loss", "gradient"])
+def test_a_nan_stops_the_update_before_the_step(where, model):
+    from dbelief.rl.finite import NonFiniteError
+
+    learner = filled_learner(model)
+    batch = learner._sample()
+    before = params_of(learner)
+    if where == "loss":
+        batch.set(("next", "reward"), torch.full_like(batch.get(("next", "reward")), float("nan")))
+    else:  # a finite loss whose gradient is not: a hook poisons one parameter's gradient
+        learner._params[0].register_hook(lambda g: g * float("inf"))
+    with pytest.raises(NonFiniteError, match=f"{where} at update 1"):
+        learner._gradient_step(batch)
+    assert all(torch.equal(a, b) for a, b in zip(before, params_of(learner)))
+    assert learner.updates == 0

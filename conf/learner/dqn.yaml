@@ -26,3 +26,5 @@ demo_margin: 0.8         # DQfD large-margin loss on demonstrated transitions; 0
 demo_loss_weight: 1.0    # its weight next to the TD loss
 horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
 demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: dbelief 0.1's fetch planner
+train_belief: false      # true: the TD loss also trains the env's belief (filter=projected: its K; a revision's beta, r), through belief_window steps of the recursion (docs/model.md §7d)
+belief_window: 2         # steps of the belief recursion before b_t that the TD gradient flows through

@@ -268,10 +268,10 @@ def dqn_update_shares(cfg, learner, device) -> dict[str, float]:
     """The share of each part of the learner's gradient update (sample both buffers, loss,
     backward + clipping + optimizer step, target update) in the sum of the parts, each part
     timed on its own."""
-    batch = learner._draw()
+    batch = learner._sample()
 
     def backward_step():
-        loss = learner.td_loss(batch)
+        loss = learner.loss_of(batch)
         learner.optim.zero_grad(set_to_none=True)
         loss.backward()
         if learner.grad_clip is not None:
@@ -279,8 +279,8 @@ def dqn_update_shares(cfg, learner, device) -> dict[str, float]:
         learner.optim.step()
 
     seconds = {part: 1 / timed(f, 1, cfg, device) for part, f in (
-        ("sample", learner._draw), ("loss", lambda: learner.td_loss(batch)),
-        ("loss_backward_step", backward_step), ("target", learner._update_target))}
+        ("sample", learner._sample), ("loss", lambda: learner.loss_of(batch)),
+        ("loss_backward_step", backward_step), ("target", learner.target.step))}
     seconds["backward_step"] = max(0.0, seconds.pop("loss_backward_step") - seconds["loss"])
     total = sum(seconds.values())
     return {f"share_{k}": round(v / total, 3) for k, v in seconds.items()}
@@ -300,7 +300,8 @@ class PlainDoubleDQN:
 
     def __init__(self, learner):
         n = len(learner.buffer)
-        self.leaves = [leaf[:n].clone() for leaf in learner._storage_leaves("agent", learner.buffer)]
+        stored = learner.buffer[:n]
+        self.leaves = [stored.get(k).clone() for k in learner.stored_keys]
         self.n, self.n_in, self.batch = n, len(learner.in_keys), learner.batch_size
         widths = [learner.net.n_in, *learner.hidden]
         layers = []
@@ -464,7 +465,7 @@ def add_dqn_update_rows(cfg, device, add, train_row: bool = True) -> None:
     rates = timed_alternating({
         **steps,
         "plain": PlainDoubleDQN(learner).update,
-        "update": lambda: learner._gradient_step(learner._draw())}, cfg, device)
+        "update": lambda: learner._gradient_step(learner._sample())}, cfg, device)
     if train_row:
         add("dqn_train", "normal", B, rates["train"] * B, updates_per_s=round(rates["train"] * B / per, 1))
     add("dqn_plain", "normal", B, rates["plain"] * per, updates_per_s=round(rates["plain"], 1))

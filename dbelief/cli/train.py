@@ -38,7 +38,7 @@ from dbelief.rl.builders import (
     add_env_transforms, filter_name, make_env, make_learner, reads_true_state,
 )
 from dbelief.rl.evaluate import evaluate
-from dbelief.runtime.budget import Budget, integer, positive_int
+from dbelief.runtime.budget import Budget, boolean, integer, positive_int
 from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.loggers import logger_backend, make_logger
 from dbelief.runtime.loop import TrainingLoop, metric_fields
@@ -102,6 +102,8 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall", return_state=state)
     learner = make_learner(cfg, env, budget.episodes)
     add_env_transforms(eval_env, learner)  # e.g. a recurrent learner's InitTracker and primer
+    if hasattr(learner, "keep_replay"):  # a replay learner: what its checkpoints hold
+        learner.keep_replay = boolean("checkpoint.replay", (cfg.get("checkpoint") or {}).get("replay", True))
     out = run_dir(cfg)
     log_into(out)
     sink: MetricsSink | None = None  # metrics.csv (and the logger's mirror), once the run is open
@@ -134,6 +136,9 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         return None
 
     t1 = time.perf_counter()
+    trained = getattr(learner, "belief", None)
+    if trained is not None:  # learner.train_belief: evaluate with the belief it trained
+        eval_env.transform.update.load_state_dict(trained.update.state_dict())
     result = evaluate(eval_env, learner.policy, budget.eval_episodes)
     eval_time = time.perf_counter() - t1
     record = {

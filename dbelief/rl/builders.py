@@ -240,7 +240,7 @@ def _filter_kwargs(node) -> dict:
     return kw
 
 
-def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False):
+def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False, learn_knowledge: bool = False):
     """The factored-state filter of ``cfg.filter`` (``factored`` or ``projected``), built from
     its ``_target_`` with the domain's model (:func:`model_of`).
 
@@ -249,7 +249,9 @@ def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False):
     matrices, model §4), ``uniform`` (all ones) or the path of a ``knowledge.pt`` that
     ``python -m dbelief.fit filter=projected`` learned. On a fetch map the projected filter
     is the grid form of the same step (:class:`~dbelief.domains.fetch.projected.GridProjectedFilter`:
-    faster, and it holds a ``K`` with walls anywhere); this is the one place that chooses it."""
+    faster, and it holds a ``K`` with walls anywhere); this is the one place that chooses it.
+    ``learn_knowledge``: the projected filter holds ``K`` as trainable logits (the factored
+    filter has no ``K``: it ignores the flag)."""
     name = filter_name(cfg)
     model = model_of(domain)
     node = cfg.get("filter")
@@ -277,7 +279,8 @@ def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False):
             K = load_knowledge_K(source, fetch.sizes)
         else:
             raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
-        return GridProjectedFilter.from_map(fetch, knowledge=K, sweeps=sweeps)
+        return GridProjectedFilter.from_map(fetch, knowledge=K, sweeps=sweeps,
+                                            learnable_knowledge=learn_knowledge)
     if source == "map":
         K = None
     elif source == "uniform":
@@ -294,7 +297,8 @@ def make_filter(cfg: DictConfig, domain, learn_transitions: bool = False):
     else:
         raise ValueError(f"filter.knowledge must be map, support, uniform or a knowledge.pt, got {source!r}")
     kw.setdefault("_target_", "dbelief.core.projected.ProjectedFilter")
-    return build(kw, "filter", model=model, knowledge=K)
+    return build(kw, "filter", model=model, knowledge=K,
+                 **({"learnable_knowledge": True} if learn_knowledge else {}))
 
 
 def _exact_transform(cfg: DictConfig, model: FactoredPOMDP, dtype, compile: bool):
@@ -341,9 +345,12 @@ def make_belief_transform(
     model = model_of(domain, start)
     if filter_name(cfg) == "exact":
         return _exact_transform(cfg, model, dtype, compile)
+    # learner.train_belief: the RL loss trains the filter's K and the revision's β, r.
+    train = bool(OmegaConf.select(cfg, "learner.train_belief", default=False))
+    learn_revision = learn_revision or train
     extra = {"learnable": True} if learn_revision and _accepts(method.revision, "learnable") else {}
     revision = build(method.revision, "method.revision", **extra)
-    ffilter = make_filter(cfg, domain, learn_transitions=learn_transitions)
+    ffilter = make_filter(cfg, domain, learn_transitions=learn_transitions, learn_knowledge=train)
     knowledge = make_knowledge(cfg.get("knowledge"), model)
     path = method.get("params")
     if path:
@@ -489,6 +496,10 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
                              "learner.horizon")
         kw["horizon"] = int(max_steps)
     if _accepts(node, "joint_key"):
+    if kw.get("train_belief"):
+        if not _accepts(node, "belief"):
+            raise ValueError(f"learner.train_belief: learner={cfg.learner.get('name')} cannot train the belief")
+        extra["belief"] = env.transform
         extra["joint_key"] = getattr(env.transform, "state_key", None)
     if isinstance(env.transform, ObservationTransform) and _accepts(node, "observation_size"):
         extra.update(observation_key=OBSERVATION_KEY, observation_size=env.transform.size)

@@ -47,9 +47,12 @@ class Rollout:
         (and whatever else the policy wrote) at its root and the step's outcome under
         ``"next"``; :attr:`td` becomes the root of ``t + 1`` (reset observations for the envs
         that were done)."""
-        with torch.no_grad():  # actions need no graph, and a policy's outputs are kept for a step
+        # No graph: actions need none, the outputs are kept for a step (and stored), and a
+        # belief with trainable parameters (learner.train_belief) is recomputed where its
+        # gradient is wanted (dbelief.rl.belief_windows), not built up here step after step.
+        with torch.no_grad():
             td = self.policy(self.td)
-        transition, self.td = self.env.step_and_maybe_reset(td)
+            transition, self.td = self.env.step_and_maybe_reset(td)
         return transition
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from omegaconf import DictConfig
 
-__all__ = ["Budget", "positive_int", "optional_positive_int", "integer"]
+__all__ = ["Budget", "positive_int", "optional_positive_int", "integer", "boolean"]
 
 
 def positive_int(name: str, value, minimum: int = 1) -> int:
@@ -21,6 +21,13 @@ def integer(name: str, value) -> int:
     e.g. ``seed=abc`` on the command line arrives here as the string ``'abc'``."""
     if isinstance(value, bool) or not isinstance(value, int):
         raise ValueError(f"{name} must be an integer, got {value!r}")
+    return value
+
+
+def boolean(name: str, value) -> bool:
+    """``value`` if it is ``true`` or ``false``, else a ``ValueError`` naming ``name``."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
     return value
 
 

@@ -26,6 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from dbelief.rl.evaluate import summarize
+from dbelief.rl.finite import NonFiniteError, all_finite, check_finite
 from dbelief.rl.learners.base import Learner
 from dbelief.rl.rollout import RETURN_KEY, Rollout, episode_ends
 from dbelief.runtime.budget import Budget
@@ -103,11 +104,11 @@ class LoopState:
     @classmethod
     def from_dict(cls, d: dict, batch_size: int, device) -> LoopState:
         td = TensorDict(d["td"], batch_size=[batch_size], device=device)
-        d = {**{k: f(d) for k, f in cls._OPTIONAL.items() if k not in d}, **d}
         if RETURN_KEY not in td.keys() and "ep_return" in d:
             # A checkpoint from before the env counted returns kept them beside the tensordict
             # as "ep_return" (B,): the same numbers, where RewardSum reads them now.
             td.set(RETURN_KEY, d["ep_return"].reshape(batch_size, 1).to(device))
+        d = {**{k: f(d) for k, f in cls._OPTIONAL.items() if k not in d}, **d}
         st = cls(td=td, **{k: d[k] for k in cls._NUMBERS if k != "sessions"},
                  **{k: d[k] for k in cls._TENSORS})
         st.sessions = int(d["sessions"]) + 1
@@ -137,6 +138,7 @@ class TrainingLoop:
         self.env, self.learner, self.budget = env, learner, budget
         self.checkpoint, self.config = Path(checkpoint), config
         self.on_row, self.progress, self.desc = on_row, progress, desc
+        self._saved_episodes: int | None = None  # the episodes of the last checkpoint written
 
     # ------------------------------------------------------------------ state
     def start_state(self) -> LoopState:
@@ -146,6 +148,7 @@ class TrainingLoop:
 
     def save(self, st: LoopState, train_time_s: float = 0.0) -> None:
         """Checkpoint ``st``; ``train_time_s`` is the training wall time of all sessions."""
+        self._saved_episodes = st.episodes
         learner = self.learner
         save_checkpoint(self.checkpoint, {
             "config": self.config,
@@ -175,6 +178,7 @@ class TrainingLoop:
             self.env.load_state(ckpt["env"])
             st = LoopState.from_dict(ckpt["loop"], self.budget.num_envs, self.env.device)
             set_rng_state(ckpt["rng"])
+            self._saved_episodes = st.episodes
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             raise CheckpointError(
                 f"{self.checkpoint} does not fit this run ({type(e).__name__}: {e})") from None
@@ -225,6 +229,15 @@ class TrainingLoop:
         return {"success": success, **({"demos": str(st.demo_episodes)}
                                         if self.learner.demonstrates else {})}
 
+    def _check_beliefs(self, transition) -> None:
+        """Raise :class:`~dbelief.rl.finite.NonFiniteError` naming the belief key where a
+        belief the step wrote holds a NaN or an inf (one host read per step)."""
+        nxt = transition.get("next")
+        keys = [k for k in nxt.keys() if isinstance(k, str) and k.startswith("belief_")]
+        if keys and not all_finite(nxt.get(k) for k in keys):
+            for k in keys:
+                check_finite(k, nxt.get(k))
+
     def run(self, st: LoopState, stop: StopOnSignal) -> bool:
         """Step until the budget is spent (True) or a stop is asked for (False): a signal, or
         ``episodes_per_session`` episodes in this session. Either way the checkpoint on disk
@@ -242,7 +255,16 @@ class TrainingLoop:
         try:
             while not budget.spent(st.episodes, st.steps):
                 transition = rollout.step()
-                learner.update(transition)
+                try:
+                    self._check_beliefs(transition)
+                    learner.update(transition)
+                except NonFiniteError as e:
+                    # Nothing of this step is saved: the checkpoint on disk stays the last
+                    # good state, and the run resumes from it.
+                    raise NonFiniteError(
+                        f"training stopped at env step {st.steps + budget.num_envs} (episode "
+                        f"{st.episodes}): {e}; {self.checkpoint} holds the last good state "
+                        f"(episode {self._saved_episodes}) and resumes") from None
                 st.td = rollout.td
                 st.steps += budget.num_envs
                 took = self._count(st, transition)

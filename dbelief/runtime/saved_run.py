@@ -82,6 +82,7 @@ class SavedRun:
 RESUMABLE_KEYS = (
     "output_dir", "num_threads", "eval", "train.resume", "train.episodes_per_session",
     "train.progress", "train.log_interval", "train.checkpoint_interval", "logger",
+    "checkpoint.replay",
 )
 
 # Where the run is, not what it is: always the resuming command's (a run dir may have been moved).

@@ -6,7 +6,8 @@ method's revision, model §6) as the transformed env writes them, and the featur
 context (the model's ``context_features[context]``; fetch: the heading one-hot and the
 holding flag). Parts: an ``MLP`` in a ``QValueActor``, ``DQNLoss`` (double DQN as an option) with
 a TD(0) target, ``SoftUpdate`` or ``HardUpdate`` of the target network, a
-``TensorDictReplayBuffer`` on ``LazyTensorStorage`` and an annealed ``EGreedyModule``.
+``TensorDictReplayBuffer`` on ``LazyTensorStorage`` and an annealed ``EGreedyModule``
+(:class:`~dbelief.rl.learners.base.SeededEGreedy`: TorchRL's, on the learner's generator).
 
 Exploration: the reward is sparse and a collision ends the episode, so ε-greedy alone
 rarely reaches the object. Two remedies are config: ``env.start=any`` for training (the loop
@@ -20,7 +21,6 @@ transitions makes the greedy action match the demonstrator's where ``demo_margin
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -30,10 +30,12 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import Learner, exploring
+from dbelief.rl.learners.base import Learner, SeededEGreedy, exploring
+from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, BeliefWindows
+from dbelief.rl.finite import all_finite, check_finite
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
@@ -228,14 +230,14 @@ def _check_positive(name: str, value, integer: bool = False) -> None:
 class DQNLearner(Learner):
     """Deep Q-learning on the continuous belief, behind the loop's interface.
 
-    :attr:`policy` is ``TensorDictSequential(QValueActor, EGreedyModule)``, followed by the
+    :attr:`policy` is ``TensorDictSequential(QValueActor, SeededEGreedy)``, followed by the
     :class:`DemonstrationMixer` where ``demo_episodes > 0``; the loss is ``DQNLoss`` plus, where
     ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`.
 
-    The update computes what ``DQNLoss``, the margin loss, ``SoftUpdate`` and the
-    replay buffer's ``sample`` compute, on plain tensors (:meth:`td_loss`, :meth:`_draw`):
-    those modules hold the parameters, the target parameters and the transitions, and define
-    the computation, which tests compare with them.
+    One update is TorchRL's: a batch from the replay buffers' ``sample`` (:meth:`_sample`),
+    the loss of ``DQNLoss`` plus the margin loss (:meth:`loss_of`), an Adam step, then
+    ``SoftUpdate.step()`` or ``HardUpdate.step()`` on the target network. Their settings are
+    the update's: a ``DQNLoss`` made with other options computes another loss.
 
     Each loop step stores the ``B`` transitions in the replay buffer and, once it holds
     ``learning_starts`` of them, takes one gradient step per ``transitions_per_update`` new
@@ -278,6 +280,15 @@ class DQNLearner(Learner):
         horizon, joint_key: the planner's (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`;
             ``make_learner`` passes the env's ``max_steps`` and the filter's joint key).
         demo_attributes: the planner's ``attributes`` (default: all the model's).
+        train_belief: the TD loss also trains the env's belief: the projected filter's ``K``
+            and the revision's β, r where they are learnable (``make_learner`` builds them so
+            and passes ``belief``), back-propagated through ``belief_window`` steps of the
+            recursion (:mod:`dbelief.rl.belief_windows`, docs/model.md §7d); they share the
+            optimizer (and ``lr``) with the Q-network.
+        belief_window: ``L``, the steps of the recursion before ``b_t`` that the gradient
+            flows through (>= 1).
+        belief: the env's :class:`~dbelief.rl.transforms.BeliefTransform` (with
+            ``train_belief``).
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
@@ -322,6 +333,9 @@ class DQNLearner(Learner):
         horizon: int | None = None,
         joint_key: str | None = None,
         demo_attributes: Sequence[str] | None = None,
+        train_belief: bool = False,
+        belief_window: int = 2,
+        belief=None,
     ):
         hidden = list(hidden)
         self.hidden = hidden
@@ -391,15 +405,33 @@ class DQNLearner(Learner):
                        else HardUpdate(self.loss, value_network_update_interval=hard_update_interval))
         self.double_dqn, self.loss_function = bool(double_dqn), loss_function
         self._params = list(self.loss.parameters())  # the online network's, i.e. self.net's
-        self._bind_target()
+        # learner.train_belief: the TD loss also trains the env's filter and revision, through
+        # the belief recursion over each transition's window (dbelief.rl.belief_windows).
+        self.train_belief = bool(train_belief)
+        self.belief, self.windows, self.belief_params = None, None, []
+        if self.train_belief:
+            if belief is None:
+                raise ValueError("learner.train_belief needs the env's belief transform (make_learner passes it)")
+            self.windows = BeliefWindows(belief, belief_window)
+            self.belief = belief
+            self.belief_params = [p for p in belief.update.parameters() if p.requires_grad]
+            if not self.belief_params:
+                raise ValueError(
+                    "learner.train_belief: this filter and method have nothing to learn; use "
+                    "filter=projected (its K) or a method with a revision (its β, r)")
         # The fused kernel (CPU and CUDA): one pass over each parameter instead of a dozen
         # per-tensor ops; it rounds differently from the for-loop Adam in the last bit.
         fused = self.device.type in ("cpu", "cuda")
-        self.optim = torch.optim.Adam(self._params, lr=float(lr), fused=fused, foreach=not fused)
+        self.optim = torch.optim.Adam(
+            [{"params": self._params}] + ([{"params": self.belief_params}] if self.belief_params else []),
+            lr=float(lr), fused=fused, foreach=not fused)
         self.grad_clip = grad_clip
         self.annealing = max(1, round(float(epsilon_fraction) * total_episodes))
-        self.egreedy = EGreedyModule(spec, float(epsilon_start), float(epsilon_end),
-                                     self.annealing, device=self.device)
+        # The learner's one generator: ε-greedy's coins and random actions, and the replay
+        # buffers' draws (which transitions make a batch).
+        self.rng = torch.Generator(device=self.device).manual_seed(int(seed))
+        self.egreedy = SeededEGreedy(spec, float(epsilon_start), float(epsilon_end),
+                                     self.annealing, generator=self.rng)
         self.batch_size, self.buffer_size = int(batch_size), int(buffer_size)
         self.buffer = self._replay_buffer(self.buffer_size)
         # Demonstrations only ever arrive in the first demo_episodes episodes, so this one
@@ -407,7 +439,8 @@ class DQNLearner(Learner):
         self.demo_buffer = self._replay_buffer(int(buffer_size)) if demo_episodes else None
         self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.in_keys, "action", "demo",
-                            *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")]]
+                            *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")],
+                            *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.transitions_per_update = int(transitions_per_update)
         self._owed = 0  # transitions stored since the last gradient step
@@ -423,14 +456,17 @@ class DQNLearner(Learner):
                             if float(demo_margin) > 0 else None)
         self.episodes = 0
         self.last_loss = float("nan")
-        # EGreedyModule draws from the global generator (seeded by the entry point and saved
-        # in checkpoints), the demonstrator's tie-breaking from the planner's own.
+        self.keep_replay = True  # checkpoint.replay: the agent's transitions in state_dict()
+        # The demonstrator breaks ties with the planner's own generator.
         self._policy = TensorDictSequential(
             self.actor, self.egreedy, *([self.mixer] if self.mixer is not None else []))
 
     def _replay_buffer(self, capacity: int) -> TensorDictReplayBuffer:
-        # No batch size here: _sample() splits each batch between two buffers.
-        return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=self.device))
+        # No batch size here: _sample() splits each batch between two buffers. Both draw
+        # from the learner's generator, so a run's batches follow its seed alone.
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=self.device))
+        rb.set_rng(self.rng)
+        return rb
 
     # ------------------------------------------------------------------ acting
     @property
@@ -448,6 +484,8 @@ class DQNLearner(Learner):
         demo = (self.mixer.current(B) if self.mixer is not None
                 else torch.zeros(B, dtype=torch.bool, device=self.device))
         transition.set("demo", demo.clone())
+        if self.windows is not None:
+            self.windows.attach(transition)
         data = transition.select(*self.stored_keys)
         if self.demo_buffer is not None and bool(demo.any()):
             self.demo_buffer.extend(data[demo])
@@ -461,7 +499,7 @@ class DQNLearner(Learner):
         self._owed += B
         n, self._owed = divmod(self._owed, self.transitions_per_update)
         for _ in range(n):
-            self._gradient_step(self._draw())
+            self._gradient_step(self._sample())
 
     @property
     def stored(self) -> int:
@@ -469,108 +507,55 @@ class DQNLearner(Learner):
         return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
 
     def _sample(self) -> TensorDictBase:
-        """A batch as a TensorDict (the keys of :attr:`stored_keys`): :meth:`_draw`'s."""
-        td = TensorDict({}, batch_size=[self.batch_size], device=self.device)
-        for key, value in zip(self.stored_keys, self._draw()):
-            td.set(key, value)
-        return td
-
-    def _draw(self) -> list[torch.Tensor]:
-        """A batch, one ``(N, ...)`` tensor per key of :attr:`stored_keys`: from the
-        demonstrations in proportion to their share of what is stored, but at least
-        ``demo_ratio`` of it while there are any.
-
-        The indices are the draws of TorchRL's ``RandomSampler`` (``torch.randint`` from the
-        global generator, demonstrations first); the rows are gathered from the storage's
-        tensors directly, without building and indexing a TensorDict per call."""
+        """A batch of ``batch_size`` transitions, drawn uniformly with replacement by the
+        replay buffers' ``sample``: from the demonstrations in proportion to their share of
+        what is stored, but at least ``demo_ratio`` of it while there are any (DQfD keeps
+        them, instead of letting the agent's own transitions overwrite them)."""
         n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
         if n_demo == 0:
-            return self._rows("agent", self.batch_size)
+            return self.buffer.sample(self.batch_size)
         if len(self.buffer) == 0:
-            return self._rows("demo", self.batch_size)
+            return self.demo_buffer.sample(self.batch_size)
         share = max(self.demo_ratio, n_demo / self.stored)
         k = min(self.batch_size, max(1, round(share * self.batch_size)))
         if k == self.batch_size:
-            return self._rows("demo", k)
-        demo, agent = self._rows("demo", k), self._rows("agent", self.batch_size - k)
-        return [torch.cat(pair) for pair in zip(demo, agent)]
+            return self.demo_buffer.sample(k)
+        return torch.cat([self.demo_buffer.sample(k), self.buffer.sample(self.batch_size - k)])
 
-    def _rows(self, role: str, n: int) -> list[torch.Tensor]:
-        """``n`` rows drawn uniformly with replacement from the ``role`` buffer."""
-        buffer = self.buffer if role == "agent" else self.demo_buffer
-        index = torch.randint(0, len(buffer), (n,), device=self.device)
-        return [leaf.index_select(0, index) for leaf in self._storage_leaves(role, buffer)]
-
-    def _storage_leaves(self, role: str, buffer: TensorDictReplayBuffer) -> list[torch.Tensor]:
-        """The stored transitions' tensors of :attr:`stored_keys`, ``(len(buffer), ...)``:
-        views of the storage's own (its ``get`` of the whole filled range), so gathering rows
-        from them copies only those rows."""
-        stored = buffer.storage.get(slice(None))
-        return [stored.get(k) for k in self.stored_keys]
-
-    def _bind_target(self) -> None:
-        """A copy of the network that computes with the loss module's target parameters
-        (the tensors that ``SoftUpdate``/``HardUpdate`` write in place), so the target's
-        forward pass is a plain module call."""
-        self._target_params = list(self.loss.target_value_network_params.values(True, True))
-        self._target_net = copy.deepcopy(self.net).requires_grad_(False)
-        names = [name for name, _ in self.net.named_parameters()]
-        for name, tensor in zip(names, self._target_params, strict=True):
-            owner, _, leaf = name.rpartition(".")
-            module = self._target_net.get_submodule(owner)
-            delattr(module, leaf)  # the parameter, so that a buffer may take its name
-            module.register_buffer(leaf, tensor, persistent=False)
-
-    def td_loss(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
-        """The loss of one update on a :meth:`_draw` batch: ``DQNLoss``'s (double) DQN TD(0)
-        loss, by the same operations on the same tensors (the same value and gradients, bit
-        for bit) without the tensordicts, functional-parameter swaps and spec checks of each
-        call; plus, where ``demo_margin > 0``, the :class:`DemonstrationMarginLoss` on the
-        demonstrated rows of the same ``Q(s, ·)`` (equal up to float rounding: that module runs
-        the network again on those rows).
-
+    def loss_of(self, batch: TensorDictBase) -> torch.Tensor:
+        """The loss of one update on a :meth:`_sample` batch ``(N,)``: ``DQNLoss``'s (double)
+        DQN TD(0) loss, ``mean(ℓ(Q(s, a), y))`` with
         ``y = r + γ (1 − terminated) Q_target(s', argmax_a Q(s', a))`` (online argmax with
-        ``double_dqn``, else ``max_a Q_target(s', a)``); loss ``mean(ℓ(Q(s, a), y))``."""
-        n = len(self.in_keys)
-        obs, action, demo = batch[:n], batch[n], batch[n + 1]
-        nxt, reward, terminated = batch[n + 2: 2 * n + 2], batch[2 * n + 2], batch[2 * n + 4]
-        q = self.net(*obs)
-        pred = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():
-            x_next = self.net.features(*nxt)  # the same input for both networks
-            q_target = self._target_net.mlp(x_next)
-            if self.double_dqn:
-                a_next = self.net.mlp(x_next).argmax(-1)
-                v_next = q_target.gather(-1, a_next.unsqueeze(-1))
-            else:
-                v_next = q_target.max(-1, keepdim=True).values
-            gamma = self.loss.value_estimator.gamma
-            y = (reward + gamma * (~terminated).int() * v_next).squeeze(-1)
-        loss = _DISTANCES[self.loss_function](pred, y, reduction="none").mean()
-        if self.margin_loss is not None and self.demo_buffer is not None:
-            # Q(s, ·) of the demonstrated rows is already in q: no second forward pass, and
-            # no host read of whether the batch holds any (without demonstrations it is 0)
-            j_e = torch.where(demo, large_margin(q, action, self.margin_loss.margin), 0.0)
-            loss = loss + self.margin_loss.weight * (j_e.sum() / demo.numel())
+        ``double_dqn``, else ``max_a Q_target(s', a)``), plus, where ``demo_margin > 0``,
+        the :class:`DemonstrationMarginLoss` on the batch's demonstrated rows. With
+        ``train_belief`` the batch's beliefs are first recomputed from their windows
+        (:meth:`~dbelief.rl.belief_windows.BeliefWindows.beliefs`), so the loss is a function
+        of the filter's and the revision's parameters too."""
+        if self.windows is not None:
+            batch = self.windows.beliefs(batch)
+        loss = self.loss(batch)["loss"]
+        if self.margin_loss is not None:
+            loss = loss + self.margin_loss(batch)["loss_margin"]
         return loss
 
-    def _gradient_step(self, batch: Sequence[torch.Tensor]) -> None:
-        loss = self.td_loss(batch)
+    def _gradient_step(self, batch: TensorDictBase) -> None:
+        loss = self.loss_of(batch)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
+        params = self._params + self.belief_params
         if self.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._params, self.grad_clip, foreach=True)
+            norm = nn.utils.clip_grad_norm_(params, self.grad_clip, foreach=True)
+        else:
+            norm = nn.utils.get_total_norm([p.grad for p in params if p.grad is not None], foreach=True)
+        # Before the step: a NaN stops the run with the parameters (and the last checkpoint)
+        # still good (dbelief.rl.finite).
+        if not all_finite([loss.detach(), norm]):
+            check_finite(f"the DQN loss at update {self.updates + 1}", loss.detach())
+            check_finite(f"the gradient at update {self.updates + 1}", norm)
         self.optim.step()
-        self._update_target()
+        self.target.step()
         self.updates += 1
         self.last_loss = loss.detach()  # read in metrics(): no device sync per update
-
-    def _update_target(self) -> None:
-        if isinstance(self.target, SoftUpdate):  # SoftUpdate's lerp_, on the tensor lists
-            with torch.no_grad():
-                torch._foreach_lerp_(self._target_params, self._params, 1 - self.target.eps)
-        else:
-            self.target.step()
 
     def set_progress(self, episodes: int) -> None:
         # EGreedyModule anneals per call of step(); one call per completed training episode.
@@ -594,21 +579,25 @@ class DQNLearner(Learner):
 
     def state_dict(self) -> dict:
         """Everything a resumed run needs to be the same run: the networks (online
-        and target, in the loss module), the optimizer, ε, the replay buffers (their own
-        ``state_dict``: storage, writer, sampler), the demonstration bookkeeping, the
-        planner's tie-breaking generator and the counters. The replay samplers and
-        ``EGreedyModule`` draw from the global torch generator, which the loop saves with the
-        checkpoint. Tensors and plain containers only (``torch.load(weights_only=True)``);
-        like ``nn.Module.state_dict`` it shares the live tensors, so save it before training
-        on. The buffers' state dicts hold their whole preallocated capacity."""
+        and target, in the loss module), the optimizer, ε, the replay buffers' transitions at
+        their filled length and their writers' positions, the learner's and the planner's
+        generators, the demonstration bookkeeping and the counters. Tensors and plain
+        containers only (``torch.load(weights_only=True)``); like ``nn.Module.state_dict`` it
+        shares the live tensors, so save it before training on.
+
+        With :attr:`keep_replay` false (``checkpoint.replay=false``) the agent's transitions
+        are left out (the demonstrations are kept: they are not played again): the checkpoint
+        is small, and a run resumed from it refills its buffer before it learns again
+        (``learning_starts``), so it is no longer the uninterrupted run."""
         mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask
         return {
             "loss_module": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "egreedy": self.egreedy.state_dict(),
             "target_counter": int(getattr(self.target, "counter", 0)),
-            "buffer": self.buffer.state_dict(),
-            "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
+            "rng": self.rng.get_state(),
+            "buffer": _buffer_state(self.buffer, keep=self.keep_replay),
+            "demo_buffer": None if self.demo_buffer is None else _buffer_state(self.demo_buffer),
             "demo_mask": None if mask is None else mask.cpu().clone(),
             "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
             "owed": self._owed,
@@ -616,6 +605,8 @@ class DQNLearner(Learner):
             "episodes": self.episodes,
             "updates": self.updates,
             "demo_started": self.demo_started,
+            "belief": None if self.belief is None else self.belief.update.state_dict(),
+            "windows": None if self.windows is None else self.windows.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -632,15 +623,21 @@ class DQNLearner(Learner):
             raise ValueError(f"checkpoint Q-network has parameter shapes {_net_shapes(saved)}, "
                              f"this learner's (hidden={self.hidden}, outer_input="
                              f"{self.net.outer}) {_net_shapes(own)}")
+        if (state.get("belief") is None) != (self.belief is None):
+            raise ValueError("checkpoint and learner differ in training the belief (learner.train_belief)")
+        buffer = self._loaded_buffer(state["buffer"])
+        demo_buffer = (self._loaded_buffer(state["demo_buffer"])
+                       if self.demo_buffer is not None else None)
         self.loss.load_state_dict(state["loss_module"])
-        self._bind_target()
         self.optim.load_state_dict(state["optim"])
         self.egreedy.load_state_dict(state["egreedy"])
         if hasattr(self.target, "counter"):
             self.target.counter = int(state["target_counter"])
-        self.buffer = self._loaded_buffer(state["buffer"])
-        if self.demo_buffer is not None:
-            self.demo_buffer = self._loaded_buffer(state["demo_buffer"])
+        self.rng.set_state(state["rng"])
+        self.buffer, self.demo_buffer = buffer, demo_buffer
+        if self.belief is not None:
+            self.belief.update.load_state_dict(state["belief"])
+            self.windows.load_state_dict(state["windows"])
         if self.mixer is not None:
             mask = state["demo_mask"]
             self.mixer.mask = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
@@ -652,32 +649,39 @@ class DQNLearner(Learner):
         self.updates = int(state["updates"])
 
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
-        """A new buffer of this learner's capacity loaded from a replay buffer's
-        ``state_dict``, checked first: its capacity and entries must be this learner's."""
-        capacity = self.buffer_size
+        """A new buffer of this learner's capacity holding the transitions of a
+        :func:`_buffer_state`, checked first: at most ``buffer_size`` of them, with this
+        learner's entries."""
         try:
-            storage = state["_storage"]
-            n, data = int(storage["_len"]), storage["_storage"] if storage["initialized"] else {}
-        except (KeyError, TypeError):
-            raise ValueError("checkpoint replay buffer is not a replay buffer's state_dict") from None
-        if not 0 <= n <= capacity:
+            data, writer = state["transitions"], state["writer"]
+            n = 0 if data is None else len(next(iter(_leaves(data)))[1])
+        except (KeyError, TypeError, StopIteration):
+            raise ValueError("checkpoint replay buffer is not a DQN learner's") from None
+        if n > self.buffer_size:
             raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
-                             f"learner's buffer_size {capacity}")
+                             f"learner's buffer_size {self.buffer_size}")
+        rb = self._replay_buffer(self.buffer_size)
+        if data is None:  # left out of the checkpoint (checkpoint.replay=false): refill
+            return rb
         leaves = dict(_leaves(data))
-        if leaves:
-            missing = {".".join(k) if isinstance(k, tuple) else k
-                       for k in (*self.stored_keys, "index")} - leaves.keys()
-            if missing:
-                raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
-            sizes = {v.shape[0] for v in leaves.values()}
-            if sizes != {capacity}:
-                raise ValueError(f"checkpoint replay buffer has capacity {sorted(sizes)}, this "
-                                 f"learner's buffer_size is {capacity}")
-        rb = self._replay_buffer(capacity)
-        rb.load_state_dict(_to_device(state, self.device))
-        if len(rb) != n:
-            raise ValueError(f"checkpoint replay buffer is inconsistent (length {len(rb)} of {n})")
+        wanted = {".".join(k) if isinstance(k, tuple) else k for k in self.stored_keys}
+        missing = {k for k in wanted if k not in leaves and not any(n.startswith(k + ".") for n in leaves)}
+        if missing:
+            raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
+        if {len(v) for v in leaves.values()} != {n}:
+            raise ValueError("checkpoint replay buffer is inconsistent (entries of different lengths)")
+        rb.extend(TensorDict(data, batch_size=[n]).to(self.device))
+        rb.writer.load_state_dict(writer)  # where the next transitions go once it is full
         return rb
+
+
+def _buffer_state(rb: TensorDictReplayBuffer, keep: bool = True) -> dict:
+    """A replay buffer's transitions in storage order at its filled length (``rb[:len]``, a
+    plain dict of tensors) and its writer's position; ``keep=False``: the position alone."""
+    n = len(rb)
+    # cloned: ``rb[:n]`` views the preallocated storage, which torch.save would write whole
+    data = rb[:n].exclude("index").clone().to_dict() if keep and n else None
+    return {"transitions": data, "writer": rb.writer.state_dict()}
 
 
 _DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,

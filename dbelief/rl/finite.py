@@ -1,0 +1,47 @@
+"""The guard against non-finite numbers in training: a NaN or an inf in a loss, a gradient or a
+belief stops the run at once, with one line that names the part, instead of training on and
+writing the poisoned state into the next checkpoint.
+
+Gradients through the belief recursion can blow up (``learner.train_belief``: the TD loss
+through the projected filter's ``K`` and the revision's β, r), and a diverging network gives
+inf Q-values; either way every later number is garbage. Each check is one host read of a
+scalar (``torch.isfinite(...).all()``); a learner checks its loss and gradient norm once per
+update, the loop the beliefs once per env step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+
+__all__ = ["NonFiniteError", "all_finite", "check_finite"]
+
+
+class NonFiniteError(ValueError):
+    """A NaN or an inf where training needs finite numbers. Its message names the part (``the
+    DQN loss``, ``the gradient``, ``belief_x``); the training loop adds the step and where the
+    last good checkpoint is. A ``ValueError``, so every command reports it in one line."""
+
+
+def all_finite(tensors: Iterable[torch.Tensor]) -> bool:
+    """Whether every entry of every tensor is finite (one host read for all of them)."""
+    flags = [torch.isfinite(t).all() for t in tensors]
+    return bool(torch.stack(flags).all()) if flags else True
+
+
+def check_finite(part: str, *tensors: torch.Tensor) -> None:
+    """Raise :class:`NonFiniteError` naming ``part`` unless every entry of ``tensors`` is finite.
+
+    Examples:
+        >>> check_finite("the loss", torch.tensor(1.0))
+        >>> check_finite("the loss", torch.tensor(float("nan")))
+        Traceback (most recent call last):
+        ...
+        dbelief.rl.finite.NonFiniteError: the loss is not finite (nan)
+    """
+    if all_finite(tensors):
+        return
+    bad = next(t for t in tensors if not bool(torch.isfinite(t).all()))
+    value = bad[~torch.isfinite(bad)].flatten()[0].item() if bad.ndim else bad.item()
+    raise NonFiniteError(f"{part} is not finite ({value})")
