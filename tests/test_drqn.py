@@ -105,7 +105,6 @@ def test_filter_none_is_refused_by_learners_that_read_a_belief(learner):
 @pytest.mark.parametrize("override,key", [
     ("learner.cell=rnn", "learner.cell"), ("learner.seq_len=0", "learner.seq_len"),
     ("learner.burn_in=4", "learner.burn_in"), ("learner.burn_in=-1", "learner.burn_in"),
-    ("learner.demo_rule=qmdp", "learner.demo_rule"),
 ])
 def test_bad_options_name_the_key(override, key):
     with pytest.raises(ValueError, match=key.replace(".", r"\.")) as e:
@@ -113,12 +112,20 @@ def test_bad_options_name_the_key(override, key):
     assert "\n" not in str(e.value)
 
 
-def test_filter_none_demonstrator_acts_on_the_true_state():
+def test_filter_none_demonstrator_plans_on_a_belief_of_its_own():
+    """With filter=none a QMDP demonstrator gets the factored filter's belief in the env; the
+    network reads the observation and the context only; without demonstrations (or with a
+    true-state one) the env computes no belief."""
     cfg, env, learner = setup("none")
-    assert reads_true_state(cfg) and learner.planner.rule == "true_state"
-    assert learner.value_keys == [OBSERVATION_KEY, "context"]  # the network never reads the state
-    cfg, env, learner = setup("projected")
-    assert not reads_true_state(cfg) and learner.planner.rule == "qmdp"
+    td = env.reset()
+    assert learner.planner.rule == "qmdp" and not reads_true_state(cfg)
+    assert learner.value_keys == [OBSERVATION_KEY, "context"]
+    assert "belief_x" in td.keys() and torch.allclose(td["belief_x"].sum(-1), torch.ones(8))
+    learner.policy(td)  # the demonstrator acts on it
+    for over in ("learner.demo_episodes=0", "learner.demo_rule=true_state"):
+        cfg, env, learner = setup("none", over)
+        assert "belief_x" not in env.reset().keys()
+        assert reads_true_state(cfg) == (over.endswith("true_state"))
 
 
 # ---------------------------------------------------------------------------- replay, loss

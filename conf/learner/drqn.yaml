@@ -2,7 +2,7 @@
 # and docs/model.md §7c. Its input is the filter's belief, or with filter=none the raw observations.
 _target_: dbelief.rl.learners.DRQNLearner
 name: drqn
-train_episodes: 3000     # default of train.episodes for this learner
+train_episodes: 6000     # default of train.episodes for this learner (DQN's)
 cell: gru                # gru (GRUModule) | lstm (LSTMModule)
 hidden_size: 64          # the recurrent state's width
 input_hidden: [64]       # MLP widths between the input features and the cell ([]: none)
@@ -12,7 +12,7 @@ burn_in: 0               # steps before them that only refresh the stored hidden
 batch_size: 32           # slices per update (of burn_in + seq_len steps each)
 buffer_size: 100000      # replay capacity (transitions)
 learning_starts: 2000    # transitions stored before the first update
-transitions_per_update: 64  # one gradient step per 64 stored transitions (one per step of 64 envs)
+transitions_per_update: 32  # one gradient step per 32 stored transitions (two per step of 64 envs): 16 sampled steps per stored one, as DQN
 lr: 1.0e-3               # Adam learning rate
 gamma: 0.99              # TD discount
 double_dqn: true         # online net picks the target's action
@@ -23,10 +23,11 @@ epsilon_start: 0.2       # ε-greedy (the learner's own generator): linear from 
 epsilon_end: 0.01        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 demo_episodes: 1000      # first training episodes played by the QMDP planner (DQfD-style, kept in their own buffer)
-# The demonstrator: auto = qmdp on a filter's belief; with filter=none (no belief to plan on)
-# true_state, the fully observable optimal policy acting on the true state (the env then
-# writes the state for it; the network never reads it) | qmdp | mls | true_state.
-demo_rule: auto
+# The demonstrator: qmdp (belief-weighted Q) | mls | true_state. With filter=none the network
+# reads no belief, and a qmdp/mls demonstrator plans on a factored belief (under the run's
+# method) that the env computes for it alone: its actions depend on the observation history
+# only, which the recurrent network can learn; true_state teaches actions that history does not determine.
+demo_rule: qmdp
 demo_ratio: 0.25         # least share of each batch's slices drawn from the demonstrations
 demo_margin: 0.8         # DQfD large-margin loss on demonstrated steps; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss

@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 from hydra.errors import InstantiationException
 from hydra.utils import get_object, instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
-from torchrl.envs import RewardSum, Transform, TransformedEnv
+from torchrl.envs import Compose, RewardSum, Transform, TransformedEnv
 
 from dbelief.core.factored import FactoredFilter
 from dbelief.core.knowledge import Knowledge
@@ -23,7 +23,7 @@ from dbelief.rl.transforms import INIT_KEY, BeliefTransform, obs_key
 
 __all__ = ["make_env", "make_belief_transform", "make_filter", "make_learner", "resolve_device",
            "filter_name", "FILTERS", "NO_FILTER", "ObservationTransform", "OBSERVATION_KEY",
-           "add_env_transforms", "check_no_filter"]
+           "add_env_transforms", "check_no_filter", "observation_transform"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -396,9 +396,6 @@ def reads_true_state(cfg: DictConfig) -> bool:
     ``return_state=True``): a tabular learner keyed by it (``learner.key``), a planner or a
     demonstrator acting on it (``learner.rule``, ``learner.demo_rule``)."""
     lc = cfg.learner
-    if (lc.get("demo_rule") == "auto" and (lc.get("demo_episodes") or 0) > 0
-            and filter_name(cfg) == NO_FILTER):
-        return True  # with no belief to plan on, the demonstrator acts on the true state
     return "true_state" in (lc.get("key"), lc.get("rule"), lc.get("demo_rule"))
 
 
@@ -448,6 +445,14 @@ def make_env(
         check_no_filter(cfg)
         dtype = _DTYPES.get(cfg.get("dtype", "float32"), torch.float32)
         transform = ObservationTransform.from_env(base, dtype)
+        demo = cfg.learner
+        if (demo.get("demo_episodes") or 0) > 0 and demo.get("demo_rule") in ("qmdp", "mls"):
+            # A demonstrator that plans on a belief gets one of its own: the factored filter
+            # under the run's method (belief_<attribute> keys, which the learner never reads).
+            cfg_demo = cfg.copy()
+            with open_dict(cfg_demo):
+                cfg_demo.filter = OmegaConf.create({"name": "factored"})
+            transform = Compose(transform, make_belief_transform(cfg_demo, base).to(device))
     else:
         transform = make_belief_transform(cfg, base).to(device)
     # TorchRL's RewardSum counts each episode's return, ("next", "episode_reward") (B, 1),
@@ -496,19 +501,30 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
                              "learner.horizon")
         kw["horizon"] = int(max_steps)
     if _accepts(node, "joint_key"):
+        extra["joint_key"] = getattr(env.transform, "state_key", None)
     if kw.get("train_belief"):
         if not _accepts(node, "belief"):
             raise ValueError(f"learner.train_belief: learner={cfg.learner.get('name')} cannot train the belief")
         extra["belief"] = env.transform
-        extra["joint_key"] = getattr(env.transform, "state_key", None)
-    if isinstance(env.transform, ObservationTransform) and _accepts(node, "observation_size"):
-        extra.update(observation_key=OBSERVATION_KEY, observation_size=env.transform.size)
+    raw = observation_transform(env)
+    if raw is not None and _accepts(node, "observation_size"):
+        extra.update(observation_key=OBSERVATION_KEY, observation_size=raw.size)
+        sizes = None  # a demonstrator's belief (filter=none) is not the learner's input
     learner = build(
         kw, "learner", sizes=sizes, n_actions=int(env.action_spec.space.n),
         total_episodes=total_episodes, seed=int(cfg.seed), device=env.device, **extra,
     )
     add_env_transforms(env, learner)
     return learner
+
+
+def observation_transform(env) -> ObservationTransform | None:
+    """The env's :class:`ObservationTransform` (``filter=none``), alone or first in a
+    ``Compose``; ``None`` for a filter's env."""
+    t = getattr(env, "transform", None)
+    if isinstance(t, Compose):
+        t = t[0] if len(t) else None
+    return t if isinstance(t, ObservationTransform) else None
 
 
 def add_env_transforms(env: TransformedEnv, learner) -> TransformedEnv:

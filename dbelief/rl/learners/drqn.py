@@ -25,10 +25,12 @@ state"), refreshed by ``burn_in`` steps of the current network where ``burn_in >
 Demonstrations (as for DQN, :mod:`dbelief.rl.learners.dqn`): the first ``demo_episodes``
 training episodes are played by the QMDP planner, kept in a buffer of their own, and a share
 of every batch comes from it, with DQfD's large-margin loss on them. On a belief the planner
-acts on the belief (``demo_rule: qmdp``); with ``filter=none`` there is no belief to plan on,
-and ``demo_rule: auto`` makes the demonstrator act on the true state (``true_state``): the
-network then learns from a demonstrator that sees more than it does, through its margin loss
-and the demonstrations' returns.
+acts on the belief (``demo_rule: qmdp``). With ``filter=none`` the network has no belief, but
+the demonstrator still needs one: the env then also runs the factored filter (model §3, under
+the run's method), whose ``belief_<attribute>`` keys only the demonstrator reads. Its actions
+are a function of the observation history, which the recurrent network can represent; a
+demonstrator acting on the true state (``demo_rule: true_state``) is the other choice, and it
+teaches actions that the history does not determine (a first run of it: 1 % success).
 """
 
 from __future__ import annotations
@@ -137,8 +139,9 @@ class DRQNLearner(Learner):
             training episodes (:class:`~dbelief.rl.learners.base.EpsilonSchedule`).
         demo_episodes, demo_ratio, demo_margin, demo_loss_weight, demo_attributes: as for
             :class:`~dbelief.rl.learners.dqn.DQNLearner`.
-        demo_rule: the demonstrator's rule (``qmdp``, ``mls``, ``true_state``), or ``auto``:
-            ``qmdp`` on a belief, ``true_state`` with ``filter=none``.
+        demo_rule: the demonstrator's rule (``qmdp``, ``mls``, ``true_state``); with
+            ``filter=none`` a ``qmdp`` or ``mls`` demonstrator plans on a factored belief that
+            the env computes for it alone (:func:`~dbelief.rl.builders.make_env`).
     """
 
     name = "drqn"
@@ -160,7 +163,7 @@ class DRQNLearner(Learner):
         batch_size: int = 32,
         buffer_size: int = 100_000,
         learning_starts: int = 2_000,
-        transitions_per_update: int = 64,
+        transitions_per_update: int = 32,
         lr: float = 1e-3,
         gamma: float = 0.99,
         double_dqn: bool = True,
@@ -171,7 +174,7 @@ class DRQNLearner(Learner):
         epsilon_end: float = 0.01,
         epsilon_fraction: float = 0.5,
         demo_episodes: int = 0,
-        demo_rule: str = "auto",
+        demo_rule: str = "qmdp",
         demo_ratio: float = 0.25,
         demo_margin: float = 0.8,
         demo_loss_weight: float = 1.0,
@@ -216,11 +219,6 @@ class DRQNLearner(Learner):
             raise ValueError("learner.demo_margin and learner.demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
         raw = observation_size is not None
-        if demo_rule == "auto":
-            demo_rule = "true_state" if raw else "qmdp"
-        if raw and demo_episodes and demo_rule != "true_state":
-            raise ValueError(f"learner.demo_rule={demo_rule} plans on a belief, and filter=none "
-                             "has none; use demo_rule=true_state (or auto), or demo_episodes=0")
         if demo_episodes and model is None:
             raise ValueError("learner.demo_episodes > 0 needs the model for the QMDP planner")
         if not raw and sizes is None:
