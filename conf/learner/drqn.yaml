@@ -1,8 +1,11 @@
 # DRQN: a recurrent Q-network on sequences, from TorchRL's parts; see dbelief/rl/learners/drqn.py
 # and docs/model.md §7c. Its input is the filter's belief, or with filter=none the raw observations.
+# Measured at these defaults (seed 0, train.num_envs=64, 2-core CPU): filter=projected
+# method=normal 50.8 % success, return 4.44; filter=none 0 %, return -20.78. With
+# train.episodes=6000 transitions_per_update=32: projected 25.1 %; filter=none with 6000 and 16: 6.0 %.
 _target_: dbelief.rl.learners.DRQNLearner
 name: drqn
-train_episodes: 6000     # default of train.episodes for this learner (DQN's)
+train_episodes: 3000     # default of train.episodes for this learner
 cell: gru                # gru (GRUModule) | lstm (LSTMModule)
 hidden_size: 64          # the recurrent state's width
 input_hidden: [64]       # MLP widths between the input features and the cell ([]: none)
@@ -12,7 +15,7 @@ burn_in: 0               # steps before them that only refresh the stored hidden
 batch_size: 32           # slices per update (of burn_in + seq_len steps each)
 buffer_size: 100000      # replay capacity (transitions)
 learning_starts: 2000    # transitions stored before the first update
-transitions_per_update: 32  # one gradient step per 32 stored transitions (two per step of 64 envs): 16 sampled steps per stored one, as DQN
+transitions_per_update: 64  # one gradient step per 64 stored transitions (one per step of 64 envs): 8 sampled steps per stored one
 lr: 1.0e-3               # Adam learning rate
 gamma: 0.99              # TD discount
 double_dqn: true         # online net picks the target's action

@@ -163,7 +163,7 @@ class DRQNLearner(Learner):
         batch_size: int = 32,
         buffer_size: int = 100_000,
         learning_starts: int = 2_000,
-        transitions_per_update: int = 32,
+        transitions_per_update: int = 64,
         lr: float = 1e-3,
         gamma: float = 0.99,
         double_dqn: bool = True,
