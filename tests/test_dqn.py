@@ -336,6 +336,17 @@ def saved_bytes(state) -> int:
     return len(buf.getvalue())
 
 
+from dbelief.rl.learners.dqn import _pack, _unpack  # noqa: E402
+
+
+def test_packed_entries_round_trip_losslessly():
+    g = torch.Generator().manual_seed(0)
+    for t in (torch.rand(50, 13, generator=g).softmax(-1), torch.randint(9, (50,), generator=g),
+              torch.rand(50, 1, generator=g) < 0.5, torch.rand(4, generator=g, dtype=torch.float64)):
+        p = _pack(t)
+        assert p["zlib"].dtype == torch.uint8 and torch.equal(_unpack(p), t) and _unpack(p).dtype == t.dtype
+
+
 def test_checkpoint_holds_the_buffer_at_its_filled_length(model):
     """A checkpoint grows with the transitions stored, not with ``buffer_size``; with
     ``keep_replay`` off (``checkpoint.replay=false``) it holds none of the agent's."""
@@ -377,7 +388,8 @@ def test_checkpointed_buffer_wraps_where_the_saved_one_would(model):
 @pytest.mark.parametrize("corrupt, match", [
     (lambda s: s["buffer"].pop("writer"), "replay buffer"),
     (lambda s: s["buffer"]["transitions"].pop("action"), "lacks"),
-    (lambda s: s["buffer"]["transitions"].update(action=torch.zeros(3, dtype=torch.long)), "inconsistent"),
+    (lambda s: s["buffer"]["transitions"].update(action=_pack(torch.zeros(3, dtype=torch.long))), "inconsistent"),
+    (lambda s: s["buffer"]["transitions"]["action"].update(zlib=torch.zeros(9, dtype=torch.uint8)), "damaged"),
 ])
 def test_a_damaged_buffer_in_a_checkpoint_is_refused_before_anything_changes(corrupt, match, model):
     learner = filled_learner(model)

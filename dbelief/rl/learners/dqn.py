@@ -22,6 +22,7 @@ transitions makes the greedy action match the demonstrator's where ``demo_margin
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -653,35 +654,60 @@ class DQNLearner(Learner):
         :func:`_buffer_state`, checked first: at most ``buffer_size`` of them, with this
         learner's entries."""
         try:
-            data, writer = state["transitions"], state["writer"]
-            n = 0 if data is None else len(next(iter(_leaves(data)))[1])
-        except (KeyError, TypeError, StopIteration):
-            raise ValueError("checkpoint replay buffer is not a DQN learner's") from None
-        if n > self.buffer_size:
-            raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
-                             f"learner's buffer_size {self.buffer_size}")
+            packed, writer = state["transitions"], state["writer"]
+            data = None if packed is None else {k: _unpack(v) for k, v in packed.items()}
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError, zlib.error):
+            raise ValueError("checkpoint replay buffer is not a DQN learner's (or it is damaged)") from None
         rb = self._replay_buffer(self.buffer_size)
         if data is None:  # left out of the checkpoint (checkpoint.replay=false): refill
             return rb
-        leaves = dict(_leaves(data))
         wanted = {".".join(k) if isinstance(k, tuple) else k for k in self.stored_keys}
-        missing = {k for k in wanted if k not in leaves and not any(n.startswith(k + ".") for n in leaves)}
+        missing = {k for k in wanted if k not in data and not any(n.startswith(k + ".") for n in data)}
         if missing:
             raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
-        if {len(v) for v in leaves.values()} != {n}:
+        lengths = {len(v) for v in data.values()}
+        if len(lengths) != 1:
             raise ValueError("checkpoint replay buffer is inconsistent (entries of different lengths)")
-        rb.extend(TensorDict(data, batch_size=[n]).to(self.device))
+        n = lengths.pop()
+        if n > self.buffer_size:
+            raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
+                             f"learner's buffer_size {self.buffer_size}")
+        rb.extend(TensorDict(data, batch_size=[n]).unflatten_keys(".").to(self.device))
         rb.writer.load_state_dict(writer)  # where the next transitions go once it is full
         return rb
 
 
 def _buffer_state(rb: TensorDictReplayBuffer, keep: bool = True) -> dict:
-    """A replay buffer's transitions in storage order at its filled length (``rb[:len]``, a
-    plain dict of tensors) and its writer's position; ``keep=False``: the position alone."""
+    """A replay buffer's transitions in storage order at its filled length (``rb[:len]``) and
+    its writer's position; ``keep=False``: the position alone.
+
+    Each entry (a dotted key: ``"next.belief_x"``) is stored zlib-compressed (:func:`_pack`):
+    lossless, so a resumed run is the same run, and small: the beliefs are mostly exact zeros
+    (fetch's full 200,000-transition buffer: 54 MB of tensors, 9.9 MB packed, 0.5 s)."""
     n = len(rb)
-    # cloned: ``rb[:n]`` views the preallocated storage, which torch.save would write whole
-    data = rb[:n].exclude("index").clone().to_dict() if keep and n else None
+    data = None
+    if keep and n:
+        flat = rb[:n].exclude("index").flatten_keys(".")
+        data = {k: _pack(v) for k, v in flat.items()}
     return {"transitions": data, "writer": rb.writer.state_dict()}
+
+
+def _pack(t: torch.Tensor) -> dict:
+    """``t`` as ``{"zlib": uint8 bytes, "dtype", "shape"}`` (tensors, strings and lists only:
+    ``torch.load(weights_only=True)`` reads it)."""
+    a = t.detach().to("cpu").contiguous()
+    raw = a.reshape(-1).view(torch.uint8).numpy().tobytes()
+    return {"zlib": torch.frombuffer(bytearray(zlib.compress(raw, 1)), dtype=torch.uint8),
+            "dtype": str(a.dtype).removeprefix("torch."), "shape": list(a.shape)}
+
+
+def _unpack(p: dict) -> torch.Tensor:
+    """The tensor that :func:`_pack` packed."""
+    dtype = getattr(torch, p["dtype"])
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"not a dtype: {p['dtype']!r}")
+    raw = bytearray(zlib.decompress(p["zlib"].numpy().tobytes()))
+    return torch.frombuffer(raw, dtype=torch.uint8).view(dtype).reshape(p["shape"])
 
 
 _DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,
@@ -691,28 +717,3 @@ _DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,
 def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:
     """The online network's parameter shapes in a ``DQNLoss`` state dict."""
     return [tuple(v.shape) for k, v in loss_state.items() if k.startswith("value_network_params")]
-
-
-def _leaves(tree: Mapping, prefix: str = ""):
-    """``(dotted key, tensor)`` of every tensor in a state dict (a TensorDict's state dict
-    names nested entries ``"next.reward"``)."""
-    for k, v in tree.items():
-        if isinstance(v, Mapping):
-            yield from _leaves(v, f"{prefix}{k}.")
-        elif isinstance(v, torch.Tensor):
-            yield f"{prefix}{k}", v
-
-
-def _to_device(obj, device):
-    """``obj`` (nested dicts, lists, tuples) with its tensors on ``device``; state dicts keep
-    their ``_metadata``."""
-    if isinstance(obj, torch.Tensor):
-        return obj.to(device)
-    if isinstance(obj, Mapping):
-        out = type(obj)((k, _to_device(v, device)) for k, v in obj.items())
-        if hasattr(obj, "_metadata"):  # a state dict's batch sizes and devices
-            out._metadata = obj._metadata
-        return out
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to_device(v, device) for v in obj)
-    return obj
