@@ -336,7 +336,7 @@ def saved_bytes(state) -> int:
     return len(buf.getvalue())
 
 
-from dbelief.rl.learners.dqn import _pack, _unpack  # noqa: E402
+from dbelief.rl.replay import pack as _pack, unpack as _unpack  # noqa: E402
 
 
 def test_packed_entries_round_trip_losslessly():

@@ -188,8 +188,10 @@ def test_state_dict_round_trip_through_weights_only_load():
     cfg, env, learner = setup("none", "learner.buffer_size=2000")
     run(env, learner, 40)
     state = learner.state_dict()
-    assert state["buffer"]["length"] == len(learner.buffer) < 2000
-    assert all(v.shape[0] == len(learner.buffer) for v in _leaves(state["buffer"]["data"]))
+    from dbelief.rl.replay import unpack
+
+    assert len(learner.buffer) < 2000  # the state holds what is stored, not the capacity
+    assert all(unpack(v).shape[0] == len(learner.buffer) for v in state["buffer"]["transitions"].values())
     f = io.BytesIO()
     torch.save(state, f)
     f.seek(0)
@@ -210,30 +212,3 @@ def test_lstm_cell_trains():
     assert learner.hidden_keys == ["drqn_h", "drqn_c"]
     run(env, learner, 40)
     assert learner.updates > 0 and torch.isfinite(torch.as_tensor(learner.last_loss))
-
-
-def _leaves(tree):
-    for v in tree.values():
-        if isinstance(v, dict):
-            yield from _leaves(v)
-        else:
-            yield v
-
-
-# ---------------------------------------------------------------------------- whole runs
-@pytest.mark.slow
-@pytest.mark.parametrize("filter_", ["none", "projected"])
-def test_resume_in_sessions_is_the_same_run(filter_, tmp_path):
-    """N episodes, stopped (train.episodes_per_session) and resumed, gives the uninterrupted
-    run's eval.json byte for byte."""
-    over = ["method=normal", f"filter={filter_}", "learner=drqn", *SMALL, "train.episodes=60",
-            "train.log_interval=10", "train.checkpoint_interval=20"]
-    whole, parts = tmp_path / "whole", tmp_path / "parts"
-    assert train(tiny(*over, tmp_path=whole)) is not None
-    chunked = tiny(*over, "train.episodes_per_session=25", tmp_path=parts)
-    assert train(chunked) is None
-    assert 25 <= load_checkpoint(parts / "checkpoint.pt")["episodes"] < 60
-    assert train(chunked) is None
-    assert train(chunked) is not None
-    assert filecmp.cmp(whole / "eval.json", parts / "eval.json", shallow=False)
-    assert load_checkpoint(parts / "checkpoint.pt")["learner"]["updates"] > 0

@@ -22,7 +22,6 @@ transitions makes the greedy action match the demonstrator's where ``demo_margin
 from __future__ import annotations
 
 import math
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -38,6 +37,7 @@ from dbelief.rl.learners.base import Learner, SeededEGreedy, exploring
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, BeliefWindows
 from dbelief.rl.finite import all_finite, check_finite
 from dbelief.rl.learners.qmdp import QMDPPlanner
+from dbelief.rl.replay import buffer_state, load_buffer_state
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["BeliefQNet", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner"]
@@ -597,8 +597,8 @@ class DQNLearner(Learner):
             "egreedy": self.egreedy.state_dict(),
             "target_counter": int(getattr(self.target, "counter", 0)),
             "rng": self.rng.get_state(),
-            "buffer": _buffer_state(self.buffer, keep=self.keep_replay),
-            "demo_buffer": None if self.demo_buffer is None else _buffer_state(self.demo_buffer),
+            "buffer": buffer_state(self.buffer, keep=self.keep_replay),
+            "demo_buffer": None if self.demo_buffer is None else buffer_state(self.demo_buffer),
             "demo_mask": None if mask is None else mask.cpu().clone(),
             "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
             "owed": self._owed,
@@ -650,64 +650,9 @@ class DQNLearner(Learner):
         self.updates = int(state["updates"])
 
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
-        """A new buffer of this learner's capacity holding the transitions of a
-        :func:`_buffer_state`, checked first: at most ``buffer_size`` of them, with this
-        learner's entries."""
-        try:
-            packed, writer = state["transitions"], state["writer"]
-            data = None if packed is None else {k: _unpack(v) for k, v in packed.items()}
-        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError, zlib.error):
-            raise ValueError("checkpoint replay buffer is not a DQN learner's (or it is damaged)") from None
-        rb = self._replay_buffer(self.buffer_size)
-        if data is None:  # left out of the checkpoint (checkpoint.replay=false): refill
-            return rb
-        wanted = {".".join(k) if isinstance(k, tuple) else k for k in self.stored_keys}
-        missing = {k for k in wanted if k not in data and not any(n.startswith(k + ".") for n in data)}
-        if missing:
-            raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
-        lengths = {len(v) for v in data.values()}
-        if len(lengths) != 1:
-            raise ValueError("checkpoint replay buffer is inconsistent (entries of different lengths)")
-        n = lengths.pop()
-        if n > self.buffer_size:
-            raise ValueError(f"checkpoint replay buffer holds {n} transitions, more than this "
-                             f"learner's buffer_size {self.buffer_size}")
-        rb.extend(TensorDict(data, batch_size=[n]).unflatten_keys(".").to(self.device))
-        rb.writer.load_state_dict(writer)  # where the next transitions go once it is full
-        return rb
-
-
-def _buffer_state(rb: TensorDictReplayBuffer, keep: bool = True) -> dict:
-    """A replay buffer's transitions in storage order at its filled length (``rb[:len]``) and
-    its writer's position; ``keep=False``: the position alone.
-
-    Each entry (a dotted key: ``"next.belief_x"``) is stored zlib-compressed (:func:`_pack`):
-    lossless, so a resumed run is the same run, and small: the beliefs are mostly exact zeros
-    (fetch's full 200,000-transition buffer: 54 MB of tensors, 9.9 MB packed, 0.5 s)."""
-    n = len(rb)
-    data = None
-    if keep and n:
-        flat = rb[:n].exclude("index").flatten_keys(".")
-        data = {k: _pack(v) for k, v in flat.items()}
-    return {"transitions": data, "writer": rb.writer.state_dict()}
-
-
-def _pack(t: torch.Tensor) -> dict:
-    """``t`` as ``{"zlib": uint8 bytes, "dtype", "shape"}`` (tensors, strings and lists only:
-    ``torch.load(weights_only=True)`` reads it)."""
-    a = t.detach().to("cpu").contiguous()
-    raw = a.reshape(-1).view(torch.uint8).numpy().tobytes()
-    return {"zlib": torch.frombuffer(bytearray(zlib.compress(raw, 1)), dtype=torch.uint8),
-            "dtype": str(a.dtype).removeprefix("torch."), "shape": list(a.shape)}
-
-
-def _unpack(p: dict) -> torch.Tensor:
-    """The tensor that :func:`_pack` packed."""
-    dtype = getattr(torch, p["dtype"])
-    if not isinstance(dtype, torch.dtype):
-        raise ValueError(f"not a dtype: {p['dtype']!r}")
-    raw = bytearray(zlib.decompress(p["zlib"].numpy().tobytes()))
-    return torch.frombuffer(raw, dtype=torch.uint8).view(dtype).reshape(p["shape"])
+        """A new buffer of this learner's capacity holding what
+        :func:`~dbelief.rl.replay.buffer_state` saved (checked first)."""
+        return load_buffer_state(self._replay_buffer(self.buffer_size), state, self.stored_keys)
 
 
 _DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,

@@ -50,6 +50,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy
 from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
 from dbelief.rl.learners.qmdp import QMDPPlanner
+from dbelief.rl.replay import buffer_state, load_buffer_state
 from dbelief.rl.transforms import CONTEXT_KEY, INIT_KEY, belief_key
 
 __all__ = ["DRQNLearner", "InputFeatures", "CELLS"]
@@ -478,7 +479,7 @@ class DRQNLearner(Learner):
     def state_dict(self) -> dict:
         """Everything a resumed run needs to be the same run: the networks (online and target,
         in the loss module), the optimizer, ε, the generator, the replay buffers at their
-        filled length (:func:`_buffer_state`), the episode ids and steps of the running
+        filled length, packed (:func:`~dbelief.rl.replay.buffer_state`), the episode ids and steps of the running
         episodes, the demonstration bookkeeping and the counters. Tensors and plain values
         only (``torch.load(weights_only=True)``)."""
         mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask.cpu().clone()
@@ -487,8 +488,8 @@ class DRQNLearner(Learner):
             "optim": self.optim.state_dict(),
             "eps": float(self.egreedy.eps),
             "rng": self.rng.get_state(),
-            "buffer": _buffer_state(self.buffer),
-            "demo_buffer": None if self.demo_buffer is None else _buffer_state(self.demo_buffer),
+            "buffer": buffer_state(self.buffer),
+            "demo_buffer": None if self.demo_buffer is None else buffer_state(self.demo_buffer),
             "demo_mask": mask,
             "demo_started": self.demo_started,
             "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
@@ -529,27 +530,6 @@ class DRQNLearner(Learner):
         self.updates = int(state["updates"])
 
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
-        """A new buffer of this learner's, holding what :func:`_buffer_state` saved, at the same
-        storage positions and with the same write cursor."""
-        n, cursor = int(state["length"]), int(state["cursor"])
-        if not 0 <= n <= self.buffer_size or not 0 <= cursor < self.buffer_size:
-            raise ValueError(f"checkpoint replay buffer holds {n} transitions (cursor {cursor}), "
-                             f"not within this learner's buffer_size {self.buffer_size}")
-        rb = self._replay_buffer()
-        if n:
-            data = TensorDict(state["data"], batch_size=[n], device=self.device)
-            missing = {str(k) for k in self.stored_keys} - {str(k) for k in data.keys(True, True)}
-            if missing:
-                raise ValueError(f"checkpoint replay buffer lacks {sorted(missing)}")
-            rb.extend(data.select(*self.stored_keys))
-            rb._writer._cursor = cursor  # where the next transition goes once it has wrapped
-        return rb
-
-
-def _buffer_state(rb: TensorDictReplayBuffer) -> dict:
-    """A replay buffer's transitions at its filled length (not its preallocated capacity), as
-    plain tensors in storage order, and its write cursor."""
-    n = len(rb)
-    data = rb.storage.get(torch.arange(n, device=rb.storage.device)).to_dict() if n else {}
-    data = {k: v for k, v in data.items() if k != "index"}
-    return {"length": n, "cursor": int(rb._writer._cursor), "data": data}
+        """A new buffer of this learner's holding what :func:`~dbelief.rl.replay.buffer_state`
+        saved, at the same storage positions and with the same write position (checked first)."""
+        return load_buffer_state(self._replay_buffer(), state, self.stored_keys)
