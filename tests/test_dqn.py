@@ -202,7 +202,8 @@ def filled_learner(model, **kwargs):
         nxt = belief_td(40, g)
         nxt["reward"] = torch.randn(40, 1, generator=g)
         nxt["terminated"] = torch.rand(40, 1, generator=g) < 0.3
-        nxt["done"] = nxt["terminated"].clone()
+        # some truncated (done, not terminated): those bootstrap
+        nxt["done"] = nxt["terminated"] | (torch.rand(40, 1, generator=g) < 0.3)
         tr["next"] = nxt
         (learner.demo_buffer if demo else learner.buffer).extend(tr.select(*learner.stored_keys))
     return learner

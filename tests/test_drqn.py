@@ -160,8 +160,12 @@ def test_burn_in_and_loss_are_finite_and_train():
     td, mask = learner._prepare(batch)
     assert td.batch_size == (learner.batch_size, 6) and td["is_init"][:, 0].all()
     assert not td["is_init"][:, 1:].any()
-    first = batch["step"][:, 2] == 0
-    assert (td["drqn_h"][first] == 0).all()
+    # the hidden state stored with an episode's first step is the zero state (is_init reset
+    # it), and slices start from the stored state of their first step
+    stored = learner.buffer[: len(learner.buffer)]
+    first = stored["step"].reshape(-1) == 0
+    assert bool(first.any()) and bool((~first).any())
+    assert (stored["drqn_h"][first] == 0).all() and (stored["drqn_h"][~first] != 0).any()
     before = [p.detach().clone() for p in learner._params]
     loss = learner.loss_of(batch)
     assert torch.isfinite(loss) and loss > 0

@@ -31,6 +31,15 @@ LEARNER_OVERRIDES = {
     "dqn": ["learner=dqn", "learner.hidden=[16]", "learner.batch_size=32",
             "learner.buffer_size=300", "learner.learning_starts=64", "learner.demo_episodes=45",
             "learner.target_update=hard", "learner.hard_update_interval=5", "env.max_steps=40"],
+    "drqn": ["learner=drqn", "learner.hidden_size=16", "learner.input_hidden=[16]",
+             "learner.head_hidden=[16]", "learner.batch_size=8", "learner.seq_len=4",
+             "learner.buffer_size=300", "learner.learning_starts=64", "learner.demo_episodes=45",
+             "learner.transitions_per_update=8", "env.max_steps=40"],
+    # the TD loss through the belief: the projected filter's K and its windows resume too
+    "dqn_train_belief": ["learner=dqn", "learner.hidden=[16]", "learner.batch_size=32",
+                         "learner.buffer_size=300", "learner.learning_starts=64",
+                         "learner.demo_episodes=45", "learner.train_belief=true",
+                         "filter=projected", "filter.knowledge=uniform", "env.max_steps=40"],
 }
 LEARNERS = list(LEARNER_OVERRIDES)
 TIMING_FIELDS = {"env_steps_per_s", "updates_per_s", "wall_time_s"}

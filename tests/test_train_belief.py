@@ -81,3 +81,25 @@ def test_train_belief_refused_where_it_cannot_work(extra, match):
     cfg = make_cfg(*LEARNER, *extra)
     with pytest.raises(ValueError, match=match):
         make_learner(cfg, make_env(cfg, 4), 10)
+
+
+@pytest.mark.slow
+def test_evaluation_uses_the_trained_belief(tmp_path, monkeypatch):
+    """The run's evaluation env acts with the K the TD loss trained (the checkpoint's), not
+    the uniform K it was built with."""
+    import dbelief.cli.train as train_mod
+    from conftest import tiny
+    from dbelief.runtime.checkpoint import load_checkpoint
+
+    seen = {}
+    real = train_mod.evaluate
+
+    def spy(env, policy, episodes):
+        seen["K"] = env.transform.update.filter.K_logits.detach().clone()
+        return real(env, policy, episodes)
+
+    monkeypatch.setattr(train_mod, "evaluate", spy)
+    train_mod.train(tiny(*SMALL, "method=normal", "learner.learning_starts=64", tmp_path=tmp_path))
+    trained = load_checkpoint(tmp_path / "checkpoint.pt")["learner"]["belief"]["filter.K_logits"]
+    assert torch.equal(seen["K"], trained)
+    assert not torch.equal(trained, torch.full_like(trained, float(trained.flatten()[0])))

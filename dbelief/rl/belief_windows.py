@@ -18,6 +18,8 @@ an update the stored carries lag the current parameters, the usual price of trun
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 
@@ -109,10 +111,14 @@ class BeliefWindows:
                 "first": None if self.first is None else self.first.clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        ring = state["ring"]
-        if ring is not None:
-            B = next(iter(ring.values())).shape[0]
-            self.ring = TensorDict(ring, batch_size=[B, self.length + 1])
-        else:
-            self.ring = None
-        self.first = state["first"]
+        """Restore what :meth:`state_dict` returned, on the transform's device (a checkpoint
+        is read onto the CPU)."""
+        ring, first = state["ring"], state["first"]
+        module = self.transform.update
+        device = next(itertools.chain(module.parameters(), module.buffers())).device
+        if ring is None:
+            self.ring, self.first = None, None
+            return
+        B = next(iter(ring.values())).shape[0]
+        self.ring = TensorDict(ring, batch_size=[B, self.length + 1]).to(device)
+        self.first = None if first is None else first.to(device)

@@ -11,11 +11,12 @@ update, the loop the beliefs once per env step.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import torch
+from torch import nn
 
-__all__ = ["NonFiniteError", "all_finite", "check_finite"]
+__all__ = ["NonFiniteError", "all_finite", "check_finite", "checked_step"]
 
 
 class NonFiniteError(ValueError):
@@ -45,3 +46,22 @@ def check_finite(part: str, *tensors: torch.Tensor) -> None:
     bad = next(t for t in tensors if not bool(torch.isfinite(t).all()))
     value = bad[~torch.isfinite(bad)].flatten()[0].item() if bad.ndim else bad.item()
     raise NonFiniteError(f"{part} is not finite ({value})")
+
+
+def checked_step(optim: torch.optim.Optimizer, loss: torch.Tensor, params: Sequence[torch.Tensor],
+                 grad_clip: float | None, name: str, update: int) -> None:
+    """One gradient step of a learner: ``loss.backward()``, the gradient norm clipped to
+    ``grad_clip`` (or only measured, ``None``), then ``optim.step()`` — unless the loss or the
+    norm is not finite: then :class:`NonFiniteError` (``the <name> loss at update <update>``, or
+    ``the gradient at ...``) before the step, so the parameters are still the last good ones.
+    One host read for both checks."""
+    optim.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip is not None:
+        norm = nn.utils.clip_grad_norm_(params, grad_clip, foreach=True)
+    else:
+        norm = nn.utils.get_total_norm([p.grad for p in params if p.grad is not None], foreach=True)
+    if not all_finite([loss.detach(), norm]):
+        check_finite(f"the {name} loss at update {update}", loss.detach())
+        check_finite(f"the gradient at update {update}", norm)
+    optim.step()

@@ -35,7 +35,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, Valu
 
 from dbelief.rl.learners.base import Learner, SeededEGreedy, exploring
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, BeliefWindows
-from dbelief.rl.finite import all_finite, check_finite
+from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.replay import buffer_state, load_buffer_state
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
@@ -541,19 +541,8 @@ class DQNLearner(Learner):
 
     def _gradient_step(self, batch: TensorDictBase) -> None:
         loss = self.loss_of(batch)
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        params = self._params + self.belief_params
-        if self.grad_clip is not None:
-            norm = nn.utils.clip_grad_norm_(params, self.grad_clip, foreach=True)
-        else:
-            norm = nn.utils.get_total_norm([p.grad for p in params if p.grad is not None], foreach=True)
-        # Before the step: a NaN stops the run with the parameters (and the last checkpoint)
-        # still good (dbelief.rl.finite).
-        if not all_finite([loss.detach(), norm]):
-            check_finite(f"the DQN loss at update {self.updates + 1}", loss.detach())
-            check_finite(f"the gradient at update {self.updates + 1}", norm)
-        self.optim.step()
+        checked_step(self.optim, loss, self._params + self.belief_params, self.grad_clip, "DQN",
+                     self.updates + 1)
         self.target.step()
         self.updates += 1
         self.last_loss = loss.detach()  # read in metrics(): no device sync per update
@@ -653,10 +642,6 @@ class DQNLearner(Learner):
         """A new buffer of this learner's capacity holding what
         :func:`~dbelief.rl.replay.buffer_state` saved (checked first)."""
         return load_buffer_state(self._replay_buffer(self.buffer_size), state, self.stored_keys)
-
-
-_DISTANCES = {"l2": nn.functional.mse_loss, "l1": nn.functional.l1_loss,
-              "smooth_l1": nn.functional.smooth_l1_loss}  # TorchRL's distance_loss
 
 
 def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:

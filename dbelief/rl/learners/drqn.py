@@ -49,6 +49,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy
 from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
+from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.replay import buffer_state, load_buffer_state
 from dbelief.rl.transforms import CONTEXT_KEY, INIT_KEY, belief_key
@@ -299,8 +300,9 @@ class DRQNLearner(Learner):
         self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
                       if demo_episodes else None)
         self.demonstrates = self.mixer is not None
-        # The margin loss reads Q(s, ·) of the slices' own pass (a module that passes the
-        # "action_value" entry through), not a second network call on single steps.
+        # The margin loss reads the "action_value" of a recurrent pass over the slices (run in
+        # loss_of on a copy, since DQNLoss does not hand out its own), through a module that
+        # passes that entry on.
         passthrough = TensorDictModule(nn.Identity(), in_keys=["action_value"], out_keys=["action_value"])
         self.margin_loss = (DemonstrationMarginLoss(passthrough, margin=float(demo_margin),
                                                     weight=float(demo_loss_weight))
@@ -313,6 +315,7 @@ class DRQNLearner(Learner):
         self._next_episode = 0
         self.episodes = 0
         self.last_loss = float("nan")
+        self.keep_replay = True  # checkpoint.replay: the agent's transitions in state_dict()
 
     def _replay_buffer(self) -> TensorDictReplayBuffer:
         sampler = SliceSampler(slice_len=self.burn_in + self.seq_len, traj_key=_EPISODE, step_key=_STEP,
@@ -375,7 +378,7 @@ class DRQNLearner(Learner):
     def _sample(self) -> TensorDictBase:
         """``batch_size`` slices, batch ``(N, burn_in + seq_len)``: from the demonstrations in
         proportion to their share of what is stored, but at least ``demo_ratio`` of them while
-        there are any (as :meth:`DQNLearner._draw`), each slice within one episode, padded where
+        there are any (as :meth:`DQNLearner._sample`), each slice within one episode, padded where
         the episode ends before it does (``("collector", "mask")`` False there)."""
         L = self.burn_in + self.seq_len
         n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
@@ -454,11 +457,7 @@ class DRQNLearner(Learner):
 
     def _gradient_step(self, batch: TensorDictBase) -> None:
         loss = self.loss_of(batch)
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._params, self.grad_clip)
-        self.optim.step()
+        checked_step(self.optim, loss, self._params, self.grad_clip, "DRQN", self.updates + 1)
         self.target.step()
         self.updates += 1
         self.last_loss = loss.detach()
@@ -479,16 +478,17 @@ class DRQNLearner(Learner):
     def state_dict(self) -> dict:
         """Everything a resumed run needs to be the same run: the networks (online and target,
         in the loss module), the optimizer, ε, the generator, the replay buffers at their
-        filled length, packed (:func:`~dbelief.rl.replay.buffer_state`), the episode ids and steps of the running
-        episodes, the demonstration bookkeeping and the counters. Tensors and plain values
-        only (``torch.load(weights_only=True)``)."""
+        filled length, packed (:func:`~dbelief.rl.replay.buffer_state`), the episode ids and
+        steps of the running episodes, the demonstration bookkeeping and the counters. Tensors
+        and plain values only (``torch.load(weights_only=True)``). With :attr:`keep_replay`
+        false (``checkpoint.replay=false``) the agent's transitions are left out, as DQN's."""
         mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask.cpu().clone()
         return {
             "loss_module": {k: v.clone() for k, v in self.loss.state_dict().items()},
             "optim": self.optim.state_dict(),
             "eps": float(self.egreedy.eps),
             "rng": self.rng.get_state(),
-            "buffer": buffer_state(self.buffer),
+            "buffer": buffer_state(self.buffer, keep=self.keep_replay),
             "demo_buffer": None if self.demo_buffer is None else buffer_state(self.demo_buffer),
             "demo_mask": mask,
             "demo_started": self.demo_started,
