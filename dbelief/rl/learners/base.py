@@ -5,13 +5,14 @@ the exploration parts the learners share: ε schedules and the one ε-greedy mod
 from __future__ import annotations
 
 import abc
+import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
-__all__ = ["Learner", "EpsilonSchedule", "SeededEGreedy", "greedy", "exploring"]
+__all__ = ["check_positive", "demo_rows", "Learner", "EpsilonSchedule", "SeededEGreedy", "greedy", "exploring"]
 
 
 def exploring() -> bool:
@@ -173,3 +174,23 @@ class Learner(abc.ABC):
     @abc.abstractmethod
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` returned."""
+
+
+def check_positive(name: str, value, integer: bool = False) -> None:
+    """A ``ValueError`` naming ``learner.<name>`` unless ``value`` is a finite number > 0
+    (``integer``: an integer >= 1; a bool is neither)."""
+    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if not ok or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
+        kind = "an integer >= 1" if integer else "a number > 0"
+        raise ValueError(f"learner.{name} must be {kind}, got {value!r}")
+
+
+def demo_rows(n_demo: int, n_agent: int, ratio: float, batch: int) -> int:
+    """How many of a batch of ``batch`` come from the demonstrations (DQfD, Hester et al.
+    2018: they are kept, a share of every batch): their share of what is stored, but at least
+    ``ratio`` while there are any, and all of it while the agent's buffer is empty; at least
+    one. ``n_demo``, ``n_agent``: the transitions (or steps) each buffer holds."""
+    if n_demo == 0:
+        return 0
+    share = max(ratio, n_demo / (n_demo + n_agent)) if n_agent else 1.0
+    return min(batch, max(1, round(share * batch)))

@@ -21,7 +21,6 @@ transitions makes the greedy action match the demonstrator's where ``demo_margin
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -33,7 +32,7 @@ from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import Learner, SeededEGreedy, exploring
+from dbelief.rl.learners.base import Learner, SeededEGreedy, check_positive, demo_rows, exploring
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, BeliefWindows
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
@@ -221,13 +220,6 @@ def large_margin(q: torch.Tensor, a_e: torch.Tensor, margin: float) -> torch.Ten
     return (q + bonus).max(-1).values - q.gather(-1, a_e).squeeze(-1)
 
 
-def _check_positive(name: str, value, integer: bool = False) -> None:
-    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if not ok or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
-        kind = "an integer >= 1" if integer else "a number > 0"
-        raise ValueError(f"{name} must be {kind}, got {value!r}")
-
-
 class DQNLearner(Learner):
     """Deep Q-learning on the continuous belief, behind the loop's interface.
 
@@ -343,11 +335,11 @@ class DQNLearner(Learner):
         if not hidden:
             raise ValueError("hidden must list at least one layer width, got []")
         for i, w in enumerate(hidden):
-            _check_positive(f"hidden[{i}]", w, integer=True)
-        _check_positive("lr", lr)
-        _check_positive("batch_size", batch_size, integer=True)
-        _check_positive("buffer_size", buffer_size, integer=True)
-        _check_positive("transitions_per_update", transitions_per_update, integer=True)
+            check_positive(f"hidden[{i}]", w, integer=True)
+        check_positive("lr", lr)
+        check_positive("batch_size", batch_size, integer=True)
+        check_positive("buffer_size", buffer_size, integer=True)
+        check_positive("transitions_per_update", transitions_per_update, integer=True)
         if buffer_size < batch_size:
             raise ValueError(f"buffer_size ({buffer_size}) must be >= batch_size ({batch_size})")
         if not (isinstance(learning_starts, int) and learning_starts >= 0):
@@ -361,9 +353,9 @@ class DQNLearner(Learner):
         if target_update == "soft" and not 0 < float(tau) <= 1:
             raise ValueError(f"tau must be in (0, 1], got {tau!r}")
         if target_update == "hard":
-            _check_positive("hard_update_interval", hard_update_interval, integer=True)
+            check_positive("hard_update_interval", hard_update_interval, integer=True)
         if grad_clip is not None:
-            _check_positive("grad_clip", grad_clip)
+            check_positive("grad_clip", grad_clip)
         for name, v in (("epsilon_start", epsilon_start), ("epsilon_end", epsilon_end),
                         ("epsilon_fraction", epsilon_fraction)):
             if not 0.0 <= float(v) <= 1.0:
@@ -513,12 +505,9 @@ class DQNLearner(Learner):
         what is stored, but at least ``demo_ratio`` of it while there are any (DQfD keeps
         them, instead of letting the agent's own transitions overwrite them)."""
         n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
-        if n_demo == 0:
+        k = demo_rows(n_demo, len(self.buffer), self.demo_ratio, self.batch_size)
+        if k == 0:
             return self.buffer.sample(self.batch_size)
-        if len(self.buffer) == 0:
-            return self.demo_buffer.sample(self.batch_size)
-        share = max(self.demo_ratio, n_demo / self.stored)
-        k = min(self.batch_size, max(1, round(share * self.batch_size)))
         if k == self.batch_size:
             return self.demo_buffer.sample(k)
         return torch.cat([self.demo_buffer.sample(k), self.buffer.sample(self.batch_size - k)])

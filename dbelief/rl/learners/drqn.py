@@ -35,7 +35,6 @@ teaches actions that the history does not determine (a first run of it: 1 % succ
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -47,7 +46,7 @@ from torchrl.envs import InitTracker
 from torchrl.modules import MLP, GRUModule, LSTMModule, QValueModule, set_recurrent_mode
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy
+from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy, check_positive, demo_rows
 from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
@@ -92,13 +91,6 @@ class InputFeatures(nn.Module):
             table = self.table.to(device=context.device, dtype=values[0].dtype)
             x = torch.cat([*values, table[context.long()]], dim=-1)
         return x if self.mlp is None else self.mlp(x)
-
-
-def _check_positive(name: str, value, integer: bool = False) -> None:
-    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if not ok or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
-        kind = "an integer >= 1" if integer else "a number > 0"
-        raise ValueError(f"learner.{name} must be {kind}, got {value!r}")
 
 
 class DRQNLearner(Learner):
@@ -192,14 +184,14 @@ class DRQNLearner(Learner):
         for name, v in (("hidden_size", hidden_size), ("seq_len", seq_len),
                         ("batch_size", batch_size), ("buffer_size", buffer_size),
                         ("transitions_per_update", transitions_per_update)):
-            _check_positive(name, v, integer=True)
+            check_positive(name, v, integer=True)
         for name, widths in (("input_hidden", input_hidden), ("head_hidden", head_hidden)):
             for i, w in enumerate(widths):
-                _check_positive(f"{name}[{i}]", w, integer=True)
+                check_positive(f"{name}[{i}]", w, integer=True)
         if isinstance(burn_in, bool) or not isinstance(burn_in, int) or not 0 <= burn_in < seq_len:
             raise ValueError(f"learner.burn_in must be an integer with 0 <= burn_in < seq_len "
                              f"({seq_len}), got {burn_in!r}")
-        _check_positive("lr", lr)
+        check_positive("lr", lr)
         if not 0 <= float(gamma) <= 1:
             raise ValueError(f"learner.gamma must be in [0, 1], got {gamma!r}")
         if loss_function not in ("l2", "l1", "smooth_l1"):
@@ -207,7 +199,7 @@ class DRQNLearner(Learner):
         if not 0 < float(tau) <= 1:
             raise ValueError(f"learner.tau must be in (0, 1], got {tau!r}")
         if grad_clip is not None:
-            _check_positive("grad_clip", grad_clip)
+            check_positive("grad_clip", grad_clip)
         if not (isinstance(learning_starts, int) and learning_starts >= 0):
             raise ValueError(f"learner.learning_starts must be an integer >= 0, got {learning_starts!r}")
         if buffer_size < batch_size * (burn_in + seq_len):
@@ -382,10 +374,7 @@ class DRQNLearner(Learner):
         the episode ends before it does (``("collector", "mask")`` False there)."""
         L = self.burn_in + self.seq_len
         n_demo = len(self.demo_buffer) if self.demo_buffer is not None else 0
-        k = 0
-        if n_demo:
-            share = max(self.demo_ratio, n_demo / self.stored) if len(self.buffer) else 1.0
-            k = min(self.batch_size, max(1, round(share * self.batch_size)))
+        k = demo_rows(n_demo, len(self.buffer), self.demo_ratio, self.batch_size)
         parts = []
         if k:
             parts.append(self.demo_buffer.sample(k * L))
