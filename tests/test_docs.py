@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import statistics
 import re
 from pathlib import Path
 
@@ -65,7 +66,8 @@ def _success_return(row: dict) -> str:
 def test_readme_results_table_equals_its_data():
     """The README's summary quotes the data files it came from: the NLL column
     docs/belief_eval/belief_eval.json, the QMDP column docs/qmdp_table/report.csv, the DQN
-    column's factored rows docs/dqn_table/report.csv."""
+    column docs/results_deep/deep.json (the current code's runs) and, for `proposed`,
+    docs/dqn_table/report.csv (dbelief 0.1's, so marked)."""
     import json
 
     rows = _readme_results()
@@ -79,8 +81,24 @@ def test_readme_results_table_equals_its_data():
                      (4, "exact/normal")):
         filt, method = label.split("/")
         assert rows[i][2].startswith(_success_return(_report_row(qmdp, filter=filt, method=method))), label
-    for i, method in ((0, "normal"), (1, "proposed")):
-        assert rows[i][3].startswith(_success_return(_report_row(dqn, method=method))), method
+    # DQN: the current code's runs (docs/results_deep/deep.json, 1x budget, seeds 0-2); the
+    # proposed row is dbelief 0.1's table, marked so in the cell
+    deep = json.loads((ROOT / "docs" / "results_deep" / "deep.json").read_text())
+    for i, row in ((0, "dqn_factored"), (2, "dqn_projected"), (4, "dqn_exact")):
+        runs = list(deep[row]["1"].values())
+        cell = (f"{100 * statistics.fmean(r['success'] for r in runs):.1f} %, "
+                f"{statistics.fmean(r['return'] for r in runs):.2f} ({len(runs)} seeds)")
+        assert rows[i][3] == cell, (row, rows[i][3], cell)
+    assert rows[1][3].startswith(_success_return(_report_row(dqn, method="proposed")))
+    assert "0.1" in rows[1][3]
+
+
+def test_deep_table_equals_its_data():
+    """docs/results_deep.md's table is the one its study script prints from deep.json."""
+    doc = (ROOT / "docs" / "results_deep.md").read_text()
+    study = _study("docs/results_deep/deep_study.py")
+    data = json.loads((ROOT / "docs" / "results_deep" / "deep.json").read_text())
+    assert study.table(data) in doc
 
 
 def test_scale_table_equals_its_data():

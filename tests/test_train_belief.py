@@ -103,3 +103,31 @@ def test_evaluation_uses_the_trained_belief(tmp_path, monkeypatch):
     trained = load_checkpoint(tmp_path / "checkpoint.pt")["learner"]["belief"]["filter.K_logits"]
     assert torch.equal(seen["K"], trained)
     assert not torch.equal(trained, torch.full_like(trained, float(trained.flatten()[0])))
+
+
+def test_drqn_trains_the_belief_through_its_slices():
+    """DRQN with train_belief: every step of a slice gets its belief from its own window, the
+    recomputed beliefs equal the stored ones before an update, and the update moves K."""
+    cfg = make_cfg("learner=drqn", "learner.hidden_size=8", "learner.input_hidden=[8]",
+                   "learner.head_hidden=[8]", "learner.batch_size=4", "learner.seq_len=4",
+                   "learner.learning_starts=10000000", "learner.demo_episodes=4",
+                   "learner.train_belief=true", "filter=projected", "filter.knowledge=uniform",
+                   "method=normal")
+    env = make_env(cfg, 8)
+    learner = make_learner(cfg, env, 200)
+    rollout = Rollout(env, learner.policy)
+    for _ in range(30):
+        learner.update(rollout.step())
+    batch = learner._sample()
+    again = learner.windows.beliefs(batch)
+    torch.testing.assert_close(again["belief_x"], batch["belief_x"], rtol=1e-5, atol=1e-6)
+    K = learner.belief.update.filter.K_logits
+    before = K.detach().clone()
+    learner._gradient_step(batch)
+    assert not torch.equal(before, K.detach()) and bool(torch.isfinite(K).all())
+
+
+def test_drqn_refuses_to_train_a_belief_it_does_not_have():
+    cfg = make_cfg("learner=drqn", "learner.train_belief=true", "filter=none", "method=normal")
+    with pytest.raises(ValueError, match="train_belief.*filter=none"):
+        make_learner(cfg, make_env(cfg, 4), 10)

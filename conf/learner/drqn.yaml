@@ -36,3 +36,5 @@ demo_margin: 0.8         # DQfD large-margin loss on demonstrated steps; 0: off
 demo_loss_weight: 1.0    # its weight next to the TD loss
 horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
 demo_attributes: null    # the demonstrator's belief product; null: all the model's
+train_belief: false      # true: the TD loss also trains the env's belief (filter=projected: its K; a revision's beta, r), as for DQN (docs/model.md §7d)
+belief_window: 2         # steps of the belief recursion before each step's belief that the TD gradient flows through

@@ -35,7 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from dbelief._files import atomic_write, remove_temporaries, write_json
 from dbelief.rl.builders import (
-    add_env_transforms, filter_name, make_env, make_learner, reads_true_state,
+    add_env_transforms, belief_transform, filter_name, make_env, make_learner, reads_true_state,
 )
 from dbelief.rl.evaluate import evaluate
 from dbelief.runtime.budget import Budget, boolean, integer, positive_int
@@ -138,7 +138,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     t1 = time.perf_counter()
     trained = getattr(learner, "belief", None)
     if trained is not None:  # learner.train_belief: evaluate with the belief it trained
-        eval_env.transform.update.load_state_dict(trained.update.state_dict())
+        belief_transform(eval_env).update.load_state_dict(trained.update.state_dict())
     result = evaluate(eval_env, learner.policy, budget.eval_episodes)
     eval_time = time.perf_counter() - t1
     record = {

@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from dbelief.rl.transforms import CONTEXT_KEY, INIT_KEY, BeliefTransform, belief_key, obs_key
 
-__all__ = ["BeliefWindows", "WINDOW_KEY", "CARRY_KEY"]
+__all__ = ["BeliefWindows", "WINDOW_KEY", "CARRY_KEY", "trained_belief"]
 
 #: Where a transition's window (``(B, L + 1)``) and carry (``(B,)``) are stored.
 WINDOW_KEY = "belief_window"
@@ -91,19 +91,20 @@ class BeliefWindows:
         return transition
 
     def beliefs(self, batch: TensorDictBase) -> TensorDictBase:
-        """``batch`` (``(N,)``, sampled transitions with windows) with its belief keys at the
+        """``batch`` (``(N,)`` sampled transitions, or ``(N, T)`` slices, with windows) with its belief keys at the
         root (``b_t``, differentiable in the filter's and the revision's parameters) and under
         ``"next"`` (``b_{t+1}``, detached: the TD target is not differentiated) recomputed by
         the transform's recursion from the carry over the window."""
-        N, L = batch.batch_size[0], self.length
-        window = TensorDict(dict(batch.get(WINDOW_KEY).items()), batch_size=[N, L + 1])
-        carry = batch.get(CARRY_KEY)
-        out, _ = self.transform.scan(window, carry)
+        shape, L = batch.batch_size, self.length
+        flat = batch.reshape(-1)  # a DRQN batch of slices is (N, T): every step has its window
+        window = TensorDict(dict(flat.get(WINDOW_KEY).items()), batch_size=[flat.batch_size[0], L + 1])
+        out, _ = self.transform.scan(window, flat.get(CARRY_KEY))
         batch = batch.clone(False)
         for a in self.transform.attributes:
             key = belief_key(a)
-            batch.set(key, out.get(key)[:, L - 1])
-            batch.set(("next", key), out.get(key)[:, L].detach())
+            b = out.get(key)
+            batch.set(key, b[:, L - 1].reshape(*shape, -1))
+            batch.set(("next", key), b[:, L].detach().reshape(*shape, -1))
         return batch
 
     def state_dict(self) -> dict:
@@ -122,3 +123,19 @@ class BeliefWindows:
         B = next(iter(ring.values())).shape[0]
         self.ring = TensorDict(ring, batch_size=[B, self.length + 1]).to(device)
         self.first = None if first is None else first.to(device)
+
+
+def trained_belief(belief: BeliefTransform | None, length: int) -> tuple[BeliefWindows, list]:
+    """The windows and the trainable parameters of ``belief`` for a learner with
+    ``train_belief`` (DQN, DRQN): the projected filter's ``K`` and a revision's β, r, where
+    they are learnable. A ``ValueError`` naming ``learner.train_belief`` where there is no
+    belief (``filter=none``) or nothing in it to learn."""
+    if belief is None:
+        raise ValueError("learner.train_belief needs the env's belief: filter=none has none to "
+                         "train (make_learner passes a filter's transform)")
+    windows = BeliefWindows(belief, length)
+    params = [p for p in belief.update.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("learner.train_belief: this filter and method have nothing to learn; use "
+                         "filter=projected (its K) or a method with a revision (its β, r)")
+    return windows, params

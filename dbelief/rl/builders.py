@@ -23,7 +23,7 @@ from dbelief.rl.transforms import INIT_KEY, BeliefTransform, obs_key
 
 __all__ = ["make_env", "make_belief_transform", "make_filter", "make_learner", "resolve_device",
            "filter_name", "FILTERS", "NO_FILTER", "ObservationTransform", "OBSERVATION_KEY",
-           "add_env_transforms", "check_no_filter", "observation_transform"]
+           "add_env_transforms", "check_no_filter", "observation_transform", "belief_transform"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -505,7 +505,7 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, total_episodes: int):
     if kw.get("train_belief"):
         if not _accepts(node, "belief"):
             raise ValueError(f"learner.train_belief: learner={cfg.learner.get('name')} cannot train the belief")
-        extra["belief"] = env.transform
+        extra["belief"] = belief_transform(env)
     raw = observation_transform(env)
     if raw is not None and _accepts(node, "observation_size"):
         extra.update(observation_key=OBSERVATION_KEY, observation_size=raw.size)
@@ -525,6 +525,15 @@ def observation_transform(env) -> ObservationTransform | None:
     if isinstance(t, Compose):
         t = t[0] if len(t) else None
     return t if isinstance(t, ObservationTransform) else None
+
+
+def belief_transform(env) -> BeliefTransform | None:
+    """The env's :class:`~dbelief.rl.transforms.BeliefTransform` (alone, or first in the
+    ``Compose`` that a learner's own transforms extend); ``None`` where it has none."""
+    t = getattr(env, "transform", None)
+    if isinstance(t, Compose):
+        t = t[0] if len(t) else None
+    return t if isinstance(t, BeliefTransform) else None
 
 
 def add_env_transforms(env: TransformedEnv, learner) -> TransformedEnv:

@@ -33,7 +33,7 @@ from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import Learner, SeededEGreedy, check_positive, demo_rows, exploring
-from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, BeliefWindows
+from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.replay import buffer_state, load_buffer_state
@@ -403,15 +403,8 @@ class DQNLearner(Learner):
         self.train_belief = bool(train_belief)
         self.belief, self.windows, self.belief_params = None, None, []
         if self.train_belief:
-            if belief is None:
-                raise ValueError("learner.train_belief needs the env's belief transform (make_learner passes it)")
-            self.windows = BeliefWindows(belief, belief_window)
+            self.windows, self.belief_params = trained_belief(belief, belief_window)
             self.belief = belief
-            self.belief_params = [p for p in belief.update.parameters() if p.requires_grad]
-            if not self.belief_params:
-                raise ValueError(
-                    "learner.train_belief: this filter and method have nothing to learn; use "
-                    "filter=projected (its K) or a method with a revision (its β, r)")
         # The fused kernel (CPU and CUDA): one pass over each parameter instead of a dozen
         # per-tensor ops; it rounds differently from the for-loop Adam in the last bit.
         fused = self.device.type in ("cpu", "cuda")

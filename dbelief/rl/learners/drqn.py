@@ -48,6 +48,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy, check_positive, demo_rows
 from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
+from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.rl.replay import buffer_state, load_buffer_state
@@ -136,6 +137,10 @@ class DRQNLearner(Learner):
         demo_rule: the demonstrator's rule (``qmdp``, ``mls``, ``true_state``); with
             ``filter=none`` a ``qmdp`` or ``mls`` demonstrator plans on a factored belief that
             the env computes for it alone (:func:`~dbelief.rl.builders.make_env`).
+        train_belief, belief_window, belief: the TD loss also trains the env's belief, as for
+            :class:`~dbelief.rl.learners.dqn.DQNLearner` (docs/model.md §7d): each stored
+            step keeps its window, and every step of a sampled slice gets its belief
+            recomputed from it; not with ``filter=none`` (there is no belief to train).
     """
 
     name = "drqn"
@@ -173,6 +178,9 @@ class DRQNLearner(Learner):
         demo_margin: float = 0.8,
         demo_loss_weight: float = 1.0,
         demo_attributes: Sequence[str] | None = None,
+        train_belief: bool = False,
+        belief_window: int = 2,
+        belief=None,
         seed: int = 0,
         device=None,
         model=None,
@@ -273,7 +281,16 @@ class DRQNLearner(Learner):
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
         self.target = SoftUpdate(self.loss, tau=float(tau))
         self._params = list(self.loss.parameters())
-        self.optim = torch.optim.Adam(self._params, lr=float(lr))
+        # learner.train_belief: the TD loss also trains the env's filter and revision, through
+        # each stored step's window of the recursion (dbelief.rl.belief_windows), as for DQN.
+        self.train_belief = bool(train_belief)
+        self.belief, self.windows, self.belief_params = None, None, []
+        if self.train_belief:
+            self.windows, self.belief_params = trained_belief(None if raw else belief, belief_window)
+            self.belief = belief
+        self.optim = torch.optim.Adam(
+            [{"params": self._params}] + ([{"params": self.belief_params}] if self.belief_params else []),
+            lr=float(lr))
 
         # One generator for all of the learner's draws: the slices, then ε-greedy's.
         self.rng = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -284,7 +301,8 @@ class DRQNLearner(Learner):
         self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.value_keys, *self.hidden_keys, INIT_KEY, "action", "demo",
                             _EPISODE, _STEP,
-                            *[("next", k) for k in (*self.value_keys, "reward", "done", "terminated")]]
+                            *[("next", k) for k in (*self.value_keys, "reward", "done", "terminated")],
+                            *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
         self.planner = (QMDPPlanner(model, None if raw else sizes, self.n_actions, seed=seed,
                                     device=self.device, rule=demo_rule, horizon=horizon,
                                     joint_key=joint_key, attributes=demo_attributes)
@@ -341,6 +359,8 @@ class DRQNLearner(Learner):
         transition.set("demo", demo.clone())
         transition.set(_EPISODE, self._episode)
         transition.set(_STEP, self._step)
+        if self.windows is not None:
+            self.windows.attach(transition)
         data = transition.select(*self.stored_keys)
         if self.demo_buffer is not None and bool(demo.any()):
             self.demo_buffer.extend(data[demo])
@@ -429,7 +449,11 @@ class DRQNLearner(Learner):
         the real steps of ``DQNLoss``'s TD(0) loss ``ℓ(Q(h_t, a_t), r_t + γ (1 − terminated)
         Q_target(h_{t+1}, argmax_a Q(h_{t+1}, a)))`` in recurrent mode (``Q(h_t, ·)`` is the
         network's output after the slice's steps up to ``t``), plus where ``demo_margin > 0``
-        the margin loss on the demonstrated steps."""
+        the margin loss on the demonstrated steps. With ``train_belief`` every step's belief is
+        first recomputed from its own window (docs/model.md §7d), so the loss is a function of
+        the filter's and the revision's parameters too."""
+        if self.windows is not None:
+            batch = self.windows.beliefs(batch)
         td, mask = self._prepare(batch)
         with set_recurrent_mode(True):
             per_step = self.loss(td).get("loss")  # (N, T)
@@ -446,7 +470,8 @@ class DRQNLearner(Learner):
 
     def _gradient_step(self, batch: TensorDictBase) -> None:
         loss = self.loss_of(batch)
-        checked_step(self.optim, loss, self._params, self.grad_clip, "DRQN", self.updates + 1)
+        checked_step(self.optim, loss, self._params + self.belief_params, self.grad_clip, "DRQN",
+                     self.updates + 1)
         self.target.step()
         self.updates += 1
         self.last_loss = loss.detach()
@@ -481,6 +506,8 @@ class DRQNLearner(Learner):
             "demo_buffer": None if self.demo_buffer is None else buffer_state(self.demo_buffer),
             "demo_mask": mask,
             "demo_started": self.demo_started,
+            "belief": None if self.belief is None else self.belief.update.state_dict(),
+            "windows": None if self.windows is None else self.windows.state_dict(),
             "planner_rng": None if self.planner is None else self.planner.rng.get_state(),
             "episode": None if self._episode is None else self._episode.cpu().clone(),
             "step": None if self._step is None else self._step.cpu().clone(),
@@ -498,6 +525,8 @@ class DRQNLearner(Learner):
         if own.keys() != saved.keys() or any(tuple(own[k].shape) != tuple(saved[k].shape) for k in own):
             raise ValueError("checkpoint recurrent Q-network does not have this learner's shapes "
                              f"(cell={self.cell}, hidden sizes)")
+        if (state.get("belief") is None) != (self.belief is None):
+            raise ValueError("checkpoint and learner differ in training the belief (learner.train_belief)")
         self.loss.load_state_dict(saved)
         self.optim.load_state_dict(state["optim"])
         self.egreedy.set_eps(float(state["eps"]))
@@ -510,6 +539,9 @@ class DRQNLearner(Learner):
             self.mixer.mask = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
             self.mixer.started = int(state["demo_started"])
             self.planner.rng.set_state(state["planner_rng"])
+        if self.belief is not None:
+            self.belief.update.load_state_dict(state["belief"])
+            self.windows.load_state_dict(state["windows"])
         self._episode = None if state["episode"] is None else state["episode"].to(self.device)
         self._step = None if state["step"] is None else state["step"].to(self.device)
         self._next_episode = int(state["next_episode"])
