@@ -3,6 +3,7 @@ dir behind and names its key, a resumed run logs into its own train.log, and ``-
 the config groups."""
 
 import os
+import re
 import stat
 import subprocess
 import sys
@@ -117,7 +118,8 @@ def test_resume_logs_into_the_resumed_run(tmp_path):
     dbelief_train(tmp_path, f"train.resume={run}", "train.episodes_per_session=null")
     assert run_dirs(tmp_path) == [run]  # no dated dir for the resuming command
     log = (run / "train.log").read_text()
-    assert "stopped at episode 20" in log and "resuming" in log and "eval over 20 episodes" in log
+    # the session stops at the first step at which 20 or more episodes have ended
+    assert re.search(r"stopped at episode 2\d ", log) and "resuming" in log and "eval over 20 episodes" in log
     assert log.index("stopped at episode") < log.index("resuming")  # appended, in order
     assert (run / "eval.json").is_file()
 

@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 
 from dbelief import BeliefUpdate, make_env
 from dbelief.rl.transforms import BeliefTransform, belief_key
+from dbelief.rl.builders import belief_transform
 
 from conftest import make_cfg
 
@@ -159,7 +160,9 @@ def _envs(method: str, B: int):
         u = env.transform.update
         envs.append(TransformedEnv(env.base_env, BeliefTransform(
             BeliefUpdate(u.filter, Squared(), bias=u.knowledge), compile=c)))
-    envs[1].transform.update.revision.load_state_dict(envs[0].transform.update.revision.state_dict())
+    # wrapping an env that counts returns (RewardSum) composes the transforms
+    first, second = (belief_transform(e) for e in envs)
+    second.update.revision.load_state_dict(first.update.revision.state_dict())
     return envs
 
 
@@ -177,7 +180,7 @@ def _compare(eager, compiled, B: int, steps: int):
             torch.testing.assert_close(s_c["next", k], s_e["next", k], rtol=1e-5, atol=1e-6)
             torch.testing.assert_close(td_c[k], td_e[k], rtol=1e-5, atol=1e-6)
         td_c = td_e.clone()  # both continue from the same beliefs, so rounding cannot add up
-    assert compiled.transform.compiled and not eager.transform.compiled
+    assert belief_transform(compiled).compiled and not belief_transform(eager).compiled
     assert resets > 0
 
 

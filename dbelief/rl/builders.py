@@ -528,12 +528,11 @@ def observation_transform(env) -> ObservationTransform | None:
 
 
 def belief_transform(env) -> BeliefTransform | None:
-    """The env's :class:`~dbelief.rl.transforms.BeliefTransform` (alone, or first in the
-    ``Compose`` that a learner's own transforms extend); ``None`` where it has none."""
+    """The env's :class:`~dbelief.rl.transforms.BeliefTransform` (alone, or in the ``Compose``
+    that a learner's own transforms extend); ``None`` where it has none."""
     t = getattr(env, "transform", None)
-    if isinstance(t, Compose):
-        t = t[0] if len(t) else None
-    return t if isinstance(t, BeliefTransform) else None
+    parts = list(t) if isinstance(t, Compose) else [t]
+    return next((p for p in parts if isinstance(p, BeliefTransform)), None)
 
 
 def add_env_transforms(env: TransformedEnv, learner) -> TransformedEnv:
