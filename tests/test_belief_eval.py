@@ -52,6 +52,7 @@ def test_bad_params_fail_before_writing(tmp_path):
         belief_eval(make_cfg(*TINY, "belief_eval.filters=[factored,joint]", config="belief_eval"), out=out)
 
 
+@pytest.mark.slow
 def test_revision_override_sets_beta_and_r(tmp_path):
     """belief_eval.revision.beta/r replace the revision's values: with beta = 1e-6 and r = 1
     (Eq. 7: (1 - beta) b + beta b*, renormalized) bias_combine is the plain filter to within

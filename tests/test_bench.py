@@ -98,6 +98,7 @@ def test_compile_rows_time_compiled_beside_eager(tmp_path, monkeypatch):
     assert bench.compile_markdown(records).count("\n") == len(records) + 1
 
 
+@pytest.mark.slow
 def test_fast_path_pairs_compute_what_their_general_paths_compute(tmp_path):
     """Each ``fast_path`` row times a fast path beside the general path it stands in for; on
     the row's inputs the two give the same values (the env pair: the same rollout), and the

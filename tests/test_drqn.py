@@ -129,6 +129,7 @@ def test_filter_none_demonstrator_plans_on_a_belief_of_its_own():
 
 
 # ---------------------------------------------------------------------------- replay, loss
+@pytest.mark.slow
 @pytest.mark.parametrize("filter_", ["none", "projected"])
 def test_slices_stay_within_one_episode(filter_):
     """Every real step of a slice is the same episode's, consecutive, and its observation is
@@ -173,6 +174,7 @@ def test_burn_in_and_loss_are_finite_and_train():
     assert any(not torch.equal(a, b) for a, b in zip(before, learner._params))
 
 
+@pytest.mark.slow
 def test_draws_come_from_the_learners_generator():
     """Two learners of the same seed draw the same slices and actions, whatever the global
     generator does in between."""
@@ -188,6 +190,7 @@ def test_draws_come_from_the_learners_generator():
     assert all(torch.equal(x, y) for x, y in zip(pa, pb))
 
 
+@pytest.mark.slow
 def test_state_dict_round_trip_through_weights_only_load():
     cfg, env, learner = setup("none", "learner.buffer_size=2000")
     run(env, learner, 40)

@@ -33,6 +33,7 @@ def assert_same(a, b, where):
     (["method=normal", "filter=projected"], False),
     (["method=normal", "filter=exact"], False),
 ])
+@pytest.mark.slow
 def test_row_reset_equals_torchrl_generic_path(overrides, return_state):
     """The same transitions and running tensordicts, entry for entry, as TorchRL's own
     ``step`` and ``maybe_reset`` on a plain ``TransformedEnv`` of the same env and transform;

@@ -47,6 +47,7 @@ def test_atomic_writes_follow_the_umask(umask, mask, expected, tmp_path):
         "a.bin": expected, "b.json": expected, "plain.txt": expected}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mask, expected", [(0o022, 0o644), (0o002, 0o664)])
 def test_run_outputs_follow_the_umask(umask, mask, expected, tmp_path):
     umask(mask)

@@ -117,6 +117,7 @@ def test_knowledge_from_counts_hand_and_uniform(fetch_map):
     assert row_total_variation(est.conditional("x", "y"), ref.conditional("x", "y")).max() < 0.05
 
 
+@pytest.mark.slow
 def test_knowledge_from_visited_states_of_an_exploring_policy():
     # 100,000 states visited by uniformly random actions from any start, crashes not ending
     # episodes: every free cell is visited, so the distinct-state estimate is the map's.
@@ -162,6 +163,7 @@ def test_nan_in_data(fitted, tmp_path):
     assert r["train_streams"] == 6
 
 
+@pytest.mark.slow
 def test_bad_params_files(fitted, tmp_path):
     out, _ = fitted
     (tmp_path / "notes.txt").write_text("not a params file")

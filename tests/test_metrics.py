@@ -44,6 +44,7 @@ def test_dqn_metrics_keep_demonstrations_apart(tmp_path):
     assert math.isnan(float(last["demo_mean_return"])) and not math.isnan(float(last["mean_return"]))
 
 
+@pytest.mark.slow
 def test_learner_without_demonstrations_has_no_demo_columns(tmp_path):
     train(tiny("method=normal", "train.episodes=20", tmp_path=tmp_path))
     table = rows(tmp_path / "metrics.csv")

@@ -86,6 +86,7 @@ def test_uniform_knowledge_init_is_all_ones_K():
     assert all(torch.allclose(a[k], b[k]) for k in a) and torch.allclose(lla, llb)
 
 
+@pytest.mark.slow
 def test_fit_starts_from_uniform_and_the_loss_decreases(tmp_path):
     r = fit(tiny_fit(*OBS, "fit.projected.smoothing=0.0", "fit.max_epochs=4", "fit.patience=4",
                      "fit.min_delta=0.0"), out=tmp_path)
@@ -102,6 +103,7 @@ def test_fit_starts_from_uniform_and_the_loss_decreases(tmp_path):
     assert r["loss"] == "observation" and r["filter"] == "projected" and r["knowledge_init"] == "uniform"
 
 
+@pytest.mark.slow
 def test_observation_fit_writes_knowledge_and_heldout(tmp_path):
     r = fit(tiny_fit(*OBS, "fit.heldout.references=true", "fit.observation.start=any",
                      "fit.observation.env.collision_ends_episode=false"), out=tmp_path)
@@ -139,6 +141,7 @@ def test_observation_loss_never_reads_the_state(tmp_path):
         fit(tiny_fit(f"fit.data={tmp_path / 'c.pt'}"), out=tmp_path / "d")
 
 
+@pytest.mark.slow
 def test_factored_observation_fit(tmp_path):
     r = fit(tiny_fit("fit.loss=observation", "fit.knowledge_init=uniform"), out=tmp_path)
     assert r["filter"] == "factored" and math.isfinite(r["val_nll"]) and r["val_nll"] <= r["initial_val_nll"]

@@ -46,6 +46,7 @@ print(json.dumps({"file": dbelief.__file__, "core": core, "loaded": loaded}))
 """ % (HEAVY,)
 
 
+@pytest.mark.slow
 def test_core_names_import_torch_alone(tmp_path):
     out = json.loads(python(BOUNDARY, cwd=tmp_path))
     assert Path(out["file"]).resolve() == ROOT / "dbelief" / "__init__.py"

@@ -239,6 +239,7 @@ def test_dqn_buffers_round_trip_through_weights_only_checkpoints():
         small.load_state_dict(state)
 
 
+@pytest.mark.slow
 def test_tabular_adds_unseen_keys_from_the_lookup_probe_as_an_index_without_one_would():
     """The learner keeps the probe stops of its last lookup, so that the update adds the keys
     the actor found unseen without searching for them again, and the actor does not look up

@@ -485,6 +485,7 @@ def test_make_env_with_the_projected_filter(source):
         make_env(make_cfg("filter=projected", "filter.sweeps=-1"), batch_size=1)
 
 
+@pytest.mark.slow
 def test_train_records_the_filter(tmp_path):
     import json
 

@@ -137,6 +137,7 @@ def test_resume_after_crash_is_the_same_run(learner, reference, tmp_path):
     assert_runs_identical(reference(learner), tmp_path)
 
 
+@pytest.mark.slow
 def test_checkpoint_holds_everything_the_loop_carries(tmp_path):
     train(tiny("train.episodes_per_session=30", tmp_path=tmp_path))
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
@@ -254,6 +255,7 @@ def test_truncated_checkpoint_is_refused_and_outputs_kept(run_copy):
     assert snapshot(run_copy) == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content", ["tensors", "text"])
 def test_foreign_checkpoint_is_refused(run_copy, content):
     ckpt = run_copy / "checkpoint.pt"

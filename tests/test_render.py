@@ -213,6 +213,7 @@ def test_evaluate_a_run_keyed_by_the_true_state(tmp_path):
         json.loads((tmp_path / "eval.json").read_text()) | {"overrides": None}
 
 
+@pytest.mark.slow
 def test_evaluate_with_overrides(tiny_run):
     rec = reevaluate(tiny_run, ["eval.episodes=7", "eval.num_envs=7"], out="eval_7.json")
     assert rec["episodes"] == 7 and rec["overrides"] == ["eval.episodes=7", "eval.num_envs=7"]

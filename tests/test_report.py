@@ -46,6 +46,7 @@ def test_table_values_and_half_final(tmp_path):
     assert (tmp_path / "report.md").is_file() and (tmp_path / "learning_curves.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_episode_ends_and_reevaluations(tmp_path):
     """The crash / time-out rates and mean length are averaged over seeds (n/a for evaluations
     without them); --eval-file reports each run's reeval.json instead."""

@@ -212,6 +212,7 @@ def test_sizes_and_contexts_come_from_the_model(fetch_map):
         TabularQLearner(total_episodes=10)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key", ["belief", "true_state"])
 def test_tabular_on_the_corridor_model(key):
     """The learner on a model no learner code was written for (examples/corridor_model.py,

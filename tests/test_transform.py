@@ -103,6 +103,7 @@ def test_bad_method_parameters():
         make_env(make_cfg("method=normal", "method.init=prior"), batch_size=1)
 
 
+@pytest.mark.slow
 def test_knowledge_from_config(fetch_map):
     import itertools
 

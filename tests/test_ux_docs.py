@@ -43,6 +43,7 @@ def test_run_dir_names_show_what_differs(overrides, name):
     assert sub == "${hydra.job.num}_${filter.name}_${method.name}_${learner.name}${dbelief_run_tag:}_seed${seed}"
 
 
+@pytest.mark.slow
 def test_one_session_is_singular(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="dbelief.train"):
         train(tiny("method=normal", "train.episodes=20", tmp_path=tmp_path))

@@ -37,6 +37,7 @@ def test_best_run_of_each_row(sweep):
         (r.eval["success_rate"], r.eval["mean_return"]) for r in others)
 
 
+@pytest.mark.slow
 def test_the_page_holds_everything(sweep, tmp_path, monkeypatch):
     """Structure, with the renders replaced by a small GIF of our own (fast)."""
     from PIL import Image

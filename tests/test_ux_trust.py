@@ -77,6 +77,7 @@ def test_a_foreign_target_writes_nothing(make, command, clean_run, tmp_path, mon
     assert not written.exists() and not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_env_model_is_checked_too(clean_run, tmp_path, monkeypatch, capsys):
     run, written = poisoned(clean_run, tmp_path, "env", {
         "_target_": "dbelief.domains.model_env.ModelEnv", "model": "numpy.savetxt",
