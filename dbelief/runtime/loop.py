@@ -139,6 +139,9 @@ class TrainingLoop:
         self.checkpoint, self.config = Path(checkpoint), config
         self.on_row, self.progress, self.desc = on_row, progress, desc
         self._saved_episodes: int | None = None  # the episodes of the last checkpoint written
+        # The beliefs each step writes (the filter's keys in the env's spec), checked per step.
+        self._belief_keys = [k for k in env.observation_spec.keys()
+                             if isinstance(k, str) and k.startswith("belief_")]
 
     # ------------------------------------------------------------------ state
     def start_state(self) -> LoopState:
@@ -232,8 +235,7 @@ class TrainingLoop:
     def _check_beliefs(self, transition) -> None:
         """Raise :class:`~dbelief.rl.finite.NonFiniteError` naming the belief key where a
         belief the step wrote holds a NaN or an inf (one host read per step)."""
-        nxt = transition.get("next")
-        keys = [k for k in nxt.keys() if isinstance(k, str) and k.startswith("belief_")]
+        nxt, keys = transition.get("next"), self._belief_keys
         if keys and not all_finite(nxt.get(k) for k in keys):
             for k in keys:
                 check_finite(k, nxt.get(k))

@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
-__all__ = ["check_positive", "demo_rows", "Learner", "EpsilonSchedule", "SeededEGreedy", "greedy", "exploring"]
+__all__ = ["ReplayLearner", "check_positive", "demo_rows", "Learner", "EpsilonSchedule", "SeededEGreedy", "greedy", "exploring"]
 
 
 def exploring() -> bool:
@@ -194,3 +194,48 @@ def demo_rows(n_demo: int, n_agent: int, ratio: float, batch: int) -> int:
         return 0
     share = max(ratio, n_demo / (n_demo + n_agent)) if n_agent else 1.0
     return min(batch, max(1, round(share * batch)))
+
+
+class ReplayLearner(Learner):
+    """What DQN and DRQN share around their replay buffers: the demonstrations kept in a
+    buffer of their own (DQfD), and one gradient step per ``transitions_per_update`` stored
+    transitions once ``learning_starts`` are held.
+
+    A subclass sets ``buffer``, ``demo_buffer`` (``None`` without demonstrations), ``mixer``
+    (the :class:`~dbelief.rl.learners.dqn.DemonstrationMixer` or ``None``), ``device``,
+    ``learning_starts``, ``transitions_per_update`` and ``_owed = 0``, and defines
+    ``_sample()`` and ``_gradient_step(batch)``.
+    """
+
+    @property
+    def demo_started(self) -> int:
+        """Demonstration episodes handed out so far."""
+        return self.mixer.started if self.mixer is not None else 0
+
+    @property
+    def stored(self) -> int:
+        """Transitions held, the agent's and the demonstrations'."""
+        return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
+
+    def _demo_mask(self, B: int) -> torch.Tensor:
+        """``(B,)`` bool: the envs whose current step is a demonstration's."""
+        return (self.mixer.current(B) if self.mixer is not None
+                else torch.zeros(B, dtype=torch.bool, device=self.device))
+
+    def _store(self, data: TensorDictBase, demo: torch.Tensor) -> None:
+        """Extend the buffers with ``data`` ``(B,)``: the demonstrated rows (``demo``) into
+        the demonstrations' buffer, the others into the agent's."""
+        if self.demo_buffer is not None and bool(demo.any()):
+            self.demo_buffer.extend(data[demo])
+            data = data[~demo]
+        if data.batch_size[0]:
+            self.buffer.extend(data)
+
+    def _learn(self, B: int) -> None:
+        """The gradient steps that ``B`` newly stored transitions are owed."""
+        if self.stored < self.learning_starts:
+            return
+        self._owed += B
+        n, self._owed = divmod(self._owed, self.transitions_per_update)
+        for _ in range(n):
+            self._gradient_step(self._sample())

@@ -32,7 +32,7 @@ from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import Learner, SeededEGreedy, check_positive, demo_rows, exploring
+from dbelief.rl.learners.base import ReplayLearner, SeededEGreedy, check_positive, demo_rows, exploring
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
@@ -220,7 +220,7 @@ def large_margin(q: torch.Tensor, a_e: torch.Tensor, margin: float) -> torch.Ten
     return (q + bonus).max(-1).values - q.gather(-1, a_e).squeeze(-1)
 
 
-class DQNLearner(Learner):
+class DQNLearner(ReplayLearner):
     """Deep Q-learning on the continuous belief, behind the loop's interface.
 
     :attr:`policy` is ``TensorDictSequential(QValueActor, SeededEGreedy)``, followed by the
@@ -459,38 +459,17 @@ class DQNLearner(Learner):
     def policy(self) -> TensorDictSequential:
         return self._policy
 
-    @property
-    def demo_started(self) -> int:
-        """Demonstration episodes handed out so far."""
-        return self.mixer.started if self.mixer is not None else 0
-
     # ------------------------------------------------------------------ learning
     def update(self, transition: TensorDictBase) -> None:
         B = transition.batch_size[0]
-        demo = (self.mixer.current(B) if self.mixer is not None
-                else torch.zeros(B, dtype=torch.bool, device=self.device))
+        demo = self._demo_mask(B)
         transition.set("demo", demo.clone())
         if self.windows is not None:
             self.windows.attach(transition)
-        data = transition.select(*self.stored_keys)
-        if self.demo_buffer is not None and bool(demo.any()):
-            self.demo_buffer.extend(data[demo])
-            data = data[~demo]
-        if data.batch_size[0]:
-            self.buffer.extend(data)
+        self._store(transition.select(*self.stored_keys), demo)
         if self.mixer is not None:
             self.mixer.advance(transition.get(("next", "done")).reshape(B))
-        if self.stored < self.learning_starts:
-            return
-        self._owed += B
-        n, self._owed = divmod(self._owed, self.transitions_per_update)
-        for _ in range(n):
-            self._gradient_step(self._sample())
-
-    @property
-    def stored(self) -> int:
-        """Transitions held, the agent's and the demonstrations'."""
-        return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
+        self._learn(B)
 
     def _sample(self) -> TensorDictBase:
         """A batch of ``batch_size`` transitions, drawn uniformly with replacement by the

@@ -46,7 +46,7 @@ from torchrl.envs import InitTracker
 from torchrl.modules import MLP, GRUModule, LSTMModule, QValueModule, set_recurrent_mode
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import EpsilonSchedule, Learner, SeededEGreedy, check_positive, demo_rows
+from dbelief.rl.learners.base import EpsilonSchedule, ReplayLearner, SeededEGreedy, check_positive, demo_rows
 from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
@@ -94,7 +94,7 @@ class InputFeatures(nn.Module):
         return x if self.mlp is None else self.mlp(x)
 
 
-class DRQNLearner(Learner):
+class DRQNLearner(ReplayLearner):
     """Deep recurrent Q-learning (Hausknecht & Stone 2015) behind the loop's interface.
 
     :attr:`policy` is ``TensorDictSequential(value network, SeededEGreedy)``, followed by
@@ -343,10 +343,6 @@ class DRQNLearner(Learner):
     def policy(self) -> TensorDictSequential:
         return self._policy
 
-    @property
-    def demo_started(self) -> int:
-        return self.mixer.started if self.mixer is not None else 0
-
     # ------------------------------------------------------------------ learning
     def update(self, transition: TensorDictBase) -> None:
         B = transition.batch_size[0]
@@ -354,19 +350,13 @@ class DRQNLearner(Learner):
             self._episode = torch.arange(B, device=self.device)
             self._step = torch.zeros(B, dtype=torch.long, device=self.device)
             self._next_episode = B
-        demo = (self.mixer.current(B) if self.mixer is not None
-                else torch.zeros(B, dtype=torch.bool, device=self.device))
+        demo = self._demo_mask(B)
         transition.set("demo", demo.clone())
         transition.set(_EPISODE, self._episode)
         transition.set(_STEP, self._step)
         if self.windows is not None:
             self.windows.attach(transition)
-        data = transition.select(*self.stored_keys)
-        if self.demo_buffer is not None and bool(demo.any()):
-            self.demo_buffer.extend(data[demo])
-            data = data[~demo]
-        if data.batch_size[0]:
-            self.buffer.extend(data)
+        self._store(transition.select(*self.stored_keys), demo)
         done = transition.get(("next", "done")).reshape(B)
         if self.mixer is not None:
             self.mixer.advance(done)
@@ -375,17 +365,7 @@ class DRQNLearner(Learner):
         self._episode = torch.where(done, new, self._episode)
         self._next_episode += int(done.sum())
         self._step = torch.where(done, 0, self._step + 1)
-        if self.stored < self.learning_starts:
-            return
-        self._owed += B
-        n, self._owed = divmod(self._owed, self.transitions_per_update)
-        for _ in range(n):
-            self._gradient_step(self._sample())
-
-    @property
-    def stored(self) -> int:
-        """Transitions held, the agent's and the demonstrations'."""
-        return len(self.buffer) + (len(self.demo_buffer) if self.demo_buffer is not None else 0)
+        self._learn(B)
 
     def _sample(self) -> TensorDictBase:
         """``batch_size`` slices, batch ``(N, burn_in + seq_len)``: from the demonstrations in
