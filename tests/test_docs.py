@@ -67,7 +67,7 @@ def test_readme_results_table_equals_its_data():
     """The README's summary quotes the data files it came from: the NLL column
     docs/belief_eval/belief_eval.json, the QMDP column docs/qmdp_table/report.csv, the DQN
     column docs/results_deep/deep.json (the current code's runs) and, for `proposed`,
-    docs/dqn_table/report.csv (dbelief 0.1's, so marked)."""
+    docs/dqn_table/report.csv (the current code's runs too)."""
     import json
 
     rows = _readme_results()
@@ -81,16 +81,16 @@ def test_readme_results_table_equals_its_data():
                      (4, "exact/normal")):
         filt, method = label.split("/")
         assert rows[i][2].startswith(_success_return(_report_row(qmdp, filter=filt, method=method))), label
-    # DQN: the current code's runs (docs/results_deep/deep.json, 1x budget, seeds 0-2); the
-    # proposed row is dbelief 0.1's table, marked so in the cell
+    # DQN: the current code's runs (docs/results_deep/deep.json, 1x budget, seeds 0-2; the
+    # method table docs/dqn_table for `proposed`)
     deep = json.loads((ROOT / "docs" / "results_deep" / "deep.json").read_text())
     for i, row in ((0, "dqn_factored"), (2, "dqn_projected"), (4, "dqn_exact")):
         runs = list(deep[row]["1"].values())
         cell = (f"{100 * statistics.fmean(r['success'] for r in runs):.1f} %, "
                 f"{statistics.fmean(r['return'] for r in runs):.2f} ({len(runs)} seeds)")
         assert rows[i][3] == cell, (row, rows[i][3], cell)
-    assert rows[1][3].startswith(_success_return(_report_row(dqn, method="proposed")))
-    assert "0.1" in rows[1][3]
+    proposed = _report_row(dqn, method="proposed")
+    assert rows[1][3] == f"{_success_return(proposed)} ({proposed['seeds']} seeds)", rows[1][3]
 
 
 def test_deep_table_equals_its_data():
@@ -135,3 +135,29 @@ def test_rocksample_tables_equal_their_data():
     corr = _study("docs/results_rocksample/correlated_study.py")
     assert corr.table(json.loads((folder / "correlated_nll.json").read_text())) in doc
     assert corr.qmdp_table(json.loads((folder / "correlated_qmdp.json").read_text())) in doc
+
+
+def _doc_table(doc: str, header: str) -> list[list[str]]:
+    """The cells of the markdown table whose header line starts with ``header``, one list per
+    row, markup removed and the typographic minus read as ``-``."""
+    lines = doc.split("\n" + header, 1)[1].split("\n\n", 1)[0].splitlines()[2:]
+    return [[c.strip().replace("*", "").replace("−", "-") for c in r.strip("|").split("|")] for r in lines]
+
+
+def _return_success(row: dict) -> str:
+    return (f"{float(row['mean_return']):.2f} ± {float(row['return_sem']):.2f}, "
+            f"{100 * float(row['success_rate']):.1f} % ± {100 * float(row['success_sem']):.1f}")
+
+
+def test_results_method_table_equals_its_data():
+    """docs/results.md's five-method table: its DQN column is docs/dqn_table/report.csv (the
+    current code's runs) and its QMDP column docs/qmdp_table/report.csv, row for row."""
+    doc = (ROOT / "docs" / "results.md").read_text()
+    rows = _doc_table(doc, "| method | tabular")
+    dqn, qmdp = ROOT / "docs" / "dqn_table" / "report.csv", ROOT / "docs" / "qmdp_table" / "report.csv"
+    assert [r[0] for r in rows] == ["normal", "bias_init", "bias_combine", "jeffrey", "proposed"]
+    for r in rows:
+        d = _report_row(dqn, method=r[0])
+        assert d["seeds"] == "3" and r[2] == _return_success(d), (r[0], r[2])
+        assert r[3] == _return_success(_report_row(qmdp, filter="factored", method=r[0])), (r[0], r[3])
+
