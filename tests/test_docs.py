@@ -145,6 +145,9 @@ def _doc_table(doc: str, header: str) -> list[list[str]]:
 
 
 def _return_success(row: dict) -> str:
+    """A report row's "return ± SEM, success ± SEM" (no SEMs over one seed)."""
+    if row["seeds"] == "1":
+        return f"{float(row['mean_return']):.2f}, {100 * float(row['success_rate']):.1f} %"
     return (f"{float(row['mean_return']):.2f} ± {float(row['return_sem']):.2f}, "
             f"{100 * float(row['success_rate']):.1f} % ± {100 * float(row['success_sem']):.1f}")
 
@@ -161,3 +164,18 @@ def test_results_method_table_equals_its_data():
         assert d["seeds"] == "3" and r[2] == _return_success(d), (r[0], r[2])
         assert r[3] == _return_success(_report_row(qmdp, filter="factored", method=r[0])), (r[0], r[3])
 
+
+def test_results_filters_dqn_table_equals_its_data():
+    """docs/results_filters.md's DQN table is docs/dqn_filters/report.csv, row for row (the
+    report's config column tells the 256-env runs from the 64-env ones)."""
+    import csv
+
+    doc = (ROOT / "docs" / "results_filters.md").read_text()
+    rows = _doc_table(doc, "| filter | method | envs | seeds | DQN return")
+    data = list(csv.DictReader((ROOT / "docs" / "dqn_filters" / "report.csv").open()))
+    assert len(rows) == len(data) == 9
+    for r in rows:
+        envs = [d for d in data if d["filter"] == r[0] and d["method"] == r[1]
+                and ("num_envs=256" in d["config"]) == (r[2] == "256")]
+        assert len(envs) == 1, r
+        assert r[3] == envs[0]["seeds"] and r[4] == _return_success(envs[0]), r
