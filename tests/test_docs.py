@@ -45,10 +45,8 @@ def test_study_random_policy_script(capsys):
 
 def _readme_results() -> list[list[str]]:
     """The cells of the README's "Results in one table", one list per row, markup removed."""
-    text = (ROOT / "README.md").read_text()
-    table = text.split("## Results in one table", 1)[1].split("\n\n| belief", 1)[1].split("\n\n", 1)[0]
-    rows = [line for line in ("| belief" + table).splitlines() if line.startswith("|")][2:]
-    return [[c.strip().replace("*", "").replace("−", "-") for c in r.strip("|").split("|")] for r in rows]
+    section = (ROOT / "README.md").read_text().split("## Results in one table", 1)[1]
+    return _doc_table(section, "| belief")
 
 
 def _report_row(path: Path, **match) -> dict:
