@@ -257,3 +257,40 @@ def test_state_dict_round_trip(fetch_map):
     other = QMDPPlanner(corridor(), horizon=10)
     with pytest.raises(ValueError, match="shape"):
         other.load_state_dict(a.state_dict())
+
+
+def test_belief_average_is_each_envs_own_context(fetch_map):
+    """``Σ_n b(n) Q(·, c, n)`` with each env's own context, against the sum written out."""
+    planner = planner_of(fetch_map, joint_key="belief_cell")
+    g = torch.Generator().manual_seed(5)
+    b = torch.rand(50, 149, generator=g, dtype=torch.float64).softmax(-1)
+    c = torch.randint(0, planner.n_contexts, (50,), generator=g)
+    expected = (b[:, None, :] * planner.q[:, c, :].permute(1, 0, 2)).sum(-1)  # (B, A)
+    torch.testing.assert_close(planner.belief_average(b, c), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_actions_with_the_same_q_column_tie_exactly():
+    """RockSample's Checks leave the state as it is, so under the MDP's full knowledge they all
+    have Q = γ V: equal belief averages, whatever the rounding of the sum, and the planner
+    breaks the tie at random rather than repeating one Check."""
+    from dbelief.domains.rocksample.rules import rocksample
+
+    rs = rocksample("7_8")
+    model = rs.model()
+    planner = QMDPPlanner(model, horizon=200)
+    checks = [i for i, name in enumerate(rs.action_names) if name.startswith("check")]
+    assert len(checks) == rs.k
+    g = torch.Generator().manual_seed(0)
+    b = torch.rand(64, model.n_states, generator=g, dtype=torch.float64).softmax(-1)
+    c = torch.randint(0, model.n_contexts, (64,), generator=g)
+    q = planner.belief_average(b, c)
+    assert torch.equal(q[:, checks], q[:, checks[:1]].expand(-1, rs.k))
+    # Under the uniform prior a Check is the best action in some cells (the rocks would be
+    # known a step later); 800 envs there pick every one of the k Checks.
+    uniform = torch.full((model.n_contexts, model.n_states), 1.0 / model.n_states, dtype=torch.float64)
+    q = planner.belief_average(uniform, torch.arange(model.n_contexts))
+    where = (q[:, checks[0]] == q.amax(-1)).nonzero().reshape(-1)
+    assert where.numel() > 0
+    td = TensorDict({**{f"belief_{a}": torch.full((800, 2), 0.5) for a in model.attributes},
+                     "context": where[:1].expand(800)}, [800])
+    assert set(planner.policy(td)["action"].tolist()) == set(checks)

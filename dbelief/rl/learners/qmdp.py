@@ -139,9 +139,17 @@ class QMDPPlanner(Learner):
         self._policy = QMDPActor(self)
 
     def _bind_q(self) -> None:
-        A, C, N = self.q.shape
-        # Q as an (N, C * A) matrix, so one matmul gives every context's belief average.
-        self._q_states = self.q.permute(2, 1, 0).reshape(N, C * A)
+        # Actions whose Q(a, c, ·) are the same column (RockSample's Checks, under the MDP's
+        # full knowledge) have equal belief averages in exact arithmetic, but a product can
+        # round them apart in the last bit, and greedy() would then read a strict order into
+        # it and repeat one of them where a random tie-break would not (RS(7,8) seed 0: 8.38
+        # against 12.72, docs/results_rocksample.md). So each action reads the average of the
+        # first action with its column: (C, A) indices.
+        same = []
+        for c in range(self.q.shape[1]):
+            column = torch.unique(self.q[:, c, :], dim=0, return_inverse=True)[1].tolist()
+            same.append([column.index(v) for v in column])
+        self._same_as = torch.tensor(same, device=self.q.device)
 
     @property
     def in_keys(self) -> list:
@@ -198,8 +206,28 @@ class QMDPPlanner(Learner):
         if self.rule == "mls":
             # One-hot on the most likely hidden state (the first on ties).
             b = torch.zeros_like(b).scatter_(-1, b.argmax(-1, keepdim=True), 1.0)
-        q_all = (b @ self._q_states).view(-1, self.n_contexts, self.n_actions)  # (B, C, A)
-        return q_all[torch.arange(c.numel(), device=c.device), c]
+        return self.belief_average(b, c)
+
+    def belief_average(self, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """``Σ_n b[e, n] Q(·, c[e], n)`` for each env ``e``: ``b`` ``(B, N)``, ``c`` ``(B,)`` ->
+        ``(B, A)`` float64.
+
+        The envs are grouped by context, and each group is one ``(B_c, N) · (N, A)`` product
+        with its context's slice of ``Q``, read in place: ``B · N · A`` multiply-adds a step,
+        whatever the number of contexts ``C``. Forming every context's average in one product
+        and keeping the env's own did ``C`` times that, 147 GFLOP a step at B = 1,000 on
+        RockSample(15, 15) (225 cells) against 0.66 here. Measured at B = 1,000, one thread:
+        RS(11,11) 22.8 ms against 247 ms, RS(7,8) 3.9 against 10.9, the fetch map (8
+        contexts) 0.83 against 0.88; at B = 64 the loop's overhead shows, 0.44 ms against
+        0.09 on the fetch map.
+
+        Actions with the same ``Q(·, c, ·)`` column get the first one's value, bit for bit
+        (see ``_bind_q``)."""
+        out = b.new_empty(b.shape[0], self.n_actions)
+        for context in torch.unique(c).tolist():
+            rows = (c == context).nonzero().squeeze(-1)
+            out[rows] = b.index_select(0, rows) @ self.q[:, context, :].t()
+        return out.gather(1, self._same_as[c])
 
     def state_dict(self) -> dict:
         return {"q": self.q.cpu(), "rng": self.rng.get_state()}
