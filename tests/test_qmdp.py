@@ -294,3 +294,28 @@ def test_actions_with_the_same_q_column_tie_exactly():
     td = TensorDict({**{f"belief_{a}": torch.full((800, 2), 0.5) for a in model.attributes},
                      "context": where[:1].expand(800)}, [800])
     assert set(planner.policy(td)["action"].tolist()) == set(checks)
+
+
+def test_outer_product_belief_is_the_gathered_one_bit_for_bit():
+    """RockSample's hidden states are every rock configuration, the first rock changing fastest,
+    so the planner forms the product of the marginals as an outer product; it must be the
+    product read state by state, to the bit."""
+    from dbelief.domains.rocksample.rules import rocksample
+    from dbelief.rl.transforms import belief_key
+
+    model = rocksample("7_8").model()
+    planner = QMDPPlanner(model, horizon=20)
+    assert planner._outer
+    g = torch.Generator().manual_seed(1)
+    td = TensorDict({belief_key(a): torch.rand(40, 2, generator=g).softmax(-1) for a in model.attributes}, [40])
+    td[belief_key("r3")][0] = torch.tensor([1.0, 0.0])
+    outer = planner.state_belief(td)
+    planner._outer = False
+    assert torch.equal(outer, planner.state_belief(td))
+    i = model.attributes.index("r3")
+    assert bool((outer[0][model.states[:, i] == 1] == 0).all())
+
+
+def test_a_map_is_not_read_as_an_outer_product(fetch_map):
+    # The fetch task's hidden states are its free cells, not every (x, y, l).
+    assert not planner_of(fetch_map)._outer

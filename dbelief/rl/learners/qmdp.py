@@ -134,6 +134,12 @@ class QMDPPlanner(Learner):
         self._place = torch.cat([torch.cumprod(radix.flip(0), 0).flip(0)[1:],
                                  torch.ones(1, dtype=torch.long)]).to(self.device)
         self._codes, self._order = (self._states * self._place).sum(-1).sort()
+        # Every combination of all the attributes' values, the first attribute's changing
+        # fastest (RockSample's rock configurations): the product of the marginals is then
+        # their outer product.
+        first_fastest = torch.cat([torch.ones(1, dtype=torch.long), torch.cumprod(radix, 0)[:-1]])
+        self._outer = self.attributes == tuple(model.attributes) and torch.equal(
+            (self._states.cpu() * first_fastest).sum(-1), torch.arange(int(radix.prod())))
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
         self._policy = QMDPActor(self)
@@ -169,9 +175,21 @@ class QMDPPlanner(Learner):
 
     def state_belief(self, td: TensorDictBase) -> torch.Tensor:
         """``b(n)``, ``(B, N)`` float64: the joint belief, or the product of the marginals on
-        each hidden state; renormalized, uniform where it puts no mass on any state."""
+        each hidden state; renormalized, uniform where it puts no mass on any state.
+
+        Where the hidden states are every combination of the attributes' values, the first
+        attribute's changing fastest, the product is formed as an outer product, attribute by
+        attribute (about ``2 B N`` multiplies); otherwise by reading each marginal at every
+        hidden state (``B N`` per attribute). The two multiply in the same order, so they
+        agree bit for bit. At B = 1,000, one thread, beside two other jobs on two cores:
+        RockSample(11, 11) 18.8 ms a step against 224 ms, RS(15, 15) 0.66 s against 12.6 s."""
         if self.joint_key is not None:
             b = td.get(self.joint_key).to(torch.float64)
+        elif self._outer:
+            b = None
+            for a in self.attributes:
+                m = td.get(belief_key(a)).to(torch.float64)
+                b = m if b is None else (m.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
         else:
             b = None
             for a in self.attributes:
