@@ -3,6 +3,7 @@ against the model it samples, factored == exact under the independent prior, the
 prior, its knowledge and lift, the discounted return, and clear errors naming the key."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -222,3 +223,24 @@ def test_learners_run_on_rocksample(learner, extra, tmp_path):
     if learner == "qmdp":
         # It samples rocks it believes good and leaves East: better than the exit alone.
         assert record["mean_discounted_return"] > 10 * 0.95 ** 6
+
+
+@pytest.mark.slow
+def test_greedy_action_shares_of_a_saved_run(tmp_path):
+    """docs/results_rocksample/greedy_actions.py reads a saved run and splits its greedy steps
+    over the actions: shares of known actions that sum to 1, episodes no longer than the limit."""
+    import importlib.util
+
+    from dbelief.domains.rocksample.rules import rocksample
+
+    train(tiny("env=rocksample", "env.max_steps=40", "learner=qmdp", "method=normal", tmp_path=tmp_path))
+    path = Path(__file__).resolve().parents[1] / "docs" / "results_rocksample" / "greedy_actions.py"
+    spec = importlib.util.spec_from_file_location("greedy_actions", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    length, shares = module.action_shares(str(tmp_path), envs=20)
+    assert 1 <= length <= 40
+    assert set(shares) <= set(rocksample("7_8").action_names)
+    assert sum(shares.values()) == pytest.approx(1.0)
+    # QMDP under the uniform prior checks (its Checks tie; docs/results_rocksample.md).
+    assert any(name.startswith("check") for name in shares)

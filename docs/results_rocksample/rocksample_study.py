@@ -6,7 +6,7 @@ For each instance:
 - random: uniformly random actions, 1,000 episodes for each of the seeds 0, 1, 2 (the env's
   seed 1,000,003 + seed, as evaluation seeds are);
 - QMDP: ``python -m dbelief.train env=rocksample env.instance=I learner=qmdp filter=factored
-  method=normal seed=S`` for S = 0, 1, 2 (1,000 greedy episodes each; the factored belief is the
+  method=normal seed=S`` for S = 0, 1, 2 (``--seeds``; 1,000 greedy episodes each; the factored belief is the
   exact one here, docs/model.md §9);
 - env-steps/s at B = 4,096, one thread: the env, the factored filter and random actions, as
   ``python -m dbelief.bench`` times a step (median of 5 repeats of 20 steps after 5 warm-up steps).
@@ -75,9 +75,9 @@ def summary(runs: list[dict]) -> dict:
             "mean_length": statistics.fmean(r["mean_length"] for r in runs)}
 
 
-def qmdp(instance: str, out: Path) -> dict:
+def qmdp(instance: str, out: Path, seeds=SEEDS) -> dict:
     runs, wall = [], []
-    for s in SEEDS:
+    for s in seeds:
         d = out / f"qmdp_{instance}_s{s}"
         if not (d / "eval.json").is_file():
             t0 = time.perf_counter()
@@ -135,7 +135,9 @@ def _pm(row: dict | None, key: str = "discounted") -> str:
     if not row or key not in row:
         return "—"
     n = len(row.get("per_seed", []))
-    return f"{row[key]:.2f} ± {row[key + '_sem']:.2f}" + (f" ({n} seeds)" if n > 1 else " (1 seed)")
+    if n == 1:  # no spread over seeds to give
+        return f"{row[key]:.2f} (1 seed)"
+    return f"{row[key]:.2f} ± {row[key + '_sem']:.2f} ({n} seeds)"
 
 
 def _published(row: dict, name: str) -> str:
@@ -172,6 +174,8 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
     p.add_argument("--dqn", type=Path, default=None, help="a dir of dqn_<instance>_s<seed>/eval.json runs")
     p.add_argument("--instances", nargs="*", default=list(INSTANCES))
+    p.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS),
+                   help="QMDP's evaluation seeds (RS(15,15)'s planner takes 15-20 min to build a seed here)")
     p.add_argument("--parts", nargs="*", default=["random", "qmdp", "throughput"],
                    help="which columns to (re)measure; the others are kept from --out")
     args = p.parse_args()
@@ -187,7 +191,7 @@ def main() -> None:
             row["env_steps_per_s_B4096"] = throughput(inst)
         if "qmdp" in args.parts:
             try:
-                row["qmdp"] = qmdp(inst, args.runs)
+                row["qmdp"] = qmdp(inst, args.runs, args.seeds)
             except subprocess.CalledProcessError as e:
                 row["qmdp"] = {"error": f"exit {e.returncode}"}
         dqn = dqn_runs(args.dqn, inst)
