@@ -285,6 +285,11 @@ def test_actions_with_the_same_q_column_tie_exactly():
     c = torch.randint(0, model.n_contexts, (64,), generator=g)
     q = planner.belief_average(b, c)
     assert torch.equal(q[:, checks], q[:, checks[:1]].expand(-1, rs.k))
+    # Every Check reads the first Check's value; a Move or Sample reads its own (in the middle
+    # of the grid, where no move leaves it, each has a column of its own).
+    middle = rs.cell(3, 3)
+    assert planner._same_as[:, checks].eq(checks[0]).all()
+    assert planner._same_as[middle, :checks[0]].tolist() == list(range(checks[0]))
     # Under the uniform prior a Check is the best action in some cells (the rocks would be
     # known a step later); 800 envs there pick every one of the k Checks.
     uniform = torch.full((model.n_contexts, model.n_states), 1.0 / model.n_states, dtype=torch.float64)
@@ -317,5 +322,21 @@ def test_outer_product_belief_is_the_gathered_one_bit_for_bit():
 
 
 def test_a_map_is_not_read_as_an_outer_product(fetch_map):
-    # The fetch task's hidden states are its free cells, not every (x, y, l).
+    # The fetch task's hidden states are its free cells, not every (x, y, l); and a product over
+    # some of RockSample's rocks is not over every hidden state.
+    from dbelief.domains.rocksample.rules import rocksample
+
     assert not planner_of(fetch_map)._outer
+    assert not QMDPPlanner(rocksample("7_8").model(), horizon=5, attributes=["r0", "r1"])._outer
+
+
+def test_q_values_of_a_batch_of_any_shape(fetch_map):
+    planner = planner_of(fetch_map)
+    g = torch.Generator().manual_seed(2)
+    bx, by, bl = (torch.rand(2, 3, M, generator=g).softmax(-1) for M in (13, 13, 4))
+    td = TensorDict({"belief_x": bx, "belief_y": by, "belief_l": bl,
+                     "context": torch.randint(0, 8, (2, 3), generator=g)}, [2, 3])
+    flat = TensorDict({k: v.reshape(6, *v.shape[2:]) for k, v in td.items()}, [6])
+    assert torch.equal(planner.q_values(td), planner.q_values(flat))
+    with pytest.raises(ValueError, match="contexts"):
+        planner.belief_average(torch.ones(3, 149, dtype=torch.float64), torch.zeros(2, dtype=torch.long))

@@ -224,7 +224,7 @@ class QMDPPlanner(Learner):
         if self.rule == "mls":
             # One-hot on the most likely hidden state (the first on ties).
             b = torch.zeros_like(b).scatter_(-1, b.argmax(-1, keepdim=True), 1.0)
-        return self.belief_average(b, c)
+        return self.belief_average(b.reshape(-1, b.shape[-1]), c)
 
     def belief_average(self, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``Σ_n b[e, n] Q(·, c[e], n)`` for each env ``e``: ``b`` ``(B, N)``, ``c`` ``(B,)`` ->
@@ -233,18 +233,23 @@ class QMDPPlanner(Learner):
         The envs are grouped by context, and each group is one ``(B_c, N) · (N, A)`` product
         with its context's slice of ``Q``, read in place: ``B · N · A`` multiply-adds a step,
         whatever the number of contexts ``C``. Forming every context's average in one product
-        and keeping the env's own did ``C`` times that, 147 GFLOP a step at B = 1,000 on
-        RockSample(15, 15) (225 cells) against 0.66 here. Measured at B = 1,000, one thread:
-        RS(11,11) 22.8 ms against 247 ms, RS(7,8) 3.9 against 10.9, the fetch map (8
-        contexts) 0.83 against 0.88; at B = 64 the loop's overhead shows, 0.44 ms against
-        0.09 on the fetch map.
+        and keeping the env's own did ``C`` times that: 147 G multiply-adds a step at B = 1,000
+        on RockSample(15, 15) (225 cells) against 0.66 G here (0.24 s). Measured at B = 1,000,
+        one thread: RS(11,11) 22.8 ms against 247 ms, RS(7,8) 3.9 ms against 10.9 ms, the
+        fetch map (8 contexts) 0.83 ms against 0.88 ms; at B = 64 the loop's overhead shows,
+        0.44 ms against 0.09 ms on the fetch map.
 
         Actions with the same ``Q(·, c, ·)`` column get the first one's value, bit for bit
         (see ``_bind_q``)."""
+        if b.shape[0] != c.numel():
+            raise ValueError(f"belief for {b.shape[0]} envs but {c.numel()} contexts")
+        b = b.to(self.q.dtype)
         out = b.new_empty(b.shape[0], self.n_actions)
-        for context in torch.unique(c).tolist():
-            rows = (c == context).nonzero().squeeze(-1)
-            out[rows] = b.index_select(0, rows) @ self.q[:, context, :].t()
+        # One host sync for the group sizes, not one per context (on a GPU).
+        rows_by_context = c.argsort(stable=True).split(torch.bincount(c, minlength=self.n_contexts).tolist())
+        for context, rows in enumerate(rows_by_context):
+            if rows.numel():
+                out[rows] = b.index_select(0, rows) @ self.q[:, context, :].t()
         return out.gather(1, self._same_as[c])
 
     def state_dict(self) -> dict:
