@@ -14,9 +14,14 @@ QMDP's discounted return (1,000 greedy episodes, seed 0) on the factored belief 
 and ``proposed``, the projected and the exact filter at each ``c`` asks whether a better belief
 raises the return (``--returns``).
 
+DQN's discounted return on the factored and the exact belief is read from runs made by their own
+commands (``--dqn DIR``: ``DIR/c<c>_<filter>_s<seed>/eval.json``, docs/results_rocksample.md
+gives the commands), into ``correlated_dqn.json``.
+
 Run from the repository root: ``python docs/results_rocksample/correlated_study.py`` (the NLL;
-``--envs 100`` for the published table) and ``... --returns``; they write
-``correlated_nll.json`` and ``correlated_qmdp.json`` beside this script and print the rows.
+``--envs 100`` for the published table), ``... --returns`` and ``... --dqn DIR``; they write
+``correlated_nll.json``, ``correlated_qmdp.json`` and ``correlated_dqn.json`` beside this script
+and print the rows.
 """
 
 from __future__ import annotations
@@ -107,6 +112,45 @@ def qmdp_table(returns: dict) -> str:
     return "\n".join(lines)
 
 
+#: The beliefs DQN was trained on at each c (--dqn): the run dirs' filter names.
+DQN_FILTERS = ("factored", "exact")
+
+
+def dqn_returns(root: Path) -> dict:
+    """``{c: {filter: {"per_seed": [...], "discounted", "discounted_sem"}}}`` from the runs
+    ``root/c<c>_<filter>_s<seed>/eval.json`` that exist (c in CORRELATIONS)."""
+    record = {}
+    for c in CORRELATIONS:
+        row = {}
+        for f in DQN_FILTERS:
+            runs = sorted(root.glob(f"c{c}_{f}_s*/eval.json"))
+            per_seed = [json.loads(r.read_text())["mean_discounted_return"] for r in runs]
+            if per_seed:
+                mean = sum(per_seed) / len(per_seed)
+                sem = (sum((v - mean) ** 2 for v in per_seed) / (len(per_seed) - 1) / len(per_seed)) ** 0.5 \
+                    if len(per_seed) > 1 else None
+                row[f] = {"per_seed": per_seed, "discounted": mean, "discounted_sem": sem}
+        if row:
+            record[str(c)] = row
+    return record
+
+
+def dqn_table(record: dict) -> str:
+    """DQN's returns on each belief, from ``correlated_dqn.json``."""
+    lines = ["| c | DQN discounted return on: " + " | ".join(f"{f}/normal" for f in DQN_FILTERS)
+             + " | per seed (" + " ; ".join(DQN_FILTERS) + ") |",
+             "|" + "---|" * (len(DQN_FILTERS) + 2)]
+    for c, row in record.items():
+        cells = []
+        for f in DQN_FILTERS:
+            r = row.get(f)
+            cells.append("—" if r is None else f"{r['discounted']:.2f}" + (
+                "" if r["discounted_sem"] is None else f" ± {r['discounted_sem']:.2f}") + f" ({len(r['per_seed'])} seed{'s' if len(r['per_seed']) != 1 else ''})")
+        seeds = " ; ".join(" ".join(f"{v:.2f}" for v in row[f]["per_seed"]) if f in row else "—" for f in DQN_FILTERS)
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {seeds} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", type=int, default=500)
@@ -115,8 +159,15 @@ def main() -> None:
     p.add_argument("--returns", action="store_true",
                    help="measure QMDP's return on RETURN_BELIEFS instead (correlated_qmdp.json beside --out)")
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"))
+    p.add_argument("--dqn", type=Path, default=None,
+                   help="read DQN's runs DIR/c<c>_<filter>_s<seed> into correlated_dqn.json instead")
     args = p.parse_args()
     torch.set_num_threads(1)
+    if args.dqn is not None:
+        record = dqn_returns(args.dqn)
+        args.out.with_name("correlated_dqn.json").write_text(json.dumps(record, indent=1) + "\n")
+        print(dqn_table(record))
+        return
     if args.returns:
         returns = {}
         for c in CORRELATIONS:
