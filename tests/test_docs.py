@@ -123,7 +123,7 @@ def _study(path: str):
 def test_rocksample_tables_equal_their_data():
     """docs/results_rocksample.md's tables are the ones its two study scripts print from the
     records beside them (rocksample.json, the pomdp_py records, correlated_nll.json,
-    correlated_qmdp.json)."""
+    correlated_qmdp.json, correlated_dqn.json)."""
     folder = ROOT / "docs" / "results_rocksample"
     doc = (ROOT / "docs" / "results_rocksample.md").read_text()
     study = _study("docs/results_rocksample/rocksample_study.py")
@@ -133,6 +133,7 @@ def test_rocksample_tables_equal_their_data():
     corr = _study("docs/results_rocksample/correlated_study.py")
     assert corr.table(json.loads((folder / "correlated_nll.json").read_text())) in doc
     assert corr.qmdp_table(json.loads((folder / "correlated_qmdp.json").read_text())) in doc
+    assert corr.dqn_table(json.loads((folder / "correlated_dqn.json").read_text())) in doc
 
 
 def _doc_table(doc: str, header: str) -> list[list[str]]:
