@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -126,10 +127,8 @@ def dqn_returns(root: Path) -> dict:
             runs = sorted(root.glob(f"c{c}_{f}_s*/eval.json"))
             per_seed = [json.loads(r.read_text())["mean_discounted_return"] for r in runs]
             if per_seed:
-                mean = sum(per_seed) / len(per_seed)
-                sem = (sum((v - mean) ** 2 for v in per_seed) / (len(per_seed) - 1) / len(per_seed)) ** 0.5 \
-                    if len(per_seed) > 1 else None
-                row[f] = {"per_seed": per_seed, "discounted": mean, "discounted_sem": sem}
+                sem = statistics.stdev(per_seed) / len(per_seed) ** 0.5 if len(per_seed) > 1 else None
+                row[f] = {"per_seed": per_seed, "discounted": statistics.fmean(per_seed), "discounted_sem": sem}
         if row:
             record[str(c)] = row
     return record
@@ -140,12 +139,15 @@ def dqn_table(record: dict) -> str:
     lines = ["| c | DQN discounted return on: " + " | ".join(f"{f}/normal" for f in DQN_FILTERS)
              + " | per seed (" + " ; ".join(DQN_FILTERS) + ") |",
              "|" + "---|" * (len(DQN_FILTERS) + 2)]
+    def cell(r: dict | None) -> str:
+        if r is None:
+            return "—"
+        n = len(r["per_seed"])
+        sem = "" if r["discounted_sem"] is None else f" ± {r['discounted_sem']:.2f}"
+        return f"{r['discounted']:.2f}{sem} ({n} seed{'s' if n != 1 else ''})"
+
     for c, row in record.items():
-        cells = []
-        for f in DQN_FILTERS:
-            r = row.get(f)
-            cells.append("—" if r is None else f"{r['discounted']:.2f}" + (
-                "" if r["discounted_sem"] is None else f" ± {r['discounted_sem']:.2f}") + f" ({len(r['per_seed'])} seed{'s' if len(r['per_seed']) != 1 else ''})")
+        cells = [cell(row.get(f)) for f in DQN_FILTERS]
         seeds = " ; ".join(" ".join(f"{v:.2f}" for v in row[f]["per_seed"]) if f in row else "—" for f in DQN_FILTERS)
         lines.append(f"| {c} | " + " | ".join(cells) + f" | {seeds} |")
     return "\n".join(lines)

@@ -185,17 +185,15 @@ class QMDPPlanner(Learner):
         RockSample(11, 11) 18.8 ms a step against 224 ms, RS(15, 15) 0.66 s against 12.6 s."""
         if self.joint_key is not None:
             b = td.get(self.joint_key).to(torch.float64)
-        elif self._outer:
-            b = None
-            for a in self.attributes:
-                m = td.get(belief_key(a)).to(torch.float64)
-                b = m if b is None else (m.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
         else:
             b = None
             for a in self.attributes:
-                i = self.model.attributes.index(a)
-                m = td.get(belief_key(a)).to(torch.float64).index_select(-1, self._states[:, i])
-                b = m if b is None else b * m
+                m = td.get(belief_key(a)).to(torch.float64)
+                if self._outer:
+                    b = m if b is None else (m.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
+                else:
+                    m = m.index_select(-1, self._states[:, self.model.attributes.index(a)])
+                    b = m if b is None else b * m
         total = b.sum(-1, keepdim=True)
         uniform = torch.full_like(b, 1.0 / b.shape[-1])
         return torch.where(total > 0, b / total.clamp_min(1e-300), uniform)
@@ -220,11 +218,11 @@ class QMDPPlanner(Learner):
         if self.rule == "true_state":
             n = self.state_index(td)
             return self.q[:, c, n].t()
-        b = self.state_belief(td)
+        b = self.state_belief(td).reshape(c.numel(), -1)
         if self.rule == "mls":
-            # One-hot on the most likely hidden state (the first on ties).
-            b = torch.zeros_like(b).scatter_(-1, b.argmax(-1, keepdim=True), 1.0)
-        return self.belief_average(b.reshape(-1, b.shape[-1]), c)
+            # Q of the most likely hidden state (the first on ties).
+            return self.q[:, c, b.argmax(-1)].t()
+        return self.belief_average(b, c)
 
     def belief_average(self, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``Σ_n b[e, n] Q(·, c[e], n)`` for each env ``e``: ``b`` ``(B, N)``, ``c`` ``(B,)`` ->
