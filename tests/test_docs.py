@@ -120,6 +120,27 @@ def _study(path: str):
     return module
 
 
+def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
+    """correlated_study.py --dqn reads each run's learner.demo_margin_over from its config.yaml
+    (``shown`` where the key predates it) and makes a row per c and margin."""
+    corr = _study("docs/results_rocksample/correlated_study.py")
+    runs = {"c0.9_factored_s0": (None, 1.0), "c0.9_factored_s1": (None, 3.0),
+            "c0.9_exact_s0": ("best", 5.0), "c0.9_factored_s2": ("best", 7.0)}
+    for name, (over, ret) in runs.items():
+        d = tmp_path / name
+        d.mkdir()
+        learner = "learner:\n  name: dqn\n" + (f"  demo_margin_over: {over}   # a comment\n" if over else "")
+        (d / "config.yaml").write_text(learner)
+        (d / "eval.json").write_text(json.dumps({"mean_discounted_return": ret}))
+    record = corr.dqn_returns([tmp_path])
+    assert list(record) == ["0.9"] and list(record["0.9"]) == ["shown", "best"]
+    assert record["0.9"]["shown"]["factored"]["per_seed"] == [1.0, 3.0]
+    assert record["0.9"]["shown"]["factored"]["discounted_sem"] == pytest.approx(1.0)
+    assert record["0.9"]["best"] == {"factored": {"per_seed": [7.0], "discounted": 7.0, "discounted_sem": None},
+                                     "exact": {"per_seed": [5.0], "discounted": 5.0, "discounted_sem": None}}
+    assert "| 0.9 | best | 7.00 (1 seed) | — | 5.00 (1 seed) |" in corr.dqn_table(record)
+
+
 def test_rocksample_tables_equal_their_data():
     """docs/results_rocksample.md's tables are the ones its two study scripts print from the
     records beside them (rocksample.json, the pomdp_py records, correlated_nll.json,

@@ -12,6 +12,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.rl.evaluate import evaluate
 from dbelief.rl.learners import DQNLearner
+from dbelief.rl.learners.dqn import large_margin
+from dbelief.domains.rocksample import RockSample
 from dbelief.rl.rollout import Rollout
 from dbelief.runtime.loop import METRIC_FIELDS
 from dbelief.cli.train import train
@@ -93,11 +95,12 @@ def test_demonstrations_are_played_by_the_planner_and_flagged(model):
     planner = QMDPPlanner(model, horizon=HORIZON)
     g = torch.Generator().manual_seed(0)
     td = belief_td(5, g)
-    a = learner.policy(td.clone())["action"]
+    tr = learner.policy(td.clone())
+    a = tr["action"]
     # envs 0..2 play demonstrations (the planner has no ties on random beliefs)
     assert torch.equal(a[:3], planner.policy(td.clone())["action"][:3])
-    tr = td.clone()
-    tr["action"] = a
+    assert tr["demo_best"].sum(-1).tolist() == [1, 1, 1, 0, 0]
+    assert torch.equal(tr["demo_best"][:3].float().argmax(-1), a[:3])
     nxt = belief_td(5, g)
     nxt["reward"] = torch.full((5, 1), -1.0)
     nxt["done"] = torch.tensor([[True], [False], [False], [True], [True]])
@@ -121,18 +124,88 @@ def test_margin_loss_hand_computed(model):
     q = torch.tensor([[1.0, 2.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0], [9.0, 9.0, 9.0, 9.0]])
     learner.net.forward = lambda *inputs: q[: inputs[0].shape[0]]
     batch = belief_td(3, torch.Generator().manual_seed(1))
-    batch["action"] = torch.tensor([0, 0, 1])
+    batch["demo_best"] = torch.nn.functional.one_hot(torch.tensor([0, 0, 1]), 4).bool()
     batch["demo"] = torch.tensor([True, True, False])
     # row 0: max(1, 2.5, .5, .5) - 1 = 1.5; row 1: max(3, .5, .5, .5) - 3 = 0; mean over 3
     loss = learner.margin_loss
     assert loss(batch)["loss_margin"].item() == pytest.approx(1.5 / 3)
-    assert {"action", "demo", "belief_x", "context"} <= set(loss.in_keys)
+    assert {"demo_best", "demo", "belief_x", "context"} <= set(loss.in_keys)
     # the keys are declared, so they can be renamed (TorchRL's LossModule.set_keys)
     renamed = batch.rename_key_("demo", "expert")
     loss.set_keys(demo="expert")
     assert loss(renamed)["loss_margin"].item() == pytest.approx(1.5 / 3)
     renamed["expert"] = torch.zeros(3, dtype=torch.bool)
     assert loss(renamed)["loss_margin"].item() == 0.0
+
+
+def test_margin_over_a_set_of_tied_best_actions():
+    q = torch.tensor([[1.0, 2.0, 0.0, 0.0], [1.0, 2.0, 0.0, 0.0], [0.0, 1.0, 3.0, 0.0]])
+    best = torch.tensor([[True, False, False, False],   # DQfD's a_E = 0
+                         [True, True, False, False],    # 0 and 1 tie for the demonstrator
+                         [True, True, False, False]])
+    # row 0: max(1, 2.5, .5, .5) - 1 = 1.5, DQfD's form bit for bit
+    # row 1: max(1, 2, .5, .5) - max(1, 2) = 0: either tied action may be the greedy one
+    # row 2: max(0, 1, 3.5, .5) - max(0, 1) = 2.5: the best untied action must fall below
+    torch.testing.assert_close(large_margin(q, best, 0.5), torch.tensor([1.5, 0.0, 2.5]))
+    dqfd = (q[0] + torch.tensor([0.0, 0.5, 0.5, 0.5])).max() - q[0, 0]
+    assert large_margin(q[:1], best[:1], 0.5)[0].item() == dqfd.item()
+
+
+def test_mixer_marks_the_demonstrators_tied_checks():
+    """On RockSample's uniform start belief QMDP's k Checks tie (docs/design.md), so every Check
+    is a best action of each demonstrated step, and none of an env not demonstrating."""
+    rs = RockSample(n=3, rocks=[[0, 0], [2, 1]], start=[1, 0])
+    m = rs.model()
+    td = TensorDict({**{f"belief_{a}": torch.full((3, 2), 0.5) for a in m.attributes},
+                     "context": torch.full((3,), rs.cell(0, 0))}, [3])  # on rock 0
+    td["action"] = torch.zeros(3, dtype=torch.long)
+    checks = torch.tensor([a.startswith("check") for a in m.actions])
+    for over in ("best", "shown"):
+        learner = DQNLearner(model=m, sizes=m.sizes, n_actions=m.n_actions, hidden=[8],
+                             demo_episodes=2, demo_margin=0.8, demo_margin_over=over, horizon=10)
+        with set_exploration_type(ExplorationType.RANDOM):
+            out = learner.mixer(td.clone())
+        assert bool(checks[out["action"][:2]].all())
+        shown = torch.nn.functional.one_hot(out["action"][:2], m.n_actions).bool()
+        marked = checks.expand(2, -1) if over == "best" else shown
+        assert torch.equal(out["demo_best"][:2], marked), over
+        assert not out["demo_best"][2].any()
+    with pytest.raises(ValueError, match="learner.demo_margin_over must be one of"):
+        DQNLearner(model=m, sizes=m.sizes, n_actions=m.n_actions, hidden=[8], demo_margin_over="all")
+
+
+def test_demonstrator_ties_by_information_through_the_config():
+    """``learner.demo_tie_break=information`` reaches the demonstrator: on RockSample's rock 0,
+    with both rocks unknown, every demonstrated step checks rock 0 (a perfect reading), where the
+    random tie-break also checks rock 1."""
+    cfg = make_cfg("env=rocksample", "env.instance=null", "env.n=3", "env.rocks=[[0,0],[2,1]]",
+                   "env.start_cell=[0,0]", "learner=dqn", "learner.demo_tie_break=information")
+    env = make_env(cfg, 64, seed=0)
+    learner = make_learner(cfg, env, 10)
+    assert learner.planner.tie_break == "information"
+    td = env.reset()
+    names = env.base_env.rules.action_names
+    assert {names[a] for a in learner.planner.policy(td)["action"].tolist()} == {"check_0"}
+
+
+def test_checkpoint_from_before_the_best_actions_were_kept_loads(model):
+    """A buffer saved without ``demo_best`` (runs before 2026-12-24) gets the shown action on its
+    demonstrated rows: the margin those runs were trained with."""
+    from dbelief.rl.learners.dqn import with_demo_best
+    from dbelief.rl.replay import buffer_state, unpack
+    learner = filled_learner(model, demo_episodes=1, demo_margin=0.8, horizon=HORIZON)
+    state = learner.state_dict()
+    for key in ("buffer", "demo_buffer"):
+        del state[key]["transitions"]["demo_best"]
+    fresh = DQNLearner(model=model, hidden=[16, 8], batch_size=32, learning_starts=10**6, seed=1,
+                       demo_episodes=1, demo_margin=0.8, horizon=HORIZON)
+    fresh.load_state_dict(state)
+    for rb, old in ((fresh.buffer, learner.buffer), (fresh.demo_buffer, learner.demo_buffer)):
+        assert torch.equal(rb[:]["demo_best"], old[:]["demo_best"])
+    # a buffer that holds it, or one it cannot read, is passed on unchanged
+    kept = buffer_state(learner.buffer)
+    assert with_demo_best(kept, 4) is kept and with_demo_best({"x": 1}, 4) == {"x": 1}
+    assert unpack(kept["transitions"]["demo_best"]).shape == (40, 4)
 
 
 def test_state_dict_round_trip_and_epsilon_annealing(model):
@@ -199,6 +272,7 @@ def filled_learner(model, **kwargs):
         tr = belief_td(40, g)
         tr["action"] = torch.randint(4, (40,), generator=g)
         tr["demo"] = torch.full((40,), demo)
+        tr["demo_best"] = torch.nn.functional.one_hot(tr["action"], 4).bool() & demo
         nxt = belief_td(40, g)
         nxt["reward"] = torch.randn(40, 1, generator=g)
         nxt["terminated"] = torch.rand(40, 1, generator=g) < 0.3
@@ -371,6 +445,7 @@ def test_checkpointed_buffer_wraps_where_the_saved_one_would(model):
     def batch(n):
         tr = belief_td(n, g)
         tr["action"], tr["demo"] = torch.randint(4, (n,), generator=g), torch.zeros(n, dtype=torch.bool)
+        tr["demo_best"] = torch.zeros(n, 4, dtype=torch.bool)
         nxt = belief_td(n, g)
         nxt["reward"], nxt["terminated"] = torch.randn(n, 1, generator=g), torch.zeros(n, 1, dtype=torch.bool)
         nxt["done"] = nxt["terminated"].clone()

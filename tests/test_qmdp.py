@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -340,3 +341,48 @@ def test_q_values_of_a_batch_of_any_shape(fetch_map):
     assert torch.equal(planner.q_values(td), planner.q_values(flat))
     with pytest.raises(ValueError, match="contexts"):
         planner.belief_average(torch.ones(3, 149, dtype=torch.float64), torch.zeros(2, dtype=torch.long))
+
+
+def test_information_of_each_action_hand_computed():
+    """``I(o_i; f_i')`` of each action (docs/model.md §7b): a Check of an uncertain rock reads it
+    right with probability p, so it gives ``ln 2 − H(p, 1 − p)`` nats; a known rock, a Move and
+    Sample (whose reading is ``none`` for sure) give none."""
+    from dbelief.domains.rocksample.rules import rocksample
+
+    rs = rocksample("7_8")
+    model = rs.model()
+    planner = QMDPPlanner(model, horizon=30, tie_break="information")
+    cell = rs.cell(3, 1)  # rock 2's cell
+    known = model.attributes[0]
+    td = TensorDict({**{f"belief_{a}": torch.full((1, 2), 0.5, dtype=torch.float64) for a in model.attributes},
+                     "context": torch.tensor([cell])}, [1])
+    td[f"belief_{known}"] = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    info = planner.information(td)[0]
+    for i, name in enumerate(rs.action_names):
+        if name.startswith("check_") and name != "check_0":
+            p = rs.accuracy[int(name[6:]), cell].item()
+            want = math.log(2) + (p * math.log(p) + (1 - p) * math.log(1 - p) if p < 1 else 0.0)
+            assert info[i].item() == pytest.approx(want, abs=1e-7), name  # the sensor table is float32
+        else:
+            assert info[i].item() == 0.0, name  # a Move, Sample, and the Check of the known rock 0
+    assert rs.action_names[int(info.argmax())] == "check_2"  # from its own cell: a perfect reading
+
+
+def test_information_tie_break_checks_the_rock_that_tells_most():
+    """Where QMDP's Checks tie, ``tie_break="information"`` takes the most informative one in
+    every env (the rock under the robot), where ``random`` spreads over all of them."""
+    from dbelief.domains.rocksample import RockSample
+
+    rs = RockSample(n=3, rocks=[[0, 0], [2, 1]], start=[1, 0])
+    model = rs.model()
+    td = TensorDict({**{f"belief_{a}": torch.full((200, 2), 0.5) for a in model.attributes},
+                     "context": torch.full((200,), rs.cell(0, 0))}, [200])  # on rock 0
+    names = lambda p: {rs.action_names[a] for a in p.policy(td.clone())["action"].tolist()}  # noqa: E731
+    assert names(QMDPPlanner(model, horizon=10)) == {"check_0", "check_1"}
+    informed = QMDPPlanner(model, horizon=10, tie_break="information")
+    assert names(informed) == {"check_0"}
+    # with the exact filter's joint it still reads every marginal for the information
+    joint = QMDPPlanner(model, horizon=10, tie_break="information", joint_key="belief_cell")
+    assert {f"belief_{a}" for a in model.attributes} <= set(joint.in_keys)
+    with pytest.raises(ValueError, match="tie_break must be one of"):
+        QMDPPlanner(model, horizon=10, tie_break="entropy")

@@ -21,8 +21,10 @@ epsilon_end: 0.01        # ... to epsilon_end ...
 epsilon_fraction: 0.5    # ... over this fraction of the training episodes
 demo_episodes: 1000       # first training episodes played by the QMDP planner (DQfD-style buffer seed)
 demo_rule: qmdp          # the demonstrator: qmdp (belief-weighted Q) | mls (Q of the most likely hidden state) | true_state (acts on the true state)
+demo_tie_break: random   # the demonstrator among tied actions: random | information (learner=qmdp's tie_break)
 demo_ratio: 0.25         # least share of each batch drawn from the kept demonstrations
 demo_margin: 0.8         # DQfD large-margin loss on demonstrated transitions; 0: off
+demo_margin_over: shown   # the margin is over: shown (the action the demonstrator took, DQfD) | best (every action tied at its best)
 demo_loss_weight: 1.0    # its weight next to the TD loss
 horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
 demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: dbelief 0.1's fetch planner

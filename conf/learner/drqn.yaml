@@ -31,8 +31,10 @@ demo_episodes: 1000      # first training episodes played by the QMDP planner (D
 # method) that the env computes for it alone: its actions depend on the observation history
 # only, which the recurrent network can learn; true_state teaches actions that history does not determine.
 demo_rule: qmdp
+demo_tie_break: random   # the demonstrator among tied actions: random | information (learner=qmdp's tie_break)
 demo_ratio: 0.25         # least share of each batch's slices drawn from the demonstrations
 demo_margin: 0.8         # DQfD large-margin loss on demonstrated steps; 0: off
+demo_margin_over: shown   # the margin is over: shown (the action the demonstrator took, DQfD) | best (every action tied at its best)
 demo_loss_weight: 1.0    # its weight next to the TD loss
 horizon: null            # the demonstrator's planning horizon; null: the env's max_steps
 demo_attributes: null    # the demonstrator's belief product; null: all the model's

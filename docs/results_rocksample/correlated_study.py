@@ -14,9 +14,11 @@ QMDP's discounted return (1,000 greedy episodes, seed 0) on the factored belief 
 and ``proposed``, the projected and the exact filter at each ``c`` asks whether a better belief
 raises the return (``--returns``).
 
-DQN's discounted return on the factored and the exact belief is read from runs made by their own
-commands (``--dqn DIR``: ``DIR/c<c>_<filter>_s<seed>/eval.json``, docs/results_rocksample.md
-gives the commands), into ``correlated_dqn.json``.
+DQN's discounted return on the factored belief (under ``normal`` and the paper's ``proposed``)
+and the exact one is read from runs made by their own commands (``--dqn DIR [DIR ...]``:
+``DIR/c<c>_<belief>_s<seed>/eval.json``, belief ``factored``, ``proposed`` or ``exact``;
+docs/results_rocksample.md gives the commands), into ``correlated_dqn.json``, a row for each
+``c`` and each ``learner.demo_margin_over`` the runs were made with (their ``config.yaml``).
 
 Run from the repository root: ``python docs/results_rocksample/correlated_study.py`` (the NLL;
 ``--envs 100`` for the published table), ``... --returns`` and ``... --dqn DIR``; they write
@@ -113,32 +115,45 @@ def qmdp_table(returns: dict) -> str:
     return "\n".join(lines)
 
 
-#: The beliefs DQN was trained on at each c (--dqn): the run dirs' filter names.
-DQN_FILTERS = ("factored", "exact")
+#: The beliefs DQN was trained on at each c (--dqn): the run dirs' names, and the belief each is.
+DQN_FILTERS = ("factored", "proposed", "exact")
+DQN_BELIEFS = {"factored": "factored/normal", "proposed": "factored/proposed", "exact": "exact/normal"}
 
 
-def dqn_returns(root: Path) -> dict:
-    """``{c: {filter: {"per_seed": [...], "discounted", "discounted_sem"}}}`` from the runs
-    ``root/c<c>_<filter>_s<seed>/eval.json`` that exist (c in CORRELATIONS)."""
+def margin_over(run: Path) -> str:
+    """The run's ``learner.demo_margin_over`` (``shown`` where its config predates the key)."""
+    for line in (run / "config.yaml").read_text().splitlines():
+        if line.strip().startswith("demo_margin_over:"):
+            return line.split(":", 1)[1].split("#")[0].strip()
+    return "shown"
+
+
+def dqn_returns(roots: list[Path]) -> dict:
+    """``{c: {margin: {filter: {"per_seed": [...], "discounted", "discounted_sem"}}}}`` from the
+    runs ``root/c<c>_<filter>_s<seed>/eval.json`` that exist in any of ``roots`` (c in
+    CORRELATIONS), grouped by each run's ``learner.demo_margin_over``."""
     record = {}
     for c in CORRELATIONS:
-        row = {}
-        for f in DQN_FILTERS:
-            runs = sorted(root.glob(f"c{c}_{f}_s*/eval.json"))
-            per_seed = [json.loads(r.read_text())["mean_discounted_return"] for r in runs]
-            if per_seed:
-                sem = statistics.stdev(per_seed) / len(per_seed) ** 0.5 if len(per_seed) > 1 else None
-                row[f] = {"per_seed": per_seed, "discounted": statistics.fmean(per_seed), "discounted_sem": sem}
-        if row:
-            record[str(c)] = row
+        per_seed: dict = {}
+        for root in roots:
+            for f in DQN_FILTERS:
+                for run in sorted(root.glob(f"c{c}_{f}_s*")):
+                    if (run / "eval.json").is_file():
+                        value = json.loads((run / "eval.json").read_text())["mean_discounted_return"]
+                        per_seed.setdefault(margin_over(run), {}).setdefault(f, []).append(value)
+        for over, by_filter in sorted(per_seed.items(), key=lambda kv: kv[0] != "shown"):
+            record.setdefault(str(c), {})[over] = {
+                f: {"per_seed": v, "discounted": statistics.fmean(v),
+                    "discounted_sem": statistics.stdev(v) / len(v) ** 0.5 if len(v) > 1 else None}
+                for f, v in by_filter.items()}
     return record
 
 
 def dqn_table(record: dict) -> str:
-    """DQN's returns on each belief, from ``correlated_dqn.json``."""
-    lines = ["| c | DQN discounted return on: " + " | ".join(f"{f}/normal" for f in DQN_FILTERS)
+    """DQN's returns on each belief, from ``correlated_dqn.json``: a row per ``c`` and margin."""
+    lines = ["| c | margin over | DQN discounted return on: " + " | ".join(DQN_BELIEFS[f] for f in DQN_FILTERS)
              + " | per seed (" + " ; ".join(DQN_FILTERS) + ") |",
-             "|" + "---|" * (len(DQN_FILTERS) + 2)]
+             "|" + "---|" * (len(DQN_FILTERS) + 3)]
     def cell(r: dict | None) -> str:
         if r is None:
             return "—"
@@ -146,10 +161,12 @@ def dqn_table(record: dict) -> str:
         sem = "" if r["discounted_sem"] is None else f" ± {r['discounted_sem']:.2f}"
         return f"{r['discounted']:.2f}{sem} ({n} seed{'s' if n != 1 else ''})"
 
-    for c, row in record.items():
-        cells = [cell(row.get(f)) for f in DQN_FILTERS]
-        seeds = " ; ".join(" ".join(f"{v:.2f}" for v in row[f]["per_seed"]) if f in row else "—" for f in DQN_FILTERS)
-        lines.append(f"| {c} | " + " | ".join(cells) + f" | {seeds} |")
+    for c, by_margin in record.items():
+        for over, row in by_margin.items():
+            cells = [cell(row.get(f)) for f in DQN_FILTERS]
+            seeds = " ; ".join(" ".join(f"{v:.2f}" for v in row[f]["per_seed"]) if f in row else "—"
+                               for f in DQN_FILTERS)
+            lines.append(f"| {c} | {over} | " + " | ".join(cells) + f" | {seeds} |")
     return "\n".join(lines)
 
 
@@ -161,8 +178,8 @@ def main() -> None:
     p.add_argument("--returns", action="store_true",
                    help="measure QMDP's return on RETURN_BELIEFS instead (correlated_qmdp.json beside --out)")
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"))
-    p.add_argument("--dqn", type=Path, default=None,
-                   help="read DQN's runs DIR/c<c>_<filter>_s<seed> into correlated_dqn.json instead")
+    p.add_argument("--dqn", type=Path, nargs="+", default=None,
+                   help="read DQN's runs DIR/c<c>_<filter>_s<seed> (one or more DIRs) into correlated_dqn.json instead")
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.dqn is not None:

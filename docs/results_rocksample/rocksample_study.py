@@ -7,12 +7,14 @@ For each instance:
   seed 1,000,003 + seed, as evaluation seeds are);
 - QMDP: ``python -m dbelief.train env=rocksample env.instance=I learner=qmdp filter=factored
   method=normal seed=S`` for S = 0, 1, 2 (``--seeds``; 1,000 greedy episodes each; the factored belief is the
-  exact one here, docs/model.md §9);
+  exact one here, docs/model.md §9); and the same with ``learner.tie_break=information``;
 - env-steps/s at B = 4,096, one thread: the env, the factored filter and random actions, as
   ``python -m dbelief.bench`` times a step (median of 5 repeats of 20 steps after 5 warm-up steps).
 
 DQN on the belief is run by its own commands (docs/results_rocksample.md lists them) and its
-``eval.json`` files are read from ``--dqn DIR`` where given.
+``eval.json`` files are read from ``--dqn DIR`` where given: ``DIR/dqn_<instance>_s<seed>``
+(``learner.demo_margin_over=best``) and ``DIR/dqn_info_<instance>_s<seed>``
+(``learner.demo_tie_break=information``).
 
 Run from the repository root: ``python docs/results_rocksample/rocksample_study.py``; writes
 ``docs/results_rocksample/rocksample.json`` (``--out``) and prints the rows.
@@ -75,15 +77,19 @@ def summary(runs: list[dict]) -> dict:
             "mean_length": statistics.fmean(r["mean_length"] for r in runs)}
 
 
-def qmdp(instance: str, out: Path, seeds=SEEDS) -> dict:
+def qmdp(instance: str, out: Path, seeds=SEEDS, tie_break: str = "random") -> dict:
+    """QMDP's runs ``out/qmdp_<instance>_s<seed>`` (``tie_break="information"``:
+    ``out/qmdp_info_<instance>_s<seed>``, with ``learner.tie_break=information``), made where
+    they are missing."""
     runs, wall = [], []
     for s in seeds:
-        d = out / f"qmdp_{instance}_s{s}"
+        d = out / (f"qmdp_{instance}_s{s}" if tie_break == "random" else f"qmdp_info_{instance}_s{s}")
         if not (d / "eval.json").is_file():
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "dbelief.train", "env=rocksample", f"env.instance={instance}",
                             "learner=qmdp", "method=normal", "filter=factored", f"seed={s}", f"output_dir={d}",
-                            "train.progress=false"], check=True, stdout=subprocess.DEVNULL)
+                            f"learner.tie_break={tie_break}", "train.progress=false"],
+                           check=True, stdout=subprocess.DEVNULL)
             wall.append(time.perf_counter() - t0)
         runs.append(json.loads((d / "eval.json").read_text()))
     return {**summary(runs), "wall_s": wall}
@@ -124,10 +130,13 @@ def peer_rules_table(peers: dict) -> str:
     return "\n".join(lines)
 
 
-def dqn_runs(root: Path | None, instance: str) -> dict | None:
+def dqn_runs(root: Path | None, instance: str, prefix: str = "dqn") -> dict | None:
+    """The summary of the DQN runs ``root/<prefix>_<instance>_s<seed>/eval.json``: ``dqn``
+    (the margin over QMDP's tied best actions) or ``dqn_info`` (the demonstrator that breaks
+    its ties by information)."""
     if root is None:
         return None
-    runs = [json.loads(p.read_text()) for p in sorted(root.glob(f"dqn_{instance}_s*/eval.json"))]
+    runs = [json.loads(p.read_text()) for p in sorted(root.glob(f"{prefix}_{instance}_s*/eval.json"))]
     return summary(runs) if runs else None
 
 
@@ -150,9 +159,10 @@ def _published(row: dict, name: str) -> str:
 def table(record: dict, peers: dict | None = None) -> str:
     """The table of docs/results_rocksample.md from this script's record and pomdp_py's runs
     (``peers``: instance -> its record, docs/results_rocksample/peer/)."""
-    lines = ["| instance | random | QMDP | DQN on the belief | SARSOP | POMCP (published) | "
+    lines = ["| instance | random | QMDP | QMDP, ties by information | DQN on the belief | "
+             "DQN, demonstrator ties by information | SARSOP | POMCP (published) | "
              "POMCP, pomdp_py here | dbelief env-steps/s at B = 4,096 |",
-             "|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for inst, row in record["rows"].items():
         peer = (peers or {}).get(inst)
         peer_cell = "—"
@@ -163,7 +173,7 @@ def table(record: dict, peers: dict | None = None) -> str:
                          f"{peer['mean_seconds_per_decision']:.1f} s a step)")
         rate = row.get("env_steps_per_s_B4096")
         lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
-                     f"{_pm(row.get('dqn'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
+                     f"{_pm(row.get('qmdp_info'))} | {_pm(row.get('dqn'))} | {_pm(row.get('dqn_info'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
                      f"{peer_cell} | {'—' if rate is None else f'{rate:,.0f}'} |")
     return "\n".join(lines)
 
@@ -172,12 +182,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path(__file__).with_name("rocksample.json"))
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
-    p.add_argument("--dqn", type=Path, default=None, help="a dir of dqn_<instance>_s<seed>/eval.json runs")
+    p.add_argument("--dqn", type=Path, default=None,
+                   help="a dir of dqn_<instance>_s<seed> and dqn_info_<instance>_s<seed> runs (their eval.json)")
     p.add_argument("--instances", nargs="*", default=list(INSTANCES))
     p.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS),
                    help="QMDP's evaluation seeds (RS(15,15)'s planner takes 15-20 min to build a seed here)")
-    p.add_argument("--parts", nargs="*", default=["random", "qmdp", "throughput"],
-                   help="which columns to (re)measure; the others are kept from --out")
+    p.add_argument("--parts", nargs="*", default=["random", "qmdp", "qmdp_info", "throughput"],
+                   help="which columns to (re)measure (random, qmdp, qmdp_info, throughput); the others are kept from --out")
     args = p.parse_args()
     torch.set_num_threads(1)
     old = json.loads(args.out.read_text()) if args.out.is_file() else {}
@@ -189,14 +200,16 @@ def main() -> None:
             row["random"] = random_policy(inst)
         if "throughput" in args.parts:
             row["env_steps_per_s_B4096"] = throughput(inst)
-        if "qmdp" in args.parts:
-            try:
-                row["qmdp"] = qmdp(inst, args.runs, args.seeds)
-            except subprocess.CalledProcessError as e:
-                row["qmdp"] = {"error": f"exit {e.returncode}"}
-        dqn = dqn_runs(args.dqn, inst)
-        if dqn is not None:
-            row["dqn"] = dqn
+        for part, tie_break in (("qmdp", "random"), ("qmdp_info", "information")):
+            if part in args.parts:
+                try:
+                    row[part] = qmdp(inst, args.runs, args.seeds, tie_break)
+                except subprocess.CalledProcessError as e:
+                    row[part] = {"error": f"exit {e.returncode}"}
+        for part in ("dqn", "dqn_info"):
+            runs = dqn_runs(args.dqn, inst, part)
+            if runs is not None:
+                row[part] = runs
         rows[inst] = row
         print(inst, json.dumps(row), flush=True)
         args.out.write_text(json.dumps({"machine": "2-core CPU, torch 2.13.0+cpu, one thread",

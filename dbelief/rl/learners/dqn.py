@@ -16,11 +16,13 @@ by the QMDP planner (:class:`~dbelief.rl.learners.qmdp.QMDPPlanner`) on the same
 replay buffer starts with successful trajectories. As in DQfD (Hester et al. 2018) the
 demonstrations are kept for the whole run in a buffer of their own, a share of every batch
 (at least ``demo_ratio``) comes from it, and a large-margin loss (their Eq. 2) on those
-transitions makes the greedy action match the demonstrator's where ``demo_margin > 0``.
+transitions makes the greedy action match the demonstrator's where ``demo_margin > 0`` (or,
+with ``demo_margin_over="best"``, one of the actions tied at the demonstrator's best).
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -36,10 +38,14 @@ from dbelief.rl.learners.base import ReplayLearner, SeededEGreedy, check_positiv
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
-from dbelief.rl.replay import buffer_state, load_buffer_state
+from dbelief.rl.replay import buffer_state, load_buffer_state, pack, unpack
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
-__all__ = ["BeliefQNet", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner"]
+__all__ = ["BeliefQNet", "DEMO_BEST_KEY", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner",
+           "check_margin_over", "with_demo_best"]
+
+#: Where the :class:`DemonstrationMixer` writes the demonstrator's best actions, ``(B, A)`` bool.
+DEMO_BEST_KEY = "demo_best"
 
 
 class BeliefQNet(nn.Module):
@@ -111,21 +117,34 @@ class DemonstrationMixer(TensorDictModuleBase):
     of ``B`` envs the first ``min(B, episodes)`` envs start one, and :meth:`advance` hands the
     next ones, in env order, to the envs whose episode ended, while any are left.
 
+    It also writes the actions the margin loss (:class:`DemonstrationMarginLoss`) takes as
+    demonstrated, :data:`DEMO_BEST_KEY`: the shown action alone (``ties=False``, DQfD), or
+    with ``ties=True`` every action tied at the maximum of the demonstrator's
+    ``"action_value"`` (the QMDP planner's RockSample Checks all tie, docs/design.md, "Ties
+    are broken at random"; the shown action alone where the demonstrator writes no values);
+    all false for the envs not playing one.
+
     Args:
-        demonstrator: the demonstrator's policy module (it writes ``"action"``); run on a
-            selection of the tensordict, so that it leaves the learner's entries alone.
+        demonstrator: the demonstrator's policy module (it writes ``"action"``, and may write
+            ``"action_value"`` ``(B, A)``); run on a selection of the tensordict, so that it
+            leaves the learner's entries alone.
         episodes: how many demonstration episodes to play.
+        n_actions: ``A``, the size of the action space.
+        ties: mark the demonstrator's tied best actions, not only the one it drew.
         device: device of the mask.
 
-    Reads the demonstrator's ``in_keys`` and ``"action"``; writes ``"action"``.
+    Reads the demonstrator's ``in_keys`` and ``"action"``; writes ``"action"`` and
+    :data:`DEMO_BEST_KEY` ``(B, A)`` bool.
     """
 
-    out_keys = ["action"]
+    out_keys = ["action", DEMO_BEST_KEY]
 
-    def __init__(self, demonstrator: TensorDictModuleBase, episodes: int, device=None):
+    def __init__(self, demonstrator: TensorDictModuleBase, episodes: int, n_actions: int,
+                 ties: bool = False, device=None):
         super().__init__()
         self.demonstrator = demonstrator
         self.in_keys = [*demonstrator.in_keys, "action"]
+        self.n_actions, self.ties = int(n_actions), bool(ties)
         self.episodes, self.device = int(episodes), torch.device(device or "cpu")
         self.started = 0  # demonstration episodes handed out so far
         self.mask: torch.Tensor | None = None  # (B,) bool: which envs play a demonstration now
@@ -151,9 +170,16 @@ class DemonstrationMixer(TensorDictModuleBase):
             return tensordict
         action = tensordict.get("action")
         demo = self.current(action.shape[0])
+        best = torch.zeros(*action.shape, self.n_actions, dtype=torch.bool, device=action.device)
         if bool(demo.any()):
-            shown = self.demonstrator(tensordict.select(*self.demonstrator.in_keys)).get("action")
+            out = self.demonstrator(tensordict.select(*self.demonstrator.in_keys))
+            shown = out.get("action")
             tensordict.set("action", torch.where(demo, shown, action))
+            q = out.get("action_value", None) if self.ties else None
+            rated = (q == q.max(-1, keepdim=True).values if q is not None else
+                     torch.nn.functional.one_hot(shown.long(), self.n_actions).bool())
+            best = rated & demo.unsqueeze(-1)
+        tensordict.set(DEMO_BEST_KEY, best)
         return tensordict
 
 
@@ -161,11 +187,16 @@ class DemonstrationMarginLoss(LossModule):
     """DQfD's large-margin loss ``J_E`` (Hester et al. 2018, Eq. 2) on the demonstrated
     transitions of a batch of ``N``:
 
-    ``weight · Σ_{demo} (max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)) / N``
+    ``weight · Σ_{demo} (max_a [Q(s, a) + l · (a ∉ E)] − max_{a ∈ E} Q(s, a)) / N``
 
-    so that the greedy action matches the demonstrator's ``a_E`` by a margin ``l``; 0 where
-    the batch holds no demonstration. Q is the value network's output on those transitions
-    only.
+    where ``E`` is the set of actions the demonstrator rated best (:data:`DEMO_BEST_KEY`), so
+    that the greedy action is one of them, by a margin ``l`` over the rest; 0 where the batch
+    holds no demonstration. Q is the value network's output on those transitions only. Where
+    ``E`` is the shown action ``a_E`` alone this is DQfD's ``max_a [Q(s, a) + l · (a ≠ a_E)] −
+    Q(s, a_E)``, bit for bit. Where the demonstrator's best actions tie (QMDP's Checks on
+    RockSample, one drawn at random each step), DQfD's form would ask each drawn Check to beat
+    the others by ``l`` at nearly the same belief; with the set, the margin says "a Check" and
+    the TD loss chooses which.
 
     Args:
         value_network: writes ``Q(s, ·)`` ``(N, A)`` under the ``action_value`` key (the
@@ -173,15 +204,15 @@ class DemonstrationMarginLoss(LossModule):
         margin: ``l`` (> 0).
         weight: the factor next to the TD loss.
 
-    Keys (``set_keys``): ``action`` (``a_E``, int ``(N,)``), ``demo`` (bool ``(N,)``: which
-    transitions were demonstrated), ``action_value``. Writes ``"loss_margin"``.
+    Keys (``set_keys``): ``demo_best`` (``E``, bool ``(N, A)``), ``demo`` (bool ``(N,)``:
+    which transitions were demonstrated), ``action_value``. Writes ``"loss_margin"``.
     """
 
     @dataclass
     class _AcceptedKeys:
         """The tensordict keys read (configurable with ``set_keys``)."""
 
-        action: NestedKey = "action"
+        demo_best: NestedKey = "demo_best"
         demo: NestedKey = "demo"
         action_value: NestedKey = "action_value"
 
@@ -196,7 +227,7 @@ class DemonstrationMarginLoss(LossModule):
 
     @property
     def in_keys(self) -> list:
-        return [*self.q_network.in_keys, self.tensor_keys.action, self.tensor_keys.demo]
+        return [*self.q_network.in_keys, self.tensor_keys.demo_best, self.tensor_keys.demo]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # a supervised loss: no value estimator
@@ -206,18 +237,18 @@ class DemonstrationMarginLoss(LossModule):
         demo = tensordict.get(keys.demo)
         if not bool(demo.any()):
             return TensorDict({"loss_margin": torch.zeros((), device=demo.device)})
-        shown = tensordict.select(*self.q_network.in_keys, keys.action)[demo]
+        shown = tensordict.select(*self.q_network.in_keys, keys.demo_best)[demo]
         q = self.q_network(shown).get(keys.action_value)
-        j_e = large_margin(q, shown.get(keys.action), self.margin)
+        j_e = large_margin(q, shown.get(keys.demo_best), self.margin)
         return TensorDict({"loss_margin": self.weight * (j_e.sum() / demo.numel())})
 
 
-def large_margin(q: torch.Tensor, a_e: torch.Tensor, margin: float) -> torch.Tensor:
-    """DQfD's ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)`` (Hester et al. 2018, Eq. 2) per
-    transition: ``q`` ``(N, A)``, ``a_e`` ``(N,)`` int → ``(N,)``."""
-    a_e = a_e.long().unsqueeze(-1)
-    bonus = torch.full_like(q, margin).scatter_(-1, a_e, 0.0)
-    return (q + bonus).max(-1).values - q.gather(-1, a_e).squeeze(-1)
+def large_margin(q: torch.Tensor, best: torch.Tensor, margin: float) -> torch.Tensor:
+    """``max_a [Q(s, a) + l · (a ∉ E)] − max_{a ∈ E} Q(s, a)`` per transition
+    (:class:`DemonstrationMarginLoss`; DQfD's Eq. 2, Hester et al. 2018, where ``E = {a_E}``):
+    ``q`` ``(N, A)``, ``best`` ``E`` ``(N, A)`` bool, not empty in any row → ``(N,)``."""
+    bonus = torch.where(best, 0.0, margin).to(q.dtype)
+    return (q + bonus).max(-1).values - q.masked_fill(~best, float("-inf")).max(-1).values
 
 
 class DQNLearner(ReplayLearner):
@@ -265,6 +296,13 @@ class DQNLearner(ReplayLearner):
             them, instead of letting the agent's own transitions overwrite them).
         demo_margin: DQfD's margin ``l`` of the supervised loss on demonstrated transitions,
             ``max_a [Q(s, a) + l · (a ≠ a_E)] − Q(s, a_E)``; 0 turns it off.
+        demo_margin_over: ``"shown"``: the margin is over the action the demonstrator took
+            (DQfD); ``"best"``: over the set of actions it rated best, tied at its maximum
+            (:class:`DemonstrationMarginLoss`), so that a drawn tie is not taught as a
+            preference.
+        demo_tie_break: how the demonstrator chooses among its tied best actions,
+            ``"random"`` or ``"information"`` (the planner's ``tie_break``; with it the
+            margin belongs over the shown action).
         demo_loss_weight: weight of that loss next to the TD loss.
         model: the :class:`~dbelief.core.model.FactoredPOMDP` (``make_learner`` passes the
             env's): the belief sizes (where ``sizes`` is not given), the context's features
@@ -319,6 +357,8 @@ class DQNLearner(ReplayLearner):
         demo_rule: str = "qmdp",
         demo_ratio: float = 0.25,
         demo_margin: float = 0.0,
+        demo_margin_over: str = "shown",
+        demo_tie_break: str = "random",
         demo_loss_weight: float = 1.0,
         seed: int = 0,
         device=None,
@@ -369,6 +409,7 @@ class DQNLearner(ReplayLearner):
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
+        check_margin_over(demo_margin_over)
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if sizes is None:
@@ -424,7 +465,7 @@ class DQNLearner(ReplayLearner):
         # never fills up past what they hold (at most demo_episodes * max_steps transitions).
         self.demo_buffer = self._replay_buffer(int(buffer_size)) if demo_episodes else None
         self.demo_ratio = float(demo_ratio)
-        self.stored_keys = [*self.in_keys, "action", "demo",
+        self.stored_keys = [*self.in_keys, "action", "demo", *([DEMO_BEST_KEY] if demo_episodes else []),
                             *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")],
                             *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
         self.learning_starts = max(int(learning_starts), int(batch_size))
@@ -432,9 +473,10 @@ class DQNLearner(ReplayLearner):
         self._owed = 0  # transitions stored since the last gradient step
         self.planner = (QMDPPlanner(model, sizes, n_actions, seed=seed, device=self.device,
                                     rule=demo_rule, horizon=horizon, joint_key=joint_key,
-                                    attributes=demo_attributes)
+                                    attributes=demo_attributes, tie_break=demo_tie_break)
                         if demo_episodes else None)
-        self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
+        self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, n_actions,
+                                         ties=demo_margin_over == "best", device=self.device)
                       if demo_episodes else None)
         self.demonstrates = self.mixer is not None  # the loop counts demonstrations apart
         self.margin_loss = (DemonstrationMarginLoss(self.actor[0], margin=float(demo_margin),
@@ -602,7 +644,37 @@ class DQNLearner(ReplayLearner):
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
         """A new buffer of this learner's capacity holding what
         :func:`~dbelief.rl.replay.buffer_state` saved (checked first)."""
+        if DEMO_BEST_KEY in self.stored_keys:
+            state = with_demo_best(state, self.n_actions)
         return load_buffer_state(self._replay_buffer(self.buffer_size), state, self.stored_keys)
+
+
+#: The choices of ``demo_margin_over``: the action the demonstrator took, or all it rated best.
+MARGIN_OVER = ("shown", "best")
+
+
+def check_margin_over(value) -> None:
+    """A one-line ``ValueError`` naming ``learner.demo_margin_over`` unless ``value`` is one of
+    :data:`MARGIN_OVER`."""
+    if value not in MARGIN_OVER:
+        raise ValueError(f"learner.demo_margin_over must be one of {MARGIN_OVER}, got {value!r}")
+
+
+def with_demo_best(state: dict, n_actions: int) -> dict:
+    """A saved buffer (:func:`~dbelief.rl.replay.buffer_state`) with :data:`DEMO_BEST_KEY`:
+    as saved, or, for a checkpoint written before the demonstrator's best actions were kept
+    (2026-12-24), the shown action alone on the demonstrated rows, ``(n, A)`` bool, which is
+    the margin those runs were trained with (DQfD's ``E = {a_E}``). Anything it cannot read
+    is left for :func:`~dbelief.rl.replay.load_buffer_state` to reject."""
+    packed = state.get("transitions") if isinstance(state, Mapping) else None
+    if not isinstance(packed, Mapping) or DEMO_BEST_KEY in packed or not {"action", "demo"} <= set(packed):
+        return state
+    try:
+        action, demo = unpack(packed["action"]).long(), unpack(packed["demo"]).bool()
+        best = torch.nn.functional.one_hot(action.reshape(demo.shape), n_actions).bool()
+    except (KeyError, TypeError, ValueError, RuntimeError, zlib.error):
+        return state
+    return {**state, "transitions": {**packed, DEMO_BEST_KEY: pack(best & demo.unsqueeze(-1))}}
 
 
 def _net_shapes(loss_state: Mapping) -> list[tuple[int, ...]]:

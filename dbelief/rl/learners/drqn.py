@@ -47,7 +47,8 @@ from torchrl.modules import MLP, GRUModule, LSTMModule, QValueModule, set_recurr
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import EpsilonSchedule, ReplayLearner, SeededEGreedy, check_positive, demo_rows
-from dbelief.rl.learners.dqn import DemonstrationMarginLoss, DemonstrationMixer
+from dbelief.rl.learners.dqn import (DEMO_BEST_KEY, DemonstrationMarginLoss, DemonstrationMixer,
+                                    check_margin_over, with_demo_best)
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
@@ -132,7 +133,8 @@ class DRQNLearner(ReplayLearner):
             (``l2``, ``l1``, ``smooth_l1``), ``SoftUpdate``'s ``tau``, the max gradient norm.
         epsilon_start, epsilon_end, epsilon_fraction: ε linear over this fraction of the
             training episodes (:class:`~dbelief.rl.learners.base.EpsilonSchedule`).
-        demo_episodes, demo_ratio, demo_margin, demo_loss_weight, demo_attributes: as for
+        demo_episodes, demo_ratio, demo_margin, demo_margin_over, demo_tie_break,
+        demo_loss_weight, demo_attributes: as for
             :class:`~dbelief.rl.learners.dqn.DQNLearner`.
         demo_rule: the demonstrator's rule (``qmdp``, ``mls``, ``true_state``); with
             ``filter=none`` a ``qmdp`` or ``mls`` demonstrator plans on a factored belief that
@@ -176,6 +178,8 @@ class DRQNLearner(ReplayLearner):
         demo_rule: str = "qmdp",
         demo_ratio: float = 0.25,
         demo_margin: float = 0.8,
+        demo_margin_over: str = "shown",
+        demo_tie_break: str = "random",
         demo_loss_weight: float = 1.0,
         demo_attributes: Sequence[str] | None = None,
         train_belief: bool = False,
@@ -217,6 +221,7 @@ class DRQNLearner(ReplayLearner):
             raise ValueError(f"learner.demo_episodes must be an integer >= 0, got {demo_episodes!r}")
         if not 0.0 <= float(demo_ratio) <= 1.0:
             raise ValueError(f"learner.demo_ratio must be in [0, 1], got {demo_ratio!r}")
+        check_margin_over(demo_margin_over)
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError("learner.demo_margin and learner.demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
@@ -300,14 +305,16 @@ class DRQNLearner(ReplayLearner):
         self.demo_buffer = self._replay_buffer() if demo_episodes else None
         self.demo_ratio = float(demo_ratio)
         self.stored_keys = [*self.value_keys, *self.hidden_keys, INIT_KEY, "action", "demo",
-                            _EPISODE, _STEP,
+                            *([DEMO_BEST_KEY] if demo_episodes else []), _EPISODE, _STEP,
                             *[("next", k) for k in (*self.value_keys, "reward", "done", "terminated")],
                             *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
         self.planner = (QMDPPlanner(model, None if raw else sizes, self.n_actions, seed=seed,
                                     device=self.device, rule=demo_rule, horizon=horizon,
-                                    joint_key=joint_key, attributes=demo_attributes)
+                                    joint_key=joint_key, attributes=demo_attributes,
+                                    tie_break=demo_tie_break)
                         if demo_episodes else None)
-        self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.device)
+        self.mixer = (DemonstrationMixer(self.planner.policy, demo_episodes, self.n_actions,
+                                         ties=demo_margin_over == "best", device=self.device)
                       if demo_episodes else None)
         self.demonstrates = self.mixer is not None
         # The margin loss reads the "action_value" of a recurrent pass over the slices (run in
@@ -443,7 +450,7 @@ class DRQNLearner(ReplayLearner):
                 if bool(demo.any()):
                     shown = td.select(*self.value_keys, *self.hidden_keys, INIT_KEY).clone()
                     self.loss_net(shown)
-                    shown.set("action", td.get("action"))
+                    shown.set(DEMO_BEST_KEY, td.get(DEMO_BEST_KEY))
                     shown.set("demo", demo)
                     loss = loss + self.margin_loss(shown).get("loss_margin")
         return loss
@@ -533,4 +540,6 @@ class DRQNLearner(ReplayLearner):
     def _loaded_buffer(self, state: dict) -> TensorDictReplayBuffer:
         """A new buffer of this learner's holding what :func:`~dbelief.rl.replay.buffer_state`
         saved, at the same storage positions and with the same write position (checked first)."""
+        if DEMO_BEST_KEY in self.stored_keys:
+            state = with_demo_best(state, self.n_actions)
         return load_buffer_state(self._replay_buffer(), state, self.stored_keys)

@@ -20,11 +20,20 @@ from dbelief.core.planning import value_iteration
 from dbelief.rl.learners.base import Learner, greedy
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
-__all__ = ["QMDPPlanner", "QMDPActor", "RULES"]
+__all__ = ["QMDPPlanner", "QMDPActor", "RULES", "TIE_BREAKS"]
 
 #: How the planner reads the state: the belief-weighted Q (QMDP), the Q of the belief's most
 #: likely hidden state (MLS), or the Q of the true hidden state (the fully observable optimum).
 RULES = ("qmdp", "mls", "true_state")
+
+#: How the planner chooses among actions tied at its best value: uniformly at random, or the
+#: one whose observation tells most about the hidden state (:meth:`QMDPPlanner.information`),
+#: at random among those equally informative.
+TIE_BREAKS = ("random", "information")
+
+#: Information below this (nats) counts as none: an observation that does not depend on the
+#: state has 0 in exact arithmetic, and its rounding must not order the actions.
+_NO_INFORMATION = 1e-12
 
 
 class QMDPActor(TensorDictModuleBase):
@@ -41,8 +50,13 @@ class QMDPActor(TensorDictModuleBase):
         self.planner = planner
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q = self.planner.q_values(tensordict)
-        return tensordict.update({"action": greedy(q, self.planner.rng), "action_value": q})
+        planner = self.planner
+        q = planner.q_values(tensordict)
+        score = q
+        if planner.tie_break == "information":
+            tied = q == q.amax(-1, keepdim=True)
+            score = planner.information(tensordict).masked_fill(~tied, float("-inf"))
+        return tensordict.update({"action": greedy(score, planner.rng), "action_value": q})
 
 
 class QMDPPlanner(Learner):
@@ -55,7 +69,11 @@ class QMDPPlanner(Learner):
     filter's ``"belief_cell"``), else the product of the marginals on each hidden state,
     ``Π_i b_i(states[n, i])`` over the model's attributes (or those of ``attributes``),
     renormalized (uniform over the hidden states where the product puts no mass on any).
-    Ties are broken uniformly at random.
+    Ties are broken uniformly at random, or (``tie_break="information"``) toward the action
+    whose observation is expected to tell most about the hidden state (:meth:`information`).
+    QMDP assumes the state is known after one step, so it values every Check of RockSample
+    the same, a rock already known as much as one never checked; the information rule makes
+    it check the rock whose reading is worth most, an ordering QMDP's values cannot express.
 
     ``rule="mls"`` is the most-likely-state heuristic instead (Cassandra et al. 1996): the MDP's
     best action in the single most probable hidden state. QMDP weighs every state the belief
@@ -79,6 +97,7 @@ class QMDPPlanner(Learner):
         attributes: the attributes whose marginals make that product (default: all the
             model's). dbelief 0.1's fetch planner used ``["x", "y"]``: a cell
             fixes its area, and ``b_l`` was left out.
+        tie_break: ``"random"`` or ``"information"`` (:data:`TIE_BREAKS`).
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
@@ -102,9 +121,12 @@ class QMDPPlanner(Learner):
         horizon: int | None = None,
         joint_key: str | None = None,
         attributes: Sequence[str] | None = None,
+        tie_break: str = "random",
     ):
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if tie_break not in TIE_BREAKS:
+            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
         if not hasattr(model, "states") or not hasattr(model, "successor"):
             raise ValueError(f"model must be a FactoredPOMDP, got {type(model).__name__}")
         if sizes is not None and dict(sizes) != dict(model.sizes):
@@ -121,7 +143,7 @@ class QMDPPlanner(Learner):
             raise ValueError(f"attributes must be a non-empty list of the model's attributes "
                              f"{list(model.attributes)}, got {attributes!r}")
         self.attributes = tuple(attributes)
-        self.rule, self.model, self.joint_key = rule, model, joint_key
+        self.rule, self.model, self.joint_key, self.tie_break = rule, model, joint_key, tie_break
         self.horizon = int(horizon)
         self.device = torch.device(device or "cpu")
         A, C, N = model.n_actions, model.n_contexts, model.n_states
@@ -142,6 +164,15 @@ class QMDPPlanner(Learner):
             (self._states.cpu() * first_fastest).sum(-1), torch.arange(int(radix.prod())))
         self.rng = torch.Generator(device=self.device)
         self.rng.manual_seed(int(seed))
+        if tie_break == "information":
+            # Per attribute: its factored transition and observation model over every (a, c),
+            # (A, C, M, M) and (A, C, M, O), and each observation row's entropy (A, C, M).
+            T = model.factored_transition()
+            self._sensing = {}
+            for a in model.attributes:
+                Z = model.observation[a].expand(A, C, -1, -1).to(self.device)
+                H = -torch.special.xlogy(Z, Z).sum(-1)
+                self._sensing[a] = (T[a].to(self.device), Z, H)
         self._policy = QMDPActor(self)
 
     def _bind_q(self) -> None:
@@ -160,14 +191,39 @@ class QMDPPlanner(Learner):
     @property
     def in_keys(self) -> list:
         """What the policy reads: the belief (the joint, or every attribute's marginal) or,
-        for ``rule="true_state"``, the true state; and the context."""
+        for ``rule="true_state"``, the true state; and the context. With
+        ``tie_break="information"`` also every attribute's marginal."""
         if self.rule == "true_state":
             state = [("state", a) for a in self.model.attributes]
         elif self.joint_key is not None:
             state = [self.joint_key]
         else:
             state = [belief_key(a) for a in self.attributes]
+        if self.tie_break == "information":
+            state += [belief_key(a) for a in self.model.attributes if belief_key(a) not in state]
         return [*state, CONTEXT_KEY]
+
+    def information(self, td: TensorDictBase) -> torch.Tensor:
+        """The information each action's observation is expected to give about the hidden
+        state, ``(B, A)`` float64 nats: ``Σ_i I(o_i; f_i')``, the mutual information between
+        attribute ``i``'s observation and its value after the step, under the factored
+        filter's prediction of each marginal (docs/model.md §3), ``b̂_i = b_i T_i[a, c]``:
+        ``H(Σ_f b̂_i(f) Z_i[a, c, f, ·]) − Σ_f b̂_i(f) H(Z_i[a, c, f, ·])``. The attributes'
+        readings are taken as independent given the state (the model's factored
+        observation), and the marginals as independent (with the exact filter's joint they
+        are its marginals). Values below 1e-12 count as 0, so that the rounding of an
+        observation that does not depend on the state orders nothing. RockSample: a Check of
+        an uncertain rock near the robot gives most, of a rock already known next to none, a
+        Move none."""
+        c = td.get(CONTEXT_KEY).long().reshape(-1)
+        total = None
+        for a, (T, Z, H) in self._sensing.items():
+            b = td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)
+            pred = torch.einsum("bm,abmn->ban", b, T[:, c])           # (B, A, M)
+            p_obs = torch.einsum("ban,abno->bao", pred, Z[:, c])      # (B, A, O)
+            info = -torch.special.xlogy(p_obs, p_obs).sum(-1) - torch.einsum("ban,abn->ba", pred, H[:, c])
+            total = info if total is None else total + info
+        return torch.where(total > _NO_INFORMATION, total, 0.0)
 
     @property
     def policy(self) -> QMDPActor:
