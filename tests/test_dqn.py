@@ -188,6 +188,24 @@ def test_demonstrator_ties_by_information_through_the_config():
     assert {names[a] for a in learner.planner.policy(td)["action"].tolist()} == {"check_0"}
 
 
+def test_demonstrator_tie_break_is_checked_without_demonstrations(model):
+    with pytest.raises(ValueError, match="learner.demo_tie_break must be one of"):
+        DQNLearner(model=model, hidden=[8], demo_tie_break="informaton")
+
+
+def test_raw_observation_env_gives_an_informed_demonstrator_its_belief():
+    """With ``filter=none`` a ``true_state`` demonstrator that breaks its ties by information
+    still reads the marginals, so the env computes the factored belief for it."""
+    cfg = make_cfg("env=rocksample", "env.instance=null", "env.n=3", "env.rocks=[[0,0],[2,1]]",
+                   "env.start_cell=[0,0]", "filter=none", "learner=drqn", "learner.demo_episodes=2",
+                   "learner.demo_rule=true_state", "learner.demo_tie_break=information")
+    env = make_env(cfg, 4, seed=0, return_state=True)
+    learner = make_learner(cfg, env, 10)
+    td = env.reset()
+    assert set(learner.planner.in_keys) <= set(td.keys(True))
+    assert learner.planner.policy(td.select(*learner.planner.in_keys))["action"].shape == (4,)
+
+
 def test_checkpoint_from_before_the_best_actions_were_kept_loads(model):
     """A buffer saved without ``demo_best`` (runs before 2026-12-24) gets the shown action on its
     demonstrated rows: the margin those runs were trained with."""

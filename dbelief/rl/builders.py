@@ -446,9 +446,11 @@ def make_env(
         dtype = _DTYPES.get(cfg.get("dtype", "float32"), torch.float32)
         transform = ObservationTransform.from_env(base, dtype)
         demo = cfg.learner
-        if (demo.get("demo_episodes") or 0) > 0 and demo.get("demo_rule") in ("qmdp", "mls"):
-            # A demonstrator that plans on a belief gets one of its own: the factored filter
-            # under the run's method (belief_<attribute> keys, which the learner never reads).
+        if (demo.get("demo_episodes") or 0) > 0 and (demo.get("demo_rule") in ("qmdp", "mls")
+                                                     or demo.get("demo_tie_break") == "information"):
+            # A demonstrator that plans on a belief (or weighs the information of a reading)
+            # gets one of its own: the factored filter under the run's method (belief_<attribute>
+            # keys, which the learner never reads).
             cfg_demo = cfg.copy()
             with open_dict(cfg_demo):
                 cfg_demo.filter = OmegaConf.create({"name": "factored"})

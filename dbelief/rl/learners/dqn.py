@@ -37,7 +37,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, Valu
 from dbelief.rl.learners.base import ReplayLearner, SeededEGreedy, check_positive, demo_rows, exploring
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
-from dbelief.rl.learners.qmdp import QMDPPlanner
+from dbelief.rl.learners.qmdp import TIE_BREAKS, QMDPPlanner
 from dbelief.rl.replay import buffer_state, load_buffer_state, pack, unpack
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
@@ -247,7 +247,7 @@ def large_margin(q: torch.Tensor, best: torch.Tensor, margin: float) -> torch.Te
     """``max_a [Q(s, a) + l · (a ∉ E)] − max_{a ∈ E} Q(s, a)`` per transition
     (:class:`DemonstrationMarginLoss`; DQfD's Eq. 2, Hester et al. 2018, where ``E = {a_E}``):
     ``q`` ``(N, A)``, ``best`` ``E`` ``(N, A)`` bool, not empty in any row → ``(N,)``."""
-    bonus = torch.where(best, 0.0, margin).to(q.dtype)
+    bonus = q.new_full(q.shape, margin).masked_fill(best, 0.0)
     return (q + bonus).max(-1).values - q.masked_fill(~best, float("-inf")).max(-1).values
 
 
@@ -409,7 +409,7 @@ class DQNLearner(ReplayLearner):
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
-        check_margin_over(demo_margin_over)
+        check_margin_over(demo_margin_over, demo_tie_break)
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if sizes is None:
@@ -653,11 +653,15 @@ class DQNLearner(ReplayLearner):
 MARGIN_OVER = ("shown", "best")
 
 
-def check_margin_over(value) -> None:
+def check_margin_over(value, tie_break="random") -> None:
     """A one-line ``ValueError`` naming ``learner.demo_margin_over`` unless ``value`` is one of
-    :data:`MARGIN_OVER`."""
+    :data:`MARGIN_OVER`, or ``learner.demo_tie_break`` unless ``tie_break`` is one of the
+    planner's :data:`~dbelief.rl.learners.qmdp.TIE_BREAKS` (checked here too, since without
+    demonstrations there is no planner to check it)."""
     if value not in MARGIN_OVER:
         raise ValueError(f"learner.demo_margin_over must be one of {MARGIN_OVER}, got {value!r}")
+    if tie_break not in TIE_BREAKS:
+        raise ValueError(f"learner.demo_tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
 
 
 def with_demo_best(state: dict, n_actions: int) -> dict:
