@@ -42,7 +42,7 @@ from dbelief.rl.replay import buffer_state, load_buffer_state, pack, unpack
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["BeliefQNet", "DEMO_BEST_KEY", "DemonstrationMixer", "DemonstrationMarginLoss", "DQNLearner",
-           "check_margin_over", "with_demo_best"]
+           "check_demo_options", "with_demo_best"]
 
 #: Where the :class:`DemonstrationMixer` writes the demonstrator's best actions, ``(B, A)`` bool.
 DEMO_BEST_KEY = "demo_best"
@@ -176,7 +176,7 @@ class DemonstrationMixer(TensorDictModuleBase):
             shown = out.get("action")
             tensordict.set("action", torch.where(demo, shown, action))
             q = out.get("action_value", None) if self.ties else None
-            rated = (q == q.max(-1, keepdim=True).values if q is not None else
+            rated = (q == q.amax(-1, keepdim=True) if q is not None else
                      torch.nn.functional.one_hot(shown.long(), self.n_actions).bool())
             best = rated & demo.unsqueeze(-1)
         tensordict.set(DEMO_BEST_KEY, best)
@@ -409,7 +409,7 @@ class DQNLearner(ReplayLearner):
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
-        check_margin_over(demo_margin_over, demo_tie_break)
+        check_demo_options(demo_margin_over, demo_tie_break)
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if sizes is None:
@@ -653,13 +653,13 @@ class DQNLearner(ReplayLearner):
 MARGIN_OVER = ("shown", "best")
 
 
-def check_margin_over(value, tie_break="random") -> None:
-    """A one-line ``ValueError`` naming ``learner.demo_margin_over`` unless ``value`` is one of
-    :data:`MARGIN_OVER`, or ``learner.demo_tie_break`` unless ``tie_break`` is one of the
+def check_demo_options(margin_over, tie_break="random") -> None:
+    """A one-line ``ValueError`` naming ``learner.demo_margin_over`` unless ``margin_over`` is
+    one of :data:`MARGIN_OVER`, or ``learner.demo_tie_break`` unless ``tie_break`` is one of the
     planner's :data:`~dbelief.rl.learners.qmdp.TIE_BREAKS` (checked here too, since without
     demonstrations there is no planner to check it)."""
-    if value not in MARGIN_OVER:
-        raise ValueError(f"learner.demo_margin_over must be one of {MARGIN_OVER}, got {value!r}")
+    if margin_over not in MARGIN_OVER:
+        raise ValueError(f"learner.demo_margin_over must be one of {MARGIN_OVER}, got {margin_over!r}")
     if tie_break not in TIE_BREAKS:
         raise ValueError(f"learner.demo_tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
 

@@ -48,7 +48,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import EpsilonSchedule, ReplayLearner, SeededEGreedy, check_positive, demo_rows
 from dbelief.rl.learners.dqn import (DEMO_BEST_KEY, DemonstrationMarginLoss, DemonstrationMixer,
-                                    check_margin_over, with_demo_best)
+                                    check_demo_options, with_demo_best)
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import QMDPPlanner
@@ -221,7 +221,7 @@ class DRQNLearner(ReplayLearner):
             raise ValueError(f"learner.demo_episodes must be an integer >= 0, got {demo_episodes!r}")
         if not 0.0 <= float(demo_ratio) <= 1.0:
             raise ValueError(f"learner.demo_ratio must be in [0, 1], got {demo_ratio!r}")
-        check_margin_over(demo_margin_over, demo_tie_break)
+        check_demo_options(demo_margin_over, demo_tie_break)
         if float(demo_margin) < 0 or float(demo_loss_weight) < 0:
             raise ValueError("learner.demo_margin and learner.demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
