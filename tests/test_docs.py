@@ -125,7 +125,8 @@ def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
     (``shown`` where the key predates it) and makes a row per c and margin."""
     corr = _study("docs/results_rocksample/correlated_study.py")
     runs = {"c0.9_factored_s0": (None, 1.0), "c0.9_factored_s1": (None, 3.0),
-            "c0.9_exact_s0": ("best", 5.0), "c0.9_factored_s2": ("best", 7.0)}
+            "c0.9_exact_s0": ("best", 5.0), "c0.9_factored_s2": ("best", 7.0),
+            "c0.9_jeffrey_s0": ("best", 2.0)}
     for name, (over, ret) in runs.items():
         d = tmp_path / name
         d.mkdir()
@@ -137,8 +138,11 @@ def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
     assert record["0.9"]["shown"]["factored"]["per_seed"] == [1.0, 3.0]
     assert record["0.9"]["shown"]["factored"]["discounted_sem"] == pytest.approx(1.0)
     assert record["0.9"]["best"] == {"factored": {"per_seed": [7.0], "discounted": 7.0, "discounted_sem": None},
+                                     "jeffrey": {"per_seed": [2.0], "discounted": 2.0, "discounted_sem": None},
                                      "exact": {"per_seed": [5.0], "discounted": 5.0, "discounted_sem": None}}
-    assert "| 0.9 | best | 7.00 (1 seed) | — | 5.00 (1 seed) |" in corr.dqn_table(record)
+    # Columns: factored, bias_combine, jeffrey, proposed, projected, exact.
+    assert ("| 0.9 | best | 7.00 (1 seed) | — | 2.00 (1 seed) | — | — | 5.00 (1 seed) | 7.00 ; — ; 2.00 ; — ; — ; 5.00 |"
+            in corr.dqn_table(record))
 
 
 def test_rocksample_tables_equal_their_data():

@@ -264,6 +264,26 @@ def test_outer_product_input(model):
     assert q.shape == (3, 4)
 
 
+def test_log_input_adds_each_belief_entrys_scaled_log():
+    """log_input: the beliefs, then log(max(b, 1e-6)) / log(1e6) of each entry, in [-1, 0]."""
+    from dbelief.rl.learners.dqn import BeliefQNet
+
+    net = BeliefQNet({"r0": 2, "r1": 3}, 4, [8], log_input=True)
+    assert net.n_in == 2 * (2 + 3)
+    b0, b1 = torch.tensor([[1e-8, 1.0]]), torch.tensor([[0.5, 0.25, 0.25]])
+    # By hand: 1e-8 is floored to 1e-6 (-1), log 1 = 0, ln 0.5 / ln 1e6 = -0.693147 / 13.815511.
+    want = torch.tensor([[1e-8, 1.0, 0.5, 0.25, 0.25, -1.0, 0.0, -0.0501717, -0.1003433, -0.1003433]])
+    torch.testing.assert_close(net.features(b0, b1), want, atol=1e-6, rtol=0)
+    assert net(b0, b1).shape == (1, 4)
+
+
+def test_a_checkpoint_without_the_log_input_is_refused_by_one_with_it(model):
+    learner = DQNLearner(model=model, hidden=[8])
+    other = DQNLearner(model=model, hidden=[8], log_input=True)
+    with pytest.raises(ValueError, match=r"log_input=True"):
+        other.load_state_dict(learner.state_dict())
+
+
 def test_fetch_input_is_the_beliefs_heading_one_hot_and_holding_flag(model):
     """The network reads the model's context features; fetch's are the heading one-hot and
     the holding flag of the learner before the model (issue 19), so its input, bit for bit."""

@@ -4,6 +4,7 @@ name: dqn
 train_episodes: 6000     # default of train.episodes for this learner
 hidden: [128, 128]       # MLP hidden widths
 outer_input: false       # true: the MLP reads b_x (outer) b_y, the cell belief, instead of b_x, b_y
+log_input: false         # true: the MLP also reads log(max(b, 1e-6)) / log(1e6) of every belief entry (a known-absent value far from an unlikely one)
 lr: 1.0e-3               # Adam learning rate
 gamma: 0.99              # TD discount
 batch_size: 256          # replay batch

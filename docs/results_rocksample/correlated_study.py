@@ -116,8 +116,10 @@ def qmdp_table(returns: dict) -> str:
 
 
 #: The beliefs DQN was trained on at each c (--dqn): the run dirs' names, and the belief each is.
-DQN_FILTERS = ("factored", "proposed", "exact")
-DQN_BELIEFS = {"factored": "factored/normal", "proposed": "factored/proposed", "exact": "exact/normal"}
+DQN_FILTERS = ("factored", "bias_combine", "jeffrey", "proposed", "projected", "exact")
+DQN_BELIEFS = {"factored": "factored/normal", "bias_combine": "factored/bias_combine",
+               "jeffrey": "factored/jeffrey", "proposed": "factored/proposed",
+               "projected": "projected/normal", "exact": "exact/normal"}
 
 
 def margin_over(run: Path) -> str:

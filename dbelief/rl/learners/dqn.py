@@ -22,6 +22,7 @@ with ``demo_margin_over="best"``, one of the actions tied at the demonstrator's 
 
 from __future__ import annotations
 
+import math
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -46,6 +47,8 @@ __all__ = ["BeliefQNet", "DEMO_BEST_KEY", "DemonstrationMixer", "DemonstrationMa
 
 #: Where the :class:`DemonstrationMixer` writes the demonstrator's best actions, ``(B, A)`` bool.
 DEMO_BEST_KEY = "demo_best"
+#: The least belief that :class:`BeliefQNet`'s log features tell apart from 0.
+LOG_FLOOR = 1e-6
 
 
 class BeliefQNet(nn.Module):
@@ -57,11 +60,19 @@ class BeliefQNet(nn.Module):
     reads it) instead of side by side: a value that depends on the cell is then linear in the
     input, where a plain MLP has to learn the product itself.
 
+    With ``log_input=True`` every belief entry also enters as ``log(max(b, 1e-6)) / log(1e6)``,
+    in ``[-1, 0]``: a value known to be absent (``b = 1e-4``) is then far from one that is
+    merely unlikely (``b = 0.05``), where in ``b`` itself the two differ by 0.05. A RockSample
+    Check of a rock already known bad is worth ``γ`` times the best action, and Checks of
+    uncertain rocks are worth more, so a Q-network has to tell those beliefs apart
+    (docs/results_rocksample.md, "The loop that is left").
+
     Args:
         sizes: number of values of each belief attribute, e.g. ``{"x": 13, "y": 13, "l": 4}``.
         n_actions: number of Q-values out.
         hidden: widths of the hidden layers (each >= 1).
         outer: the outer-product input above.
+        log_input: the log features above, beside the beliefs (and beside their outer product).
         context_features: ``(C, F)``, how the network sees each context (a model's
             ``context_features``); ``None``: the network reads the beliefs alone.
 
@@ -70,13 +81,15 @@ class BeliefQNet(nn.Module):
     """
 
     def __init__(self, sizes: Mapping[str, int], n_actions: int, hidden: Sequence[int],
-                 outer: bool = False, context_features: torch.Tensor | None = None):
+                 outer: bool = False, context_features: torch.Tensor | None = None,
+                 log_input: bool = False):
         super().__init__()
         m = list(sizes.values())
         if outer and len(m) < 2:
             raise ValueError(f"outer=True needs two belief attributes, got sizes {dict(sizes)}")
-        self.outer = bool(outer)
+        self.outer, self.log_input = bool(outer), bool(log_input)
         n_beliefs = m[0] * m[1] + sum(m[2:]) if outer else sum(m)
+        n_beliefs *= 2 if self.log_input else 1
         # A plain tensor, not a buffer: the loss module's parameters (and the target network's)
         # are the MLP's alone. The features are exact in any float dtype (fetch's are 0 / 1).
         self.context_features = (None if context_features is None
@@ -102,6 +115,8 @@ class BeliefQNet(nn.Module):
         if self.outer:
             bx, by, *rest = beliefs
             beliefs = [(bx.unsqueeze(-1) * by.unsqueeze(-2)).flatten(-2), *rest]
+        if self.log_input:
+            beliefs = [*beliefs, *(b.clamp_min(LOG_FLOOR).log() / -math.log(LOG_FLOOR) for b in beliefs)]
         if context is not None:
             table = self.context_features.to(device=context.device, dtype=dtype)
             beliefs = [*beliefs, table[context.long()]]
@@ -273,6 +288,8 @@ class DQNLearner(ReplayLearner):
             :func:`~dbelief.rl.builders.make_learner`.
         hidden: hidden-layer widths of the Q-network.
         outer_input: feed ``b_x ⊗ b_y`` instead of ``b_x, b_y`` (:class:`BeliefQNet`).
+        log_input: feed each belief's log too, floored at 1e-6 and scaled into ``[-1, 0]``
+            (:class:`BeliefQNet`).
         lr: Adam learning rate.
         gamma: discount of the TD target.
         batch_size, buffer_size: replay batch and capacity (transitions).
@@ -338,6 +355,7 @@ class DQNLearner(ReplayLearner):
         total_episodes: int = 1000,
         hidden: Sequence[int] = (128, 128),
         outer_input: bool = False,
+        log_input: bool = False,
         lr: float = 1e-3,
         gamma: float = 0.99,
         batch_size: int = 256,
@@ -426,7 +444,8 @@ class DQNLearner(ReplayLearner):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
             self.net = BeliefQNet(sizes, n_actions, hidden, outer=outer_input,
-                                  context_features=None if model is None else model.context_features)
+                                  context_features=None if model is None else model.context_features,
+                                  log_input=log_input)
             self.net.to(self.device)
         # Unbatched spec: the actor and ε-greedy apply to any batch of envs.
         spec = Categorical(n_actions, device=self.device)
@@ -615,7 +634,7 @@ class DQNLearner(ReplayLearner):
                 tuple(own[k].shape) != tuple(saved[k].shape) for k in own):
             raise ValueError(f"checkpoint Q-network has parameter shapes {_net_shapes(saved)}, "
                              f"this learner's (hidden={self.hidden}, outer_input="
-                             f"{self.net.outer}) {_net_shapes(own)}")
+                             f"{self.net.outer}, log_input={self.net.log_input}) {_net_shapes(own)}")
         if (state.get("belief") is None) != (self.belief is None):
             raise ValueError("checkpoint and learner differ in training the belief (learner.train_belief)")
         buffer = self._loaded_buffer(state["buffer"])
