@@ -145,6 +145,16 @@ def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
             in corr.dqn_table(record))
 
 
+@pytest.mark.parametrize("record", ["drqn_7_8.json", "drqn_best_7_8.json", "drqn_11_11.json"])
+def test_rocksample_drqn_figures_are_their_records(record):
+    """The DRQN figures of docs/results_rocksample.md are their records' mean ± SEM and seeds."""
+    data = json.loads((ROOT / "docs" / "results_rocksample" / record).read_text())
+    doc = " ".join((ROOT / "docs" / "results_rocksample.md").read_text().split())
+    seeds = ", ".join(f"{r['discounted']:.2f}" for r in data["runs"])
+    assert f"{data['discounted']:.2f} ± {data['discounted_sem']:.2f} ({seeds}" in doc
+    assert data["discounted"] == pytest.approx(sum(r["discounted"] for r in data["runs"]) / len(data["runs"]))
+
+
 def test_rocksample_tables_equal_their_data():
     """docs/results_rocksample.md's tables are the ones its two study scripts print from the
     records beside them (rocksample.json, the pomdp_py records, correlated_nll.json,

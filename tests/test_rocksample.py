@@ -140,6 +140,25 @@ def test_correlated_prior_and_its_knowledge():
     torch.testing.assert_close(K / K.sum(), p)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_bias_init_is_the_plain_filter_bit_for_bit_on_correlated_rocks(dtype):
+    """The bias belief of symmetric conditionals is 1/2 for every rock, the factored filter's
+    own prior, so ``method=bias_init`` is ``method=normal`` exactly (docs/results_rocksample.md:
+    one DQN row stands for both); the three revisions that mix it in each step are not."""
+    def beliefs(method):
+        cfg = make_cfg("env=rocksample", "env.instance=7_8", "env.correlation=0.9", "filter=factored",
+                       f"method={method}", f"dtype={dtype}")
+        env = make_env(cfg, 16, seed=7)
+        policy = RandomPolicy(env.action_spec.space.n, torch.Generator().manual_seed(0))
+        td = env.rollout(60, policy, break_when_any_done=False)
+        return torch.cat([td["next", f"belief_r{i}"] for i in range(8)], -1)
+
+    normal = beliefs("normal")
+    assert torch.equal(beliefs("bias_init"), normal)
+    assert not torch.allclose(beliefs("jeffrey"), normal, atol=1e-3)
+
+
 def test_default_groups_rule():
     # 0 pairs with its nearest, 2; the lone 1 joins the group of its nearest rock (2: sqrt 41 < sqrt 50).
     assert default_groups([(0, 0), (5, 5), (0, 1)]) == [[0, 1, 2]]
