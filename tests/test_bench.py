@@ -55,9 +55,14 @@ def test_quick_bench_records(tmp_path):
     json.dumps(recs)
 
 
-def test_plain_dqn_reference_computes_the_learners_td_loss(tmp_path):
+@pytest.mark.parametrize("log_input", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_plain_dqn_reference_computes_the_learners_td_loss(tmp_path, log_input):
+    """The bench's plain update reads the learner's own input (with its log features too)."""
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        learner = bench._dqn_learner(quick_cfg(tmp_path), "cpu")
+        cfg = quick_cfg(tmp_path)
+        cfg.bench.dqn_overrides = [*cfg.bench.dqn_overrides, f"learner.log_input={log_input}"]
+        learner = bench._dqn_learner(cfg, "cpu")
+    assert learner.net.log_input is log_input
     target = list(learner.loss.target_value_network_params.values(True, True))
     with torch.no_grad():
         target[0].mul_(0.5)  # a target that differs from the online network

@@ -2,8 +2,8 @@
 
 import importlib.util
 import json
-import statistics
 import re
+import statistics
 from pathlib import Path
 
 import pytest
@@ -126,7 +126,7 @@ def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
     corr = _study("docs/results_rocksample/correlated_study.py")
     runs = {"c0.9_factored_s0": (None, 1.0), "c0.9_factored_s1": (None, 3.0),
             "c0.9_exact_s0": ("best", 5.0), "c0.9_factored_s2": ("best", 7.0),
-            "c0.9_jeffrey_s0": ("best", 2.0)}
+            "c0.9_jeffrey_s0": ("best", 2.0), "c0.9_bias_combine_s0": ("best", 4.0)}
     for name, (over, ret) in runs.items():
         d = tmp_path / name
         d.mkdir()
@@ -138,10 +138,11 @@ def test_correlated_dqn_rows_are_grouped_by_the_runs_margin(tmp_path):
     assert record["0.9"]["shown"]["factored"]["per_seed"] == [1.0, 3.0]
     assert record["0.9"]["shown"]["factored"]["discounted_sem"] == pytest.approx(1.0)
     assert record["0.9"]["best"] == {"factored": {"per_seed": [7.0], "discounted": 7.0, "discounted_sem": None},
+                                     "bias_combine": {"per_seed": [4.0], "discounted": 4.0, "discounted_sem": None},
                                      "jeffrey": {"per_seed": [2.0], "discounted": 2.0, "discounted_sem": None},
                                      "exact": {"per_seed": [5.0], "discounted": 5.0, "discounted_sem": None}}
     # Columns: factored, bias_combine, jeffrey, proposed, projected, exact.
-    assert ("| 0.9 | best | 7.00 (1 seed) | — | 2.00 (1 seed) | — | — | 5.00 (1 seed) | 7.00 ; — ; 2.00 ; — ; — ; 5.00 |"
+    assert ("| 0.9 | best | 7.00 (1 seed) | 4.00 (1 seed) | 2.00 (1 seed) | — | — | 5.00 (1 seed) | 7.00 ; 4.00 ; 2.00 ; — ; — ; 5.00 |"
             in corr.dqn_table(record))
 
 
@@ -152,7 +153,9 @@ def test_rocksample_drqn_figures_are_their_records(record):
     doc = " ".join((ROOT / "docs" / "results_rocksample.md").read_text().split())
     seeds = ", ".join(f"{r['discounted']:.2f}" for r in data["runs"])
     assert f"{data['discounted']:.2f} ± {data['discounted_sem']:.2f} ({seeds}" in doc
-    assert data["discounted"] == pytest.approx(sum(r["discounted"] for r in data["runs"]) / len(data["runs"]))
+    values = [r["discounted"] for r in data["runs"]]
+    assert data["discounted"] == pytest.approx(statistics.fmean(values))
+    assert data["discounted_sem"] == pytest.approx(statistics.stdev(values) / len(values) ** 0.5)
 
 
 def test_rocksample_tables_equal_their_data():

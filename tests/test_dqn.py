@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 
 import pytest
 import torch
@@ -277,11 +278,43 @@ def test_log_input_adds_each_belief_entrys_scaled_log():
     assert net(b0, b1).shape == (1, 4)
 
 
+def test_log_input_comes_after_the_beliefs_and_before_the_context(model):
+    """Default off, the input is the beliefs and the context's features, as before; on, the
+    logs of the beliefs sit between the two, in the beliefs' dtype."""
+    from dbelief.rl.learners.dqn import BeliefQNet
+
+    td = belief_td(5, torch.Generator().manual_seed(2))
+    rows = [td[k].double() for k in ("belief_x", "belief_y", "belief_l")] + [td["context"]]
+    plain = BeliefQNet(SIZES, 4, [8], context_features=model.context_features)
+    logs = BeliefQNet(SIZES, 4, [8], context_features=model.context_features, log_input=True)
+    table = model.context_features.double()[td["context"].long()]
+    assert plain.n_in == 13 + 13 + 4 + table.shape[1] and logs.n_in == plain.n_in + 30
+    assert torch.equal(plain.features(*rows), torch.cat([*rows[:3], table], -1))
+    got = logs.features(*rows)
+    assert got.dtype == torch.float64
+    assert torch.equal(got[:, :30], torch.cat(rows[:3], -1)) and torch.equal(got[:, 60:], table)
+    torch.testing.assert_close(got[:, 30:60], torch.cat(rows[:3], -1).clamp_min(1e-6).log() / math.log(1e6))
+
+
 def test_a_checkpoint_without_the_log_input_is_refused_by_one_with_it(model):
     learner = DQNLearner(model=model, hidden=[8])
     other = DQNLearner(model=model, hidden=[8], log_input=True)
-    with pytest.raises(ValueError, match=r"log_input=True"):
+    with pytest.raises(ValueError, match=r"log_input=False\), this learner's as \(outer_input=False, log_input=True\)"):
         other.load_state_dict(learner.state_dict())
+
+
+def test_inputs_of_equal_width_but_other_meaning_are_refused():
+    """Two 4-valued beliefs: their outer product (16) and beliefs with logs (2 · 8) are one
+    width, so the parameter shapes agree; the checkpoint's input flags tell them apart."""
+    sizes = {"a": 4, "b": 4}
+    outer = DQNLearner(sizes=sizes, n_actions=3, hidden=[8], outer_input=True)
+    logs = DQNLearner(sizes=sizes, n_actions=3, hidden=[8], log_input=True)
+    assert outer.net.n_in == logs.net.n_in == 16
+    with pytest.raises(ValueError, match=r"outer_input=True, log_input=False\), this learner's as \(outer_input=False, log_input=True"):
+        logs.load_state_dict(outer.state_dict())
+    state = outer.state_dict()
+    del state["net_input"]                     # a checkpoint from before the flags were kept
+    DQNLearner(sizes=sizes, n_actions=3, hidden=[8], outer_input=True).load_state_dict(state)
 
 
 def test_fetch_input_is_the_beliefs_heading_one_hot_and_holding_flag(model):

@@ -317,17 +317,9 @@ class PlainDoubleDQN:
                                       fused=opt["fused"])
         self.gamma, self.tau = float(learner.loss.value_estimator.gamma), 1 - learner.target.eps
         self.clip, self.device = learner.grad_clip, learner.device
-        # How the network sees each context, (C, F) (fetch: the heading one-hot and the holding
-        # flag); None: it reads the beliefs alone.
-        table = learner.net.context_features
-        self.context_features = None if table is None else table.to(learner.device)
-
-    def features(self, *rows: torch.Tensor) -> torch.Tensor:
-        """``[b_1, ..., b_k, context_features[c]]`` from the beliefs and the context."""
-        if self.context_features is None:
-            return torch.cat(rows, -1)
-        *beliefs, context = rows
-        return torch.cat([*beliefs, self.context_features.to(beliefs[0].dtype)[context.long()]], -1)
+        # The learner's own input (beliefs, their outer product or logs where asked, the
+        # context's features): the two updates differ in the loss and the optimizer step only.
+        self.features = learner.net.features
 
     def loss(self, rows: list[torch.Tensor]) -> torch.Tensor:
         """The TD loss on ``rows`` (one tensor per key of the learner's ``stored_keys``)."""

@@ -603,6 +603,7 @@ class DQNLearner(ReplayLearner):
         (``learning_starts``), so it is no longer the uninterrupted run."""
         mask = None if self.mixer is None or self.mixer.mask is None else self.mixer.mask
         return {
+            "net_input": {"outer": self.net.outer, "log_input": self.net.log_input},
             "loss_module": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "egreedy": self.egreedy.state_dict(),
@@ -629,12 +630,18 @@ class DQNLearner(ReplayLearner):
                              f"{self.demo_buffer is not None})")
         if (state["planner_rng"] is None) != (self.planner is None):
             raise ValueError("checkpoint and learner differ in having a demonstrator")
+        mine = {"outer": self.net.outer, "log_input": self.net.log_input}
+        theirs = state.get("net_input")   # absent in checkpoints written before log_input
+        if theirs is not None and dict(theirs) != mine:
+            raise ValueError(f"checkpoint Q-network reads its input as (outer_input={theirs['outer']}, "
+                             f"log_input={theirs['log_input']}), this learner's as (outer_input="
+                             f"{mine['outer']}, log_input={mine['log_input']})")
         own, saved = self.loss.state_dict(), state["loss_module"]
         if own.keys() != saved.keys() or any(
                 tuple(own[k].shape) != tuple(saved[k].shape) for k in own):
             raise ValueError(f"checkpoint Q-network has parameter shapes {_net_shapes(saved)}, "
                              f"this learner's (hidden={self.hidden}, outer_input="
-                             f"{self.net.outer}, log_input={self.net.log_input}) {_net_shapes(own)}")
+                             f"{self.net.outer}) {_net_shapes(own)}")
         if (state.get("belief") is None) != (self.belief is None):
             raise ValueError("checkpoint and learner differ in training the belief (learner.train_belief)")
         buffer = self._loaded_buffer(state["buffer"])
