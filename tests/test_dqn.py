@@ -303,6 +303,12 @@ def test_a_checkpoint_without_the_log_input_is_refused_by_one_with_it(model):
         other.load_state_dict(learner.state_dict())
 
 
+@pytest.mark.parametrize("key", ["outer_input", "log_input"])
+def test_an_input_flag_that_is_not_a_bool_is_one_line(model, key):
+    with pytest.raises(ValueError, match=rf"^learner\.{key} must be true or false, got 'maybe'$"):
+        DQNLearner(model=model, hidden=[8], **{key: "maybe"})
+
+
 def test_inputs_of_equal_width_but_other_meaning_are_refused():
     """Two 4-valued beliefs: their outer product (16) and beliefs with logs (2 · 8) are one
     width, so the parameter shapes agree; the checkpoint's input flags tell them apart."""

@@ -59,6 +59,8 @@ def held_bytes(obj, depth: int = 6) -> int:
 
     def visit(o, d):
         if isinstance(o, torch.Tensor):
+            # Keyed by address within this one call, to count a storage that several tensors
+            # view once; nothing is kept between calls, so no other object can stale it.
             storage = o.untyped_storage()
             seen[storage.data_ptr()] = storage.nbytes()
             return

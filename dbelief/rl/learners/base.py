@@ -21,12 +21,17 @@ def exploring() -> bool:
     return exploration_type() in (ExplorationType.RANDOM, None)
 
 
+def tied_best(q: torch.Tensor) -> torch.Tensor:
+    """``(..., A)`` bool: the actions at the maximum of ``q`` over its last dim (all the tied
+    ones). ``amax``: the values of ``max`` without its indices (a third of its time on (B, 4))."""
+    return q == q.amax(-1, keepdim=True)
+
+
 def greedy(q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Argmax over the last dim with ties broken uniformly at random (unseen states have all-zero
     Q-values, so a fixed tie rule would always pick action 0)."""
     noise = torch.rand(q.shape, generator=generator, device=q.device)
-    # amax: the values of max without its indices (a third of its time on (B, 4) here)
-    return noise.masked_fill_(q != q.amax(-1, keepdim=True), -1.0).argmax(-1)
+    return noise.masked_fill_(~tied_best(q), -1.0).argmax(-1)
 
 
 class EpsilonSchedule:

@@ -35,7 +35,8 @@ from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
-from dbelief.rl.learners.base import ReplayLearner, SeededEGreedy, check_positive, demo_rows, exploring
+from dbelief.rl.learners.base import (ReplayLearner, SeededEGreedy, check_positive, demo_rows, exploring,
+                                    tied_best)
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import TIE_BREAKS, QMDPPlanner
@@ -191,7 +192,7 @@ class DemonstrationMixer(TensorDictModuleBase):
             shown = out.get("action")
             tensordict.set("action", torch.where(demo, shown, action))
             q = out.get("action_value", None) if self.ties else None
-            rated = (q == q.amax(-1, keepdim=True) if q is not None else
+            rated = (tied_best(q) if q is not None else
                      torch.nn.functional.one_hot(shown.long(), self.n_actions).bool())
             best = rated & demo.unsqueeze(-1)
         tensordict.set(DEMO_BEST_KEY, best)
@@ -428,6 +429,9 @@ class DQNLearner(ReplayLearner):
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
         check_demo_options(demo_margin_over, demo_tie_break)
+        for name, flag in (("outer_input", outer_input), ("log_input", log_input)):
+            if not isinstance(flag, bool):   # `learner.log_input=maybe` arrives as a string
+                raise ValueError(f"learner.{name} must be true or false, got {flag!r}")
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if sizes is None:

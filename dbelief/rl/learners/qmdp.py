@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from dbelief.core.planning import value_iteration
-from dbelief.rl.learners.base import Learner, greedy
+from dbelief.rl.learners.base import Learner, greedy, tied_best
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["QMDPPlanner", "QMDPActor", "RULES", "TIE_BREAKS"]
@@ -54,8 +54,7 @@ class QMDPActor(TensorDictModuleBase):
         q = planner.q_values(tensordict)
         score = q
         if planner.tie_break == "information":
-            tied = q == q.amax(-1, keepdim=True)
-            score = planner.information(tensordict).masked_fill(~tied, float("-inf"))
+            score = planner.information(tensordict).masked_fill(~tied_best(q), float("-inf"))
         return tensordict.update({"action": greedy(score, planner.rng), "action_value": q})
 
 
