@@ -386,3 +386,26 @@ def test_information_tie_break_checks_the_rock_that_tells_most():
     assert {f"belief_{a}" for a in model.attributes} <= set(joint.in_keys)
     with pytest.raises(ValueError, match="tie_break must be one of"):
         QMDPPlanner(model, horizon=10, tie_break="entropy")
+
+
+def test_the_values_are_built_on_first_use_and_a_greedy_dqn_never_asks_for_them(fetch_map):
+    """A DQN learner's demonstrator runs value iteration only when a demonstration is played:
+    its greedy policy (evaluation) leaves it unbuilt; an exploring step that demonstrates
+    builds it, equal to value iteration on the model."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from dbelief.rl.learners import DQNLearner
+
+    model = fetch_map.model()
+    learner = DQNLearner(model=model, hidden=[8], demo_episodes=2, horizon=50)
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict({"belief_x": torch.rand(3, 13, generator=g).softmax(-1),
+                     "belief_y": torch.rand(3, 13, generator=g).softmax(-1),
+                     "belief_l": torch.rand(3, 4, generator=g).softmax(-1),
+                     "context": torch.tensor([0, 3, 5])}, [3])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        learner.policy(td.clone())
+    assert learner.planner._q is None
+    with set_exploration_type(ExplorationType.RANDOM):
+        learner.policy(td.clone())
+    assert learner.planner._q is not None
+    torch.testing.assert_close(learner.planner.q, model_value_iteration(model, 50), rtol=0, atol=0)

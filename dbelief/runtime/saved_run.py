@@ -27,7 +27,8 @@ class SavedRun:
 
     Args:
         path: the run dir (or its ``checkpoint.pt``).
-        overrides: dotted ``key=value`` strings; each key must exist in the run's config.
+        overrides: dotted ``key=value`` strings, each key one the run's config has; or
+            ``+key=value``, a key it lacks (an option added after the run was made).
 
     Raises:
         CheckpointError: no ``config.yaml`` or no readable checkpoint in ``path``.
@@ -44,15 +45,23 @@ class SavedRun:
             raise CheckpointError(f"{self.path} is not a run dir of dbelief.train: no config.yaml")
         cfg = OmegaConf.load(config)
         check_saved_config(OmegaConf.to_container(cfg, resolve=False), config)
-        bad = [o for o in overrides if "=" not in o or o.startswith("=")]
+        bad = [o for o in overrides if "=" not in o or o.lstrip("+").startswith("=")]
         if bad:
-            raise ValueError(f"overrides must be key=value, got {bad}")
+            raise ValueError(f"overrides must be key=value (or +key=value), got {bad}")
         missing = object()
         for o in overrides:
             key = o.split("=", 1)[0]
-            if OmegaConf.select(cfg, key, default=missing) is missing:
-                raise ValueError(f"override {o!r}: the run's config has no key {key!r}")
-        self.cfg: DictConfig = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+            # Hydra's convention: `+key=value` adds a key the run's config lacks (an option
+            # newer than the run, such as learner.self_loop_backup), `key=value` changes one it has.
+            if key.startswith("+"):
+                if OmegaConf.select(cfg, key[1:], default=missing) is not missing:
+                    raise ValueError(f"override {o!r}: the run's config has {key[1:]!r} already; "
+                                     f"write {o[1:]!r}")
+            elif OmegaConf.select(cfg, key, default=missing) is missing:
+                raise ValueError(f"override {o!r}: the run's config has no key {key!r} "
+                                 f"(+{o} adds one)")
+        self.cfg: DictConfig = OmegaConf.merge(
+            cfg, OmegaConf.from_dotlist([o.lstrip("+") for o in overrides]))
         self.overrides = list(overrides)
         self.checkpoint = load_checkpoint(self.path / CHECKPOINT)
 

@@ -14,8 +14,11 @@ For each instance:
 DQN on the belief is run by its own commands (docs/results_rocksample.md lists them) and its
 ``eval.json`` files are read from ``--dqn DIR`` where given: ``DIR/dqn_<instance>_s<seed>``
 (``learner.demo_margin_over=best``), ``DIR/dqn_log_<instance>_s<seed>`` (that and
-``learner.log_input=true``) and ``DIR/dqn_info_<instance>_s<seed>``
-(``learner.demo_tie_break=information``).
+``learner.log_input=true``), ``DIR/dqn_info_<instance>_s<seed>``
+(``learner.demo_tie_break=information``) and ``DIR/slb_<instance>_s<seed>`` (the first with
+``learner.self_loop_backup=true``, docs/model.md §7e); and the first's ``selfloop.json``, its
+re-evaluation with the self-loop backup (``python -m dbelief.evaluate RUN
++learner.self_loop_backup=true --out selfloop.json``). ``--dqn`` takes several dirs.
 
 Run from the repository root: ``python docs/results_rocksample/rocksample_study.py``; writes
 ``docs/results_rocksample/rocksample.json`` (``--out``) and prints the rows.
@@ -131,13 +134,19 @@ def peer_rules_table(peers: dict) -> str:
     return "\n".join(lines)
 
 
-def dqn_runs(root: Path | None, instance: str, prefix: str = "dqn") -> dict | None:
-    """The summary of the DQN runs ``root/<prefix>_<instance>_s<seed>/eval.json``: ``dqn``
-    (the margin over QMDP's tied best actions), ``dqn_log`` (that, and the log input) or
-    ``dqn_info`` (the demonstrator that breaks its ties by information)."""
-    if root is None:
-        return None
-    runs = [json.loads(p.read_text()) for p in sorted(root.glob(f"{prefix}_{instance}_s*/eval.json"))]
+#: The DQN columns: (record key, run-dir prefix, the record file read in each run dir).
+DQN_COLUMNS = (("dqn", "dqn", "eval.json"), ("dqn_slb_eval", "dqn", "selfloop.json"),
+               ("dqn_slb", "slb", "eval.json"), ("dqn_log", "dqn_log", "eval.json"),
+               ("dqn_info", "dqn_info", "eval.json"))
+
+
+def dqn_runs(roots, instance: str, prefix: str = "dqn", record: str = "eval.json") -> dict | None:
+    """The summary of the DQN runs ``<root>/<prefix>_<instance>_s<seed>/<record>`` over the
+    dirs ``roots``: ``dqn`` (the margin over QMDP's tied best actions), ``dqn_log`` (that, and
+    the log input), ``dqn_info`` (the demonstrator that breaks its ties by information) or
+    ``slb`` (the self-loop backup); ``record`` ``selfloop.json``: the re-evaluation with it."""
+    paths = sorted(p for root in roots or () for p in Path(root).glob(f"{prefix}_{instance}_s*/{record}"))
+    runs = [json.loads(p.read_text()) for p in paths]
     return summary(runs) if runs else None
 
 
@@ -161,9 +170,10 @@ def table(record: dict, peers: dict | None = None) -> str:
     """The table of docs/results_rocksample.md from this script's record and pomdp_py's runs
     (``peers``: instance -> its record, docs/results_rocksample/peer/)."""
     lines = ["| instance | random | QMDP | QMDP, ties by information | DQN on the belief | "
+             "DQN, self-loop backup at evaluation | DQN, self-loop backup | "
              "DQN, log input | DQN, demonstrator ties by information | SARSOP | POMCP (published) | "
              "POMCP, pomdp_py here | dbelief env-steps/s at B = 4,096 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for inst, row in record["rows"].items():
         peer = (peers or {}).get(inst)
         peer_cell = "—"
@@ -174,7 +184,8 @@ def table(record: dict, peers: dict | None = None) -> str:
                          f"{peer['mean_seconds_per_decision']:.1f} s a step)")
         rate = row.get("env_steps_per_s_B4096")
         lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
-                     f"{_pm(row.get('qmdp_info'))} | {_pm(row.get('dqn'))} | {_pm(row.get('dqn_log'))} | "
+                     f"{_pm(row.get('qmdp_info'))} | {_pm(row.get('dqn'))} | {_pm(row.get('dqn_slb_eval'))} | "
+                     f"{_pm(row.get('dqn_slb'))} | {_pm(row.get('dqn_log'))} | "
                      f"{_pm(row.get('dqn_info'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
                      f"{peer_cell} | {'—' if rate is None else f'{rate:,.0f}'} |")
     return "\n".join(lines)
@@ -184,8 +195,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path(__file__).with_name("rocksample.json"))
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
-    p.add_argument("--dqn", type=Path, default=None,
-                   help="a dir of dqn_<instance>_s<seed>, dqn_log_... and dqn_info_... runs (their eval.json)")
+    p.add_argument("--dqn", type=Path, nargs="*", default=[],
+                   help="dirs of dqn_<instance>_s<seed>, dqn_log_..., dqn_info_... and slb_... runs (their eval.json)")
     p.add_argument("--instances", nargs="*", default=list(INSTANCES))
     p.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS),
                    help="QMDP's evaluation seeds (RS(15,15)'s planner takes 15-20 min to build a seed here)")
@@ -208,8 +219,8 @@ def main() -> None:
                     row[part] = qmdp(inst, args.runs, args.seeds, tie_break)
                 except subprocess.CalledProcessError as e:
                     row[part] = {"error": f"exit {e.returncode}"}
-        for part in ("dqn", "dqn_log", "dqn_info"):
-            runs = dqn_runs(args.dqn, inst, part)
+        for part, prefix, record in DQN_COLUMNS:
+            runs = dqn_runs(args.dqn, inst, prefix, record)
             if runs is not None:
                 row[part] = runs
         rows[inst] = row

@@ -40,6 +40,7 @@ from dbelief.rl.learners.base import (ReplayLearner, SeededEGreedy, check_positi
 from dbelief.rl.belief_windows import CARRY_KEY, WINDOW_KEY, trained_belief
 from dbelief.rl.finite import checked_step
 from dbelief.rl.learners.qmdp import TIE_BREAKS, QMDPPlanner
+from dbelief.rl.learners.self_loop import SelfLoopBackup
 from dbelief.rl.replay import buffer_state, load_buffer_state, pack, unpack
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
@@ -270,8 +271,9 @@ def large_margin(q: torch.Tensor, best: torch.Tensor, margin: float) -> torch.Te
 class DQNLearner(ReplayLearner):
     """Deep Q-learning on the continuous belief, behind the loop's interface.
 
-    :attr:`policy` is ``TensorDictSequential(QValueActor, SeededEGreedy)``, followed by the
-    :class:`DemonstrationMixer` where ``demo_episodes > 0``; the loss is ``DQNLoss`` plus, where
+    :attr:`policy` is ``TensorDictSequential(QValueActor, SeededEGreedy)``, with
+    :class:`~dbelief.rl.learners.self_loop.SelfLoopBackup` between the two where
+    ``self_loop_backup``, followed by the :class:`DemonstrationMixer` where ``demo_episodes > 0``; the loss is ``DQNLoss`` plus, where
     ``demo_margin > 0``, the :class:`DemonstrationMarginLoss`.
 
     One update is TorchRL's: a batch from the replay buffers' ``sample`` (:meth:`_sample`),
@@ -338,6 +340,11 @@ class DQNLearner(ReplayLearner):
             flows through (>= 1).
         belief: the env's :class:`~dbelief.rl.transforms.BeliefTransform` (with
             ``train_belief``).
+        self_loop_backup: choose the greedy action on the values of :class:`SelfLoopBackup`
+            (an action that leaves the context and the belief where they are is worth its
+            expected reward plus γ times the belief's value; docs/model.md §7e), in training
+            and evaluation. The network and its loss are unchanged.
+        self_loop_tol: how far a marginal may move for an action to count as such a self-loop.
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
@@ -388,6 +395,8 @@ class DQNLearner(ReplayLearner):
         train_belief: bool = False,
         belief_window: int = 2,
         belief=None,
+        self_loop_backup: bool = False,
+        self_loop_tol: float = 0.01,
     ):
         hidden = list(hidden)
         self.hidden = hidden
@@ -429,11 +438,14 @@ class DQNLearner(ReplayLearner):
             raise ValueError(f"demo_margin and demo_loss_weight must be >= 0, got "
                              f"{demo_margin!r}, {demo_loss_weight!r}")
         check_demo_options(demo_margin_over, demo_tie_break)
-        for name, flag in (("outer_input", outer_input), ("log_input", log_input)):
+        for name, flag in (("outer_input", outer_input), ("log_input", log_input),
+                           ("self_loop_backup", self_loop_backup)):
             if not isinstance(flag, bool):   # `learner.log_input=maybe` arrives as a string
                 raise ValueError(f"learner.{name} must be true or false, got {flag!r}")
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
+        if self_loop_backup and model is None:
+            raise ValueError("learner.self_loop_backup needs the model: it predicts the belief with it")
         if sizes is None:
             if model is None:
                 raise ValueError("sizes or model is needed: the belief attributes and their sizes")
@@ -509,8 +521,13 @@ class DQNLearner(ReplayLearner):
         self.last_loss = float("nan")
         self.keep_replay = True  # checkpoint.replay: the agent's transitions in state_dict()
         # The demonstrator breaks ties with the planner's own generator.
+        # learner.self_loop_backup: the greedy action is chosen on the backed-up values; the
+        # loss still reads the network's own (the backup is a rule of acting, docs/model.md §7e).
+        self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol).to(self.device)
+                          if self_loop_backup else None)
         self._policy = TensorDictSequential(
-            self.actor, self.egreedy, *([self.mixer] if self.mixer is not None else []))
+            self.actor, *([self.self_loop] if self.self_loop is not None else []), self.egreedy,
+            *([self.mixer] if self.mixer is not None else []))
 
     def _replay_buffer(self, capacity: int) -> TensorDictReplayBuffer:
         # No batch size here: _sample() splits each batch between two buffers. Both draw

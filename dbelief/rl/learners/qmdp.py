@@ -147,8 +147,7 @@ class QMDPPlanner(Learner):
         self.device = torch.device(device or "cpu")
         A, C, N = model.n_actions, model.n_contexts, model.n_states
         self.n_actions, self.n_contexts = A, C
-        self.q = value_iteration(model, self.horizon).to(self.device)  # (A, C, N)
-        self._bind_q()
+        self._q = None   # value iteration runs on first use (the q property)
         self._states = model.states.to(self.device)
         # The hidden state of each true state: the states' mixed-radix codes, sorted.
         radix = torch.tensor([model.sizes[a] for a in model.attributes], dtype=torch.long)
@@ -173,6 +172,20 @@ class QMDPPlanner(Learner):
                 H = -torch.special.xlogy(Z, Z).sum(-1)
                 self._sensing[a] = (T[a].to(self.device), Z, H)
         self._policy = QMDPActor(self)
+
+    @property
+    def q(self) -> torch.Tensor:
+        """``Q(a, c, n)`` ``(A, C, N)`` float64: :func:`~dbelief.core.planning.value_iteration`
+        over ``horizon`` steps, computed on first use. A DQN learner's demonstrator is then
+        built only where a demonstration is played: re-evaluating a RockSample(15, 15) DQN run
+        does not pay for it (15–27 min and 10.9 GB on this project's machine)."""
+        if self._q is None:
+            self._set_q(value_iteration(self.model, self.horizon).to(self.device))
+        return self._q
+
+    def _set_q(self, q: torch.Tensor) -> None:
+        self._q = q
+        self._bind_q()
 
     def _bind_q(self) -> None:
         # Actions whose Q(a, c, ·) are the same column (RockSample's Checks, under the MDP's
@@ -309,8 +322,8 @@ class QMDPPlanner(Learner):
         return {"q": self.q.cpu(), "rng": self.rng.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        if tuple(state["q"].shape) != tuple(self.q.shape):
-            raise ValueError(f"checkpoint Q has shape {tuple(state['q'].shape)}, expected {tuple(self.q.shape)}")
-        self.q = state["q"].to(self.device)
-        self._bind_q()
+        expected = (self.n_actions, self.n_contexts, self.model.n_states)
+        if tuple(state["q"].shape) != expected:
+            raise ValueError(f"checkpoint Q has shape {tuple(state['q'].shape)}, expected {expected}")
+        self._set_q(state["q"].to(self.device))
         self.rng.set_state(state["rng"])

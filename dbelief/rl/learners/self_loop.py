@@ -1,0 +1,145 @@
+"""The self-loop backup: a decision-time value, by the Bellman equation, of an action that leaves
+the context and the belief where they are (docs/model.md §7e).
+
+A greedy policy on a belief repeats itself forever wherever its best-rated action changes
+neither the context nor the belief: RockSample's Check of a rock already known, a move into the
+grid's edge. The Bellman equation bounds what such an action is worth, ``Q*(b, a) = r(b, a) +
+γ V*(b)``, which is less than ``V*(b)`` wherever ``V*(b)`` is positive and ``r ≤ 0``; a learned
+Q-network need not respect that bound at beliefs its replay buffer seldom holds
+(docs/results_rocksample.md, "The loop that is left"). This module puts the Bellman value in
+place of the network's at such actions when the action is chosen; it does not change the
+network or its loss.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from dbelief.rl.transforms import CONTEXT_KEY, belief_key
+
+__all__ = ["SelfLoopBackup"]
+
+
+class SelfLoopBackup(TensorDictModuleBase):
+    """Replaces ``"action_value"`` at the actions that are self-loops of the belief by their
+    Bellman value given the other actions', and acts greedily on the result (docs/model.md §7e).
+
+    An action ``a`` is a *self-loop* at ``(b, c)`` (:meth:`self_loops`) when, under the model,
+    every outcome keeps the context ``c`` and ends no episode, and the factored filter's update
+    (docs/model.md §3) moves no attribute's marginal by more than ``tol`` (max-norm): neither
+    its prediction ``b̂_i = b_i T_i[a, c]`` nor the posterior after any reading ``o`` of
+    probability above ``tol``. Such an action leaves the agent where it was, so its value is
+    ``r(b, a) + γ V(b)``, with ``r(b, a)`` its expected reward under the product of the
+    marginals (:meth:`expected_reward`). With ``L`` the self-loops at ``(b, c)`` and ``m`` the
+    best network value among the other actions, the belief's value is taken as
+    ``V = max(m, max_{a ∈ L} r(b, a) / (1 − γ))`` (leave by the best other action, or stay on
+    the best self-loop forever), and each ``a ∈ L`` is valued ``r(b, a) + γ V``: the Bellman
+    equation's value given the other actions' values. Where every action is a self-loop
+    nothing changes.
+
+    RockSample: a Check of a rock known to 1e-4 is a self-loop worth ``γ`` times the best
+    other action (about 1.0 below it at γ = 0.95), so a greedy policy that rated it best moves on
+    instead of checking again; a Check of an uncertain rock is not one.
+
+    The rule predicts with the factored filter (the env's belief for ``method=normal``; under a
+    revision method or the exact filter it is the factored update of the marginals the env
+    carries). A rare reading (probability ``≤ tol``) is not looked at: what it could move is
+    worth at most ``tol`` of the value's range.
+
+    Reads every attribute's belief ``(B, M_i)``, ``"context"`` ``(B,)`` and ``"action_value"``
+    ``(B, A)`` (a ``QValueActor``'s); writes ``"action_value"`` (backed up, same dtype),
+    ``"action"`` ``(B,)`` (its argmax) and ``"chosen_action_value"`` ``(B, 1)``.
+
+    Args:
+        model: the :class:`~dbelief.core.model.FactoredPOMDP` the beliefs are of.
+        gamma: the discount of the Q-values, in (0, 1).
+        tol: how far (max-norm) a marginal may move and the action still count as a self-loop,
+            in (0, 1).
+
+    Measured (docs/results_rocksample.md, "DQN, self-loop cap"): applied to the nine saved DQN
+    runs of RockSample(7, 8) and (11, 11) at evaluation, it lifts the plain-input DQN from
+    18.68 to 19.96 on RS(7, 8), and costs about 0.2 ms an env-step at B = 1,000 there.
+    """
+
+    def __init__(self, model, gamma: float, tol: float = 0.01):
+        super().__init__()
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 < float(gamma) < 1.0:
+            raise ValueError(f"learner.self_loop_backup needs learner.gamma in (0, 1), got {gamma!r}")
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0.0 < float(tol) < 1.0:
+            raise ValueError(f"learner.self_loop_tol must be in (0, 1), got {tol!r}")
+        self.model, self.gamma, self.tol = model, float(gamma), float(tol)
+        self.attributes = tuple(model.attributes)
+        self.in_keys = [*(belief_key(a) for a in self.attributes), CONTEXT_KEY, "action_value"]
+        self.out_keys = ["action_value", "action", "chosen_action_value"]
+        A, C = model.n_actions, model.n_contexts
+        # Per (a, c): whether every possible outcome keeps the context and goes on (`stays`);
+        # its expected reward R(a, c, n) = Σ_s p r and whether that is the same in every hidden
+        # state (a Check's 0, a move into the edge's -100), when r(b, a) needs no belief.
+        # One action at a time: all of them at once is 1.2 GB on RS(15, 15).
+        self._prob, self._reward = model.prob.expand(A, C, -1, -1), model.reward.expand(A, C, -1, -1)
+        nxt, end = model.next_context.expand(A, C, -1, -1), model.terminated.expand(A, C, -1, -1)
+        here = torch.arange(C).view(C, 1, 1)
+        stays = torch.empty(A, C, dtype=torch.bool)
+        first, same = torch.empty(A, C, dtype=torch.float64), torch.empty(A, C, dtype=torch.bool)
+        for a in range(A):
+            possible = self._prob[a] > 0                                            # (C, N, S)
+            stays[a] = ((nxt[a] == here) & ~end[a] | ~possible).flatten(1).all(-1)
+            R = (self._prob[a] * self._reward[a]).sum(-1)                          # (C, N)
+            first[a], same[a] = R[:, 0], (R == R[:, :1]).all(-1)
+        self.register_buffer("stays", stays)                                       # (A, C)
+        self.register_buffer("fixed_reward", first)                                # (A, C)
+        self.register_buffer("reward_fixed", same)                                 # (A, C)
+        self.register_buffer("states", model.states.clone())                       # (N, k)
+        T = model.factored_transition()
+        for i, a in enumerate(self.attributes):
+            self.register_buffer(f"_T{i}", T[a])                                    # (A, C, M, M)
+            self.register_buffer(f"_Z{i}", model.observation[a].expand(A, C, -1, -1).clone())  # (A, C, M, O)
+
+    def self_loops(self, td: TensorDictBase) -> torch.Tensor:
+        """``(B, A)`` bool: the actions that are self-loops at each env's belief and context."""
+        c = td.get(CONTEXT_KEY).long().reshape(-1)
+        loop = self.stays[:, c].t().clone()
+        for i, a in enumerate(self.attributes):
+            b = td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)     # (B, M)
+            T, Z = getattr(self, f"_T{i}")[:, c], getattr(self, f"_Z{i}")[:, c]     # (A, B, M, ·)
+            pred = torch.einsum("bm,abmn->ban", b, T)                               # (B, A, M)
+            joint = pred.unsqueeze(-1) * Z.permute(1, 0, 2, 3)                      # (B, A, M, O)
+            p_obs = joint.sum(-2)                                                   # (B, A, O)
+            post = joint / p_obs.unsqueeze(-2).clamp_min(torch.finfo(torch.float64).tiny)
+            moved = (post - pred.unsqueeze(-1)).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
+            loop &= ((pred - b.unsqueeze(1)).abs().amax(-1) < self.tol) & (moved.amax(-1) < self.tol)
+        return loop
+
+    def expected_reward(self, td: TensorDictBase, which: torch.Tensor) -> torch.Tensor:
+        """``r(b, a) = Σ_n b(n) R(a, c, n)`` ``(B, A)`` float64 at the ``which`` ``(B, A)``
+        entries (0 elsewhere), with ``b(n) = Π_i b_i(states[n, i])`` renormalized. An ``(a, c)``
+        whose ``R`` is the same in every hidden state is read from a table; only the others
+        (RockSample's Sample on a rock's cell) sum over the hidden states."""
+        c = td.get(CONTEXT_KEY).long().reshape(-1)
+        r = torch.where(which, self.fixed_reward[:, c].t(), 0.0)
+        env, act = torch.nonzero(which & ~self.reward_fixed[:, c].t(), as_tuple=True)
+        if env.numel():
+            b = None
+            for i, a in enumerate(self.attributes):
+                m = td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)[env]
+                m = m[:, self.states[:, i]]                                         # (K, N)
+                b = m if b is None else b * m
+            at = (act.cpu(), c[env].cpu())   # the model's tables stay where the model is
+            R = (self._prob[at] * self._reward[at]).sum(-1).to(b.device)            # (K, N)
+            r[env, act] = (b * R).sum(-1) / b.sum(-1).clamp_min(torch.finfo(torch.float64).tiny)
+        return r
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = tensordict.get("action_value")
+        q64 = q.detach().to(torch.float64)
+        loop = self.self_loops(tensordict).reshape(q64.shape)
+        r = self.expected_reward(tensordict, loop)
+        leave = q64.masked_fill(loop, float("-inf")).amax(-1, keepdim=True)
+        stay = (r / (1.0 - self.gamma)).masked_fill(~loop, float("-inf")).amax(-1, keepdim=True)
+        v = torch.maximum(leave, stay)
+        backed = torch.where(loop & torch.isfinite(leave), r + self.gamma * v, q64).to(q.dtype)
+        action = backed.argmax(-1)
+        return tensordict.update({"action_value": backed, "action": action,
+                                  "chosen_action_value": backed.gather(-1, action.unsqueeze(-1))})

@@ -1,0 +1,173 @@
+"""The self-loop backup (dbelief.rl.learners.self_loop, docs/model.md §7e): which actions are
+self-loops of the belief, their Bellman value, and the DQN policy that acts on it."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from dbelief.cli.train import train
+from dbelief.core.model import FactoredPOMDP
+from dbelief.domains.rocksample import RockSample
+from dbelief.rl.learners import DQNLearner
+from dbelief.rl.learners.self_loop import SelfLoopBackup
+from dbelief.runtime.saved_run import SavedRun
+
+from conftest import tiny
+
+LOOK, WAIT, GO = range(3)
+
+
+def two_room_model(wait_reward: float = 0.0, actions=("look", "wait", "go")) -> FactoredPOMDP:
+    """One hidden bit ``x`` and two rooms (the context). ``look`` reads ``x`` right 9 times in
+    10, ``wait`` reads nothing, ``go`` changes room; none changes ``x`` or ends the episode."""
+    A = len(actions)
+    next_context = torch.tensor([0, 1]).view(1, 2, 1, 1).expand(A, 2, 2, 1).clone()
+    if "go" in actions:
+        next_context[actions.index("go")] = torch.tensor([1, 0]).view(2, 1, 1)
+    reward = torch.zeros(A, 1, 2, 1, dtype=torch.float64)
+    reward[actions.index("wait")] = wait_reward
+    Z = torch.tensor([[1.0, 0.0], [1.0, 0.0]]).expand(A, 1, 2, 2).clone()
+    Z[actions.index("look")] = torch.tensor([[0.9, 0.1], [0.1, 0.9]])
+    return FactoredPOMDP(
+        attributes={"x": 2}, actions=list(actions), contexts={"room": 2},
+        states=torch.tensor([[0], [1]]), successor=torch.tensor([[0], [1]]).expand(A, 1, 2, 1),
+        prob=torch.ones(A, 1, 2, 1), reward=reward, next_context=next_context,
+        terminated=torch.zeros(A, 1, 2, 1, dtype=torch.bool), observation={"x": Z},
+        observation0={"x": torch.tensor([[1.0, 0.0], [1.0, 0.0]])},
+        start=torch.tensor([[0.5, 0.0], [0.5, 0.0]]))
+
+
+def td_of(belief, q, context=0):
+    return TensorDict({"belief_x": torch.tensor([belief], dtype=torch.float64),
+                       "context": torch.tensor([context]),
+                       "action_value": torch.tensor([q], dtype=torch.float32)}, [1])
+
+
+def test_an_action_that_changes_nothing_is_worth_gamma_times_the_best_other():
+    """b = (0.5, 0.5): only ``wait`` is a self-loop; its value is 0 + 0.9 * max(5, 6) = 5.4 in
+    place of the network's 9, so the greedy action becomes ``go``."""
+    cap = SelfLoopBackup(two_room_model(), gamma=0.9)
+    td = td_of([0.5, 0.5], [5.0, 9.0, 6.0])
+    assert cap.self_loops(td).tolist() == [[False, True, False]]
+    out = cap(td)
+    assert torch.allclose(out["action_value"], torch.tensor([[5.0, 5.4, 6.0]]))
+    assert out["action"].tolist() == [GO] and out["chosen_action_value"].item() == pytest.approx(6.0)
+
+
+def test_reading_a_known_bit_is_a_self_loop_and_an_uncertain_one_is_not():
+    """``look`` at b(x=1) = 1e-4: after a reading of 1, b(x=1) = 0.9 * 1e-4 / (0.1 * 0.9999 +
+    0.9 * 1e-4) = 9.0e-4, a move below tol = 0.01: a self-loop. At b(x=1) = 0.005 the same
+    reading moves it to 0.0045 / 0.104 = 0.043: not one."""
+    cap = SelfLoopBackup(two_room_model(), gamma=0.9, tol=0.01)
+    assert cap.self_loops(td_of([0.9999, 0.0001], [5.0, 9.0, 6.0])).tolist() == [[True, True, False]]
+    assert cap.self_loops(td_of([0.995, 0.005], [5.0, 9.0, 6.0])).tolist() == [[False, True, False]]
+    # Both self-loops are worth 0.9 * 6 = 5.4, look's 5 raised to it as wait's 9 is lowered.
+    out = cap(td_of([1.0, 0.0], [5.0, 9.0, 6.0]))
+    assert torch.allclose(out["action_value"], torch.tensor([[5.4, 5.4, 6.0]]))
+
+
+def test_staying_forever_is_the_bound_where_it_pays_more_than_leaving():
+    """``wait`` pays 1 a step: staying is worth 1 / (1 - 0.9) = 10 > 6, so wait is valued
+    1 + 0.9 * 10 = 10 (the network said 9)."""
+    cap = SelfLoopBackup(two_room_model(wait_reward=1.0), gamma=0.9)
+    out = cap(td_of([0.5, 0.5], [5.0, 9.0, 6.0]))
+    assert torch.allclose(out["action_value"], torch.tensor([[5.0, 10.0, 6.0]]))
+    assert out["action"].tolist() == [WAIT]
+
+
+def test_where_every_action_is_a_self_loop_nothing_changes():
+    cap = SelfLoopBackup(two_room_model(actions=("look", "wait")), gamma=0.9)
+    td = td_of([1.0, 0.0], [5.0, 9.0])
+    assert cap.self_loops(td).tolist() == [[True, True]]
+    assert torch.equal(cap(td)["action_value"], torch.tensor([[5.0, 9.0]]))
+
+
+def test_rocksample_self_loops_follow_its_rules():
+    """At the start cell (0, 3) of RS(7, 8), with every rock at 0.5: West (off the grid: stay,
+    -100) and Sample (no rock there) are self-loops, the other moves and every Check are not;
+    a rock known bad makes its Check one."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    cap = SelfLoopBackup(model, gamma=0.95)
+    names = list(model.actions)
+    belief = {f"belief_{a}": torch.full((1, 2), 0.5, dtype=torch.float64) for a in model.attributes}
+    c = rs.start[0] * rs.n + rs.start[1]
+    td = TensorDict({**belief, "context": torch.tensor([c])}, [1])
+    loops = {names[i] for i in torch.nonzero(cap.self_loops(td)[0]).flatten().tolist()}
+    assert loops == {"west", "sample"}
+    td["belief_r0"] = torch.tensor([[1 - 1e-4, 1e-4]], dtype=torch.float64)
+    loops = {names[i] for i in torch.nonzero(cap.self_loops(td)[0]).flatten().tolist()}
+    assert loops == {"west", "sample", "check_0"}
+    # West: its reward, -100, plus 0.95 times the best other action (check_7's 12).
+    q = torch.arange(len(names), dtype=torch.float32).unsqueeze(0)
+    out = cap(td.set("action_value", q))
+    assert out["action_value"][0, names.index("west")].item() == pytest.approx(-100 + 0.95 * 12)
+
+
+def test_sampling_a_rock_known_bad_is_a_self_loop_worth_its_expected_reward():
+    """On rock 0's cell, rock 0 good with probability 1e-5: Sample (+10 if good, -10 if bad,
+    and the rock is bad after it) moves the belief by 1e-5, a self-loop, and its expected
+    reward is 10 * 1e-5 - 10 * (1 - 1e-5) under the product of the marginals."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    cap = SelfLoopBackup(model, gamma=0.95)
+    x, y = rs.rocks[0]
+    td = TensorDict({f"belief_{a}": torch.full((1, 2), 0.5, dtype=torch.float64) for a in model.attributes}, [1])
+    td["belief_r0"] = torch.tensor([[1 - 1e-5, 1e-5]], dtype=torch.float64)
+    td["context"] = torch.tensor([x * rs.n + y])
+    loop = cap.self_loops(td)
+    sample = model.actions.index("sample")
+    assert loop[0, sample]
+    r = cap.expected_reward(td, loop)
+    assert r[0, sample].item() == pytest.approx(10 * 1e-5 - 10 * (1 - 1e-5), abs=1e-12)
+    assert r[0, model.actions.index("check_0")].item() == 0.0
+
+
+def test_the_dqn_policy_acts_on_the_capped_values():
+    """A network that rates check_0 best: with the cap, once rock 0 is known, the greedy action
+    is the next best; without it, check_0 again. The network itself is the same."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    td = TensorDict({f"belief_{a}": torch.full((1, 2), 0.5) for a in model.attributes}, [1])
+    td["belief_r0"] = torch.tensor([[1 - 1e-5, 1e-5]])
+    td["context"] = torch.tensor([rs.start[0] * rs.n + rs.start[1]])
+    acts = {}
+    for on in (False, True):
+        learner = DQNLearner(model=model, n_actions=model.n_actions, hidden=[8], gamma=0.95,
+                             self_loop_backup=on)
+        with torch.no_grad():
+            last = learner.net.mlp[-1]
+            last.weight.zero_()
+            last.bias.copy_(torch.arange(model.n_actions, dtype=torch.float32) / 10)
+            last.bias[model.actions.index("check_0")] = 5.0
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            acts[on] = model.actions[int(learner.policy(td.clone())["action"])]
+    assert acts == {False: "check_0", True: "check_7"}
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"gamma": 1.0}, "learner.gamma in \\(0, 1\\)"),
+    ({"gamma": 0.9, "tol": 0.0}, "self_loop_tol"),
+    ({"gamma": 0.9, "tol": True}, "self_loop_tol"),
+])
+def test_bad_settings_are_one_line(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SelfLoopBackup(two_room_model(), **kw)
+
+
+def test_self_loop_backup_that_is_not_a_bool_is_one_line():
+    with pytest.raises(ValueError, match="learner.self_loop_backup must be true or false"):
+        DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9, self_loop_backup="maybe")
+
+
+def test_a_run_made_before_an_option_takes_it_with_a_plus(tmp_path):
+    """``+key=value`` adds a key the run's config lacks (Hydra's convention); a plain
+    override of such a key, or a ``+`` on a key it has, is one line saying which to write."""
+    train(tiny("train.episodes=8", "eval.episodes=4", tmp_path=tmp_path))
+    run = SavedRun(tmp_path, ["+learner.self_loop_backup=true", "eval.episodes=2"])
+    assert run.cfg.learner.self_loop_backup is True and run.cfg.eval.episodes == 2
+    with pytest.raises(ValueError, match=r"no key 'learner.self_loop_backup' \(\+learner.self_loop_backup=true adds one\)"):
+        SavedRun(tmp_path, ["learner.self_loop_backup=true"])
+    with pytest.raises(ValueError, match="has 'eval.episodes' already; write 'eval.episodes=2'"):
+        SavedRun(tmp_path, ["+eval.episodes=2"])
