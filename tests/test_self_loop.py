@@ -171,3 +171,39 @@ def test_a_run_made_before_an_option_takes_it_with_a_plus(tmp_path):
         SavedRun(tmp_path, ["learner.self_loop_backup=true"])
     with pytest.raises(ValueError, match="has 'eval.episodes' already; write 'eval.episodes=2'"):
         SavedRun(tmp_path, ["+eval.episodes=2"])
+
+
+@pytest.mark.filterwarnings("ignore:Updated already initialized")   # SoftUpdate.init_ again
+@pytest.mark.parametrize("target, expected_next", [(False, 5.0), (True, 1.2)])
+def test_with_self_loop_target_the_td_target_reads_the_backed_up_values(target, expected_next):
+    """A network whose outputs are its last bias: check_0 5.0, every other action a / 10. The
+    next belief has rock 0 known, so check_0 is a self-loop there, worth 0.95 * 1.2 (check_7's
+    1.2 is the best other). The TD target of a step East (reward 0) is 0.95 times the next
+    belief's best value: 0.95 * 5.0 from the network; with the backup in the loss, check_0 is
+    backed up to 1.14, below check_7's 1.2, and the target is 0.95 * 1.2."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    learner = DQNLearner(model=model, n_actions=model.n_actions, hidden=[8], gamma=0.95,
+                         loss_function="l2", self_loop_backup=True, self_loop_target=target)
+    with torch.no_grad():
+        last = learner.net.mlp[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.arange(model.n_actions, dtype=torch.float32) / 10)
+        last.bias[model.actions.index("check_0")] = 5.0
+    learner.target.init_()   # the target network: a copy of these weights
+    belief = {f"belief_{a}": torch.full((1, 2), 0.5) for a in model.attributes}
+    belief["belief_r0"] = torch.tensor([[1 - 1e-5, 1e-5]])
+    x, y = rs.start
+    batch = TensorDict({**belief, "context": torch.tensor([x * rs.n + y]),
+                        "action": torch.tensor([model.actions.index("east")]),
+                        "next": {**belief, "context": torch.tensor([(x + 1) * rs.n + y]),
+                                 "reward": torch.zeros(1, 1), "done": torch.zeros(1, 1, dtype=torch.bool),
+                                 "terminated": torch.zeros(1, 1, dtype=torch.bool)}}, [1])
+    loss = learner.loss(batch)["loss"].item()
+    east = model.actions.index("east") / 10
+    assert loss == pytest.approx((east - 0.95 * expected_next) ** 2, rel=1e-5)
+
+
+def test_self_loop_target_without_the_backup_is_one_line():
+    with pytest.raises(ValueError, match="self_loop_target=true needs learner.self_loop_backup=true"):
+        DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9, self_loop_target=True)

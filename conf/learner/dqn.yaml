@@ -33,3 +33,4 @@ train_belief: false      # true: the TD loss also trains the env's belief (filte
 belief_window: 2         # steps of the belief recursion before b_t that the TD gradient flows through
 self_loop_backup: false  # true: act on values where an action that leaves the context and belief unchanged is worth its expected reward + gamma V(b) (docs/model.md §7e); needs gamma < 1
 self_loop_tol: 0.01      # how far (max-norm) a marginal may move for an action to count as such a self-loop
+self_loop_target: false   # true (with self_loop_backup): the TD loss reads the backed-up values too, its prediction and its target (docs/model.md §7e)

@@ -345,6 +345,9 @@ class DQNLearner(ReplayLearner):
             expected reward plus γ times the belief's value; docs/model.md §7e), in training
             and evaluation. The network and its loss are unchanged.
         self_loop_tol: how far a marginal may move for an action to count as such a self-loop.
+        self_loop_target: the TD loss reads the backed-up values too: a self-loop's
+            prediction is its Bellman value (its gradient reaches the other actions' values)
+            and the target's max never takes a self-loop's raw value.
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
@@ -397,6 +400,7 @@ class DQNLearner(ReplayLearner):
         belief=None,
         self_loop_backup: bool = False,
         self_loop_tol: float = 0.01,
+        self_loop_target: bool = False,
     ):
         hidden = list(hidden)
         self.hidden = hidden
@@ -439,13 +443,15 @@ class DQNLearner(ReplayLearner):
                              f"{demo_margin!r}, {demo_loss_weight!r}")
         check_demo_options(demo_margin_over, demo_tie_break)
         for name, flag in (("outer_input", outer_input), ("log_input", log_input),
-                           ("self_loop_backup", self_loop_backup)):
+                           ("self_loop_backup", self_loop_backup), ("self_loop_target", self_loop_target)):
             if not isinstance(flag, bool):   # `learner.log_input=maybe` arrives as a string
                 raise ValueError(f"learner.{name} must be true or false, got {flag!r}")
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if self_loop_backup and model is None:
             raise ValueError("learner.self_loop_backup needs the model: it predicts the belief with it")
+        if self_loop_target and not self_loop_backup:
+            raise ValueError("learner.self_loop_target=true needs learner.self_loop_backup=true")
         if sizes is None:
             if model is None:
                 raise ValueError("sizes or model is needed: the belief attributes and their sizes")
@@ -467,7 +473,13 @@ class DQNLearner(ReplayLearner):
         spec = Categorical(n_actions, device=self.device)
         self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
                                  action_space="categorical")
-        self.loss = DQNLoss(self.actor, loss_function=loss_function, delay_value=True,
+        # learner.self_loop_backup: the greedy action is chosen on the backed-up values; with
+        # learner.self_loop_target the TD loss reads them too (its prediction and its target),
+        # else the network's own (docs/model.md §7e). The backup has no parameters.
+        self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol, device=self.device)
+                          if self_loop_backup else None)
+        value = (TensorDictSequential(self.actor, self.self_loop) if self_loop_target else self.actor)
+        self.loss = DQNLoss(value, loss_function=loss_function, delay_value=True,
                             double_dqn=bool(double_dqn), action_space="categorical")
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
         self.target = (SoftUpdate(self.loss, tau=float(tau)) if target_update == "soft"
@@ -521,10 +533,6 @@ class DQNLearner(ReplayLearner):
         self.last_loss = float("nan")
         self.keep_replay = True  # checkpoint.replay: the agent's transitions in state_dict()
         # The demonstrator breaks ties with the planner's own generator.
-        # learner.self_loop_backup: the greedy action is chosen on the backed-up values; the
-        # loss still reads the network's own (the backup is a rule of acting, docs/model.md §7e).
-        self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol).to(self.device)
-                          if self_loop_backup else None)
         self._policy = TensorDictSequential(
             self.actor, *([self.self_loop] if self.self_loop is not None else []), self.egreedy,
             *([self.mixer] if self.mixer is not None else []))

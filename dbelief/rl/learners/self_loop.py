@@ -58,12 +58,14 @@ class SelfLoopBackup(TensorDictModuleBase):
         tol: how far (max-norm) a marginal may move and the action still count as a self-loop,
             in (0, 1).
 
-    Measured (docs/results_rocksample.md, "DQN, self-loop cap"): applied to the nine saved DQN
-    runs of RockSample(7, 8) and (11, 11) at evaluation, it lifts the plain-input DQN from
-    18.68 to 19.96 on RS(7, 8), and costs about 0.2 ms an env-step at B = 1,000 there.
+    Measured (docs/results_rocksample.md, "DQN, self-loop backup"): applied at evaluation to
+    the saved DQN runs (3 seeds each), it lifts DQN from 18.68 to 19.96 on RockSample(7, 8),
+    from 12.23 to 18.96 on (11, 11) and from 16.32 to 17.50 on (15, 15); 1,000 evaluation
+    episodes of RS(7, 8) took 2.0 s with it against 1.4 s without (the runs' ``timing.json``,
+    on the loaded 2-core machine).
     """
 
-    def __init__(self, model, gamma: float, tol: float = 0.01):
+    def __init__(self, model, gamma: float, tol: float = 0.01, device=None):
         super().__init__()
         if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 < float(gamma) < 1.0:
             raise ValueError(f"learner.self_loop_backup needs learner.gamma in (0, 1), got {gamma!r}")
@@ -88,28 +90,41 @@ class SelfLoopBackup(TensorDictModuleBase):
             stays[a] = ((nxt[a] == here) & ~end[a] | ~possible).flatten(1).all(-1)
             R = (self._prob[a] * self._reward[a]).sum(-1)                          # (C, N)
             first[a], same[a] = R[:, 0], (R == R[:, :1]).all(-1)
-        self.register_buffer("stays", stays)                                       # (A, C)
-        self.register_buffer("fixed_reward", first)                                # (A, C)
-        self.register_buffer("reward_fixed", same)                                 # (A, C)
-        self.register_buffer("states", model.states.clone())                       # (N, k)
+        dev = torch.device(device or "cpu")
+        # Plain attributes, not buffers: the module has no state, so a loss module that copies
+        # a value network's parameters and buffers into its target (DQNLoss) finds none here.
+        self.stays = stays.to(dev)                                                 # (A, C)
+        self.fixed_reward, self.reward_fixed = first.to(dev), same.to(dev)         # (A, C)
+        self.states = model.states.to(dev)                                          # (N, k)
+        # The attributes' factored transition and observation tables, stacked by shape (all of
+        # RockSample's rocks are one group) and laid out context first, so that one gather by
+        # the envs' contexts gives each group's (B, G, A, M, ·) tables: 13 ms a call at B = 256
+        # on RS(7, 8) with one (A, B, ...) gather per attribute, about 1 ms so.
         T = model.factored_transition()
-        for i, a in enumerate(self.attributes):
-            self.register_buffer(f"_T{i}", T[a])                                    # (A, C, M, M)
-            self.register_buffer(f"_Z{i}", model.observation[a].expand(A, C, -1, -1).clone())  # (A, C, M, O)
+        groups: dict = {}
+        for a in self.attributes:
+            groups.setdefault((model.sizes[a], model.obs_sizes[a]), []).append(a)
+        self._groups = [(names,
+                         torch.stack([T[a] for a in names], 2).permute(1, 2, 0, 3, 4).contiguous().to(dev),
+                         torch.stack([model.observation[a].expand(A, C, -1, -1) for a in names], 2)
+                         .permute(1, 2, 0, 3, 4).contiguous().to(dev))
+                        for names in groups.values()]            # (C, G, A, M, M), (C, G, A, M, O)
 
     def self_loops(self, td: TensorDictBase) -> torch.Tensor:
         """``(B, A)`` bool: the actions that are self-loops at each env's belief and context."""
         c = td.get(CONTEXT_KEY).long().reshape(-1)
         loop = self.stays[:, c].t().clone()
-        for i, a in enumerate(self.attributes):
-            b = td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)     # (B, M)
-            T, Z = getattr(self, f"_T{i}")[:, c], getattr(self, f"_Z{i}")[:, c]     # (A, B, M, ·)
-            pred = torch.einsum("bm,abmn->ban", b, T)                               # (B, A, M)
-            joint = pred.unsqueeze(-1) * Z.permute(1, 0, 2, 3)                      # (B, A, M, O)
-            p_obs = joint.sum(-2)                                                   # (B, A, O)
-            post = joint / p_obs.unsqueeze(-2).clamp_min(torch.finfo(torch.float64).tiny)
+        for names, T, Z in self._groups:
+            b = torch.stack([td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)
+                             for a in names], 1)                                      # (B, G, M)
+            pred = torch.einsum("bgm,bgamn->bgan", b, T[c])                         # (B, G, A, M)
+            Zc = Z[c]                                                               # (B, G, A, M, O)
+            # einsum, not (pred * Z).sum(-2): torch sums a dim of 2 slowly (4 ms against 0.9)
+            p_obs = torch.einsum("bgam,bgamo->bgao", pred, Zc)                      # (B, G, A, O)
+            post = pred.unsqueeze(-1) * Zc / p_obs.unsqueeze(-2).clamp_min(torch.finfo(torch.float64).tiny)
             moved = (post - pred.unsqueeze(-1)).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
-            loop &= ((pred - b.unsqueeze(1)).abs().amax(-1) < self.tol) & (moved.amax(-1) < self.tol)
+            still = ((pred - b.unsqueeze(2)).abs().amax(-1) < self.tol) & (moved.amax(-1) < self.tol)
+            loop &= still.all(1)
         return loop
 
     def expected_reward(self, td: TensorDictBase, which: torch.Tensor) -> torch.Tensor:
@@ -133,7 +148,7 @@ class SelfLoopBackup(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         q = tensordict.get("action_value")
-        q64 = q.detach().to(torch.float64)
+        q64 = q.to(torch.float64)   # not detached: with learner.self_loop_target the TD loss reads it
         loop = self.self_loops(tensordict).reshape(q64.shape)
         r = self.expected_reward(tensordict, loop)
         leave = q64.masked_fill(loop, float("-inf")).amax(-1, keepdim=True)
