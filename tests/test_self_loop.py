@@ -171,6 +171,8 @@ def test_a_run_made_before_an_option_takes_it_with_a_plus(tmp_path):
         SavedRun(tmp_path, ["learner.self_loop_backup=true"])
     with pytest.raises(ValueError, match="has 'eval.episodes' already; write 'eval.episodes=2'"):
         SavedRun(tmp_path, ["+eval.episodes=2"])
+    with pytest.raises(ValueError, match=r"key=value \(or \+key=value\), got \['\+\+eval.episodes=2'\]"):
+        SavedRun(tmp_path, ["++eval.episodes=2"])
 
 
 @pytest.mark.filterwarnings("ignore:Updated already initialized")   # SoftUpdate.init_ again
@@ -207,3 +209,55 @@ def test_with_self_loop_target_the_td_target_reads_the_backed_up_values(target, 
 def test_self_loop_target_without_the_backup_is_one_line():
     with pytest.raises(ValueError, match="self_loop_target=true needs learner.self_loop_backup=true"):
         DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9, self_loop_target=True)
+
+
+def test_where_every_other_action_is_rated_below_zero_a_free_self_loop_is_taken():
+    """The rule follows the values it is given: with every other action at -1, staying for
+    nothing (0 for ever) beats leaving, so ``wait`` is worth 0 + 0.9 * 0 and is chosen."""
+    out = SelfLoopBackup(two_room_model(), gamma=0.9)(td_of([0.5, 0.5], [-1.0, -1.0, -1.0]))
+    assert torch.allclose(out["action_value"], torch.tensor([[-1.0, 0.0, -1.0]]))
+    assert out["action"].tolist() == [WAIT]
+
+
+def test_any_batch_shape_gives_the_flat_batchs_values():
+    cap = SelfLoopBackup(two_room_model(), gamma=0.9)
+    g = torch.Generator().manual_seed(0)
+    b = torch.rand(6, 2, generator=g, dtype=torch.float64)
+    b[:3] = torch.tensor([1.0, 0.0], dtype=torch.float64)   # known: look is a self-loop there too
+    td = TensorDict({"belief_x": b / b.sum(-1, keepdim=True), "context": torch.tensor([0, 1, 0, 1, 0, 1]),
+                     "action_value": torch.randn(6, 3, generator=g)}, [6])
+    flat = cap(td.clone())
+    grid = cap(td.clone().reshape(2, 3))
+    assert grid["action_value"].shape == (2, 3, 3) and grid["action"].shape == (2, 3)
+    assert torch.equal(grid["action_value"].reshape(6, 3), flat["action_value"])
+    assert torch.equal(grid["action"].reshape(6), flat["action"])
+
+
+def test_expected_reward_per_env_in_mixed_contexts():
+    """Two envs of RS(7, 8) at once: Sample on rock 0's cell (rock 0 bad but for 1e-5: the sum
+    over the rocks' states) and on the start cell (no rock: -100, read from the table)."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    cap = SelfLoopBackup(model, gamma=0.95)
+    td = TensorDict({f"belief_{a}": torch.full((2, 2), 0.5, dtype=torch.float64) for a in model.attributes}, [2])
+    td["belief_r0"] = torch.tensor([[1 - 1e-5, 1e-5]] * 2, dtype=torch.float64)
+    (x, y), (sx, sy) = rs.rocks[0], rs.start
+    td["context"] = torch.tensor([x * rs.n + y, sx * rs.n + sy])
+    sample = model.actions.index("sample")
+    which = torch.zeros(2, model.n_actions, dtype=torch.bool)
+    which[:, sample] = True
+    r = cap.expected_reward(td, which)
+    assert r[:, sample].tolist() == pytest.approx([10 * 1e-5 - 10 * (1 - 1e-5), -100.0], abs=1e-12)
+    assert (r[:, :sample] == 0).all()   # not asked for
+
+
+def test_a_checkpoint_loads_with_and_without_the_backup_in_the_loss():
+    """learner.self_loop_target puts the backup inside the value network; its parameters keep
+    their names, so a checkpoint written either way loads into the other, the same Q-network."""
+    model = RockSample.instance("7_8").model()
+    kw = dict(model=model, n_actions=model.n_actions, hidden=[8], gamma=0.95, self_loop_backup=True)
+    plain, inside = DQNLearner(seed=1, **kw), DQNLearner(seed=2, self_loop_target=True, **kw)
+    inside.load_state_dict(plain.state_dict())
+    for a, b in zip(plain.net.state_dict().values(), inside.net.state_dict().values()):
+        assert torch.equal(a, b)
+    plain.load_state_dict(DQNLearner(seed=3, self_loop_target=True, **kw).state_dict())

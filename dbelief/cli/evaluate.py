@@ -64,7 +64,7 @@ def reevaluate(run_dir, overrides=(), out: str | None = "reeval.json") -> dict:
 
 
 def main(argv=None) -> int:
-    """``python -m dbelief.evaluate RUN_DIR [key=value ...]``: prints the record and returns 0; a
+    """``python -m dbelief.evaluate RUN_DIR [key=value | +key=value ...]``: prints the record and returns 0; a
     user's mistake is one line on stderr and exit status 1."""
     return run_command(_main, "dbelief.evaluate", list(sys.argv[1:] if argv is None else argv))
 
@@ -78,7 +78,8 @@ def _main(argv) -> int:
                     "also allows the callables of mypkg that it names.")
     parser.add_argument("run_dir", help="a run dir written by python -m dbelief.train")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="changes to the run's config, e.g. eval.episodes=5000")
+                        help="changes to the run's config, e.g. eval.episodes=5000; +key=value adds "
+                             "an option the run predates, e.g. +learner.self_loop_backup=true")
     parser.add_argument("--out", default="reeval.json", help="file name in the run dir (default reeval.json)")
     args = parser.parse_args(argv)
     record = reevaluate(args.run_dir, args.overrides, out=args.out)

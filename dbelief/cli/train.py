@@ -38,6 +38,7 @@ from dbelief.rl.builders import (
     add_env_transforms, belief_transform, filter_name, make_env, make_learner, reads_true_state,
 )
 from dbelief.rl.evaluate import evaluate
+from dbelief.rl.learners.qmdp import QMDPPlanner
 from dbelief.runtime.budget import Budget, boolean, integer, positive_int
 from dbelief.runtime.errors import job, run_command
 from dbelief.runtime.loggers import logger_backend, make_logger
@@ -101,6 +102,12 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     eval_seed = seed + integer("eval.seed_offset", cfg.eval.seed_offset)
     eval_env = make_env(cfg, budget.eval_envs, seed=eval_seed, start="hall", return_state=state)
     learner = make_learner(cfg, env, budget.episodes)
+    # Value iteration (the QMDP planner's, or a DQN or DRQN demonstrator's) runs here, before the
+    # run dir is made and outside the timed training and evaluation, as it did when the planner
+    # built it on construction; it is lazy so that re-evaluating a DQN run skips it (QMDPPlanner.q).
+    for planner in (learner, getattr(learner, "planner", None)):
+        if isinstance(planner, QMDPPlanner):
+            _ = planner.q
     add_env_transforms(eval_env, learner)  # e.g. a recurrent learner's InitTracker and primer
     if hasattr(learner, "keep_replay"):  # a replay learner: what its checkpoints hold
         learner.keep_replay = boolean("checkpoint.replay", (cfg.get("checkpoint") or {}).get("replay", True))

@@ -45,7 +45,7 @@ class SavedRun:
             raise CheckpointError(f"{self.path} is not a run dir of dbelief.train: no config.yaml")
         cfg = OmegaConf.load(config)
         check_saved_config(OmegaConf.to_container(cfg, resolve=False), config)
-        bad = [o for o in overrides if "=" not in o or o.lstrip("+").startswith("=")]
+        bad = [o for o in overrides if "=" not in o or o.startswith(("++", "=", "+="))]
         if bad:
             raise ValueError(f"overrides must be key=value (or +key=value), got {bad}")
         missing = object()
@@ -61,7 +61,7 @@ class SavedRun:
                 raise ValueError(f"override {o!r}: the run's config has no key {key!r} "
                                  f"(+{o} adds one)")
         self.cfg: DictConfig = OmegaConf.merge(
-            cfg, OmegaConf.from_dotlist([o.lstrip("+") for o in overrides]))
+            cfg, OmegaConf.from_dotlist([o.removeprefix("+") for o in overrides]))
         self.overrides = list(overrides)
         self.checkpoint = load_checkpoint(self.path / CHECKPOINT)
 

@@ -32,7 +32,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP, QValueActor
+from torchrl.modules import MLP, QValueActor, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
 from dbelief.rl.learners.base import (ReplayLearner, SeededEGreedy, check_positive, demo_rows, exploring,
@@ -471,15 +471,21 @@ class DQNLearner(ReplayLearner):
             self.net.to(self.device)
         # Unbatched spec: the actor and ε-greedy apply to any batch of envs.
         spec = Categorical(n_actions, device=self.device)
-        self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
-                                 action_space="categorical")
         # learner.self_loop_backup: the greedy action is chosen on the backed-up values; with
         # learner.self_loop_target the TD loss reads them too (its prediction and its target),
-        # else the network's own (docs/model.md §7e). The backup has no parameters.
+        # else the network's own (docs/model.md §7e).
         self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol, device=self.device)
                           if self_loop_backup else None)
-        value = (TensorDictSequential(self.actor, self.self_loop) if self_loop_target else self.actor)
-        self.loss = DQNLoss(value, loss_function=loss_function, delay_value=True,
+        if self_loop_target:
+            # QValueActor's own two parts with the backup between them: the same parameter
+            # names (the backup has none), so checkpoints load with and without it.
+            self.actor = TensorDictSequential(
+                TensorDictModule(self.net, in_keys=self.in_keys, out_keys=["action_value"]),
+                self.self_loop, QValueModule(spec=spec, action_space="categorical"))
+        else:
+            self.actor = QValueActor(self.net, in_keys=self.in_keys, spec=spec,
+                                     action_space="categorical")
+        self.loss = DQNLoss(self.actor, loss_function=loss_function, delay_value=True,
                             double_dqn=bool(double_dqn), action_space="categorical")
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
         self.target = (SoftUpdate(self.loss, tau=float(tau)) if target_update == "soft"
@@ -534,7 +540,7 @@ class DQNLearner(ReplayLearner):
         self.keep_replay = True  # checkpoint.replay: the agent's transitions in state_dict()
         # The demonstrator breaks ties with the planner's own generator.
         self._policy = TensorDictSequential(
-            self.actor, *([self.self_loop] if self.self_loop is not None else []), self.egreedy,
+            self.actor, *([self.self_loop] if self_loop_backup and not self_loop_target else []), self.egreedy,
             *([self.mixer] if self.mixer is not None else []))
 
     def _replay_buffer(self, capacity: int) -> TensorDictReplayBuffer:

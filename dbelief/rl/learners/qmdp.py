@@ -176,9 +176,10 @@ class QMDPPlanner(Learner):
     @property
     def q(self) -> torch.Tensor:
         """``Q(a, c, n)`` ``(A, C, N)`` float64: :func:`~dbelief.core.planning.value_iteration`
-        over ``horizon`` steps, computed on first use. A DQN learner's demonstrator is then
-        built only where a demonstration is played: re-evaluating a RockSample(15, 15) DQN run
-        does not pay for it (15–27 min and 10.9 GB on this project's machine)."""
+        over ``horizon`` steps, computed on first use. ``python -m dbelief.train`` asks for it
+        before it opens the run dir (so its time stays out of ``timing.json``); re-evaluating a
+        DQN run never does, and does not pay for its demonstrator (15–27 min and 10.9 GB on
+        RockSample(15, 15) on this project's machine)."""
         if self._q is None:
             self._set_q(value_iteration(self.model, self.horizon).to(self.device))
         return self._q

@@ -7,8 +7,8 @@ grid's edge. The Bellman equation bounds what such an action is worth, ``Q*(b, a
 γ V*(b)``, which is less than ``V*(b)`` wherever ``V*(b)`` is positive and ``r ≤ 0``; a learned
 Q-network need not respect that bound at beliefs its replay buffer seldom holds
 (docs/results_rocksample.md, "The loop that is left"). This module puts the Bellman value in
-place of the network's at such actions when the action is chosen; it does not change the
-network or its loss.
+place of the network's at such actions when the action is chosen; it has no parameters, and the
+network's loss reads it only with ``learner.self_loop_target`` (:class:`~dbelief.rl.learners.dqn.DQNLearner`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,10 @@ class SelfLoopBackup(TensorDictModuleBase):
     ``V = max(m, max_{a ∈ L} r(b, a) / (1 − γ))`` (leave by the best other action, or stay on
     the best self-loop forever), and each ``a ∈ L`` is valued ``r(b, a) + γ V``: the Bellman
     equation's value given the other actions' values. Where every action is a self-loop
-    nothing changes.
+    nothing changes. Where ``m > 0`` a self-loop without reward is worth ``γ m < m`` and is
+    never the greedy action; where the network rates every other action below 0 (an untrained
+    one, say), staying for nothing is worth more by those values, and the greedy action is a
+    self-loop: the rule follows the values it is given.
 
     RockSample: a Check of a rock known to 1e-4 is a self-loop worth ``γ`` times the best
     other action (about 1.0 below it at γ = 0.95), so a greedy policy that rated it best moves on
@@ -48,9 +51,9 @@ class SelfLoopBackup(TensorDictModuleBase):
     carries). A rare reading (probability ``≤ tol``) is not looked at: what it could move is
     worth at most ``tol`` of the value's range.
 
-    Reads every attribute's belief ``(B, M_i)``, ``"context"`` ``(B,)`` and ``"action_value"``
-    ``(B, A)`` (a ``QValueActor``'s); writes ``"action_value"`` (backed up, same dtype),
-    ``"action"`` ``(B,)`` (its argmax) and ``"chosen_action_value"`` ``(B, 1)``.
+    Reads every attribute's belief ``(*B, M_i)``, ``"context"`` ``(*B,)`` and ``"action_value"``
+    ``(*B, A)`` (a ``QValueActor``'s; any batch shape ``B``); writes ``"action_value"`` (backed up, same dtype),
+    ``"action"`` ``(*B,)`` (its argmax) and ``"chosen_action_value"`` ``(*B, 1)``.
 
     Args:
         model: the :class:`~dbelief.core.model.FactoredPOMDP` the beliefs are of.
@@ -122,7 +125,7 @@ class SelfLoopBackup(TensorDictModuleBase):
             # einsum, not (pred * Z).sum(-2): torch sums a dim of 2 slowly (4 ms against 0.9)
             p_obs = torch.einsum("bgam,bgamo->bgao", pred, Zc)                      # (B, G, A, O)
             post = pred.unsqueeze(-1) * Zc / p_obs.unsqueeze(-2).clamp_min(torch.finfo(torch.float64).tiny)
-            moved = (post - pred.unsqueeze(-1)).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
+            moved = (post - b[:, :, None, :, None]).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
             still = ((pred - b.unsqueeze(2)).abs().amax(-1) < self.tol) & (moved.amax(-1) < self.tol)
             loop &= still.all(1)
         return loop
@@ -148,13 +151,16 @@ class SelfLoopBackup(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         q = tensordict.get("action_value")
-        q64 = q.to(torch.float64)   # not detached: with learner.self_loop_target the TD loss reads it
-        loop = self.self_loops(tensordict).reshape(q64.shape)
-        r = self.expected_reward(tensordict, loop)
+        shape = q.shape
+        # Flat (B, A) within; not detached: with learner.self_loop_target the TD loss reads it.
+        q64 = q.to(torch.float64).reshape(-1, shape[-1])
+        flat = tensordict.reshape(-1) if tensordict.batch_dims != 1 else tensordict
+        loop = self.self_loops(flat)
+        r = self.expected_reward(flat, loop)
         leave = q64.masked_fill(loop, float("-inf")).amax(-1, keepdim=True)
         stay = (r / (1.0 - self.gamma)).masked_fill(~loop, float("-inf")).amax(-1, keepdim=True)
         v = torch.maximum(leave, stay)
-        backed = torch.where(loop & torch.isfinite(leave), r + self.gamma * v, q64).to(q.dtype)
+        backed = torch.where(loop & torch.isfinite(leave), r + self.gamma * v, q64).to(q.dtype).reshape(shape)
         action = backed.argmax(-1)
         return tensordict.update({"action_value": backed, "action": action,
                                   "chosen_action_value": backed.gather(-1, action.unsqueeze(-1))})
