@@ -261,3 +261,13 @@ def test_a_checkpoint_loads_with_and_without_the_backup_in_the_loss():
     for a, b in zip(plain.net.state_dict().values(), inside.net.state_dict().values()):
         assert torch.equal(a, b)
     plain.load_state_dict(DQNLearner(seed=3, self_loop_target=True, **kw).state_dict())
+
+
+def test_a_checkpoint_whose_parameters_have_other_names_says_so():
+    model = RockSample.instance("7_8").model()
+    learner = DQNLearner(model=model, n_actions=model.n_actions, hidden=[8], gamma=0.95)
+    state = learner.state_dict()
+    state["loss_module"] = {k.replace("module.0.module.", "module.0.module.0.module."): v
+                            for k, v in state["loss_module"].items()}
+    with pytest.raises(ValueError, match="parameters have other names"):
+        learner.load_state_dict(state)

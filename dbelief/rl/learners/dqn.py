@@ -672,6 +672,10 @@ class DQNLearner(ReplayLearner):
                              f"log_input={theirs['log_input']}), this learner's as (outer_input="
                              f"{mine['outer']}, log_input={mine['log_input']})")
         own, saved = self.loss.state_dict(), state["loss_module"]
+        if own.keys() != saved.keys() and _net_shapes(own) == _net_shapes(saved):
+            extra = sorted(set(saved) - set(own))[:1]
+            raise ValueError(f"checkpoint Q-network's parameters have other names (e.g. {extra}): "
+                             "it was written by another arrangement of the value network")
         if own.keys() != saved.keys() or any(
                 tuple(own[k].shape) != tuple(saved[k].shape) for k in own):
             raise ValueError(f"checkpoint Q-network has parameter shapes {_net_shapes(saved)}, "
