@@ -271,3 +271,33 @@ def test_a_checkpoint_whose_parameters_have_other_names_says_so():
                             for k, v in state["loss_module"].items()}
     with pytest.raises(ValueError, match="parameters have other names"):
         learner.load_state_dict(state)
+
+
+def test_looking_only_at_the_pairs_that_can_move_a_marginal_changes_nothing():
+    """The self-loops against every (attribute, action) pair's update computed outright from
+    the model's tables, on RS(7, 8) beliefs drawn at random, some rocks nearly known."""
+    rs = RockSample.instance("7_8")
+    model = rs.model()
+    cap = SelfLoopBackup(model, gamma=0.95, tol=0.01)
+    g = torch.Generator().manual_seed(0)
+    B = 300
+    td = TensorDict({"context": torch.randint(model.n_contexts, (B,), generator=g)}, [B])
+    for a in model.attributes:
+        p = torch.rand(B, generator=g, dtype=torch.float64)
+        p = torch.where(torch.rand(B, generator=g) < 0.5, p ** 8, p)   # many near 0
+        td[f"belief_{a}"] = torch.stack([1 - p, p], -1)
+    c = td["context"]
+    T = model.factored_transition()
+    expected = cap.stays[:, c].t().clone()
+    for a in model.attributes:
+        b = td[f"belief_{a}"]
+        pred = torch.einsum("bm,abmn->ban", b, T[a][:, c])                      # (B, A, M)
+        Z = model.observation[a].expand(model.n_actions, model.n_contexts, -1, -1)[:, c].permute(1, 0, 2, 3)
+        joint = pred.unsqueeze(-1) * Z
+        p_obs = joint.sum(-2)
+        post = joint / p_obs.unsqueeze(-2).clamp_min(1e-300)
+        moved = (post - b[:, None, :, None]).abs().amax(-2).masked_fill(p_obs <= 0.01, 0.0)
+        expected &= ((pred - b[:, None]).abs().amax(-1) < 0.01) & (moved.amax(-1) < 0.01)
+    got = cap.self_loops(td)
+    assert torch.equal(got, expected)
+    assert 0 < int(got[:, 5:].sum()) < got[:, 5:].numel()   # some Checks are self-loops, some not

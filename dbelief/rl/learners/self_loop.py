@@ -99,35 +99,50 @@ class SelfLoopBackup(TensorDictModuleBase):
         self.stays = stays.to(dev)                                                 # (A, C)
         self.fixed_reward, self.reward_fixed = first.to(dev), same.to(dev)         # (A, C)
         self.states = model.states.to(dev)                                          # (N, k)
-        # The attributes' factored transition and observation tables, stacked by shape (all of
-        # RockSample's rocks are one group) and laid out context first, so that one gather by
-        # the envs' contexts gives each group's (B, G, A, M, ·) tables: 13 ms a call at B = 256
-        # on RS(7, 8) with one (A, B, ...) gather per attribute, about 1 ms so.
+        # Only the (attribute, action) pairs that can move a marginal are looked at: those whose
+        # transition is not the identity or whose reading depends on the value (RockSample: a
+        # rock's own Check, and Sample where the rock lies; 9 of 104 pairs). Attributes of the
+        # same shape form one group; per context, its active pairs padded to the most any
+        # context has, P: (C, P) attribute and action indices, whether the slot is used, and
+        # their tables (C, P, M, M) and (C, P, M, O). RS(7, 8), B = 256, one thread: 1.6 ms a
+        # call against 12.8 ms over every pair, with the same result (a test compares them).
         T = model.factored_transition()
         groups: dict = {}
         for a in self.attributes:
             groups.setdefault((model.sizes[a], model.obs_sizes[a]), []).append(a)
-        self._groups = [(names,
-                         torch.stack([T[a] for a in names], 2).permute(1, 2, 0, 3, 4).contiguous().to(dev),
-                         torch.stack([model.observation[a].expand(A, C, -1, -1) for a in names], 2)
-                         .permute(1, 2, 0, 3, 4).contiguous().to(dev))
-                        for names in groups.values()]            # (C, G, A, M, M), (C, G, A, M, O)
+        self._groups = []
+        for names in groups.values():
+            Tg = torch.stack([T[a] for a in names], 2).permute(1, 2, 0, 3, 4)    # (C, G, A, M, M)
+            Zg = torch.stack([model.observation[a].expand(A, C, -1, -1) for a in names], 2).permute(1, 2, 0, 3, 4)
+            eye = torch.eye(Tg.shape[-1], dtype=Tg.dtype)
+            active = ~((Tg == eye).flatten(3).all(-1) & (Zg == Zg[..., :1, :]).flatten(3).all(-1))  # (C, G, A)
+            P = max(1, int(active.flatten(1).sum(-1).max()))
+            g_at, a_at = torch.zeros(C, P, dtype=torch.long), torch.zeros(C, P, dtype=torch.long)
+            used = torch.zeros(C, P, dtype=torch.bool)
+            for c in range(C):
+                gs, acts = torch.nonzero(active[c], as_tuple=True)
+                g_at[c, :gs.numel()], a_at[c, :gs.numel()], used[c, :gs.numel()] = gs, acts, True
+            rows = torch.arange(C).unsqueeze(-1)
+            self._groups.append((names, g_at.to(dev), a_at.to(dev), used.to(dev),
+                                 Tg[rows, g_at, a_at].to(dev), Zg[rows, g_at, a_at].to(dev)))
 
     def self_loops(self, td: TensorDictBase) -> torch.Tensor:
         """``(B, A)`` bool: the actions that are self-loops at each env's belief and context."""
         c = td.get(CONTEXT_KEY).long().reshape(-1)
         loop = self.stays[:, c].t().clone()
-        for names, T, Z in self._groups:
+        for names, g_at, a_at, used, T, Z in self._groups:
             b = torch.stack([td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)
                              for a in names], 1)                                      # (B, G, M)
-            pred = torch.einsum("bgm,bgamn->bgan", b, T[c])                         # (B, G, A, M)
-            Zc = Z[c]                                                               # (B, G, A, M, O)
+            g, act, Zc = g_at[c], a_at[c], Z[c]                                     # (B, P), (B, P, M, O)
+            b = b.gather(1, g.unsqueeze(-1).expand(-1, -1, b.shape[-1]))            # (B, P, M)
+            pred = torch.einsum("bpm,bpmn->bpn", b, T[c])                           # (B, P, M)
             # einsum, not (pred * Z).sum(-2): torch sums a dim of 2 slowly (4 ms against 0.9)
-            p_obs = torch.einsum("bgam,bgamo->bgao", pred, Zc)                      # (B, G, A, O)
+            p_obs = torch.einsum("bpm,bpmo->bpo", pred, Zc)                         # (B, P, O)
             post = pred.unsqueeze(-1) * Zc / p_obs.unsqueeze(-2).clamp_min(torch.finfo(torch.float64).tiny)
-            moved = (post - b[:, :, None, :, None]).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
-            still = ((pred - b.unsqueeze(2)).abs().amax(-1) < self.tol) & (moved.amax(-1) < self.tol)
-            loop &= still.all(1)
+            moved = (post - b.unsqueeze(-1)).abs().amax(-2).masked_fill(p_obs <= self.tol, 0.0)
+            moves = (((pred - b).abs().amax(-1) >= self.tol) | (moved.amax(-1) >= self.tol)) & used[c]
+            hits = torch.zeros_like(loop, dtype=torch.long).scatter_add_(1, act, moves.long())
+            loop &= hits == 0
         return loop
 
     def expected_reward(self, td: TensorDictBase, which: torch.Tensor) -> torch.Tensor:
