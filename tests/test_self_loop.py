@@ -161,6 +161,7 @@ def test_self_loop_backup_that_is_not_a_bool_is_one_line():
         DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9, self_loop_backup="maybe")
 
 
+@pytest.mark.slow   # a training run
 def test_a_run_made_before_an_option_takes_it_with_a_plus(tmp_path):
     """``+key=value`` adds a key the run's config lacks (Hydra's convention); a plain
     override of such a key, or a ``+`` on a key it has, is one line saying which to write."""

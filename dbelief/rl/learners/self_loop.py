@@ -105,7 +105,8 @@ class SelfLoopBackup(TensorDictModuleBase):
         # same shape form one group; per context, its active pairs padded to the most any
         # context has, P: (C, P) attribute and action indices, whether the slot is used, and
         # their tables (C, P, M, M) and (C, P, M, O). RS(7, 8), B = 256, one thread: 1.6 ms a
-        # call against 12.8 ms over every pair, with the same result (a test compares them).
+        # call against 12.8 ms over every pair (50 calls, one thread, this project's 2-core
+        # machine), with the same result (a test compares them).
         T = model.factored_transition()
         groups: dict = {}
         for a in self.attributes:
