@@ -274,26 +274,35 @@ def test_a_checkpoint_whose_parameters_have_other_names_says_so():
         learner.load_state_dict(state)
 
 
-def test_looking_only_at_the_pairs_that_can_move_a_marginal_changes_nothing():
+@pytest.mark.parametrize("domain", ["rocksample", "fetch"])
+def test_looking_only_at_the_pairs_that_can_move_a_marginal_changes_nothing(domain, request):
     """The self-loops against every (attribute, action) pair's update computed outright from
-    the model's tables, on RS(7, 8) beliefs drawn at random, some rocks nearly known."""
-    rs = RockSample.instance("7_8")
-    model = rs.model()
+    the model's tables, on beliefs drawn at random, many nearly certain: RS(7, 8) (one group of
+    two-valued rocks) and the fetch task (three attributes of two shapes, eight contexts)."""
+    model = (RockSample.instance("7_8").model() if domain == "rocksample"
+             else request.getfixturevalue("fetch_map").model())
+    A, C = model.n_actions, model.n_contexts
     cap = SelfLoopBackup(model, gamma=0.95, tol=0.01)
     g = torch.Generator().manual_seed(0)
     B = 300
-    td = TensorDict({"context": torch.randint(model.n_contexts, (B,), generator=g)}, [B])
+    td = TensorDict({"context": torch.randint(C, (B,), generator=g)}, [B])
     for a in model.attributes:
-        p = torch.rand(B, generator=g, dtype=torch.float64)
-        p = torch.where(torch.rand(B, generator=g) < 0.5, p ** 8, p)   # many near 0
-        td[f"belief_{a}"] = torch.stack([1 - p, p], -1)
+        logits = torch.randn(B, model.sizes[a], generator=g, dtype=torch.float64)
+        sharp = torch.rand(B, 1, generator=g) < 0.5
+        td[f"belief_{a}"] = torch.where(sharp, 12 * logits, logits).softmax(-1)
     c = td["context"]
+    stays = torch.empty(A, C, dtype=torch.bool)   # every possible outcome keeps c, ends nothing
+    for act in range(A):
+        p = model.prob.expand(A, C, -1, -1)[act] > 0
+        ok = (model.next_context.expand(A, C, -1, -1)[act] == torch.arange(C).view(C, 1, 1)) \
+            & ~model.terminated.expand(A, C, -1, -1)[act]
+        stays[act] = (ok | ~p).flatten(1).all(-1)
+    expected = stays[:, c].t().clone()
     T = model.factored_transition()
-    expected = cap.stays[:, c].t().clone()
     for a in model.attributes:
         b = td[f"belief_{a}"]
         pred = torch.einsum("bm,abmn->ban", b, T[a][:, c])                      # (B, A, M)
-        Z = model.observation[a].expand(model.n_actions, model.n_contexts, -1, -1)[:, c].permute(1, 0, 2, 3)
+        Z = model.observation[a].expand(A, C, -1, -1)[:, c].permute(1, 0, 2, 3)
         joint = pred.unsqueeze(-1) * Z
         p_obs = joint.sum(-2)
         post = joint / p_obs.unsqueeze(-2).clamp_min(1e-300)
@@ -301,4 +310,4 @@ def test_looking_only_at_the_pairs_that_can_move_a_marginal_changes_nothing():
         expected &= ((pred - b[:, None]).abs().amax(-1) < 0.01) & (moved.amax(-1) < 0.01)
     got = cap.self_loops(td)
     assert torch.equal(got, expected)
-    assert 0 < int(got[:, 5:].sum()) < got[:, 5:].numel()   # some Checks are self-loops, some not
+    assert 0 < int(got.sum()) < got.numel()   # some actions are self-loops, some not

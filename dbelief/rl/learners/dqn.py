@@ -217,7 +217,8 @@ class DemonstrationMarginLoss(LossModule):
 
     Args:
         value_network: writes ``Q(s, ·)`` ``(N, A)`` under the ``action_value`` key (the
-            ``QValueActor``'s first module, so its parameters are the DQN loss's).
+            actor's first module, the network's ``TensorDictModule``, so its parameters are the
+            DQN loss's; with ``learner.self_loop_target`` too, the raw values).
         margin: ``l`` (> 0).
         weight: the factor next to the TD loss.
 
