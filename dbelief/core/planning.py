@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["value_iteration"]
+__all__ = ["value_iteration", "product_of_marginals"]
 
 
 def value_iteration(model, horizon: int) -> torch.Tensor:
@@ -43,3 +43,16 @@ def value_iteration(model, horizon: int) -> torch.Tensor:
             break
         v = new
     return q
+
+
+def product_of_marginals(marginals, states: torch.Tensor) -> torch.Tensor:
+    """``Π_i b_i(states[n, i])`` for each hidden state ``n``, ``(B, N)`` (not renormalized):
+    ``marginals`` the belief of each of the model's attributes in order, each ``(B, M_i)``;
+    ``states`` the model's ``(N, k)`` hidden states. Multiplied attribute by attribute, in the
+    attributes' order (the QMDP planner's belief product and the self-loop backup's expected
+    reward, docs/model.md §7b, §7e)."""
+    b = None
+    for i, m in enumerate(marginals):
+        m = m.index_select(-1, states[:, i])
+        b = m if b is None else b * m
+    return b

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from dbelief.core.planning import value_iteration
+from dbelief.core.planning import product_of_marginals, value_iteration
 from dbelief.rl.learners.base import Learner, greedy, tied_best
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
@@ -154,6 +154,8 @@ class QMDPPlanner(Learner):
         self._place = torch.cat([torch.cumprod(radix.flip(0), 0).flip(0)[1:],
                                  torch.ones(1, dtype=torch.long)]).to(self.device)
         self._codes, self._order = (self._states * self._place).sum(-1).sort()
+        # The hidden states' values of the product's attributes, in their order: (N, len(attributes)).
+        self._product_states = self._states[:, [model.attributes.index(a) for a in self.attributes]]
         # Every combination of all the attributes' values, the first attribute's changing
         # fastest (RockSample's rock configurations): the product of the marginals is then
         # their outer product.
@@ -255,14 +257,13 @@ class QMDPPlanner(Learner):
         if self.joint_key is not None:
             b = td.get(self.joint_key).to(torch.float64)
         else:
-            b = None
-            for a in self.attributes:
-                m = td.get(belief_key(a)).to(torch.float64)
-                if self._outer:
+            marginals = [td.get(belief_key(a)).to(torch.float64) for a in self.attributes]
+            if self._outer:
+                b = None
+                for m in marginals:
                     b = m if b is None else (m.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
-                else:
-                    m = m.index_select(-1, self._states[:, self.model.attributes.index(a)])
-                    b = m if b is None else b * m
+            else:
+                b = product_of_marginals(marginals, self._product_states)
         total = b.sum(-1, keepdim=True)
         uniform = torch.full_like(b, 1.0 / b.shape[-1])
         return torch.where(total > 0, b / total.clamp_min(1e-300), uniform)

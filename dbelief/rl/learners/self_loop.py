@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from dbelief.core.planning import product_of_marginals
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["SelfLoopBackup"]
@@ -74,7 +75,7 @@ class SelfLoopBackup(TensorDictModuleBase):
             raise ValueError(f"learner.self_loop_backup needs learner.gamma in (0, 1), got {gamma!r}")
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0.0 < float(tol) < 1.0:
             raise ValueError(f"learner.self_loop_tol must be in (0, 1), got {tol!r}")
-        self.model, self.gamma, self.tol = model, float(gamma), float(tol)
+        self.gamma, self.tol = float(gamma), float(tol)
         self.attributes = tuple(model.attributes)
         self.in_keys = [*(belief_key(a) for a in self.attributes), CONTEXT_KEY, "action_value"]
         self.out_keys = ["action_value", "action", "chosen_action_value"]
@@ -155,11 +156,8 @@ class SelfLoopBackup(TensorDictModuleBase):
         r = torch.where(which, self.fixed_reward[:, c].t(), 0.0)
         env, act = torch.nonzero(which & ~self.reward_fixed[:, c].t(), as_tuple=True)
         if env.numel():
-            b = None
-            for i, a in enumerate(self.attributes):
-                m = td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)[env]
-                m = m[:, self.states[:, i]]                                         # (K, N)
-                b = m if b is None else b * m
+            b = product_of_marginals([td.get(belief_key(a)).to(torch.float64).reshape(c.numel(), -1)[env]
+                                      for a in self.attributes], self.states)        # (K, N)
             at = (act.cpu(), c[env].cpu())   # the model's tables stay where the model is
             R = (self._prob[at] * self._reward[at]).sum(-1).to(b.device)            # (K, N)
             r[env, act] = (b * R).sum(-1) / b.sum(-1).clamp_min(torch.finfo(torch.float64).tiny)
