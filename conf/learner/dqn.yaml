@@ -11,6 +11,7 @@ batch_size: 256          # replay batch
 buffer_size: 200000      # replay capacity (transitions)
 learning_starts: 2000    # transitions stored before the first update
 transitions_per_update: 16  # one gradient step per 16 stored transitions (4 per step of 64 envs), whatever train.num_envs
+n_step: 1               # steps of reward in each TD target (TorchRL's MultiStepTransform; docs/model.md §7f); 1: TD(0)
 double_dqn: true         # online net picks the target's action
 loss_function: smooth_l1 # l2 | l1 | smooth_l1
 target_update: soft      # soft (Polyak, tau per update) | hard (copy every hard_update_interval updates)

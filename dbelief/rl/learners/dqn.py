@@ -32,6 +32,7 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Categorical, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import MultiStepTransform
 from torchrl.modules import MLP, QValueActor, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
 
@@ -51,6 +52,9 @@ __all__ = ["BeliefQNet", "DEMO_BEST_KEY", "DemonstrationMixer", "DemonstrationMa
 DEMO_BEST_KEY = "demo_best"
 #: The least belief that :class:`BeliefQNet`'s log features tell apart from 0.
 LOG_FLOOR = 1e-6
+#: Where ``learner.n_step > 1`` stores how many steps a transition spans (``DQNLoss``'s value
+#: estimator discounts its bootstrap by ``gamma ** steps_to_next_obs``).
+STEPS_KEY = "steps_to_next_obs"
 
 
 class BeliefQNet(nn.Module):
@@ -349,6 +353,12 @@ class DQNLearner(ReplayLearner):
         self_loop_target: the TD loss reads the backed-up values too: a self-loop's
             prediction is its Bellman value (its gradient reaches the other actions' values)
             and the target's max never takes a self-loop's raw value.
+        n_step: ``n``, the steps of reward in each TD target (docs/model.md §7f; Sutton 1988,
+            as in Rainbow, Hessel et al. 2018): TorchRL's ``MultiStepTransform`` turns each
+            env's last ``n`` steps into one stored transition
+            ``(b_t, a_t, Σ_{i<k} γ^i r_{t+i}, b_{t+k}, terminated_{t+k-1})``, ``k = n`` or up to
+            the episode's end, and ``DQNLoss`` bootstraps it with ``γ^k``. A transition is
+            stored ``n`` steps after it happens. 1: TD(0), as before.
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
@@ -402,6 +412,7 @@ class DQNLearner(ReplayLearner):
         self_loop_backup: bool = False,
         self_loop_tol: float = 0.01,
         self_loop_target: bool = False,
+        n_step: int = 1,
     ):
         hidden = list(hidden)
         self.hidden = hidden
@@ -447,6 +458,10 @@ class DQNLearner(ReplayLearner):
                            ("self_loop_backup", self_loop_backup), ("self_loop_target", self_loop_target)):
             if not isinstance(flag, bool):   # `learner.log_input=maybe` arrives as a string
                 raise ValueError(f"learner.{name} must be true or false, got {flag!r}")
+        check_positive("n_step", n_step, integer=True)
+        if n_step > 1 and train_belief:
+            raise ValueError("learner.n_step > 1 cannot go with learner.train_belief=true: the belief "
+                             "windows recompute a one-step transition")
         if demo_episodes and model is None:
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if self_loop_backup and model is None:
@@ -519,9 +534,16 @@ class DQNLearner(ReplayLearner):
         # never fills up past what they hold (at most demo_episodes * max_steps transitions).
         self.demo_buffer = self._replay_buffer(int(buffer_size)) if demo_episodes else None
         self.demo_ratio = float(demo_ratio)
-        self.stored_keys = [*self.in_keys, "action", "demo", *([DEMO_BEST_KEY] if demo_episodes else []),
-                            *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")],
-                            *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
+        self.step_keys = [*self.in_keys, "action", "demo", *([DEMO_BEST_KEY] if demo_episodes else []),
+                          *[("next", k) for k in (*self.in_keys, "reward", "done", "terminated")],
+                          *([WINDOW_KEY, CARRY_KEY] if self.windows is not None else [])]
+        # learner.n_step: done_keys=[] so that the transform carries the window's last
+        # ("next", "done" / "terminated") with its last belief; by default it would keep step
+        # t's, and a window that ends the episode would bootstrap from its terminal belief.
+        self.n_step = int(n_step)
+        self.multi_step = (MultiStepTransform(self.n_step, float(gamma), done_keys=[])
+                           if self.n_step > 1 else None)
+        self.stored_keys = [*self.step_keys, *([STEPS_KEY] if self.multi_step is not None else [])]
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.transitions_per_update = int(transitions_per_update)
         self._owed = 0  # transitions stored since the last gradient step
@@ -563,10 +585,17 @@ class DQNLearner(ReplayLearner):
         transition.set("demo", demo.clone())
         if self.windows is not None:
             self.windows.attach(transition)
-        self._store(transition.select(*self.stored_keys), demo)
+        data = transition.select(*self.step_keys)
+        if self.multi_step is not None:
+            # Each env's transition of n steps ago, now that its n rewards are known (None
+            # while fewer than n + 1 steps have been seen).
+            data = self.multi_step.inv(data.unsqueeze(-1))
+            data = None if data is None else data.squeeze(-1).select(*self.stored_keys)
+        if data is not None:
+            self._store(data, data.get("demo"))
         if self.mixer is not None:
             self.mixer.advance(transition.get(("next", "done")).reshape(B))
-        self._learn(B)
+        self._learn(0 if data is None else data.batch_size[0])
 
     def _sample(self) -> TensorDictBase:
         """A batch of ``batch_size`` transitions, drawn uniformly with replacement by the
@@ -656,7 +685,18 @@ class DQNLearner(ReplayLearner):
             "demo_started": self.demo_started,
             "belief": None if self.belief is None else self.belief.update.state_dict(),
             "windows": None if self.windows is None else self.windows.state_dict(),
+            "n_step": self.n_step,
+            "n_step_window": self._n_step_window(),
         }
+
+    def _n_step_window(self) -> dict | None:
+        """The steps ``learner.n_step``'s ``MultiStepTransform`` holds and has not stored yet
+        (its ``_buffer``, ``(B, n)``; TorchRL does not checkpoint it), so that a resumed run
+        stores the same transitions; ``None`` with ``n_step = 1`` or before the first step."""
+        held = None if self.multi_step is None else self.multi_step._buffer
+        if held is None:
+            return None
+        return {"batch_size": list(held.batch_size), "data": held.to_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         # Checks first, so that a checkpoint that does not fit raises before anything changes.
@@ -684,6 +724,9 @@ class DQNLearner(ReplayLearner):
                              f"{self.net.outer}) {_net_shapes(own)}")
         if (state.get("belief") is None) != (self.belief is None):
             raise ValueError("checkpoint and learner differ in training the belief (learner.train_belief)")
+        if int(state.get("n_step", 1)) != self.n_step:
+            raise ValueError(f"checkpoint was trained with learner.n_step={state.get('n_step', 1)}, "
+                             f"this learner has {self.n_step}")
         buffer = self._loaded_buffer(state["buffer"])
         demo_buffer = (self._loaded_buffer(state["demo_buffer"])
                        if self.demo_buffer is not None else None)
@@ -702,6 +745,10 @@ class DQNLearner(ReplayLearner):
             self.mixer.mask = None if mask is None else mask.to(device=self.device, dtype=torch.bool)
             self.mixer.started = int(state["demo_started"])
             self.planner.rng.set_state(state["planner_rng"])
+        if self.multi_step is not None:
+            window = state.get("n_step_window")
+            self.multi_step._buffer = (None if window is None else TensorDict(
+                window["data"], batch_size=window["batch_size"], device=self.device))
         self._owed = int(state["owed"])
         self.last_loss = float(state["last_loss"])
         self.episodes = int(state["episodes"])
