@@ -155,3 +155,14 @@ def test_n_step_run_through_the_loop_on_rocksample(tmp_path):
     record = train(cfg)
     assert record["train_updates"] > 0
     assert json.loads((tmp_path / "eval.json").read_text()) == record
+
+
+@pytest.mark.slow
+def test_an_interrupted_n_step_run_resumed_is_the_uninterrupted_one(tmp_path):
+    from test_ux_resume import DQN, TINY, command
+    run = [*TINY, *DQN, "learner.n_step=3"]
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    assert command(*run, f"output_dir={whole}") is not None
+    assert command(*run, "train.episodes_per_session=20", f"output_dir={stopped}") is None
+    assert command(f"train.resume={stopped}", "train.episodes_per_session=1000") is not None
+    assert (stopped / "eval.json").read_text() == (whole / "eval.json").read_text()
