@@ -25,6 +25,11 @@ train:
   episodes_per_session: null  # stop after this many episodes in this invocation (checkpoint, no evaluation); the same command continues
   max_env_steps: null    # end training after this many env steps (all envs together); null: train.episodes alone decides
   progress: true         # tqdm bar over episodes
+  select:                # keep the greedy policy that does best on held-out episodes (docs/model.md §7g)
+    every: null          # training episodes between validations (and one when training ends); null: evaluate the last policy
+    episodes: 500        # validation episodes, the same ones each time (one batched pass)
+    seed_offset: 2000003 # validation env seed = seed + seed_offset: neither a training nor an evaluation seed
+    metric: auto         # what is maximized: auto (mean_discounted_return where the env discounts, else mean_return) | mean_return | success_rate | mean_discounted_return
 
 checkpoint:
   replay: true           # DQN/DRQN: keep the agent's replay buffer (at its filled length) in checkpoint.pt, so a resume is the uninterrupted run; false: a small checkpoint, and a resumed run refills the buffer before it learns again

@@ -157,8 +157,29 @@ def test_bad_settings_are_one_line(kw, match):
 
 
 def test_self_loop_backup_that_is_not_a_bool_is_one_line():
-    with pytest.raises(ValueError, match="learner.self_loop_backup must be true or false"):
+    with pytest.raises(ValueError, match="learner.self_loop_backup must be true, false or greedy, got 'maybe'"):
         DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9, self_loop_backup="maybe")
+
+
+def test_greedy_backup_acts_where_the_policy_is_greedy_and_not_while_exploring():
+    """``self_loop_backup=greedy``: the wait of the first test is backed up (go is chosen) with
+    exploration off, and left as the network rates it (wait) while exploring."""
+    cap = SelfLoopBackup(two_room_model(), gamma=0.9, greedy_only=True)
+    chosen = {}
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        td = td_of([0.5, 0.5], [5.0, 9.0, 6.0])
+        td["action"] = td["action_value"].argmax(-1)  # what QValueActor wrote
+        with set_exploration_type(mode):
+            out = cap(td)
+        chosen[mode] = (int(out["action"]), out["action_value"][0, WAIT].item())
+    assert chosen[ExplorationType.DETERMINISTIC] == (GO, pytest.approx(5.4))
+    assert chosen[ExplorationType.RANDOM] == (WAIT, 9.0)
+
+
+def test_greedy_backup_cannot_go_into_the_loss():
+    with pytest.raises(ValueError, match="self_loop_target=true needs learner.self_loop_backup=true"):
+        DQNLearner(model=two_room_model(), n_actions=3, hidden=[8], gamma=0.9,
+                   self_loop_backup="greedy", self_loop_target=True)
 
 
 @pytest.mark.slow   # a training run

@@ -32,6 +32,6 @@ horizon: null            # the demonstrator's planning horizon; null: the env's 
 demo_attributes: null    # the demonstrator's belief product (learner=qmdp's attributes); null: all the model's; [x, y]: dbelief 0.1's fetch planner
 train_belief: false      # true: the TD loss also trains the env's belief (filter=projected: its K; a revision's beta, r), through belief_window steps of the recursion (docs/model.md §7d)
 belief_window: 2         # steps of the belief recursion before b_t that the TD gradient flows through
-self_loop_backup: false  # true: act on values where an action that leaves the context and belief unchanged is worth its expected reward + gamma V(b) (docs/model.md §7e); needs gamma < 1
+self_loop_backup: false  # true: act on values where an action that leaves the context and belief unchanged is worth its expected reward + gamma V(b) (docs/model.md §7e), in training and evaluation; greedy: only where the policy acts greedily (evaluation, train.select); needs gamma < 1
 self_loop_tol: 0.01      # how far (max-norm) a marginal may move for an action to count as such a self-loop
 self_loop_target: false   # true (with self_loop_backup): the TD loss reads the backed-up values too, its prediction and its target (docs/model.md §7e)

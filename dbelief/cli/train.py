@@ -49,13 +49,14 @@ from dbelief.runtime.rundir import (
     CHECKPOINT, hydra_dir, log_into, remove_if_stray, resume_command, resumes, run_dir,
 )
 from dbelief.runtime.saved_run import RESUMABLE_KEYS, resumed_config
+from dbelief.runtime.selection import VALIDATION_CSV, selector_from_cfg
 from dbelief.runtime.signals import Interrupted, StopOnSignal
 
 __all__ = ["main", "train", "RESUMABLE_KEYS", "OUTPUTS"]
 
 log = logging.getLogger("dbelief.train")
 
-OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json")
+OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "timing.json", VALIDATION_CSV)
 
 
 def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
@@ -109,10 +110,13 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         if isinstance(planner, QMDPPlanner):
             _ = planner.q
     add_env_transforms(eval_env, learner)  # e.g. a recurrent learner's InitTracker and primer
+    selector = selector_from_cfg(cfg, learner, return_state=state)  # train.select; None by default
     if hasattr(learner, "keep_replay"):  # a replay learner: what its checkpoints hold
         learner.keep_replay = boolean("checkpoint.replay", (cfg.get("checkpoint") or {}).get("replay", True))
     out = run_dir(cfg)
     log_into(out)
+    if selector is not None:
+        selector.csv_path = out / VALIDATION_CSV
     sink: MetricsSink | None = None  # metrics.csv (and the logger's mirror), once the run is open
 
     def on_row(row: dict) -> None:
@@ -123,7 +127,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
     loop = TrainingLoop(env, learner, budget, out / CHECKPOINT,
                         OmegaConf.to_container(cfg, resolve=True), on_row=on_row,
                         progress=cfg.train.get("progress", True),
-                        desc=f"{filter_name(cfg)}/{cfg.method.name}/{cfg.learner.name}")
+                        desc=f"{filter_name(cfg)}/{cfg.method.name}/{cfg.learner.name}", selector=selector)
     opened = _open_run(cfg, loop, out, budget)
     if isinstance(opened, dict):
         return opened
@@ -143,6 +147,8 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         return None
 
     t1 = time.perf_counter()
+    if selector is not None:  # train.select: evaluate the policy the validations chose
+        selector.restore(learner)
     trained = getattr(learner, "belief", None)
     if trained is not None:  # learner.train_belief: evaluate with the belief it trained
         belief_transform(eval_env).update.load_state_dict(trained.update.state_dict())
@@ -154,6 +160,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         "train_episodes": st.episodes, "train_env_steps": st.steps,
         "train_updates": learner.updates,
         **{f"final_{k}": v for k, v in learner.metrics().items()},
+        **({} if selector is None else selector.record()),
     }
     write_json(out / "eval.json", record)
     sink.evaluation(result, st.episodes)
@@ -163,6 +170,7 @@ def train(cfg: DictConfig, on_log: Callable[[dict, object], None] | None = None,
         "train_env_steps_per_s": round(st.steps / train_s, 1),
         "train_updates_per_s": round(learner.updates / train_s, 1),
         "eval_time_s": round(eval_time, 3),
+        **({} if selector is None else {"validate_time_s": round(selector.time_s, 3)}),
         "sessions": st.sessions,
     })
     log.info("eval over %d episodes: return %.2f ± %.2f, success %.3f (train %.1fs, %d session%s)",

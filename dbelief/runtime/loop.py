@@ -33,6 +33,7 @@ from dbelief.runtime.budget import Budget
 from dbelief.runtime.checkpoint import (
     CheckpointError, check_config, load_checkpoint, rng_state, save_checkpoint, set_rng_state,
 )
+from dbelief.runtime.selection import PolicySelector
 from dbelief.runtime.signals import StopOnSignal
 
 __all__ = ["METRIC_FIELDS", "DEMO_FIELDS", "StatefulEnv", "LoopState", "TrainingLoop", "metric_fields"]
@@ -127,17 +128,21 @@ class TrainingLoop:
             compared with the stored one on resume.
         on_row: called with each metrics row (``train/...`` metrics of the interval).
         progress: show a tqdm bar over episodes, labelled ``desc``.
+        selector: ``train.select``'s :class:`~dbelief.runtime.selection.PolicySelector`,
+            validating the greedy policy on its schedule and when training ends; its state is
+            in every checkpoint. ``None``: no selection.
     """
 
     def __init__(self, env, learner: Learner, budget: Budget, checkpoint: Path, config: dict,
                  on_row: Callable[[dict], None] | None = None, progress: bool = True,
-                 desc: str = "train"):
+                 desc: str = "train", selector: PolicySelector | None = None):
         if not isinstance(env, StatefulEnv):
             raise TypeError(f"the training env must offer state() and load_state() "
                             f"(dbelief.runtime.loop.StatefulEnv); {type(env).__name__} does not")
         self.env, self.learner, self.budget = env, learner, budget
         self.checkpoint, self.config = Path(checkpoint), config
         self.on_row, self.progress, self.desc = on_row, progress, desc
+        self.selector = selector
         self._saved_episodes: int | None = None  # the episodes of the last checkpoint written
         # The beliefs each step writes (the filter's keys in the env's spec), checked per step.
         self._belief_keys = [k for k in env.observation_spec.keys()
@@ -162,6 +167,7 @@ class TrainingLoop:
             "rng": rng_state(),
             "episodes": st.episodes,
             "env_steps": st.steps,
+            "select": None if self.selector is None else self.selector.state_dict(),
         })
 
     def resume(self, ignore=()) -> LoopState:
@@ -181,6 +187,8 @@ class TrainingLoop:
             self.env.load_state(ckpt["env"])
             st = LoopState.from_dict(ckpt["loop"], self.budget.num_envs, self.env.device)
             set_rng_state(ckpt["rng"])
+            if self.selector is not None:
+                self.selector.load_state_dict(ckpt["select"])
             self._saved_episodes = st.episodes
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             raise CheckpointError(
@@ -274,6 +282,9 @@ class TrainingLoop:
                     bar.update(took)
                     bar.set_postfix(refresh=False, **self.postfix(st))
                 spent = budget.spent(st.episodes, st.steps)
+                # train.select: before this step's checkpoint, so a resume does not validate again.
+                if self.selector is not None and (took or spent) and self.selector.due(st.episodes, spent):
+                    self.selector.validate(learner, st.episodes)
                 # The last row comes when the budget is spent, also where train.max_env_steps
                 # ends it at a step that ended no episode: the episodes since the last row are
                 # in it (with none, there is nothing to summarize).

@@ -67,7 +67,9 @@ class SavedRun:
 
     def learner(self, env):
         """The run's learner for ``env`` (any env of the run's map and belief keys), restored
-        from the checkpoint: trained Q-table or networks, counters and generators.
+        from the checkpoint: trained Q-table or networks, counters and generators; with
+        ``train.select``, acting with the policy the validations kept (the one its
+        ``eval.json`` evaluated).
 
         Raises:
             CheckpointError: where the checkpoint holds another learner or does not load.
@@ -79,6 +81,9 @@ class SavedRun:
             raise CheckpointError(f"{self.path / CHECKPOINT} holds a {saved} learner; the config builds {built}")
         try:
             learner.load_state_dict(self.checkpoint["learner"])
+            kept = (self.checkpoint.get("select") or {}).get("best_policy")
+            if kept is not None:  # train.select: the run's eval.json is this policy's
+                learner.load_policy_state(kept)
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             raise CheckpointError(f"{self.path / CHECKPOINT} does not fit the run's learner "
                                   f"({type(e).__name__}: {e})") from None

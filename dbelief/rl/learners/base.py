@@ -5,6 +5,7 @@ the exploration parts the learners share: ε schedules and the one ε-greedy mod
 from __future__ import annotations
 
 import abc
+import copy
 import math
 import torch
 from tensordict import TensorDictBase
@@ -180,6 +181,18 @@ class Learner(abc.ABC):
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` returned."""
 
+    def policy_state(self) -> dict:
+        """A copy (not shared with the live learner) of what the greedy policy reads, for
+        ``train.select`` (:class:`~dbelief.runtime.selection.PolicySelector`) to keep the best
+        one. By default all of :meth:`state_dict`; a learner whose state holds more than its
+        policy (a replay buffer) keeps less."""
+        return copy.deepcopy(self.state_dict())
+
+    def load_policy_state(self, state: dict) -> None:
+        """Act with the policy of a :meth:`policy_state` copy (then only evaluated, not trained
+        on)."""
+        self.load_state_dict(copy.deepcopy(state))
+
 
 def check_positive(name: str, value, integer: bool = False) -> None:
     """A ``ValueError`` naming ``learner.<name>`` unless ``value`` is a finite number > 0
@@ -235,6 +248,25 @@ class ReplayLearner(Learner):
             data = data[~demo]
         if data.batch_size[0]:
             self.buffer.extend(data)
+
+    def policy_state(self) -> dict:
+        """The online value network's parameters and, with ``learner.train_belief``, the
+        trained belief's (a copy): what the greedy policy reads, without the replay buffers."""
+        params = self.loss.value_network_params
+        return {"value_network": {".".join(k): v.detach().clone() for k, v in params.items(True, True)},
+                "belief": None if self.belief is None else
+                {k: v.detach().clone() for k, v in self.belief.update.state_dict().items()}}
+
+    def load_policy_state(self, state: dict) -> None:
+        own = {".".join(k): v for k, v in self.loss.value_network_params.items(True, True)}
+        saved = state["value_network"]
+        if own.keys() != saved.keys() or any(own[k].shape != saved[k].shape for k in own):
+            raise ValueError("the kept policy's value network does not fit this learner's")
+        with torch.no_grad():  # in place: the actor and the loss module share these tensors
+            for k, v in own.items():
+                v.copy_(saved[k])
+        if self.belief is not None:
+            self.belief.update.load_state_dict(state["belief"])
 
     def _learn(self, B: int) -> None:
         """The gradient steps that ``B`` newly stored transitions are owed."""

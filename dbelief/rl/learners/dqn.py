@@ -348,7 +348,9 @@ class DQNLearner(ReplayLearner):
         self_loop_backup: choose the greedy action on the values of :class:`SelfLoopBackup`
             (an action that leaves the context and the belief where they are is worth its
             expected reward plus γ times the belief's value; docs/model.md §7e), in training
-            and evaluation. The network and its loss are unchanged.
+            and evaluation (``True``), or only where the policy acts greedily (``"greedy"``:
+            evaluation and ``train.select``'s validations, so training is that of ``False``).
+            The network and its loss are unchanged.
         self_loop_tol: how far a marginal may move for an action to count as such a self-loop.
         self_loop_target: the TD loss reads the backed-up values too: a self-loop's
             prediction is its Bellman value (its gradient reaches the other actions' values)
@@ -455,9 +457,11 @@ class DQNLearner(ReplayLearner):
                              f"{demo_margin!r}, {demo_loss_weight!r}")
         check_demo_options(demo_margin_over, demo_tie_break)
         for name, flag in (("outer_input", outer_input), ("log_input", log_input),
-                           ("self_loop_backup", self_loop_backup), ("self_loop_target", self_loop_target)):
+                           ("self_loop_target", self_loop_target)):
             if not isinstance(flag, bool):   # `learner.log_input=maybe` arrives as a string
                 raise ValueError(f"learner.{name} must be true or false, got {flag!r}")
+        if not (isinstance(self_loop_backup, bool) or self_loop_backup == "greedy"):
+            raise ValueError(f"learner.self_loop_backup must be true, false or greedy, got {self_loop_backup!r}")
         check_positive("n_step", n_step, integer=True)
         if n_step > 1 and train_belief:
             raise ValueError("learner.n_step > 1 cannot go with learner.train_belief=true: the belief "
@@ -466,7 +470,7 @@ class DQNLearner(ReplayLearner):
             raise ValueError("demo_episodes > 0 needs the model for the QMDP planner")
         if self_loop_backup and model is None:
             raise ValueError("learner.self_loop_backup needs the model: it predicts the belief with it")
-        if self_loop_target and not self_loop_backup:
+        if self_loop_target and self_loop_backup is not True:
             raise ValueError("learner.self_loop_target=true needs learner.self_loop_backup=true")
         if sizes is None:
             if model is None:
@@ -490,7 +494,8 @@ class DQNLearner(ReplayLearner):
         # learner.self_loop_backup: the greedy action is chosen on the backed-up values; with
         # learner.self_loop_target the TD loss reads them too (its prediction and its target),
         # else the network's own (docs/model.md §7e).
-        self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol, device=self.device)
+        self.self_loop = (SelfLoopBackup(model, gamma, self_loop_tol, device=self.device,
+                                         greedy_only=self_loop_backup == "greedy")
                           if self_loop_backup else None)
         if self_loop_target:
             # QValueActor's own two parts with the backup between them: the same parameter

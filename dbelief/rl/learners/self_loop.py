@@ -18,6 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from dbelief.core.planning import product_of_marginals
+from dbelief.rl.learners.base import exploring
 from dbelief.rl.transforms import CONTEXT_KEY, belief_key
 
 __all__ = ["SelfLoopBackup"]
@@ -61,6 +62,8 @@ class SelfLoopBackup(TensorDictModuleBase):
         gamma: the discount of the Q-values, in (0, 1).
         tol: how far (max-norm) a marginal may move and the action still count as a self-loop,
             in (0, 1).
+        greedy_only: act only where exploration is off (evaluation; ``learner.self_loop_backup=
+            greedy``); while exploring, the values and action pass through unchanged.
 
     Measured (docs/results_rocksample.md, "DQN, self-loop backup"): applied at evaluation to
     the saved DQN runs (3 seeds each), it lifts DQN from 18.68 to 19.96 on RockSample(7, 8),
@@ -69,13 +72,13 @@ class SelfLoopBackup(TensorDictModuleBase):
     on the loaded 2-core machine).
     """
 
-    def __init__(self, model, gamma: float, tol: float = 0.01, device=None):
+    def __init__(self, model, gamma: float, tol: float = 0.01, device=None, greedy_only: bool = False):
         super().__init__()
         if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 < float(gamma) < 1.0:
             raise ValueError(f"learner.self_loop_backup needs learner.gamma in (0, 1), got {gamma!r}")
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0.0 < float(tol) < 1.0:
             raise ValueError(f"learner.self_loop_tol must be in (0, 1), got {tol!r}")
-        self.gamma, self.tol = float(gamma), float(tol)
+        self.gamma, self.tol, self.greedy_only = float(gamma), float(tol), bool(greedy_only)
         self.attributes = tuple(model.attributes)
         self.in_keys = [*(belief_key(a) for a in self.attributes), CONTEXT_KEY, "action_value"]
         self.out_keys = ["action_value", "action", "chosen_action_value"]
@@ -164,6 +167,8 @@ class SelfLoopBackup(TensorDictModuleBase):
         return r
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.greedy_only and exploring():
+            return tensordict
         q = tensordict.get("action_value")
         shape = q.shape
         # Flat (B, A) within; not detached: with learner.self_loop_target the TD loss reads it.

@@ -1,0 +1,174 @@
+"""Choosing the policy by held-out episodes (``train.select``, docs/model.md §7g).
+
+A value-based learner's greedy policy changes from one update to the next, and the last one is
+not the best one: on RockSample(7, 8) a DQN run's greedy return moved between 19.1 and 20.3 from
+one thousand training episodes to the next (docs/results_rocksample.md, "Choosing the policy").
+:class:`PolicySelector` validates the greedy policy on a schedule, on episodes of their own
+seed, and keeps the best one for the final evaluation, as a "keep the best model" callback does.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from omegaconf import DictConfig
+
+from dbelief._files import atomic_write
+from dbelief.rl.builders import add_env_transforms, belief_transform, make_env
+from dbelief.rl.evaluate import evaluate
+from dbelief.rl.learners.base import Learner
+from dbelief.runtime.budget import integer, optional_positive_int, positive_int
+
+__all__ = ["METRICS", "PolicySelector", "VALIDATION_CSV", "selector_from_cfg"]
+
+log = logging.getLogger(__name__)
+
+#: The ``eval.json`` keys ``train.select.metric`` may name (``auto``: the discounted return where
+#: the env reports one, else the return).
+METRICS = ("auto", "mean_return", "success_rate", "mean_discounted_return")
+#: The run dir's record of every validation.
+VALIDATION_CSV = "validation.csv"
+
+
+class PolicySelector:
+    """Every ``every`` training episodes, and once more when training ends, runs the learner's
+    greedy policy on the same ``episodes`` validation episodes, and keeps a copy of the policy
+    (:meth:`~dbelief.rl.learners.base.Learner.policy_state`) that scored best on ``metric``
+    (the earliest among equals). :meth:`restore` puts that copy into the learner for the final
+    evaluation.
+
+    The validation env has a seed of its own (``seed + train.select.seed_offset``), so its
+    episodes are neither training nor evaluation episodes, and it is put back in its first state
+    before every validation, so every candidate meets the same episodes. The global generators
+    are left as they were, so a run with selection trains exactly as one without (the same
+    updates, the same last policy).
+
+    Args:
+        env: the validation env (one episode per env is fastest; it needs ``state()`` and
+            ``load_state()``, as the training env does).
+        every: training episodes between validations (>= 1).
+        episodes: validation episodes (>= 1).
+        metric: one of :data:`METRICS`.
+        before: called before each validation (``learner.train_belief``: copy the trained
+            belief into the validation env).
+        csv_path: where to write :data:`VALIDATION_CSV` after each validation (``None``: not
+            written).
+
+    State (:meth:`state_dict`, in the run's checkpoint): the next validation's episode count,
+    the best value and its episode count, the best policy's copy, every validation's
+    ``(episodes, value)`` and the seconds spent validating.
+    """
+
+    def __init__(self, env, every: int, episodes: int, metric: str = "auto",
+                 before: Callable[[], None] | None = None, csv_path: Path | None = None):
+        if metric not in METRICS:
+            raise ValueError(f"train.select.metric must be one of {METRICS}, got {metric!r}")
+        discounted = float(getattr(getattr(env, "base_env", env), "discount", 1.0)) < 1.0
+        if metric == "mean_discounted_return" and not discounted:
+            raise ValueError("train.select.metric=mean_discounted_return needs an env with a "
+                             "discount below 1 (env=rocksample); this one reports mean_return")
+        self.metric = ("mean_discounted_return" if discounted else "mean_return") if metric == "auto" else metric
+        self.env, self.every, self.episodes, self.before = env, int(every), int(episodes), before
+        self.csv_path = csv_path
+        self._first = env.state()
+        self.next_at = self.every
+        self.best_value: float | None = None
+        self.best_episodes: int | None = None
+        self.best_policy: dict | None = None
+        self.history: list[list] = []   # [episodes, value] per validation
+        self.time_s = 0.0
+
+    def due(self, episodes: int, final: bool) -> bool:
+        """Whether to validate at ``episodes`` training episodes (``final``: training is over,
+        validated unless it already was at this count)."""
+        if final:
+            return not self.history or self.history[-1][0] != episodes
+        return episodes >= self.next_at
+
+    @torch.no_grad()
+    def validate(self, learner: Learner, episodes: int) -> float:
+        """Run the greedy policy on the validation episodes; keep it where it is the best so
+        far. Returns its value."""
+        t0 = time.perf_counter()
+        if self.before is not None:
+            self.before()
+        self.env.load_state(self._first)
+        with torch.random.fork_rng(devices=[]):
+            value = float(evaluate(self.env, learner.policy, self.episodes)[self.metric])
+        if self.best_value is None or value > self.best_value:
+            self.best_value, self.best_episodes = value, int(episodes)
+            self.best_policy = learner.policy_state()
+        self.history.append([int(episodes), value])
+        self.next_at = (episodes // self.every + 1) * self.every
+        self.time_s += time.perf_counter() - t0
+        if self.csv_path is not None:
+            self.write_csv(self.csv_path)
+        log.info("validation at episode %d: %s %.3f (best %.3f, episode %d)", episodes, self.metric,
+                 value, self.best_value, self.best_episodes)
+        return value
+
+    def restore(self, learner: Learner) -> None:
+        """Put the best policy's copy into ``learner`` (nothing where none was validated)."""
+        if self.best_policy is not None:
+            learner.load_policy_state(self.best_policy)
+
+    def record(self) -> dict:
+        """What ``eval.json`` says of the choice: the metric, the chosen policy's episodes and
+        validation value, the last policy's, and the validations' count."""
+        return {"select_metric": self.metric, "selected_at_episode": self.best_episodes,
+                "selected_validation_value": self.best_value,
+                "last_validation_value": self.history[-1][1] if self.history else None,
+                "validations": len(self.history)}
+
+    def write_csv(self, path: Path) -> None:
+        """``validation.csv``: one row per validation (episodes, value, whether it was the best
+        so far)."""
+        def write(f):
+            lines = [f"episodes,{self.metric},best_so_far"]
+            best = None
+            for ep, v in self.history:
+                new = best is None or v > best
+                best = v if new else best
+                lines.append(f"{ep},{v!r},{int(new)}")
+            f.write(("\n".join(lines) + "\n").encode())
+        atomic_write(path, write)
+
+    def state_dict(self) -> dict:
+        return {"next_at": self.next_at, "best_value": self.best_value, "best_episodes": self.best_episodes,
+                "best_policy": self.best_policy, "history": [list(h) for h in self.history],
+                "time_s": self.time_s, "metric": self.metric}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("metric") != self.metric:
+            raise ValueError(f"checkpoint chose its policy by {state.get('metric')!r}, this run by {self.metric!r}")
+        self.next_at, self.best_value = int(state["next_at"]), state["best_value"]
+        self.best_episodes, self.best_policy = state["best_episodes"], state["best_policy"]
+        self.history = [[int(e), float(v)] for e, v in state["history"]]
+        self.time_s = float(state["time_s"])
+
+
+def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = False) -> PolicySelector | None:
+    """``train.select``'s selector for ``learner``, with its validation env (``select.episodes``
+    envs, one episode each, seeded ``seed + select.seed_offset``, starting where the evaluation
+    starts); ``None`` where ``train.select.every`` is null (the default: the last policy is
+    evaluated). Every key is checked here, before the run dir is made."""
+    node = cfg.train.get("select") or {}
+    every = optional_positive_int("train.select.every", node.get("every"))
+    if every is None:
+        return None
+    episodes = positive_int("train.select.episodes", node.get("episodes", 500))
+    seed = integer("seed", cfg.seed) + integer("train.select.seed_offset", node.get("seed_offset", 2000003))
+    env = make_env(cfg, episodes, seed=seed, start="hall", return_state=return_state)
+    add_env_transforms(env, learner)
+    trained = getattr(learner, "belief", None)
+
+    def before():  # learner.train_belief: validate with the belief it trains
+        belief_transform(env).update.load_state_dict(trained.update.state_dict())
+
+    return PolicySelector(env, every, episodes, str(node.get("metric", "auto")),
+                          before=before if trained is not None else None)
