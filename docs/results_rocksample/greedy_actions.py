@@ -14,7 +14,7 @@ import argparse
 import collections
 
 import torch
-from torchrl.envs.utils import step_mdp
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from dbelief.cli.evaluate import SavedRun
 from dbelief.rl.builders import make_env
@@ -30,12 +30,14 @@ def action_shares(run_dir: str, envs: int = 100) -> tuple[float, dict]:
     td = env.reset()
     running = torch.ones(envs, dtype=torch.bool)
     counts = collections.Counter()
-    while running.any():
-        td = learner.policy(td)
-        counts.update(td["action"].reshape(-1)[running].tolist())
-        td = env.step(td)
-        running &= ~td["next", "done"].reshape(-1)
-        td = step_mdp(td)
+    # Exploration off, as in the evaluation: without it ε-greedy would still act at its final ε.
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        while running.any():
+            td = learner.policy(td)
+            counts.update(td["action"].reshape(-1)[running].tolist())
+            td = env.step(td)
+            running &= ~td["next", "done"].reshape(-1)
+            td = step_mdp(td)
     steps = sum(counts.values())
     return steps / envs, {names[a]: n / steps for a, n in sorted(counts.items())}
 

@@ -18,7 +18,10 @@ DQN on the belief is run by its own commands (docs/results_rocksample.md lists t
 (``learner.demo_tie_break=information``) and ``DIR/slb_<instance>_s<seed>`` (the first with
 ``learner.self_loop_backup=true``, docs/model.md §7e); and the first's ``selfloop.json``, its
 re-evaluation with the self-loop backup (``python -m dbelief.evaluate RUN
-+learner.self_loop_backup=true --out selfloop.json``). ``--dqn`` takes several dirs.
++learner.self_loop_backup=true --out selfloop.json``); and ``DIR/sel_<instance>_s<seed>`` (the
+first with ``learner.self_loop_backup=greedy train.select.every=500``: the backup where the
+policy is greedy, the policy chosen by held-out episodes, docs/model.md §7g). ``--dqn`` takes
+several dirs.
 
 Run from the repository root: ``python docs/results_rocksample/rocksample_study.py``; writes
 ``docs/results_rocksample/rocksample.json`` (``--out``) and prints the rows.
@@ -136,6 +139,7 @@ def peer_rules_table(peers: dict) -> str:
 
 #: The DQN columns: (record key, run-dir prefix, the record file read in each run dir).
 DQN_COLUMNS = (("dqn", "dqn", "eval.json"), ("dqn_slb_eval", "dqn", "selfloop.json"),
+               ("dqn_select", "sel", "eval.json"),
                ("dqn_slb", "slb", "eval.json"), ("dqn_log", "dqn_log", "eval.json"),
                ("dqn_info", "dqn_info", "eval.json"))
 
@@ -143,8 +147,10 @@ DQN_COLUMNS = (("dqn", "dqn", "eval.json"), ("dqn_slb_eval", "dqn", "selfloop.js
 def dqn_runs(roots, instance: str, prefix: str = "dqn", record: str = "eval.json") -> dict | None:
     """The summary of the DQN runs ``<root>/<prefix>_<instance>_s<seed>/<record>`` over the
     dirs ``roots``: ``dqn`` (the margin over QMDP's tied best actions), ``dqn_log`` (that, and
-    the log input), ``dqn_info`` (the demonstrator that breaks its ties by information) or
-    ``slb`` (the self-loop backup); ``record`` ``selfloop.json``: the re-evaluation with it."""
+    the log input), ``dqn_info`` (the demonstrator that breaks its ties by information),
+    ``slb`` (the self-loop backup) or ``sel`` (the backup where greedy, and the policy chosen by
+    held-out episodes, ``train.select``); ``record`` ``selfloop.json``: the re-evaluation with
+    the backup."""
     paths = sorted(p for root in roots or () for p in Path(root).glob(f"{prefix}_{instance}_s*/{record}"))
     runs = [json.loads(p.read_text()) for p in paths]
     return summary(runs) if runs else None
@@ -170,10 +176,11 @@ def table(record: dict, peers: dict | None = None) -> str:
     """The table of docs/results_rocksample.md from this script's record and pomdp_py's runs
     (``peers``: instance -> its record, docs/results_rocksample/peer/)."""
     lines = ["| instance | random | QMDP | QMDP, ties by information | DQN on the belief | "
-             "DQN, self-loop backup at evaluation | DQN, self-loop backup | "
+             "DQN, self-loop backup at evaluation | DQN, backup at evaluation, chosen by held-out episodes | "
+             "DQN, self-loop backup | "
              "DQN, log input | DQN, demonstrator ties by information | SARSOP | POMCP (published) | "
              "POMCP, pomdp_py here | dbelief env-steps/s at B = 4,096 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for inst, row in record["rows"].items():
         peer = (peers or {}).get(inst)
         peer_cell = "—"
@@ -185,6 +192,7 @@ def table(record: dict, peers: dict | None = None) -> str:
         rate = row.get("env_steps_per_s_B4096")
         lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
                      f"{_pm(row.get('qmdp_info'))} | {_pm(row.get('dqn'))} | {_pm(row.get('dqn_slb_eval'))} | "
+                     f"{_pm(row.get('dqn_select'))} | "
                      f"{_pm(row.get('dqn_slb'))} | {_pm(row.get('dqn_log'))} | "
                      f"{_pm(row.get('dqn_info'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
                      f"{peer_cell} | {'—' if rate is None else f'{rate:,.0f}'} |")
@@ -196,7 +204,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path(__file__).with_name("rocksample.json"))
     p.add_argument("--runs", type=Path, default=Path("outputs/rocksample"), help="where the QMDP runs go")
     p.add_argument("--dqn", type=Path, nargs="*", default=[],
-                   help="dirs of dqn_<instance>_s<seed>, dqn_log_..., dqn_info_... and slb_... runs (their eval.json)")
+                   help="dirs of dqn_<instance>_s<seed>, dqn_log_..., dqn_info_..., slb_... and sel_... runs (their eval.json)")
     p.add_argument("--instances", nargs="*", default=list(INSTANCES))
     p.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS),
                    help="QMDP's evaluation seeds (RS(15,15)'s planner takes 15-20 min to build a seed here)")
