@@ -11,6 +11,7 @@ from dbelief.cli.evaluate import reevaluate
 from dbelief.cli.train import train
 from dbelief.rl.builders import make_env, make_learner
 from dbelief.runtime.checkpoint import load_checkpoint
+from dbelief.runtime.saved_run import SavedRun
 from dbelief.runtime import selection
 from dbelief.runtime.selection import PolicySelector, selector_from_cfg
 
@@ -18,7 +19,8 @@ from conftest import TINY, make_cfg, tiny
 from test_dqn import SMALL
 
 SELECT = ["train.select.every=20", "train.select.episodes=10"]
-DQN = [*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8", "method=normal", "seed=1"]
+# seed 2: its validations (at 20, 40, 60 episodes) choose the policy at 40, not the last one
+DQN = [*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8", "method=normal", "seed=2"]
 
 
 def rows(path):
@@ -52,10 +54,22 @@ def test_validations_come_on_schedule_and_the_best_is_evaluated(runs):
     assert record["last_validation_value"] == pytest.approx(values[-1])
     assert record["validations"] == 3 and record["select_metric"] == "mean_return"
     assert [int(r["best_so_far"]) for r in table][0] == 1
-    # python -m dbelief.evaluate reads the kept policy: the run's own figures again
+    # python -m dbelief.evaluate reads the kept policy: the run's own figures again; with
+    # train.select.every=null, the last policy: the run without selection's figures
+    keys = ("mean_return", "success_rate", "mean_length")
     again = reevaluate(path, out=None)
-    assert {k: again[k] for k in ("mean_return", "success_rate", "mean_length")} == {
-        k: record[k] for k in ("mean_return", "success_rate", "mean_length")}
+    assert {k: again[k] for k in keys} == {k: record[k] for k in keys}
+    last = reevaluate(path, ["train.select.every=null"], out=None)
+    plain = json.loads((runs["plain"] / "eval.json").read_text())
+    assert {k: last[k] for k in keys} == {k: plain[k] for k in keys}
+    # ... which are other networks: the kept one (episode 40) and the last
+    ckpt = load_checkpoint(path / "checkpoint.pt")
+    kept = ckpt["select"]["best_policy"]["value_network"]
+    env = make_env(SavedRun(path).cfg, 2)
+    for overrides, expected in (((), "kept"), (("train.select.every=null",), "last")):
+        net = SavedRun(path, overrides).learner(env).policy_state()["value_network"]
+        same = all(torch.equal(net[k], kept[k]) for k in kept)
+        assert same == (expected == "kept")
 
 
 @pytest.mark.slow
@@ -84,10 +98,42 @@ def test_the_same_policy_meets_the_same_episodes_and_the_best_is_restored():
             p.add_(1.0)
     selector.restore(learner)
     assert all(torch.equal(kept[k], v) for k, v in learner.net.state_dict().items())
-    # the loss module's parameters are the actor's, so they are restored too
-    own = learner.loss.value_network_params
-    assert all(torch.equal(v, learner.policy_state()["value_network"][".".join(k)])
-               for k, v in own.items(True, True))
+    # the loss module's parameters are the actor's tensors, so they are restored too
+    by_name = dict(zip(kept, learner.loss.value_network_params.values(True, True)))
+    assert all(torch.equal(kept[k], v) for k, v in by_name.items())
+
+
+@pytest.mark.parametrize("learner_name", ["dqn", "tabular"])
+def test_a_validation_leaves_every_generator_as_it_was(learner_name):
+    """The tabular policy breaks ties with the learner's generator even when greedy: a
+    validation must put it (and the global ones) back, or training would change."""
+    extra = DQN if learner_name == "dqn" else ["learner=tabular", "seed=1"]
+    cfg = tiny(*extra, *SELECT)
+    env = make_env(cfg, 8)
+    learner = make_learner(cfg, env, 60)
+    own = [g.get_state() for g in learner.generators()]
+    assert own  # the learner's rng at least
+    cpu = torch.get_rng_state()
+    selector_from_cfg(cfg, learner).validate(learner, 20)
+    assert torch.equal(torch.get_rng_state(), cpu)
+    assert all(torch.equal(g.get_state(), s) for g, s in zip(learner.generators(), own))
+
+
+@pytest.mark.slow
+def test_a_tabular_run_trains_the_same_with_selection(tmp_path):
+    out = {}
+    for name, extra in (("plain", []), ("select", SELECT)):
+        train(tiny("learner=tabular", "seed=1", *extra, tmp_path=tmp_path / name))
+        out[name] = load_checkpoint(tmp_path / name / "checkpoint.pt")["learner"]
+    assert torch.equal(out["plain"]["q"], out["select"]["q"])
+    assert torch.equal(out["plain"]["rng"], out["select"]["rng"])
+    record = json.loads((tmp_path / "select" / "eval.json").read_text())
+    plain = json.loads((tmp_path / "plain" / "eval.json").read_text())
+    # the kept table (episode 40 of 60 here) is evaluated, and evaluated again by
+    # python -m dbelief.evaluate; the learner's schedules are those of the end of training
+    assert record["selected_at_episode"] == 40 and record["final_epsilon"] == plain["final_epsilon"]
+    keys = ("mean_return", "success_rate", "mean_length")
+    assert {k: reevaluate(tmp_path / "select", out=None)[k] for k in keys} == {k: record[k] for k in keys}
 
 
 def test_a_better_policy_later_is_kept(monkeypatch):
@@ -125,6 +171,10 @@ def test_an_interrupted_run_with_selection_resumed_is_the_uninterrupted_one(tmp_
     ("train.select.episodes=0", "train.select.episodes must be"),
     ("train.select.metric=best", "train.select.metric must be one of"),
     ("train.select.metric=mean_discounted_return", "needs an env with a discount below 1"),
+    ("train.select.every=true", "train.select.every must be an integer >= 1, got True"),
+    ("train.select=500", "train.select must hold every, episodes, seed_offset and metric"),
+    ("train.select.seed_offset=1000003", "would validate on the evaluation episodes"),
+    ("train.select.seed_offset=0", "would validate on the training episodes"),
 ])
 def test_bad_select_settings_are_one_line_before_the_run_dir(override, match, tmp_path):
     run = tmp_path / "run"

@@ -68,8 +68,9 @@ class SavedRun:
     def learner(self, env):
         """The run's learner for ``env`` (any env of the run's map and belief keys), restored
         from the checkpoint: trained Q-table or networks, counters and generators; with
-        ``train.select``, acting with the policy the validations kept (the one its
-        ``eval.json`` evaluated).
+        ``train.select``, acting with the policy the validations kept (the one a finished
+        run's ``eval.json`` evaluated; the best so far in an unfinished run), unless the
+        overrides set ``train.select.every=null`` (then the last policy).
 
         Raises:
             CheckpointError: where the checkpoint holds another learner or does not load.
@@ -82,7 +83,9 @@ class SavedRun:
         try:
             learner.load_state_dict(self.checkpoint["learner"])
             kept = (self.checkpoint.get("select") or {}).get("best_policy")
-            if kept is not None:  # train.select: the run's eval.json is this policy's
+            # train.select: the run's eval.json is the kept policy's; the override
+            # train.select.every=null reads the last one instead.
+            if kept is not None and (self.cfg.train.get("select") or {}).get("every") is not None:
                 learner.load_policy_state(kept)
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             raise CheckpointError(f"{self.path / CHECKPOINT} does not fit the run's learner "

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -45,8 +45,10 @@ class PolicySelector:
     The validation env has a seed of its own (``seed + train.select.seed_offset``), so its
     episodes are neither training nor evaluation episodes, and it is put back in its first state
     before every validation, so every candidate meets the same episodes. The global generators
-    are left as they were, so a run with selection trains exactly as one without (the same
-    updates, the same last policy).
+    and the learner's own (:meth:`~dbelief.rl.learners.base.Learner.generators`) are put back
+    as they were, so a run with selection trains exactly as one without (the same updates, the
+    same last policy). The time spent validating counts in the training's wall time
+    (``timing.json``'s ``train_time_s``; ``validate_time_s`` says how much of it).
 
     Args:
         env: the validation env (one episode per env is fastest; it needs ``state()`` and
@@ -98,8 +100,14 @@ class PolicySelector:
         if self.before is not None:
             self.before()
         self.env.load_state(self._first)
-        with torch.random.fork_rng(devices=[]):
+        # The global generators (CPU, and the env's GPU) and the learner's own come back as
+        # they were: a greedy policy may still draw (the tabular learner's random tie-break).
+        own = [(g, g.get_state()) for g in learner.generators()]
+        devices = [self.env.device] if torch.device(self.env.device).type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
             value = float(evaluate(self.env, learner.policy, self.episodes)[self.metric])
+        for g, state in own:
+            g.set_state(state)
         if self.best_value is None or value > self.best_value:
             self.best_value, self.best_episodes = value, int(episodes)
             self.best_policy = learner.policy_state()
@@ -154,16 +162,31 @@ class PolicySelector:
 
 def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = False) -> PolicySelector | None:
     """``train.select``'s selector for ``learner``, with its validation env (``select.episodes``
-    envs, one episode each, seeded ``seed + select.seed_offset``, starting where the evaluation
-    starts); ``None`` where ``train.select.every`` is null (the default: the last policy is
-    evaluated). Every key is checked here, before the run dir is made."""
-    node = cfg.train.get("select") or {}
+    episodes on at most ``eval.num_envs`` envs, seeded ``seed + select.seed_offset``, starting
+    where the evaluation starts); ``None`` where ``train.select.every`` is null (the default:
+    the last policy is evaluated). Every key is checked here, before the run dir is made: an
+    offset equal to the evaluation's (or 0, the training seed's) is refused."""
+    node = cfg.train.get("select")
+    if node is None:
+        return None
+    if not isinstance(node, Mapping):
+        raise ValueError(f"train.select must hold every, episodes, seed_offset and metric, got {node!r} "
+                         "(train.select.every=N turns it on)")
+    for key in ("every", "episodes"):
+        if isinstance(node.get(key), bool):
+            raise ValueError(f"train.select.{key} must be an integer >= 1, got {node.get(key)!r}")
     every = optional_positive_int("train.select.every", node.get("every"))
     if every is None:
         return None
     episodes = positive_int("train.select.episodes", node.get("episodes", 500))
-    seed = integer("seed", cfg.seed) + integer("train.select.seed_offset", node.get("seed_offset", 2000003))
-    env = make_env(cfg, episodes, seed=seed, start="hall", return_state=return_state)
+    offset = integer("train.select.seed_offset", node.get("seed_offset", 2000003))
+    if offset == integer("eval.seed_offset", cfg.eval.seed_offset) or offset == 0:
+        raise ValueError(f"train.select.seed_offset={offset} would validate on the "
+                         f"{'evaluation' if offset else 'training'} episodes; choose another offset")
+    # As many envs as the evaluation may use: more episodes run in turn (rl.evaluate's quotas).
+    n_envs = min(episodes, positive_int("eval.num_envs", cfg.eval.num_envs))
+    env = make_env(cfg, n_envs, seed=integer("seed", cfg.seed) + offset, start="hall",
+                   return_state=return_state)
     add_env_transforms(env, learner)
     trained = getattr(learner, "belief", None)
 

@@ -5,7 +5,6 @@ the exploration parts the learners share: ε schedules and the one ε-greedy mod
 from __future__ import annotations
 
 import abc
-import copy
 import math
 import torch
 from tensordict import TensorDictBase
@@ -184,14 +183,22 @@ class Learner(abc.ABC):
     def policy_state(self) -> dict:
         """A copy (not shared with the live learner) of what the greedy policy reads, for
         ``train.select`` (:class:`~dbelief.runtime.selection.PolicySelector`) to keep the best
-        one. By default all of :meth:`state_dict`; a learner whose state holds more than its
-        policy (a replay buffer) keeps less."""
-        return copy.deepcopy(self.state_dict())
+        one: a table, or a network's parameters, without what only training reads (a replay
+        buffer, an optimizer, schedules, counters)."""
+        raise NotImplementedError(f"learner={self.name} cannot keep a copy of its policy, so "
+                                  "train.select does not work with it")
 
     def load_policy_state(self, state: dict) -> None:
-        """Act with the policy of a :meth:`policy_state` copy (then only evaluated, not trained
-        on)."""
-        self.load_state_dict(copy.deepcopy(state))
+        """Act with the policy of a :meth:`policy_state` copy; the rest of the learner (its
+        generators, schedules and counters) stays as it is."""
+        raise NotImplementedError(f"learner={self.name} cannot load a copy of its policy")
+
+    def generators(self) -> list[torch.Generator]:
+        """The learner's own generators (its ``rng`` and its demonstrator's), which
+        ``train.select``'s validations put back as they found them: a greedy policy may still
+        draw from one (the tabular learner breaks ties at random)."""
+        found = [getattr(self, "rng", None), getattr(getattr(self, "planner", None), "rng", None)]
+        return [g for g in found if isinstance(g, torch.Generator)]
 
 
 def check_positive(name: str, value, integer: bool = False) -> None:

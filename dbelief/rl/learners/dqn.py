@@ -619,7 +619,9 @@ class DQNLearner(ReplayLearner):
         """The loss of one update on a :meth:`_sample` batch ``(N,)``: ``DQNLoss``'s (double)
         DQN TD(0) loss, ``mean(ℓ(Q(s, a), y))`` with
         ``y = r + γ (1 − terminated) Q_target(s', argmax_a Q(s', a))`` (online argmax with
-        ``double_dqn``, else ``max_a Q_target(s', a)``), plus, where ``demo_margin > 0``,
+        ``double_dqn``, else ``max_a Q_target(s', a)``; with ``n_step > 1``, ``r`` is the
+        transition's discounted sum of ``k`` rewards and ``γ`` is ``γ^k``, docs/model.md §7f),
+        plus, where ``demo_margin > 0``,
         the :class:`DemonstrationMarginLoss` on the batch's demonstrated rows. With
         ``train_belief`` the batch's beliefs are first recomputed from their windows
         (:meth:`~dbelief.rl.belief_windows.BeliefWindows.beliefs`), so the loss is a function
@@ -696,8 +698,9 @@ class DQNLearner(ReplayLearner):
 
     def _n_step_window(self) -> dict | None:
         """The steps ``learner.n_step``'s ``MultiStepTransform`` holds and has not stored yet
-        (its ``_buffer``, ``(B, n)``; TorchRL does not checkpoint it), so that a resumed run
-        stores the same transitions; ``None`` with ``n_step = 1`` or before the first step."""
+        (its private ``_buffer``, ``(B, n)``, as of TorchRL 0.15; TorchRL does not checkpoint
+        it, and tests/test_dqn_nstep.py's resume tests fail if it moves), so that a resumed
+        run stores the same transitions; ``None`` with ``n_step = 1`` or before the first step."""
         held = None if self.multi_step is None else self.multi_step._buffer
         if held is None:
             return None

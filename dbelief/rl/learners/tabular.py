@@ -3,6 +3,7 @@ vectorized over the batch of envs."""
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 from typing import Protocol
@@ -384,6 +385,17 @@ class TabularQLearner(Learner):
             "episodes": self.episodes,
             "updates": self.updates,
         }
+
+    def policy_state(self) -> dict:
+        """The table and its key index (a copy): what the greedy policy reads."""
+        return {"q": self.q[: self.table_size].clone(), "index": copy.deepcopy(self.index.state_dict())}
+
+    def load_policy_state(self, state: dict) -> None:
+        self.index.load_state_dict(copy.deepcopy(state["index"]))
+        self._last = None
+        q = state["q"].to(self.device)
+        self.q = self._new_table(max(1024, q.shape[0]), q.dtype)
+        self.q[: q.shape[0]] = q
 
     def load_state_dict(self, state: dict) -> None:
         self.index.load_state_dict(state["index"])
