@@ -162,8 +162,8 @@ class PolicySelector:
 
 def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = False) -> PolicySelector | None:
     """``train.select``'s selector for ``learner``, with its validation env (``select.episodes``
-    episodes on at most ``eval.num_envs`` envs, seeded ``seed + select.seed_offset``, starting
-    where the evaluation starts); ``None`` where ``train.select.every`` is null (the default:
+    envs, one episode each, seeded ``seed + select.seed_offset``, starting where the evaluation
+    starts: memory for that many envs); ``None`` where ``train.select.every`` is null (the default:
     the last policy is evaluated). Every key is checked here, before the run dir is made: an
     offset equal to the evaluation's (or 0, the training seed's) is refused."""
     node = cfg.train.get("select")
@@ -183,9 +183,8 @@ def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = Fa
     if offset == integer("eval.seed_offset", cfg.eval.seed_offset) or offset == 0:
         raise ValueError(f"train.select.seed_offset={offset} would validate on the "
                          f"{'evaluation' if offset else 'training'} episodes; choose another offset")
-    # As many envs as the evaluation may use: more episodes run in turn (rl.evaluate's quotas).
-    n_envs = min(episodes, positive_int("eval.num_envs", cfg.eval.num_envs))
-    env = make_env(cfg, n_envs, seed=integer("seed", cfg.seed) + offset, start="hall",
+    # One env per episode (one batched pass); which episodes they are depends on that count.
+    env = make_env(cfg, episodes, seed=integer("seed", cfg.seed) + offset, start="hall",
                    return_state=return_state)
     add_env_transforms(env, learner)
     trained = getattr(learner, "belief", None)
