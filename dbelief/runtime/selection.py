@@ -1,8 +1,9 @@
 """Choosing the policy by held-out episodes (``train.select``, docs/model.md §7g).
 
 A value-based learner's greedy policy changes from one update to the next, and the last one is
-not the best one: on RockSample(7, 8) a DQN run's greedy return moved between 19.1 and 20.3 from
-one thousand training episodes to the next (docs/results_rocksample.md, "Choosing the policy").
+not the best one: on RockSample(7, 8) a DQN run's greedy return moved between 19.1 and 20.4 from
+one thousand training episodes to the next (docs/results_rocksample.md, "DQN, backup at
+evaluation, chosen by held-out episodes").
 :class:`PolicySelector` validates the greedy policy on a schedule, on episodes of their own
 seed, and keeps the best one for the final evaluation, as a "keep the best model" callback does.
 """
@@ -60,6 +61,11 @@ class PolicySelector:
             belief into the validation env).
         csv_path: where to write :data:`VALIDATION_CSV` after each validation (``None``: not
             written).
+
+    Measured (docs/results_rocksample.md, 3 seeds, DQN with the self-loop backup where greedy,
+    500 validation episodes every 500 of 6,000 training episodes): RockSample(11, 11) 20.44
+    against 18.96 for the last policy, RockSample(7, 8) 20.11 against 19.96; 7–9 s of
+    validating in 281–308 s of training on RS(7, 8), 28–29 s in 463–482 s on RS(11, 11).
 
     State (:meth:`state_dict`, in the run's checkpoint): the next validation's episode count,
     the best value and its episode count, the best policy's copy, every validation's
