@@ -360,7 +360,9 @@ class DQNLearner(ReplayLearner):
             env's last ``n`` steps into one stored transition
             ``(b_t, a_t, Σ_{i<k} γ^i r_{t+i}, b_{t+k}, terminated_{t+k-1})``, ``k = n`` or up to
             the episode's end, and ``DQNLoss`` bootstraps it with ``γ^k``. A transition is
-            stored ``n`` steps after it happens. 1: TD(0), as before.
+            stored ``n`` steps after it happens. 1: TD(0), as before. Measured on
+            RockSample(7, 8) (3 seeds, docs/results_rocksample.md): no gain, 19.22 (n = 3) and
+            19.80 (n = 5) against TD(0)'s 19.96, each with the self-loop backup at evaluation.
 
     Examples:
         >>> from dbelief.domains.fetch import FetchMap
