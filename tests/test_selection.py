@@ -19,8 +19,8 @@ from conftest import TINY, make_cfg, tiny
 from test_dqn import SMALL
 
 SELECT = ["train.select.every=20", "train.select.episodes=10"]
-# seed 2: its validations (at 20, 40, 60 episodes) choose the policy at 40, not the last one
-DQN = [*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8", "method=normal", "seed=2"]
+# seed 5: its validations (at 21, 40, 60 episodes) choose the policy at 21, not the last one
+DQN = [*SMALL, "learner.demo_episodes=8", "learner.demo_margin=0.8", "method=normal", "seed=5"]
 
 
 def rows(path):
@@ -62,7 +62,7 @@ def test_validations_come_on_schedule_and_the_best_is_evaluated(runs):
     last = reevaluate(path, ["train.select.every=null"], out=None)
     plain = json.loads((runs["plain"] / "eval.json").read_text())
     assert {k: last[k] for k in keys} == {k: plain[k] for k in keys}
-    # ... which are other networks: the kept one (episode 40) and the last
+    # ... which are other networks: the kept one (episode 21) and the last
     ckpt = load_checkpoint(path / "checkpoint.pt")
     kept = ckpt["select"]["best_policy"]["value_network"]
     env = make_env(SavedRun(path).cfg, 2)
@@ -129,9 +129,9 @@ def test_a_tabular_run_trains_the_same_with_selection(tmp_path):
     assert torch.equal(out["plain"]["rng"], out["select"]["rng"])
     record = json.loads((tmp_path / "select" / "eval.json").read_text())
     plain = json.loads((tmp_path / "plain" / "eval.json").read_text())
-    # the kept table (episode 40 of 60 here) is evaluated, and evaluated again by
+    # the kept table (episode 20 of 60 here) is evaluated, and evaluated again by
     # python -m dbelief.evaluate; the learner's schedules are those of the end of training
-    assert record["selected_at_episode"] == 40 and record["final_epsilon"] == plain["final_epsilon"]
+    assert record["selected_at_episode"] == 20 and record["final_epsilon"] == plain["final_epsilon"]
     keys = ("mean_return", "success_rate", "mean_length")
     assert {k: reevaluate(tmp_path / "select", out=None)[k] for k in keys} == {k: record[k] for k in keys}
 
