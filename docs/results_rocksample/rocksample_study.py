@@ -20,8 +20,9 @@ DQN on the belief is run by its own commands (docs/results_rocksample.md lists t
 re-evaluation with the self-loop backup (``python -m dbelief.evaluate RUN
 +learner.self_loop_backup=true --out selfloop.json``); and ``DIR/sel_<instance>_s<seed>`` (the
 first with ``learner.self_loop_backup=greedy train.select.every=500``: the backup where the
-policy is greedy, the policy chosen by held-out episodes, docs/model.md §7g). ``--dqn`` takes
-several dirs.
+policy is greedy, the policy chosen by held-out episodes, docs/model.md §7g) and
+``DIR/sel48k_<instance>_s<seed>`` (that with ``train.episodes=48000 train.select.every=1000
+train.select.episodes=2000``). ``--dqn`` takes several dirs.
 
 Run from the repository root: ``python docs/results_rocksample/rocksample_study.py``; writes
 ``docs/results_rocksample/rocksample.json`` (``--out``) and prints the rows.
@@ -139,7 +140,7 @@ def peer_rules_table(peers: dict) -> str:
 
 #: The DQN columns: (record key, run-dir prefix, the record file read in each run dir).
 DQN_COLUMNS = (("dqn", "dqn", "eval.json"), ("dqn_slb_eval", "dqn", "selfloop.json"),
-               ("dqn_select", "sel", "eval.json"),
+               ("dqn_select", "sel", "eval.json"), ("dqn_select48k", "sel48k", "eval.json"),
                ("dqn_slb", "slb", "eval.json"), ("dqn_log", "dqn_log", "eval.json"),
                ("dqn_info", "dqn_info", "eval.json"))
 
@@ -177,10 +178,11 @@ def table(record: dict, peers: dict | None = None) -> str:
     (``peers``: instance -> its record, docs/results_rocksample/peer/)."""
     lines = ["| instance | random | QMDP | QMDP, ties by information | DQN on the belief | "
              "DQN, self-loop backup at evaluation | DQN, backup at evaluation, chosen by held-out episodes | "
+             "the same, 48,000 training episodes | "
              "DQN, self-loop backup | "
              "DQN, log input | DQN, demonstrator ties by information | SARSOP | POMCP (published) | "
              "POMCP, pomdp_py here | dbelief env-steps/s at B = 4,096 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for inst, row in record["rows"].items():
         peer = (peers or {}).get(inst)
         peer_cell = "—"
@@ -192,7 +194,7 @@ def table(record: dict, peers: dict | None = None) -> str:
         rate = row.get("env_steps_per_s_B4096")
         lines.append(f"| RS({inst.replace('_', ', ')}) | {_pm(row['random'])} | {_pm(row.get('qmdp'))} | "
                      f"{_pm(row.get('qmdp_info'))} | {_pm(row.get('dqn'))} | {_pm(row.get('dqn_slb_eval'))} | "
-                     f"{_pm(row.get('dqn_select'))} | "
+                     f"{_pm(row.get('dqn_select'))} | {_pm(row.get('dqn_select48k'))} | "
                      f"{_pm(row.get('dqn_slb'))} | {_pm(row.get('dqn_log'))} | "
                      f"{_pm(row.get('dqn_info'))} | {_published(row, 'SARSOP')} | {_published(row, 'POMCP')} | "
                      f"{peer_cell} | {'—' if rate is None else f'{rate:,.0f}'} |")
