@@ -56,6 +56,8 @@ def belief_td(B, g):
     ("learner.buffer_size=16", "buffer_size"),
     ("learner.tau=0", "tau"),
     ("learner.demo_episodes=-1", "demo_episodes"),
+    ("learner.n_step=0", "learner.n_step must be an integer >= 1"),
+    ("learner.n_step=1.5", "learner.n_step must be an integer >= 1"),
 ])
 def test_bad_config_fails_before_training(override, match, tmp_path):
     with pytest.raises(ValueError, match=match):

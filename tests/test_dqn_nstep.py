@@ -5,7 +5,6 @@ import json
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from dbelief.cli.train import train
 from dbelief.rl.learners import DQNLearner
@@ -131,16 +130,6 @@ def test_a_resumed_learner_stores_what_the_uninterrupted_one_does(model):
 def test_a_checkpoint_of_another_n_step_is_refused(model):
     with pytest.raises(ValueError, match="n_step=3.*has 2"):
         learner_of(model, 2).load_state_dict(learner_of(model, 3).state_dict())
-
-
-@pytest.mark.parametrize("override, match", [
-    ("learner.n_step=0", "learner.n_step must be an integer >= 1"),
-    ("learner.n_step=1.5", "learner.n_step must be an integer >= 1"),
-])
-def test_bad_n_step_fails_before_training(override, match, tmp_path):
-    with pytest.raises(ValueError, match=match):
-        train(tiny(*SMALL, override, tmp_path=tmp_path))
-    assert not (tmp_path / "metrics.csv").exists()
 
 
 def test_n_step_with_a_trained_belief_is_one_line(model):

@@ -169,9 +169,10 @@ class PolicySelector:
 def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = False) -> PolicySelector | None:
     """``train.select``'s selector for ``learner``, with its validation env (``select.episodes``
     envs, one episode each, seeded ``seed + select.seed_offset``, starting where the evaluation
-    starts: memory for that many envs); ``None`` where ``train.select.every`` is null (the default:
-    the last policy is evaluated). Every key is checked here, before the run dir is made: an
-    offset equal to the evaluation's (or 0, the training seed's) is refused."""
+    starts: memory for that many envs); ``None`` where ``train.select.every`` is null (the
+    default: the last policy is evaluated). The keys' defaults are conf/config.yaml's. Every
+    key is checked here, before the run dir is made: an offset equal to the evaluation's (or 0,
+    the training seed's) is refused."""
     node = cfg.train.get("select")
     if node is None:
         return None
@@ -184,8 +185,8 @@ def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = Fa
     every = optional_positive_int("train.select.every", node.get("every"))
     if every is None:
         return None
-    episodes = positive_int("train.select.episodes", node.get("episodes", 500))
-    offset = integer("train.select.seed_offset", node.get("seed_offset", 2000003))
+    episodes = positive_int("train.select.episodes", node.get("episodes"))
+    offset = integer("train.select.seed_offset", node.get("seed_offset"))
     if offset == integer("eval.seed_offset", cfg.eval.seed_offset) or offset == 0:
         raise ValueError(f"train.select.seed_offset={offset} would validate on the "
                          f"{'evaluation' if offset else 'training'} episodes; choose another offset")
@@ -198,5 +199,5 @@ def selector_from_cfg(cfg: DictConfig, learner: Learner, return_state: bool = Fa
     def before():  # learner.train_belief: validate with the belief it trains
         belief_transform(env).update.load_state_dict(trained.update.state_dict())
 
-    return PolicySelector(env, every, episodes, str(node.get("metric", "auto")),
+    return PolicySelector(env, every, episodes, node.get("metric"),
                           before=before if trained is not None else None)
